@@ -1,0 +1,272 @@
+"""study.toml: schema, defaults and validation; every mistake becomes one StudyError."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from .errors import StudyError
+
+__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "UNITS_TO_MM"]
+
+#: Scale from a study's ``units`` to millimetres.
+UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
+
+#: Highest threshold that makes sense: metal is clipped at 3071 HU in 12-bit CT.
+MAX_CT_THRESHOLD_HU = 3071.0
+
+_STUDY_KEYS = {
+    "name", "units", "rod_diameter_mm", "tolerance_mm", "min_cluster_size",
+    "landmark_tolerance_mm", "min_interval_points", "resample_step_mm",
+    "ct_threshold_hu", "proximal_extension_mm", "min_bend_radius_mm",
+    "step_schema", "source_date_epoch",
+}
+_FIT_KEYS = {"degree", "control_points", "knots", "max_iterations"}
+_ROD_KEYS = {"id", "patient", "side", "centreline", "mesh", "ct", "component",
+             "sacral_point", "t10_point"}
+_SOURCE_KEYS = ("centreline", "mesh", "ct")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """B-spline fit of a standard curve (section 3.5)."""
+
+    degree: int = 3
+    control_points: int = 5
+    knots: Literal["uniform", "clamped"] = "uniform"
+    max_iterations: int = 200
+
+
+@dataclass(frozen=True)
+class RodEntry:
+    """One rod of a study. Landmarks are in millimetres, in the frame of the rod's file."""
+
+    id: str
+    patient: str
+    side: str
+    source_kind: Literal["centreline", "mesh", "ct"]
+    source: Path  #: absolute path of the centre-point CSV, mesh or CT volume
+    sacral_point: np.ndarray  #: (3,) mm, fixation point on the sacrum: start of I_e
+    t10_point: np.ndarray  #: (3,) mm, fixation point at T10: end of I_e
+    component: int | None = None  #: explicit connected component of a mesh or CT surface
+    field_prefix: str = ""  #: how error messages name this entry, e.g. ``rods[id=P01-L]``
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study. All lengths in millimetres (converted from ``units``)."""
+
+    path: Path  #: the study.toml file
+    name: str
+    units: str
+    scale_to_mm: float
+    rod_diameter_mm: float
+    tolerance_mm: float
+    min_cluster_size: int
+    landmark_tolerance_mm: float
+    min_interval_points: int
+    resample_step_mm: float
+    ct_threshold_hu: float
+    proximal_extension_mm: float
+    min_bend_radius_mm: float | None
+    step_schema: Literal["AP242", "AP214"]
+    source_date_epoch: int | None
+    fit: FitSettings
+    rods: tuple[RodEntry, ...] = field(default_factory=tuple)
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent
+
+    def with_tolerance(self, tolerance_mm: float) -> "Study":
+        """The same study cut at another tolerance (the ``--tolerance`` option)."""
+        _check_positive(self.path, "--tolerance", tolerance_mm)
+        from dataclasses import replace
+
+        return replace(self, tolerance_mm=float(tolerance_mm))
+
+
+def _check_positive(file: Path, name: str, value: float) -> float:
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool)):
+        raise StudyError(file, name, f"must be a number, got {value!r}")
+    if not math.isfinite(value) or value <= 0:
+        raise StudyError(file, name, f"must be a positive number, got {value!r}")
+    return float(value)
+
+
+def _get(table: dict, key: str, kind: type | tuple, default: Any, file: Path, name: str) -> Any:
+    if key not in table:
+        return default
+    value = table[key]
+    ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)))
+    if not ok:
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise StudyError(file, name, f"must be {names}, got {value!r}")
+    return value
+
+
+def _point(value: Any, file: Path, name: str, scale: float) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3 or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+    ):
+        raise StudyError(file, name, f"must be three numbers [x, y, z], got {value!r}")
+    p = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(p)):
+        raise StudyError(file, name, f"must be finite, got {value!r}")
+    return p * scale
+
+
+def _unknown(table: dict, allowed: set[str], file: Path, where: str) -> None:
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise StudyError(file, f"{where}.{extra[0]}" if where else extra[0],
+                         f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study.
+
+    Parameters
+    ----------
+    path : a study folder (holding ``study.toml``) or the ``study.toml`` file itself.
+
+    Returns
+    -------
+    Study, with landmarks converted to millimetres and rod file paths made absolute
+    (relative paths are relative to the study file).
+
+    Raises
+    ------
+    StudyError naming the file and the field of the first mistake found.
+    """
+    path = Path(path)
+    file = path / "study.toml" if path.is_dir() else path
+    if not file.is_file():
+        raise StudyError(file, None, "study file not found")
+    try:
+        data = tomllib.loads(file.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(file, None, f"TOML syntax error: {exc}") from None
+    except UnicodeDecodeError:
+        raise StudyError(file, None, "not a UTF-8 text file") from None
+    file = file.resolve()
+
+    _unknown(data, {"study", "fit", "rods"}, file, "")
+    if "study" not in data or not isinstance(data["study"], dict):
+        raise StudyError(file, "study", "missing [study] table")
+    st = data["study"]
+    _unknown(st, _STUDY_KEYS, file, "study")
+
+    name = _get(st, "name", str, None, file, "study.name")
+    if not name:
+        raise StudyError(file, "study.name", "missing or empty")
+    units = _get(st, "units", str, "mm", file, "study.units")
+    if units not in UNITS_TO_MM:
+        raise StudyError(file, "study.units", f"must be one of {', '.join(UNITS_TO_MM)}, got {units!r}")
+    scale = UNITS_TO_MM[units]
+
+    def positive(key: str, default: float | None) -> float | None:
+        value = _get(st, key, (int, float), default, file, f"study.{key}")
+        return None if value is None else _check_positive(file, f"study.{key}", value)
+
+    rod_diameter_mm = positive("rod_diameter_mm", 5.5)
+    tolerance_mm = positive("tolerance_mm", 6.0)
+    landmark_tolerance_mm = positive("landmark_tolerance_mm", 5.0)
+    resample_step_mm = positive("resample_step_mm", 1.0)
+    min_bend_radius_mm = positive("min_bend_radius_mm", None)
+    ct_threshold_hu = _get(st, "ct_threshold_hu", (int, float), 1500.0, file, "study.ct_threshold_hu")
+    if not math.isfinite(ct_threshold_hu) or ct_threshold_hu > MAX_CT_THRESHOLD_HU:
+        raise StudyError(file, "study.ct_threshold_hu",
+                         f"must be at most {MAX_CT_THRESHOLD_HU:g} HU (metal is clipped there in 12-bit CT), got {ct_threshold_hu!r}")
+    proximal_extension_mm = _get(st, "proximal_extension_mm", (int, float), 0.0, file, "study.proximal_extension_mm")
+    if not math.isfinite(proximal_extension_mm) or proximal_extension_mm < 0:
+        raise StudyError(file, "study.proximal_extension_mm", f"must be zero or positive, got {proximal_extension_mm!r}")
+    min_cluster_size = _get(st, "min_cluster_size", int, 2, file, "study.min_cluster_size")
+    if min_cluster_size < 1:
+        raise StudyError(file, "study.min_cluster_size", f"must be at least 1, got {min_cluster_size}")
+    min_interval_points = _get(st, "min_interval_points", int, 10, file, "study.min_interval_points")
+    if min_interval_points < 4:
+        raise StudyError(file, "study.min_interval_points", f"must be at least 4, got {min_interval_points}")
+    step_schema = _get(st, "step_schema", str, "AP242", file, "study.step_schema")
+    if step_schema not in ("AP242", "AP214"):
+        raise StudyError(file, "study.step_schema", f"must be 'AP242' or 'AP214', got {step_schema!r}")
+    source_date_epoch = _get(st, "source_date_epoch", int, None, file, "study.source_date_epoch")
+    if source_date_epoch is not None and source_date_epoch < 0:
+        raise StudyError(file, "study.source_date_epoch", "must be a non-negative Unix time")
+
+    fit_table = data.get("fit", {})
+    if not isinstance(fit_table, dict):
+        raise StudyError(file, "fit", "must be a table")
+    _unknown(fit_table, _FIT_KEYS, file, "fit")
+    degree = _get(fit_table, "degree", int, 3, file, "fit.degree")
+    if not 1 <= degree <= 5:
+        raise StudyError(file, "fit.degree", f"must be between 1 and 5, got {degree}")
+    control_points = _get(fit_table, "control_points", int, 5, file, "fit.control_points")
+    if control_points <= degree:
+        raise StudyError(file, "fit.control_points", f"must exceed the degree ({degree}), got {control_points}")
+    knots = _get(fit_table, "knots", str, "uniform", file, "fit.knots")
+    if knots not in ("uniform", "clamped"):
+        raise StudyError(file, "fit.knots", f"must be 'uniform' or 'clamped', got {knots!r}")
+    max_iterations = _get(fit_table, "max_iterations", int, 200, file, "fit.max_iterations")
+    if max_iterations < 1:
+        raise StudyError(file, "fit.max_iterations", "must be at least 1")
+    fit = FitSettings(degree, control_points, knots, max_iterations)
+
+    rods_table = data.get("rods")
+    if not isinstance(rods_table, list) or not all(isinstance(r, dict) for r in rods_table):
+        raise StudyError(file, "rods", "missing [[rods]] entries")
+    if len(rods_table) < 2:
+        raise StudyError(file, "rods", f"a study needs at least 2 rods, got {len(rods_table)}")
+    rods: list[RodEntry] = []
+    seen: dict[str, int] = {}
+    for index, rod in enumerate(rods_table):
+        where = f"rods[{index}]"
+        rod_id = rod.get("id")
+        if not isinstance(rod_id, str) or not rod_id.strip():
+            raise StudyError(file, f"{where}.id", "missing or empty")
+        if any(c in rod_id for c in '/\\:*?"<>|') or rod_id.startswith("."):
+            raise StudyError(file, f"{where}.id", f"{rod_id!r} cannot be used as a file name")
+        where = f"rods[id={rod_id}]"
+        if rod_id in seen:
+            raise StudyError(file, f"{where}.id", f"duplicate id (also rods[{seen[rod_id]}])")
+        seen[rod_id] = index
+        _unknown(rod, _ROD_KEYS, file, where)
+        patient = _get(rod, "patient", str, rod_id, file, f"{where}.patient")
+        side = _get(rod, "side", str, "", file, f"{where}.side")
+        given = [k for k in _SOURCE_KEYS if k in rod]
+        if len(given) != 1:
+            raise StudyError(file, where, f"needs exactly one of {', '.join(_SOURCE_KEYS)}, got {len(given) or 'none'}")
+        kind = given[0]
+        rel = _get(rod, kind, str, None, file, f"{where}.{kind}")
+        source = (file.parent / rel).resolve()
+        if not source.exists():
+            raise StudyError(file, f"{where}.{kind}", f"file not found: {source}")
+        component = _get(rod, "component", int, None, file, f"{where}.component")
+        if component is not None:
+            if kind == "centreline":
+                raise StudyError(file, f"{where}.component", "only applies to a mesh or ct source")
+            if component < 0:
+                raise StudyError(file, f"{where}.component", "must be zero or positive")
+        for key in ("sacral_point", "t10_point"):
+            if key not in rod:
+                raise StudyError(file, f"{where}.{key}", "missing landmark")
+        sacral = _point(rod["sacral_point"], file, f"{where}.sacral_point", scale)
+        t10 = _point(rod["t10_point"], file, f"{where}.t10_point", scale)
+        if np.linalg.norm(t10 - sacral) < 10.0:
+            raise StudyError(file, f"{where}.t10_point", "less than 10 mm from sacral_point: the evaluation interval is empty")
+        rods.append(RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where))
+
+    return Study(
+        path=file, name=name, units=units, scale_to_mm=scale,
+        rod_diameter_mm=rod_diameter_mm, tolerance_mm=tolerance_mm,
+        min_cluster_size=min_cluster_size, landmark_tolerance_mm=landmark_tolerance_mm,
+        min_interval_points=min_interval_points, resample_step_mm=resample_step_mm,
+        ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
+        min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
+        source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods),
+    )
