@@ -123,3 +123,218 @@ class StandardCurve:
         if not isinstance(data, dict):
             raise StudyError(path, None, "must hold a JSON object")
         return StandardCurve.from_json_dict(data, path)
+
+
+# --------------------------------------------------------------------------------------
+# Least-squares fit with parameter correction (section 3.5)
+
+
+def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarray | None = None,
+                     *, newton_steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Foot points of points (K, 3) mm on a curve: parameters (K,) and distances (K,) mm.
+
+    Without ``t_init`` the start is the nearest of 2,000 samples; Newton's method on
+    f(t) = (S(t) - q) . S'(t) (equations 3.7-3.9) then refines it, clipped to the domain.
+    """
+    from scipy.spatial import cKDTree
+
+    t0, t1 = curve.domain
+    if t_init is None:
+        ts = np.linspace(t0, t1, 2000)
+        _, idx = cKDTree(curve(ts)).query(points)
+        t = ts[idx]
+    else:
+        t = np.clip(np.asarray(t_init, dtype=float), t0, t1)
+    spline = BSpline(curve.knots, curve.control_points, curve.degree, extrapolate=True)
+    d1, d2 = spline.derivative(1), spline.derivative(2)
+    for _ in range(newton_steps):
+        e = spline(t) - points
+        s1, s2 = d1(t), d2(t)
+        f = np.einsum("ij,ij->i", e, s1)
+        fp = np.einsum("ij,ij->i", s1, s1) + np.einsum("ij,ij->i", e, s2)
+        step = np.where(fp > 1e-12, f / np.where(fp > 1e-12, fp, 1.0), 0.0)
+        t_new = np.clip(t - step, t0, t1)
+        if np.max(np.abs(t_new - t)) < 1e-14:
+            t = t_new
+            break
+        t = t_new
+    dist = np.linalg.norm(spline(t) - points, axis=1)
+    return t, dist
+
+
+def initial_parameters(points: np.ndarray, domain: tuple[float, float]) -> np.ndarray:
+    """Steps (1)-(2) of the method: project points on their principal-axis line, scaled to the domain."""
+    centroid = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    u = (points - centroid) @ vt[0]
+    u = (u - u.min()) / max(u.max() - u.min(), 1e-12)
+    return domain[0] + u * (domain[1] - domain[0])
+
+
+def _least_squares_control_points(points, t, knots, degree, tangents=None, damping=0.0, previous=None):
+    """Control points (n, 3) minimising squared errors at fixed parameters t.
+
+    Plain form (``tangents`` None): the method's equation 3.3, solved with lstsq (SVD),
+    never an explicit inverse. With ``tangents`` (K, 3) unit vectors (zero rows for points
+    whose foot point is at an end of the curve), only the part of each residual normal to
+    the curve counts: this is the Gauss-Newton step of the joint problem over control points
+    and parameters with the parameters eliminated (tangent-distance minimisation). Its
+    sliding direction is nearly free, so it is damped (Levenberg-Marquardt) towards
+    ``previous`` with weight ``damping``.
+    """
+    basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
+    if tangents is None:
+        cp, *_ = np.linalg.lstsq(basis, points, rcond=None)
+        return cp
+    k, n = basis.shape
+    m = np.eye(3)[None] - np.einsum("ki,kj->kij", tangents, tangents)  # (K, 3, 3) normal projector
+    # rows m_j (b_j kron I3) x, with x = cp.ravel() (row-major: index 3 i + c)
+    a = np.einsum("kn,kcd->kcnd", basis, m).reshape(3 * k, 3 * n)
+    rhs = np.einsum("kcd,kd->kc", m, points).reshape(3 * k)
+    root = np.sqrt(damping)
+    a = np.concatenate([a, root * np.eye(3 * n)])
+    rhs = np.concatenate([rhs, root * previous.ravel()])
+    x, *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    return x.reshape(n, 3)
+
+
+@dataclass(frozen=True)
+class CurveFit:
+    """A B-spline fitted to points, with the figures of its convergence."""
+
+    curve: StandardCurve
+    parameters: np.ndarray  #: (K,) foot-point parameters of the fitted points
+    distances_mm: np.ndarray  #: (K,) point-to-curve distances
+    rms_mm: float
+    iterations: int
+    converged: bool
+
+
+def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
+                knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
+                end_points: np.ndarray | None = None, rel_tolerance: float = 1e-6,
+                max_iterations: int = 200) -> CurveFit:
+    """Fit one B-spline to points (K, 3) mm (section 3.5).
+
+    Steps: principal-axis line for the initial parameters; least squares for the control
+    points; Newton foot-point correction of the parameters; repeated until the RMS
+    point-to-curve distance changes by less than ``rel_tolerance`` (relative). After the
+    first plain least-squares step, the control-point step is a damped Gauss-Newton step on
+    the point-to-curve distances (tangent-distance minimisation), which reaches the same
+    fixed point as the method's plain alternation (both stop where the gradient of the
+    squared distances vanishes) in far fewer rounds.
+
+    Distances alone do not say where a curve ends: a curve running on beyond the points
+    fits them as well, and that free sliding is what makes the plain alternation crawl.
+    So the points given by index in ``start_points`` keep the parameter of the domain start
+    (for a cluster: every member's start point, which coincide) and those in ``end_points``
+    the domain end (the reference member's last point).
+    """
+    points = np.asarray(points, dtype=float)
+    kv = knot_vector(degree, control_points, knots)
+    domain = (float(kv[degree]), float(kv[control_points]))
+    if len(points) < control_points + 1:
+        raise ValueError(f"need more than {control_points} points to fit {control_points} control points")
+    fixed = np.zeros(len(points), dtype=bool)
+    fixed_t = np.zeros(len(points))
+    for indices, value in ((start_points, domain[0]), (end_points, domain[1])):
+        if indices is not None:
+            fixed[np.asarray(indices, dtype=int)] = True
+            fixed_t[np.asarray(indices, dtype=int)] = value
+
+    def project(curve: StandardCurve, t: np.ndarray):
+        t, _ = project_to_curve(curve, points, t)
+        t = np.where(fixed, fixed_t, t)
+        return t, np.linalg.norm(curve(t) - points, axis=1)
+
+    t = np.where(fixed, fixed_t, initial_parameters(points, domain))
+    cp = _least_squares_control_points(points, t, kv, degree)
+    curve = StandardCurve(degree, kv, cp, domain)
+    t, dist = project(curve, t)
+    rms = float(np.sqrt(np.mean(dist**2)))
+    converged = False
+    iteration = 1
+    damping = 1e-3 * len(points)
+    while iteration < max_iterations:
+        iteration += 1
+        spline = BSpline(kv, cp, degree, extrapolate=True)
+        tangents = spline.derivative(1)(t)
+        tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-300)
+        at_end = (t <= domain[0] + 1e-12) | (t >= domain[1] - 1e-12) | fixed
+        tangents[at_end] = 0.0  # a foot point at an end or anchored: the whole distance counts
+        cp_new = _least_squares_control_points(points, t, kv, degree, tangents, damping, cp)
+        curve_new = StandardCurve(degree, kv, cp_new, domain)
+        t_new, dist_new = project(curve_new, t)
+        rms_new = float(np.sqrt(np.mean(dist_new**2)))
+        if rms_new >= rms:
+            damping *= 4.0  # rejected: a shorter step next time
+            if damping > 1e12 * len(points):
+                converged = True  # no step improves: a minimum to working precision
+                break
+            continue
+        damping = max(damping / 3.0, 1e-9 * len(points))
+        change = (rms - rms_new) / max(rms, 1e-12)
+        cp, curve, t, dist, rms = cp_new, curve_new, t_new, dist_new, rms_new
+        if change < rel_tolerance:
+            converged = True
+            break
+    return CurveFit(curve, t, dist, rms, iteration, converged)
+
+
+def fit_bspline_joint(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
+                      knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
+                      end_points: np.ndarray | None = None, start: CurveFit | None = None,
+                      max_evaluations: int = 2000) -> CurveFit:
+    """Reference optimum: joint nonlinear least squares over control points and parameters.
+
+    scipy.optimize.least_squares with a sparse Jacobian (each point's residual depends on its
+    own parameter and on the control points). Slow on many points; used to check fit_bspline.
+    Anchored points (``start_points``, ``end_points``) keep the domain's end parameters.
+    """
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+
+    points = np.asarray(points, dtype=float)
+    kv = knot_vector(degree, control_points, knots)
+    domain = (float(kv[degree]), float(kv[control_points]))
+    fixed_t = np.full(len(points), np.nan)
+    if start_points is not None:
+        fixed_t[np.asarray(start_points, dtype=int)] = domain[0]
+    if end_points is not None:
+        fixed_t[np.asarray(end_points, dtype=int)] = domain[1]
+    free = np.isnan(fixed_t)
+    if start is None:
+        t0 = np.where(free, initial_parameters(points, domain), fixed_t)
+        cp0 = _least_squares_control_points(points, t0, kv, degree)
+        t0, _ = project_to_curve(StandardCurve(degree, kv, cp0, domain), points, t0)
+    else:
+        t0, cp0 = start.parameters, start.curve.control_points
+    k, n = int(free.sum()), control_points
+    all_points = points
+    points = points[free]
+    t0 = t0[free]
+
+    def full_t(t_free):
+        t = fixed_t.copy()
+        t[free] = t_free
+        return t
+
+    def residuals(x):
+        cp = x[: 3 * n].reshape(n, 3)
+        return (BSpline(kv, cp, degree, extrapolate=True)(full_t(x[3 * n:])) - all_points).ravel()
+
+    sparsity = lil_matrix((3 * len(all_points), 3 * n + k), dtype=int)
+    sparsity[:, : 3 * n] = 1
+    free_rows = np.repeat(np.flatnonzero(free) * 3, 3) + np.tile(np.arange(3), k)
+    sparsity[free_rows, 3 * n + np.repeat(np.arange(k), 3)] = 1
+    lower = np.concatenate([np.full(3 * n, -np.inf), np.full(k, domain[0])])
+    upper = np.concatenate([np.full(3 * n, np.inf), np.full(k, domain[1])])
+    x0 = np.concatenate([cp0.ravel(), np.clip(t0, *domain)])
+    sol = least_squares(residuals, x0, jac_sparsity=sparsity, bounds=(lower, upper),
+                        method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-10,
+                        max_nfev=max_evaluations)
+    cp = sol.x[: 3 * n].reshape(n, 3)
+    curve = StandardCurve(degree, kv, cp, domain)
+    t = full_t(sol.x[3 * n:])
+    dist = np.linalg.norm(curve(t) - all_points, axis=1)
+    return CurveFit(curve, t, dist, float(np.sqrt(np.mean(dist**2))), int(sol.nfev), bool(sol.success))

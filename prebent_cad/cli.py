@@ -1,0 +1,195 @@
+"""The `prebent` command line: parsing, progress, exit codes. No geometry here.
+
+Exit status: 0 success; 1 a CAD check failed (everything else was written); 2 bad input.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+
+from . import __version__
+from .errors import StudyError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Standardized pre-bent spinal rods from the centre lines of rods used in surgery.\n\n"
+         "Example: prebent run                  (the bundled demo study)\n\n"
+         "Example: prebent run my-study/ -o out/ --tolerance 5",
+)
+err = Console(stderr=True)
+out = Console()
+_state = {"verbose": False, "quiet": False}
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEMO_STUDY = PROJECT_ROOT / "fixtures" / "demo" / "study.toml"
+TEMPLATE = PROJECT_ROOT / "templates" / "study.toml"
+
+
+class _RichProgress:
+    """Adapter from the pipeline's Progress hooks to rich progress bars on stderr."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar: RichProgress | None = None
+        self.task = None
+
+    def start(self, stage: str, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        self.bar = RichProgress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
+                                TimeElapsedColumn(), console=err, transient=False)
+        self.bar.start()
+        self.task = self.bar.add_task(stage, total=total)
+
+    def advance(self, count: int = 1) -> None:
+        if self.bar is not None:
+            self.bar.advance(self.task, count)
+
+    def end(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+    def log(self, message: str) -> None:
+        if not _state["quiet"]:
+            err.print(message)
+
+
+@app.callback()
+def _global(
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only errors and the final result line."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Show tracebacks with errors, and timings."),
+    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+) -> None:
+    if version:
+        out.print(f"prebent-cad {__version__}")
+        raise typer.Exit(0)
+    _state["quiet"], _state["verbose"] = quiet, verbose
+
+
+@app.command()
+def run(
+    study: Optional[Path] = typer.Argument(None, help="Study folder or its study.toml (default: the bundled demo study)."),
+    output: Path = typer.Option(Path("prebent-out"), "--output", "-o", help="Output folder."),
+    tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Override study.tolerance_mm (mm)."),
+    force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Parallel workers (-1: all cores)."),
+) -> None:
+    """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
+
+    Example: prebent run fixtures/demo -o demo-out --force
+    """
+    from .pipeline import run_study
+
+    progress = _RichProgress(enabled=not _state["quiet"])
+    result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
+                       jobs=jobs, progress=progress, report=_report_available())
+    s = result.summary
+    for w in result.warnings:
+        err.print(f"[yellow]warning[/]: {w}")
+    rods = len(s["rods"])
+    k = len(s["clusters"])
+    n_std = len(s["standard_rods"])
+    if not _state["quiet"]:
+        timing = ", ".join(f"{name} {secs:.1f} s" for name, secs in result.timings_s.items())
+        err.print(f"timings: {timing}")
+        verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
+        out.print(f"{rods} rods -> {k} clusters at {s['parameters']['tolerance_mm']:g} mm -> "
+                  f"{n_std} standard rods; {verdict}")
+    out.print(f"results: {result.out}")
+    raise typer.Exit(result.exit_code)
+
+
+def _report_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("prebent_cad.report") is not None
+
+
+@app.command()
+def init(
+    folder: Path = typer.Argument(..., help="Folder for the new study (created if missing)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing study.toml."),
+) -> None:
+    """Write a commented study.toml template into FOLDER.
+
+    Example: prebent init my-study
+    """
+    target = folder / "study.toml"
+    if target.exists() and not force:
+        raise StudyError(target, None, "already exists; use --force to overwrite it")
+    if folder.exists() and not folder.is_dir():
+        raise StudyError(folder, None, "exists and is not a folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "rods").mkdir(exist_ok=True)
+    target.write_text(TEMPLATE.read_text(encoding="utf-8"), encoding="utf-8")
+    out.print(f"wrote {target}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under {folder / 'rods'}")
+
+
+@app.command()
+def check(
+    path: Path = typer.Argument(..., help="A standard rod's .step or .json file."),
+    as_json: bool = typer.Option(False, "--json", help="Print the checks as JSON."),
+    diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (a .step needs it unless its name says)."),
+    min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),
+) -> None:
+    """Check a standard rod's solid: validity, self-intersection, thickness, mesh overlap.
+
+    Exit 0 when every check passes, 1 when one fails, 2 on bad input.
+    Example: prebent check prebent-out/standard_rods/S1.step --json
+    """
+    from .cad import check_command
+
+    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius))
+
+
+@app.command()
+def report(
+    output: Path = typer.Argument(Path("prebent-out"), help="An existing output folder of `prebent run`."),
+) -> None:
+    """Rebuild report.html from an existing output folder, without recomputing.
+
+    Example: prebent report prebent-out
+    """
+    from .report import rebuild_report
+
+    path = rebuild_report(output)
+    out.print(f"report: {path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: one clear line and exit 2 for bad input; --verbose adds the traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = "--verbose" in argv or "-v" in argv
+    try:
+        code = app(args=argv, standalone_mode=False)
+        return int(code or 0)
+    except StudyError as exc:
+        if verbose:
+            traceback.print_exc()
+        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        return 2
+    except typer.Exit as exc:
+        return exc.exit_code
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("aborted", markup=False)
+        return 130
+    except Exception as exc:  # click usage errors carry their own exit code
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,393 @@
+"""run_study: wires the stages and writes OUT atomically (temporary folder, moved into place)."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import __version__
+from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
+from .curves import arc_length, chord_length, cut_interval, order_points, planarity
+from .errors import StudyError
+from .standard import StandardFit, fit_standard_curve
+from .study import RodEntry, Study, load_study
+
+
+class Progress:
+    """Progress reporting hooks; the default does nothing. The CLI shows rich progress bars."""
+
+    def start(self, stage: str, total: int) -> None: ...
+    def advance(self, count: int = 1) -> None: ...
+    def end(self) -> None: ...
+    def log(self, message: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class RodData:
+    """One rod after loading: centre points ordered from the sacral end and its interval."""
+
+    entry: RodEntry
+    points: np.ndarray  #: (N, 3) mm ordered centre points of the whole rod
+    interval: np.ndarray  #: (K, 3) mm I_e from the sacral foot point to the T10 foot point
+    sha256: str
+    diameter_mm: float | None = None  #: measured diameter when extracted from CT data
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def interval_length_mm(self) -> float:
+        return float(arc_length(self.interval)[-1])
+
+    @property
+    def chord_mm(self) -> float:
+        return chord_length(self.interval)
+
+
+@dataclass
+class RunResult:
+    out: Path
+    summary: dict[str, Any]
+    checks_passed: bool
+    timings_s: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.checks_passed else 1
+
+
+def sha256_of(path: Path) -> str:
+    """SHA-256 of a file, or of a folder's files in sorted order (DICOM series)."""
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for p in files:
+        if path.is_dir():
+            h.update(p.relative_to(path).as_posix().encode() + b"\0")
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -> np.ndarray:
+    """Centre points (N, 3) mm from a CSV with header x,y,z (any order of rows)."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StudyError(path, field_name, f"cannot read: {exc}") from None
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows or [c.strip().lower() for c in rows[0]] != ["x", "y", "z"]:
+        raise StudyError(path, "header", "must be exactly x,y,z")
+    try:
+        pts = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float)
+    except ValueError as exc:
+        raise StudyError(path, "x,y,z", f"not a number: {exc}") from None
+    if pts.ndim != 2 or pts.shape[1:] != (3,):
+        raise StudyError(path, "x,y,z", "every row needs three values")
+    bad = ~np.all(np.isfinite(pts), axis=1)
+    if bad.any():
+        raise StudyError(path, "x,y,z", f"NaN or infinite coordinate in data row {int(np.argmax(bad)) + 1}")
+    if len(pts) < 4:
+        raise StudyError(path, "x,y,z", f"needs at least 4 centre points, got {len(pts)}")
+    return pts * scale_to_mm
+
+
+def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path) -> tuple[np.ndarray, np.ndarray]:
+    ordered = order_points(points, entry.sacral_point)
+    iv = cut_interval(ordered, entry.sacral_point, entry.t10_point)
+    limit = study.landmark_tolerance_mm
+    for name, distance in (("sacral_point", iv.sacral_distance_mm), ("t10_point", iv.t10_distance_mm)):
+        if distance > limit:
+            raise StudyError(study.path, f"{entry.field_prefix}.{name}",
+                             f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)")
+    if iv.end_s_mm < iv.start_s_mm:
+        raise StudyError(study.path, f"{entry.field_prefix}.t10_point",
+                         "lies nearer the sacral end of the rod than sacral_point")
+    if iv.samples_inside < study.min_interval_points:
+        raise StudyError(study.path, entry.field_prefix,
+                         f"only {iv.samples_inside} centre points inside the evaluation interval (need {study.min_interval_points}, study.min_interval_points)")
+    return ordered, iv.points
+
+
+def load_rods(study: Study, progress: Progress | None = None, jobs: int | None = None) -> list[RodData]:
+    """Centre points of every rod, ordered from the sacral end, with I_e cut and validated."""
+    progress = progress or Progress()
+    rods: dict[str, RodData] = {}
+    progress.start("centre lines", len(study.rods))
+    extracted_entries = [e for e in study.rods if e.source_kind != "centreline"]
+    extracted = {}
+    if extracted_entries:
+        from .centreline import extract_rods
+
+        extracted = extract_rods(study, extracted_entries, jobs=jobs, progress=progress.advance)
+    for entry in study.rods:
+        if entry.source_kind == "centreline":
+            pts = read_centreline_csv(entry.source, f"{entry.field_prefix}.centreline", study.scale_to_mm)
+            sha, diameter, warnings = sha256_of(entry.source), None, ()
+            progress.advance(1)
+        else:
+            ex = extracted[entry.id]
+            pts, sha, diameter, warnings = ex.points, ex.source_sha256, ex.diameter_mm, tuple(ex.warnings)
+        ordered, interval = _interval_of(study, entry, pts, entry.source)
+        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings)
+    progress.end()
+    return [rods[e.id] for e in study.rods]
+
+
+# ---------------------------------------------------------------------------------------
+# Writing
+
+
+def _f(value: float) -> float:
+    """Fixed rounding of floats written to JSON (deterministic output)."""
+    return float(f"{value:.6f}")
+
+
+def _write_points_csv(path: Path, points: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        fh.write("x,y,z\n")
+        for p in points:
+            fh.write(f"{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}\n")
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study) -> dict[str, Any]:
+    """The standard rod file: control points and knots in the rod frame (mm)."""
+    c = fit.curve
+    flagged = [i for i, m in zip(ids, fit.members) if m.max_mm > study.tolerance_mm]
+    return {
+        "name": name,
+        "cluster": number,
+        "members": ids,
+        "reference_member": ids[fit.reference],
+        "degree": int(c.degree),
+        "knots": [_f(k) for k in c.knots],
+        "knot_mode": study.fit.knots,
+        "control_points": [[_f(v) for v in p] for p in c.control_points],
+        "domain": [_f(c.domain[0]), _f(c.domain[1])],
+        "frame": "start point at the origin; chord from start to end along +z; +x towards the curve point farthest from the chord; mm",
+        "units": "mm",
+        "rod_diameter_mm": _f(study.rod_diameter_mm),
+        "length_mm": _f(c.length_mm()),
+        "fit_rms_mm": _f(fit.rms_mm),
+        "fit_iterations": int(fit.iterations),
+        "fit_converged": bool(fit.converged),
+        "members_fit": {i: {"rms_mm": _f(m.rms_mm), "max_mm": _f(m.max_mm),
+                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm)}
+                        for i, m in zip(ids, fit.members)},
+        "members_beyond_tolerance": flagged,
+    }
+
+
+def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering,
+                   fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int) -> dict:
+    ids = [r.entry.id for r in rods]
+    for r in rods:
+        _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
+    with open(tmp / "dissimilarity.csv", "w", encoding="utf-8") as fh:
+        fh.write("rod_id," + ",".join(ids) + "\n")
+        for i, rid in enumerate(ids):
+            fh.write(rid + "," + ",".join(f"{v:.6f}" for v in matrix[i]) + "\n")
+    with open(tmp / "clusters.csv", "w", encoding="utf-8") as fh:
+        fh.write("rod_id,cluster\n")
+        for rid, lab in zip(ids, clusters.labels):
+            fh.write(f"{rid},{lab}\n")
+    with open(tmp / "linkage.csv", "w", encoding="utf-8") as fh:
+        fh.write("cluster_a,cluster_b,height_mm,size\n")
+        for a, b, h, s in clusters.linkage:
+            fh.write(f"{int(a)},{int(b)},{h:.6f},{int(s)}\n")
+
+    standard = {}
+    for number, (name, fit) in fits.items():
+        members = [ids[i] for i in clusters.members(number)]
+        data = standard_rod_json(name, number, members, fit, study)
+        data["checks"] = checks.get(name)
+        _write_json(tmp / "standard_rods" / f"{name}.json", data)
+        for rid, pts in zip(members, fit.aligned):
+            _write_points_csv(tmp / "standard_rods" / "aligned" / name / f"{rid}.csv", pts)
+        standard[name] = {k: data[k] for k in ("cluster", "members", "fit_rms_mm", "fit_iterations",
+                                                "fit_converged", "members_fit", "length_mm",
+                                                "members_beyond_tolerance")}
+        standard[name]["checks_passed"] = None if checks.get(name) is None else bool(checks[name]["passed"])
+
+    summary = {
+        "tool": "prebent-cad",
+        "version": __version__,
+        "study": {"name": study.name, "file": study.path.name, "sha256": sha256_of(study.path)},
+        "parameters": {
+            "units": study.units, "rod_diameter_mm": study.rod_diameter_mm, "tolerance_mm": study.tolerance_mm,
+            "min_cluster_size": study.min_cluster_size, "landmark_tolerance_mm": study.landmark_tolerance_mm,
+            "resample_step_mm": study.resample_step_mm, "proximal_extension_mm": study.proximal_extension_mm,
+            "min_bend_radius_mm": study.min_bend_radius_mm, "step_schema": study.step_schema,
+            "source_date_epoch": epoch,
+            "fit": {"degree": study.fit.degree, "control_points": study.fit.control_points,
+                    "knots": study.fit.knots},
+        },
+        "rods": {
+            r.entry.id: {
+                "patient": r.entry.patient, "side": r.entry.side,
+                "source": os.path.relpath(r.entry.source, study.folder).replace(os.sep, "/"),
+                "source_kind": r.entry.source_kind, "sha256": r.sha256,
+                "points": int(len(r.points)), "interval_points": int(len(r.interval)),
+                "interval_length_mm": _f(r.interval_length_mm), "chord_mm": _f(r.chord_mm),
+                "planarity_mm": {"max": _f(planarity(r.interval).max()),
+                                 "median": _f(float(np.median(planarity(r.interval))))},
+                "measured_diameter_mm": None if r.diameter_mm is None else _f(r.diameter_mm),
+                "warnings": list(r.warnings),
+                "cluster": int(lab),
+            }
+            for r, lab in zip(rods, clusters.labels)
+        },
+        "clusters": [
+            {"cluster": k, "members": [ids[i] for i in clusters.members(k)],
+             "standard_rod": fits[k][0] if k in fits else None}
+            for k in range(1, clusters.count + 1)
+        ],
+        "rods_vs_tolerance": [
+            {"tolerance_mm": _f(h), "clusters": c, "standard_rods": s}
+            for h, c, s in rods_vs_tolerance(clusters.linkage, len(ids), study.min_cluster_size)
+        ],
+        "standard_rods": standard,
+        "checks_passed": all(v["passed"] for v in checks.values()) if checks else True,
+    }
+    return summary
+
+
+def _file_list(folder: Path) -> list[str]:
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Move the finished run into OUT. A new OUT is one rename; an existing one (--force) gets
+    the new files, and loses only files its previous run wrote (listed in its summary.json)."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    previous: list[str] = []
+    old_summary = out / "summary.json"
+    if old_summary.is_file():
+        try:
+            previous = json.loads(old_summary.read_text(encoding="utf-8")).get("files", [])
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            previous = []
+    new = set(_file_list(tmp))
+    for rel in sorted(new):
+        target = out / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp / rel, target)
+    for rel in previous:
+        stale = out / rel
+        if isinstance(rel, str) and rel not in new and stale.is_file() and out in stale.resolve().parents:
+            stale.unlink()
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_output_folder(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise StudyError(out, None, "output path exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise StudyError(out, None, "output folder exists; use --force to write into it (files the tool did not write are kept)")
+
+
+def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
+              tolerance_mm: float | None = None, jobs: int | None = None, progress: Progress | None = None,
+              cad: bool = True, report: bool = True) -> RunResult:
+    """Run the whole method on a study and write OUT.
+
+    Everything is written to a temporary folder beside OUT and moved into place at the end,
+    so a failed run leaves no half-written results. Bad input raises StudyError before
+    anything reaches OUT. The result's ``exit_code`` is 1 when a CAD check failed.
+    """
+    progress = progress or Progress()
+    if not isinstance(study, Study):
+        study = load_study(study)
+    if tolerance_mm is not None:
+        study = study.with_tolerance(tolerance_mm)
+    out = Path(out).absolute()
+    check_output_folder(out, force)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    rods = load_rods(study, progress, jobs)
+    lap("centre lines")
+    n = len(rods)
+    progress.start("dissimilarity", n * (n - 1) // 2)
+    matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance)
+    progress.end()
+    lap("dissimilarity")
+    ids = [r.entry.id for r in rods]
+    clusters = cluster(matrix, study.tolerance_mm, ids)
+    fits: dict[int, tuple[str, StandardFit]] = {}
+    numbers = [k for k in range(1, clusters.count + 1) if len(clusters.members(k)) >= study.min_cluster_size]
+    progress.start("standard curves", len(numbers))
+    for k in numbers:
+        members = clusters.members(k)
+        fit = fit_standard_curve([rods[i].interval for i in members], study.fit.degree,
+                                 study.fit.control_points, study.fit.knots,
+                                 max_iterations=study.fit.max_iterations)
+        fits[k] = (f"S{k}", fit)
+        progress.advance(1)
+    progress.end()
+    lap("standard curves")
+
+    epoch = study.source_date_epoch
+    if epoch is None:
+        epoch = int(os.environ.get("SOURCE_DATE_EPOCH", "0") or 0)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        checks: dict[str, dict] = {}
+        if cad and fits:
+            from .cad import export_assembly, export_standard_rod
+
+            progress.start("CAD", len(fits))
+            curves = []
+            for k, (name, fit) in fits.items():
+                curve = fit.curve
+                curve = type(curve)(curve.degree, curve.knots, curve.control_points, curve.domain, name)
+                curves.append(curve)
+                rep = export_standard_rod(curve, tmp / "standard_rods", diameter_mm=study.rod_diameter_mm,
+                                          step_schema=study.step_schema, epoch=epoch,
+                                          proximal_extension_mm=study.proximal_extension_mm,
+                                          min_bend_radius_mm=study.min_bend_radius_mm)
+                checks[name] = rep.to_dict()
+                progress.advance(1)
+            export_assembly(curves, tmp / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
+                            step_schema=study.step_schema, epoch=epoch)
+            progress.end()
+            lap("CAD")
+        summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
+        if report:
+            from .report import write_report
+
+            write_report(tmp, summary)
+            lap("report")
+        summary["files"] = sorted(set(_file_list(tmp)) | {"summary.json"})
+        _write_json(tmp / "summary.json", summary)
+        _move_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    warnings = [f"{r.entry.id}: {w}" for r in rods for w in r.warnings]
+    return RunResult(out, summary, bool(summary["checks_passed"]), timings, warnings)

@@ -1,0 +1,208 @@
+"""Start-anchored ICP (section 3.3) and the curve dissimilarity D_rms.
+
+Frames: every curve is an (N, 3) array in mm, ordered from its start point (the sacral
+fixation point). The alignment moves the source so that its start point coincides with
+the target's and rotates it about that common point.
+
+Two forms are implemented:
+
+* ``align_mirrored``: the method's form. Both point sets are reflected through their
+  start points (p' = 2 p_1 - p), so that the centroid of each merged set is its start point,
+  and ordinary rigid ICP (rotation and translation) aligns the merged sets.
+* ``align_direct``: the equivalent direct form. By the symmetry of the merged sets the
+  translation of the method's ICP is zero about the common start point, so each iteration
+  is a best rotation about that point (Kabsch without centring) against the same
+  correspondences. Both forms give the same D (a test shows it to 1e-6 mm).
+
+Closest points are taken on the target polyline's segments, not only its samples, so D
+does not depend on how densely the target is sampled; the source is resampled at a fixed
+arc-length step, so D does not depend on its sampling either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .curves import arc_length, chord_length, point_at_arc_length, project_to_polyline, resample
+
+#: Arc-length step mm at which source curves are resampled before alignment.
+SOURCE_STEP_MM = 1.0
+_MAX_ITERATIONS = 200
+_RMS_TOLERANCE_MM = 1e-10
+
+
+@dataclass(frozen=True)
+class Dissimilarity:
+    """Result of aligning two rods' evaluation intervals."""
+
+    rms_mm: float  #: D_rms: RMS of the source's closest-point distances to the target
+    max_mm: float  #: largest of those distances
+    target: int  #: 0 if the first curve given was the target (the longer chord), else 1
+    rotation: np.ndarray  #: (3, 3) rotation of the source about its start point
+    translation: np.ndarray  #: (3,) so that x -> R x + t maps source onto target (mm)
+    iterations: int
+
+    def __float__(self) -> float:
+        return self.rms_mm
+
+    def apply(self, source_points: np.ndarray) -> np.ndarray:
+        """Move source points (N, 3) mm onto the target."""
+        return source_points @ self.rotation.T + self.translation
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rotation R minimising sum |R src_i - dst_i|^2 (no centring: rotation about the origin)."""
+    h = src.T @ dst
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+
+
+def _kabsch_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising sum |R src_i + t - dst_i|^2 (centred Kabsch)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    r = _kabsch(src - cs, dst - cd)
+    return r, cd - r @ cs
+
+
+def _mirrored(polyline: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """The polyline and its reflection through ``start`` joined into one polyline through it."""
+    return np.concatenate([(2.0 * start - polyline)[:0:-1], polyline])
+
+
+def _initial_rotations(source: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
+    """Starting rotations about the origin for the ICP search.
+
+    Kabsch on arc-length correspondences (same arc length, and proportional arc length)
+    recovers any rotation of a similar curve, up to 180 degrees, in closed form; the identity
+    covers curves that are already aligned.
+    """
+    s_src = arc_length(source)
+    len_t = arc_length(target)[-1]
+    same = point_at_arc_length(target, np.minimum(s_src, len_t))
+    prop = point_at_arc_length(target, s_src * (len_t / max(s_src[-1], 1e-12)))
+    return [_kabsch(source, same), _kabsch(source, prop), np.eye(3)]
+
+
+def _icp_direct(source: np.ndarray, match_line: np.ndarray, tree: cKDTree, rotation: np.ndarray):
+    """Rotation-only ICP about the origin against a polyline. Returns (R, iterations)."""
+    previous = np.inf
+    for iteration in range(1, _MAX_ITERATIONS + 1):
+        moved = source @ rotation.T
+        _, foot, dist = project_to_polyline(match_line, moved, tree)
+        rms = float(np.sqrt(np.mean(dist**2)))
+        rotation = _kabsch(source, foot)
+        if previous - rms < _RMS_TOLERANCE_MM:
+            break
+        previous = rms
+    return rotation, iteration
+
+
+def _prepare(curve: np.ndarray) -> np.ndarray:
+    curve = np.asarray(curve, dtype=float)
+    if curve.ndim != 2 or curve.shape[1] != 3 or len(curve) < 2:
+        raise ValueError("a curve must be an (N, 3) array with N >= 2")
+    if not np.all(np.isfinite(curve)):
+        raise ValueError("a curve must not contain NaN or infinite coordinates")
+    return curve
+
+
+def _order_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(source, target, index of target): the longer chord is the target (ties: a)."""
+    if chord_length(b) > chord_length(a):
+        return a, b, 1
+    return b, a, 0
+
+
+def _residuals(source_moved: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return project_to_polyline(target, source_moved)[2]
+
+
+def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Best rotation of ``source`` about its start point onto ``target`` (start points coincident).
+
+    Parameters
+    ----------
+    source, target : (N, 3), (M, 3) mm, ordered from their start points.
+
+    Returns
+    -------
+    rotation (3, 3), translation (3,) such that x -> R x + t maps the source onto the target
+    (t = p1_T - R p1_S), and the number of ICP iterations of the best start.
+    """
+    source, target = _prepare(source), _prepare(target)
+    s0, t0 = source[0], target[0]
+    src = resample(source, SOURCE_STEP_MM) - s0
+    tgt = target - t0
+    match_line = _mirrored(tgt, np.zeros(3))
+    tree = cKDTree(match_line)
+    best = None
+    for r0 in _initial_rotations(src, tgt):
+        rotation, iterations = _icp_direct(src, match_line, tree, r0)
+        rms = float(np.sqrt(np.mean(_residuals(src @ rotation.T, tgt) ** 2)))
+        if best is None or rms < best[0] - 1e-12:
+            best = (rms, rotation, iterations)
+    _, rotation, iterations = best
+    return rotation, t0 - rotation @ s0, iterations
+
+
+def align_mirrored(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The method's alignment: reflect both sets through their start points, then rigid ICP.
+
+    The source is first translated so that its start point lies on the target's (without
+    that, the start points drift apart). Rigid ICP (rotation and translation, centred Kabsch)
+    then aligns the merged source ``Q_S = P_S ∪ P'_S`` to the merged target ``Q_T``, whose
+    centroids are the start points. Same return values as :func:`align_direct`.
+    """
+    source, target = _prepare(source), _prepare(target)
+    t0 = target[0]
+    src = resample(source, SOURCE_STEP_MM) - source[0] + t0
+    q_source = np.concatenate([src, 2.0 * t0 - src])
+    q_target = _mirrored(target, t0)
+    tree = cKDTree(q_target)
+    best = None
+    for r0 in _initial_rotations(src - t0, target - t0):
+        rotation, translation = r0, t0 - r0 @ t0
+        previous = np.inf
+        for iteration in range(1, _MAX_ITERATIONS + 1):
+            moved = q_source @ rotation.T + translation
+            _, foot, dist = project_to_polyline(q_target, moved, tree)
+            rms = float(np.sqrt(np.mean(dist**2)))
+            rotation, translation = _kabsch_rigid(q_source, foot)
+            if previous - rms < _RMS_TOLERANCE_MM:
+                break
+            previous = rms
+        # Remove the mirrored copies and measure against the target alone.
+        d = _residuals(src @ rotation.T + translation, target)
+        rms = float(np.sqrt(np.mean(d**2)))
+        if best is None or rms < best[0] - 1e-12:
+            best = (rms, rotation, translation, iteration)
+    _, rotation, translation, iterations = best
+    # Combine the initial translation (source start onto target start) with the ICP motion.
+    return rotation, translation + rotation @ (t0 - source[0]), iterations
+
+
+def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Dissimilarity:
+    """D_rms between two rods' evaluation intervals (section 3.3, equation 3.1).
+
+    Parameters
+    ----------
+    a, b : (N, 3), (M, 3) mm, ordered centre points from the start (sacral) point.
+    method : "direct" (rotation about the common start point) or "mirrored" (the method's
+        reflected-copy ICP); both give the same D.
+
+    The curve with the longer chord is the target; the other (the source) is resampled at
+    1 mm and aligned with its start point on the target's. D_rms is the RMS of the distances
+    from the aligned source points to the target polyline. Symmetric: D(a, b) == D(b, a).
+    """
+    a, b = _prepare(a), _prepare(b)
+    source, target, target_index = _order_pair(a, b)
+    align = {"direct": align_direct, "mirrored": align_mirrored}[method]
+    rotation, translation, iterations = align(source, target)
+    src = resample(source, SOURCE_STEP_MM)
+    d = _residuals(src @ rotation.T + translation, target)
+    return Dissimilarity(float(np.sqrt(np.mean(d**2))), float(d.max()), target_index,
+                         rotation, translation, iterations)

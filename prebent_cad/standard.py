@@ -1,0 +1,81 @@
+"""The standard curve of a cluster: align its members, fit one B-spline, put it in the rod frame (section 3.5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .bspline import CurveFit, KnotMode, StandardCurve, fit_bspline, project_to_curve
+from .curves import chord_length, resample, standard_frame
+from .registration import align_direct
+
+#: Arc-length step mm at which members are resampled for the fit, so that every member
+#: counts by its length, not by how densely it was sampled.
+FIT_STEP_MM = 1.0
+
+
+@dataclass(frozen=True)
+class MemberFit:
+    rms_mm: float  #: RMS distance of the member's centre points from the standard curve
+    max_mm: float  #: largest distance
+
+
+@dataclass(frozen=True)
+class StandardFit:
+    """A cluster's standard curve, in the standard rod frame (start at the origin, chord on +z)."""
+
+    curve: StandardCurve
+    reference: int  #: index of the member with the longest chord (alignment target)
+    aligned: list[np.ndarray]  #: members' centre points, aligned, in the rod frame (mm)
+    members: list[MemberFit]
+    rms_mm: float  #: RMS over all fitted points
+    iterations: int
+    converged: bool
+
+
+def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_points: int = 5,
+                       knots: KnotMode = "uniform", *, max_iterations: int = 200,
+                       rel_tolerance: float = 1e-6) -> StandardFit:
+    """Standard curve of a cluster of rods.
+
+    Parameters
+    ----------
+    curves : member centre points, each (N_i, 3) mm ordered from the start (sacral) point,
+        I_e only, in any pose.
+
+    Every member is aligned (start points coincident, best rotation about them) to the member
+    with the longest chord; one B-spline is fitted to all their points resampled every 1 mm
+    (every start point anchored at the domain start, the reference's end at the domain end);
+    the curve and the aligned members are then moved into the rod frame: S(t_start) at the
+    origin, the chord to S(t_end) along +z, +x towards the curve point farthest from the chord.
+    """
+    if len(curves) < 1:
+        raise ValueError("a cluster needs at least one curve")
+    curves = [np.asarray(c, dtype=float) for c in curves]
+    reference = max(range(len(curves)), key=lambda i: chord_length(curves[i]))
+    target = curves[reference]
+    aligned = []
+    for i, c in enumerate(curves):
+        if i == reference:
+            aligned.append(c - c[0] + target[0])
+        else:
+            r, t, _ = align_direct(c, target)
+            aligned.append(c @ r.T + t)
+    samples = [resample(c, FIT_STEP_MM) for c in aligned]
+    starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
+    end = [starts[reference] + len(samples[reference]) - 1]
+    fit: CurveFit = fit_bspline(np.concatenate(samples), degree=degree, control_points=control_points,
+                                knots=knots, start_points=starts, end_points=end,
+                                rel_tolerance=rel_tolerance, max_iterations=max_iterations)
+    curve = fit.curve
+    dense = curve.sample(2001)
+    rotation, translation = standard_frame(dense[0], dense[-1], dense)
+    curve = curve.transformed(rotation, translation)
+    aligned = [a @ rotation.T + translation for a in aligned]
+    members = []
+    for a in aligned:
+        _, d = project_to_curve(curve, a)
+        members.append(MemberFit(float(np.sqrt(np.mean(d**2))), float(d.max())))
+    return StandardFit(curve, reference, aligned, members, fit.rms_mm, fit.iterations, fit.converged)
