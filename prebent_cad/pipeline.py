@@ -199,6 +199,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     ids = [r.entry.id for r in rods]
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
+        _write_points_csv(tmp / "intervals" / f"{r.entry.id}.csv", r.interval)  # I_e, for the report
     with open(tmp / "dissimilarity.csv", "w", encoding="utf-8") as fh:
         fh.write("rod_id," + ",".join(ids) + "\n")
         for i, rid in enumerate(ids):
