@@ -162,12 +162,20 @@ def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarra
     return t, dist
 
 
-def initial_parameters(points: np.ndarray, domain: tuple[float, float]) -> np.ndarray:
-    """Steps (1)-(2) of the method: project points on their principal-axis line, scaled to the domain."""
+def initial_parameters(points: np.ndarray, domain: tuple[float, float],
+                       start_points: np.ndarray | None = None) -> np.ndarray:
+    """Steps (1)-(2) of the method: project points on their principal-axis line, scaled to the domain.
+
+    The line is directed so that the points in ``start_points`` (default: the first point)
+    get the low parameters.
+    """
     centroid = points.mean(axis=0)
     _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
     u = (points - centroid) @ vt[0]
     u = (u - u.min()) / max(u.max() - u.min(), 1e-12)
+    first = np.asarray(start_points if start_points is not None else [0], dtype=int)
+    if u[first].mean() > u.mean():
+        u = 1.0 - u
     return domain[0] + u * (domain[1] - domain[0])
 
 
@@ -247,7 +255,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         t = np.where(fixed, fixed_t, t)
         return t, np.linalg.norm(curve(t) - points, axis=1)
 
-    t = np.where(fixed, fixed_t, initial_parameters(points, domain))
+    t = np.where(fixed, fixed_t, initial_parameters(points, domain, start_points))
     cp = _least_squares_control_points(points, t, kv, degree)
     curve = StandardCurve(degree, kv, cp, domain)
     t, dist = project(curve, t)
@@ -304,7 +312,7 @@ def fit_bspline_joint(points: np.ndarray, *, degree: int = 3, control_points: in
         fixed_t[np.asarray(end_points, dtype=int)] = domain[1]
     free = np.isnan(fixed_t)
     if start is None:
-        t0 = np.where(free, initial_parameters(points, domain), fixed_t)
+        t0 = np.where(free, initial_parameters(points, domain, start_points), fixed_t)
         cp0 = _least_squares_control_points(points, t0, kv, degree)
         t0, _ = project_to_curve(StandardCurve(degree, kv, cp0, domain), points, t0)
     else:

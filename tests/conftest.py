@@ -1,0 +1,50 @@
+"""Shared fixtures: small synthetic cohorts and study folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import synthetic
+
+
+@pytest.fixture(scope="session")
+def demo_rods():
+    return synthetic.make_cohort()
+
+
+@pytest.fixture(scope="session")
+def family_curves():
+    """I_e centre curves (noise-free, scanner pose) of one rod per demo family."""
+    from prebent_cad.curves import arc_length
+
+    out = []
+    for shape in synthetic.DEMO_FAMILIES:
+        curve, s0, s1 = synthetic.rod_curve(shape, step_mm=0.5)
+        s = arc_length(curve)
+        out.append(curve[(s >= s0) & (s <= s1)])
+    return out
+
+
+def small_study(folder: Path, patients=None, seed: int = 3, **kwargs) -> Path:
+    """A small synthetic study (default: 3 families, 6 patients, 12 rods)."""
+    patients = patients or (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1), ("P04", 1, 1), ("P05", 2, 2), ("P06", 2, 2))
+    rods = synthetic.make_cohort(patients, seed=seed)
+    return synthetic.write_study(folder, rods, **kwargs)
+
+
+@pytest.fixture()
+def study_dir(tmp_path):
+    small_study(tmp_path / "study")
+    return tmp_path / "study"
+
+
+def random_rotation(rng: np.random.Generator, max_angle_deg: float = 180.0) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = np.radians(rng.uniform(0, max_angle_deg))
+    return Rotation.from_rotvec(axis * angle).as_matrix()

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+from prebent_cad import fit_standard_curve
+from prebent_cad.bspline import (StandardCurve, fit_bspline, fit_bspline_joint, knot_vector,
+                                 project_to_curve)
+from prebent_cad.registration import align_direct
+from prebent_cad.curves import chord_length, resample
+
+
+def test_uniform_knots_match_the_method():
+    kv = knot_vector(3, 5, "uniform")
+    assert len(kv) == 9 and np.allclose(np.diff(kv), np.diff(kv)[0])
+    assert kv[3] == 0.0 and kv[5] == 1.0  # domain [t_n, t_{m-n}]
+    kc = knot_vector(3, 5, "clamped")
+    assert list(kc[:4]) == [0, 0, 0, 0] and list(kc[-4:]) == [1, 1, 1, 1]
+
+
+def _cluster_points(rods, family):
+    from prebent_cad.curves import cut_interval, order_points
+
+    curves = [cut_interval(order_points(r.points, r.sacral_point), r.sacral_point, r.t10_point).points
+              for r in rods if r.family == family]
+    ref = max(range(len(curves)), key=lambda i: chord_length(curves[i]))
+    samples = []
+    for i, c in enumerate(curves):
+        rot, t, _ = align_direct(c, curves[ref]) if i != ref else (np.eye(3), np.zeros(3), 0)
+        samples.append(resample(c @ rot.T + t, 4.0))
+    starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
+    return curves, np.concatenate(samples), starts, [starts[ref] + len(samples[ref]) - 1]
+
+
+@pytest.mark.parametrize("family", [0, 2])
+def test_fit_is_within_one_percent_of_the_joint_optimum(demo_rods, family):
+    _, q, starts, end = _cluster_points(demo_rods, family)
+    fit = fit_bspline(q, start_points=starts, end_points=end)
+    assert fit.converged and fit.iterations < 60
+    joint = fit_bspline_joint(q, start_points=starts, end_points=end, max_evaluations=400)
+    assert fit.rms_mm <= joint.rms_mm * 1.01
+    # and the plain method (least squares + Newton only, no Gauss-Newton step) is far from it after 5 rounds
+    kv = knot_vector(3, 5)
+    from prebent_cad.bspline import _least_squares_control_points, initial_parameters
+
+    t = initial_parameters(q, (0.0, 1.0), starts)
+    t[starts] = 0.0
+    for _ in range(5):
+        cp = _least_squares_control_points(q, t, kv, 3)
+        t, d = project_to_curve(StandardCurve(3, kv, cp, (0.0, 1.0)), q, t)
+        t[starts] = 0.0
+    assert np.sqrt(np.mean(d**2)) > fit.rms_mm * 1.01
+
+
+def test_fit_recovers_an_exact_bspline():
+    kv = knot_vector(3, 5)
+    cp = np.array([[0, 0, -40], [10, 5, 60], [-20, 10, 140], [15, -5, 220], [0, 0, 320.0]])
+    truth = StandardCurve(3, kv, cp, (0.0, 1.0))
+    pts = truth(np.linspace(0, 1, 300))
+    fit = fit_bspline(pts, start_points=[0], end_points=[299])
+    assert fit.rms_mm < 1e-4
+    assert np.allclose(fit.curve.sample(50), truth.sample(50), atol=1e-3)
+
+
+def test_fit_standard_curve_frame_and_member_figures(demo_rods):
+    curves, *_ = _cluster_points(demo_rods, 1)
+    fit = fit_standard_curve(curves)
+    c = fit.curve
+    start, end = c(c.domain[0]), c(c.domain[1])
+    assert np.allclose(start, 0, atol=1e-9) and np.allclose(end[:2], 0, atol=1e-9) and end[2] > 200
+    assert len(fit.members) == len(curves)
+    assert all(0 < m.rms_mm <= m.max_mm < 6.0 for m in fit.members)
+    # the aligned members start at the curve's start (within the fit's error)
+    assert all(np.linalg.norm(a[0]) < 3.0 for a in fit.aligned)
+    # the scipy evaluation agrees with the curve object
+    t = np.linspace(*c.domain, 7)
+    assert np.allclose(BSpline(c.knots, c.control_points, 3)(t), c(t))
+
+
+def test_standard_curve_json_round_trip(tmp_path):
+    kv = knot_vector(3, 5)
+    cp = np.arange(15.0).reshape(5, 3)
+    c = StandardCurve(3, kv, cp, (0.0, 1.0), "S1", {"cluster": 1})
+    import json
+
+    path = tmp_path / "S1.json"
+    path.write_text(json.dumps(c.to_json_dict()))
+    back = StandardCurve.load(path)
+    assert np.allclose(back.control_points, cp) and back.name == "S1" and back.meta["cluster"] == 1

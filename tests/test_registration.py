@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from prebent_cad import dissimilarity
+from prebent_cad.curves import arc_length, cut_interval, order_points, point_at_arc_length, resample
+from prebent_cad.registration import align_direct, align_mirrored
+
+
+def test_mirrored_and_direct_icp_agree(family_curves):
+    rng = np.random.default_rng(0)
+    for i in range(len(family_curves)):
+        for j in range(len(family_curves)):
+            if i == j:
+                continue
+            a = family_curves[i]
+            b = family_curves[j] @ Rotation.random(random_state=rng).as_matrix().T + rng.normal(size=3) * 50
+            direct = dissimilarity(a, b, method="direct")
+            mirrored = dissimilarity(a, b, method="mirrored")
+            assert abs(direct.rms_mm - mirrored.rms_mm) < 1e-6
+            assert direct.rms_mm > 1.0  # different families are really different
+
+
+def test_mirrored_icp_keeps_start_points_coincident(family_curves):
+    a, b = family_curves[0], family_curves[1] + [10.0, -20.0, 30.0]
+    source, target = (a, b) if np.linalg.norm(a[-1] - a[0]) < np.linalg.norm(b[-1] - b[0]) else (b, a)
+    r, t, _ = align_mirrored(source, target)
+    assert np.linalg.norm(r @ source[0] + t - target[0]) < 1e-9
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0, 90.0, 135.0, 170.0, 180.0])
+def test_rotated_copy_about_its_start_has_zero_dissimilarity(family_curves, angle_deg):
+    rng = np.random.default_rng(int(angle_deg))
+    for curve in family_curves:
+        axis = rng.normal(size=3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(angle_deg)).as_matrix()
+        copy = (curve - curve[0]) @ rot.T + curve[0]
+        assert dissimilarity(curve, copy).rms_mm < 0.01
+
+
+def test_dissimilarity_is_symmetric_and_zero_on_itself(family_curves):
+    a, b = family_curves[2], family_curves[3]
+    assert dissimilarity(a, b).rms_mm == pytest.approx(dissimilarity(b, a).rms_mm, abs=1e-12)
+    assert dissimilarity(a, a).rms_mm < 1e-6
+
+
+def test_longer_chord_is_the_target(family_curves):
+    a = family_curves[0]
+    short = a[: len(a) // 2]
+    assert dissimilarity(a, short).target == 0
+    assert dissimilarity(short, a).target == 1
+    # a half of a curve lies on the curve: D is zero
+    assert dissimilarity(short, a).rms_mm < 0.01
+
+
+def test_rejects_bad_arrays():
+    with pytest.raises(ValueError):
+        dissimilarity(np.zeros((5, 2)), np.zeros((5, 3)))
+    bad = np.ones((5, 3))
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError):
+        dissimilarity(bad, np.random.default_rng(0).normal(size=(5, 3)))
+
+
+# ---------------------------------------------------------------- property tests
+
+_angles = st.floats(0.0, 180.0)
+_settings = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@_settings
+@given(angle=_angles, seed=st.integers(0, 10_000), which=st.sampled_from([0, 1]))
+def test_property_rigid_motion_of_either_rod(family_curves, angle, seed, which):
+    rng = np.random.default_rng(seed)
+    a, b = family_curves[0], family_curves[3]
+    reference = dissimilarity(a, b).rms_mm
+    axis = rng.normal(size=3)
+    rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(angle)).as_matrix()
+    shift = rng.uniform(-300, 300, size=3)
+    if which == 0:
+        a = a @ rot.T + shift
+    else:
+        b = b @ rot.T + shift
+    assert abs(dissimilarity(a, b).rms_mm - reference) < 0.01
+
+
+@_settings
+@given(step_a=st.floats(0.3, 3.0), step_b=st.floats(0.3, 3.0))
+def test_property_sampling_density(family_curves, step_a, step_b):
+    a, b = family_curves[1], family_curves[4]
+    reference = dissimilarity(a, b).rms_mm
+    assert abs(dissimilarity(resample(a, step_a), resample(b, step_b)).rms_mm - reference) < 0.01
+
+
+@_settings
+@given(seed=st.integers(0, 10_000))
+def test_property_reversed_point_order(demo_rods, seed):
+    """The sacral landmark decides the start: reversing (or shuffling) a rod's points changes nothing."""
+    rng = np.random.default_rng(seed)
+    r1, r2 = demo_rods[int(rng.integers(0, 8))], demo_rods[int(rng.integers(8, 26))]
+
+    def interval(rod, points):
+        ordered = order_points(points, rod.sacral_point)
+        return cut_interval(ordered, rod.sacral_point, rod.t10_point).points
+
+    reference = dissimilarity(interval(r1, r1.points), interval(r2, r2.points)).rms_mm
+    reversed_ = dissimilarity(interval(r1, r1.points[::-1]), interval(r2, r2.points)).rms_mm
+    shuffled = dissimilarity(interval(r1, r1.points), interval(r2, r2.points[rng.permutation(len(r2.points))])).rms_mm
+    assert abs(reversed_ - reference) < 0.01
+    assert abs(shuffled - reference) < 0.01
