@@ -1,0 +1,372 @@
+"""Release checks of a rod solid: B-rep validity, self-intersection, tube thickness, mesh overlap.
+
+All lengths in mm, in the rod's own frame. A rod is released only when every check passes.
+Checks that need the centre curve are reported as skipped (``passed=None``) when it is unknown.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..bspline import StandardCurve
+from . import kernel
+from .rod import RodGeometry
+
+DEFAULT_MARGIN_MM = 0.5
+VOLUME_TOLERANCE = 1e-3  # relative, against pi r^2 L
+MESH_LINEAR_DEFLECTION_MM = 0.05
+MESH_ANGULAR_DEFLECTION_RAD = 0.3
+SEGMENT_LENGTH_MM = 10.0  # mesh overlap check: length of one tube segment
+MIN_GAP_SEARCH_MM = 3.0  # mesh clearance measured with min_gap below this, estimated above
+OVERLAP_TOLERANCE = 1e-4  # relative: (sum of segment volumes - union volume) / union volume
+
+
+@dataclass(frozen=True)
+class Check:
+    """One check: ``passed`` is True, False, or None when skipped; ``value`` its key figure (mm, mm^3 or count)."""
+
+    name: str
+    passed: bool | None
+    detail: str
+    value: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        value = None if self.value is None or not math.isfinite(self.value) else float(f"{self.value:.6g}")
+        return {"name": self.name, "passed": self.passed, "detail": self.detail, "value": value}
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """The checks of one rod, in a fixed order. ``passed``: no check failed (skipped ones do not fail).
+
+    ``min_bend_radius_mm`` / ``min_bend_position_mm``: smallest radius of curvature of the centre
+    curve and its arc-length position from the sacral end (None without a curve).
+    ``clearance_mm``: smallest gap between non-adjacent tube segments in the mesh check (None
+    when none is within the search length).
+    """
+
+    name: str
+    checks: tuple[Check, ...]
+    min_bend_radius_mm: float | None = None
+    min_bend_position_mm: float | None = None
+    clearance_mm: float | None = None
+    meta: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed is not False for c in self.checks)
+
+    @property
+    def failures(self) -> list[Check]:
+        return [c for c in self.checks if c.passed is False]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able, deterministic content (floats to 6 significant digits)."""
+
+        def num(v: float | None) -> float | None:
+            return None if v is None or not math.isfinite(v) else float(f"{v:.6g}")
+
+        return {
+            "name": self.name,
+            "passed": self.passed,
+            "checks": [c.to_dict() for c in self.checks],
+            "min_bend_radius_mm": num(self.min_bend_radius_mm),
+            "min_bend_position_mm": num(self.min_bend_position_mm),
+            "clearance_mm": num(self.clearance_mm),
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, indent=2)
+
+    def format_table(self) -> str:
+        """Plain-text table: one line per check."""
+        width = max(len(c.name) for c in self.checks)
+        lines = [f"rod {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}"]
+        for c in self.checks:
+            mark = {True: "pass", False: "FAIL", None: "skip"}[c.passed]
+            lines.append(f"  {c.name:<{width}}  {mark}  {c.detail}")
+        return "\n".join(lines)
+
+    def rich_table(self):
+        """The same as a ``rich.table.Table``."""
+        from rich.table import Table
+
+        table = Table(title=f"rod {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}")
+        table.add_column("check")
+        table.add_column("result")
+        table.add_column("detail")
+        for c in self.checks:
+            mark = {True: "[green]pass[/]", False: "[red]FAIL[/]", None: "[yellow]skip[/]"}[c.passed]
+            table.add_row(c.name, mark, c.detail)
+        return table
+
+
+# --------------------------------------------------------------------------------------------
+# Centre description used by the curve-based checks
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Centre:
+    """The rod's centre: its curve, the straight extension beyond t1 (mm) and the diameter (mm)."""
+
+    curve: StandardCurve
+    extension_mm: float
+    diameter_mm: float
+
+    def points(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(count, 3) centre points, (count,) arc length from the sacral end, (count, 3) unit tangents; mm."""
+        c = self.curve
+        length = c.length_mm(4001)
+        total = length + self.extension_mm
+        n_ext = 0 if self.extension_mm <= 0 else max(2, int(round(count * self.extension_mm / total)))
+        ts = np.linspace(*c.domain, count - n_ext)
+        pts = c(ts)
+        tan = c(ts, 1)
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+        if n_ext:
+            s = np.linspace(0.0, self.extension_mm, n_ext + 1)[1:]
+            pts = np.vstack([pts, pts[-1] + s[:, None] * tan[-1]])
+            tan = np.vstack([tan, np.repeat(tan[-1:], n_ext, axis=0)])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        return pts, arc, tan
+
+
+def curvature_radius(curve: StandardCurve, count: int = 4001) -> tuple[float, float]:
+    """Smallest radius of curvature |C'|^3 / |C' x C''| of the curve, mm, and its arc length from t0, mm."""
+    ts = np.linspace(*curve.domain, count)
+    d1, d2 = curve(ts, 1), curve(ts, 2)
+    speed = np.linalg.norm(d1, axis=1)
+    cross = np.linalg.norm(np.cross(d1, d2), axis=1)
+    with np.errstate(divide="ignore"):
+        radius = np.where(cross > 0, speed**3 / np.maximum(cross, 1e-300), np.inf)
+    i = int(np.argmin(radius))
+    pts = curve(ts)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    return float(radius[i]), float(arc[i])
+
+
+def global_radius(pts: np.ndarray, arc: np.ndarray) -> tuple[float, float, float]:
+    """Half the shortest chord between two non-neighbouring centre points that is a local minimum
+    of their distance (so normal to the curve at both ends, or ending at a rod end).
+
+    pts : (n, 3) centre points, arc : (n,) their arc length, mm. Returns (half chord mm, arc
+    position of its two ends mm, mm); (inf, nan, nan) when there is no such chord (an open rod
+    that never comes back towards itself).
+    """
+    n = len(pts)
+    d = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    padded = np.full((n + 2, n + 2), np.inf)
+    padded[1:-1, 1:-1] = d
+    is_min = np.ones((n, n), dtype=bool)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di or dj:
+                is_min &= d <= padded[1 + di : n + 1 + di, 1 + dj : n + 1 + dj]
+    i, j = np.nonzero(np.triu(is_min, k=3))
+    if len(i) == 0:
+        return math.inf, math.nan, math.nan
+    k = int(np.argmin(d[i, j]))
+    return 0.5 * float(d[i[k], j[k]]), float(arc[i[k]]), float(arc[j[k]])
+
+
+# --------------------------------------------------------------------------------------------
+# Mesh check (manifold3d)
+# --------------------------------------------------------------------------------------------
+
+
+def _orthonormal_frames(tan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors normal to each tangent (n, 3), transported smoothly along the rod."""
+    u = np.empty_like(tan)
+    seed = np.array([1.0, 0.0, 0.0]) if abs(tan[0, 0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    prev = seed - tan[0] * (seed @ tan[0])
+    for k, t in enumerate(tan):
+        v = prev - t * (prev @ t)
+        v /= np.linalg.norm(v)
+        u[k] = prev = v
+    return u, np.cross(tan, u)
+
+
+def mesh_checks(vertices: np.ndarray, triangles: np.ndarray, centre: Centre | None, margin_mm: float) -> tuple[list[Check], float | None]:
+    """manifold3d checks on the tessellated solid: status and genus; segment overlap and clearance.
+
+    vertices (V, 3) mm, triangles (T, 3): the solid's tessellation (not merged across faces).
+    The tube is cut into segments of about ``SEGMENT_LENGTH_MM`` by intersecting it with the
+    convex hull of slightly inflated cross-section rings at the segment's ends and between them;
+    the sum of segment volumes exceeds the volume of their union when the rod overlaps itself
+    (an overlap counts twice in the sum, once in the union). The clearance is the smallest gap
+    between segments at least two segments apart along the rod.
+    """
+    import manifold3d
+
+    mesh = manifold3d.Mesh(np.ascontiguousarray(vertices, dtype=np.float32), np.ascontiguousarray(triangles, dtype=np.uint32))
+    mesh.merge()
+    tube = manifold3d.Manifold(mesh)
+    status = tube.status()
+    ok = status == manifold3d.Error.NoError
+    genus = tube.genus() if ok else -1
+    checks = [Check("mesh_manifold", ok and genus == 0, f"manifold3d status {status.name}, genus {genus}, {tube.num_tri()} triangles", float(genus))]
+    if not ok:
+        checks.append(Check("mesh_overlap", None, "skipped: the mesh is not a manifold"))
+        return checks, None
+    if centre is None:
+        checks.append(Check("mesh_overlap", None, "skipped: no centre curve"))
+        return checks, None
+
+    r = 0.5 * centre.diameter_mm
+    pts, arc, tan = centre.points(max(64, int(arc_len_estimate(centre) / 0.5)))
+    u, v = _orthonormal_frames(tan)
+    n_seg = max(2, int(math.ceil(arc[-1] / SEGMENT_LENGTH_MM)))
+    bounds = np.linspace(0.0, arc[-1], n_seg + 1)
+    idx = np.searchsorted(arc, bounds)
+    idx[0], idx[-1] = 0, len(arc) - 1
+    theta = np.linspace(0.0, 2 * math.pi, 32, endpoint=False)
+    ring_r = 1.05 * r + 0.05
+    rings = pts[:, None, :] + ring_r * (np.cos(theta)[None, :, None] * u[:, None, :] + np.sin(theta)[None, :, None] * v[:, None, :])
+    pieces = []
+    for k in range(n_seg):
+        hull = manifold3d.Manifold.hull_points(rings[idx[k] : idx[k + 1] + 1].reshape(-1, 3))
+        pieces.append(tube ^ hull)
+    vols = np.array([p.volume() for p in pieces])
+    union = manifold3d.Manifold.batch_boolean(pieces, manifold3d.OpType.Add).volume()
+    overlap = float(vols.sum() - union)
+    coverage = union / tube.volume()
+    # Clearance between segments at least two apart: estimated from the centre points
+    # (centre distance - diameter), measured on the mesh with min_gap where it is small.
+    seg_of = np.clip(np.searchsorted(bounds, arc, side="right") - 1, 0, n_seg - 1)
+    dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    far = np.abs(seg_of[:, None] - seg_of[None, :]) >= 2
+    clearance = None
+    if far.any():
+        seg_dist = np.full((n_seg, n_seg), np.inf)
+        ii, jj = np.nonzero(far)
+        np.minimum.at(seg_dist, (seg_of[ii], seg_of[jj]), dist[ii, jj])
+        clearance = float(seg_dist.min() - 2 * r)
+        search = MIN_GAP_SEARCH_MM
+        for i, j in zip(*np.nonzero(np.triu(seg_dist - 2 * r < search))):
+            gap = pieces[i].min_gap(pieces[j], search)
+            clearance = min(clearance, gap) if gap < search else clearance
+    ok = overlap <= OVERLAP_TOLERANCE * union and abs(coverage - 1) < 1e-3 and (clearance is None or clearance > 0)
+    clr = "none (fewer than 3 segments)" if clearance is None else f"{clearance:.3f} mm"
+    detail = f"{n_seg} segments: overlap {overlap:.3f} mm^3 ({overlap / union:.2e} of the union), clearance between non-adjacent segments {clr}"
+    checks.append(Check("mesh_overlap", ok, detail, overlap))
+    return checks, clearance
+
+
+def arc_len_estimate(centre: Centre) -> float:
+    return centre.curve.length_mm(2001) + centre.extension_mm
+
+
+# --------------------------------------------------------------------------------------------
+# All checks
+# --------------------------------------------------------------------------------------------
+
+
+def run_checks(
+    name: str,
+    shape: Any,
+    centre: Centre | None,
+    *,
+    diameter_mm: float | None,
+    min_bend_radius_mm: float | None = None,
+    margin_mm: float = DEFAULT_MARGIN_MM,
+    tessellation: tuple[np.ndarray, np.ndarray] | None = None,
+) -> CheckReport:
+    """Run every check on a raw kernel ``shape`` (TopoDS_Shape) with its centre (or None)."""
+    checks: list[Check] = []
+    checks.append(Check("brep_valid", kernel.analyzer_valid(shape), "BRepCheck_Analyzer"))
+    si_ok, faults = kernel.boolean_check(shape)
+    checks.append(Check("self_intersection", si_ok, f"BRepAlgoAPI_Check with self-intersection test: {faults} fault(s)", float(faults)))
+    solids = kernel.subshapes(shape, "solid")
+    closed = len(solids) == 1 and kernel.is_closed(solids[0])
+    checks.append(Check("one_closed_solid", closed, f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}", float(len(solids))))
+    volume = kernel.volume_mm3(shape)
+    r = None if diameter_mm is None else 0.5 * diameter_mm
+    if centre is not None and r is not None:
+        length = centre.curve.length_mm(20001) + centre.extension_mm
+        expected = math.pi * r * r * length
+        rel = volume / expected - 1
+        checks.append(Check("volume", abs(rel) <= VOLUME_TOLERANCE, f"{volume:.3f} mm^3, pi r^2 L = {expected:.3f} mm^3 (L = {length:.3f} mm), {rel:+.2e}", volume))
+    else:
+        checks.append(Check("volume", None, f"{volume:.3f} mm^3; skipped: no centre curve or diameter", volume))
+
+    bend_r = bend_pos = None
+    if centre is not None and r is not None:
+        limit = r + margin_mm
+        bend_r, bend_pos = curvature_radius(centre.curve)
+        checks.append(Check("curvature", bend_r > limit, f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r))
+        pts, arc, _ = centre.points(1000)
+        half, s1, s2 = global_radius(pts, arc)
+        where = "no chord normal at both ends" if not math.isfinite(half) else f"between {s1:.1f} mm and {s2:.1f} mm along the rod"
+        checks.append(Check("global_radius", half > limit, f"half the shortest double-normal chord {half:.3f} mm ({where}); needs > {limit:.3f} mm", half))
+        if min_bend_radius_mm is not None:
+            checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
+    else:
+        checks.append(Check("curvature", None, "skipped: no centre curve"))
+        checks.append(Check("global_radius", None, "skipped: no centre curve"))
+        if min_bend_radius_mm is not None:
+            checks.append(Check("min_bend_radius", None, "skipped: no centre curve"))
+
+    if tessellation is None:
+        tessellation = kernel.tessellate(shape, MESH_LINEAR_DEFLECTION_MM, MESH_ANGULAR_DEFLECTION_RAD)
+    mesh, clearance = mesh_checks(*tessellation, centre if r is not None else None, margin_mm)
+    checks += mesh
+    return CheckReport(name, tuple(checks), bend_r, bend_pos, clearance)
+
+
+def check_rod(rod: RodGeometry, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM, tessellation=None) -> CheckReport:
+    """All checks of a rod built by :func:`prebent_cad.cad.rod.build_rod`."""
+    centre = Centre(rod.curve, rod.proximal_extension_mm, rod.diameter_mm)
+    return run_checks(rod.name, rod.solid, centre, diameter_mm=rod.diameter_mm, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm, tessellation=tessellation)
+
+
+def check_solid(
+    solid: Any,
+    *,
+    curve: Any = None,
+    diameter_mm: float | None = None,
+    min_bend_radius_mm: float | None = None,
+    margin_mm: float = DEFAULT_MARGIN_MM,
+) -> CheckReport:
+    """Check a rod solid: a ``build123d.Solid`` (or any object with ``.wrapped``, or a raw TopoDS_Shape).
+
+    ``curve``: the centre curve (``StandardCurve``, JSON dict or path) for the curve-based checks;
+    a solid made by :func:`rod_solid` remembers its own. ``diameter_mm``: defaults to the rod's,
+    else to the curve's ``rod_diameter_mm``, else is measured from the planar end caps.
+    ``margin_mm``: required excess of the tube thickness over the rod radius.
+    """
+    from .rod import as_curve
+
+    shape = getattr(solid, "wrapped", solid)
+    rod: RodGeometry | None = getattr(solid, "prebent_rod", None)
+    name = getattr(solid, "label", "") or (rod.name if rod else "")
+    extension = 0.0
+    if curve is not None:
+        c = as_curve(curve)
+        name = name or c.name
+    elif rod is not None:
+        c, extension = rod.curve, rod.proximal_extension_mm
+    else:
+        c = None
+    if diameter_mm is None:
+        if rod is not None:
+            diameter_mm = rod.diameter_mm
+        elif c is not None and c.meta.get("rod_diameter_mm") is not None:
+            diameter_mm = float(c.meta["rod_diameter_mm"])
+        else:
+            diameter_mm = cap_diameter_mm(shape)
+    centre = None if c is None or diameter_mm is None else Centre(c, extension, float(diameter_mm))
+    return run_checks(name, shape, centre, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm)
+
+
+def cap_diameter_mm(shape: Any) -> float | None:
+    """Rod diameter from the two planar end caps (area pi r^2), mm; None if there are none."""
+    areas = kernel.planar_face_areas_mm2(shape)
+    if len(areas) != 2:
+        return None
+    return 2.0 * math.sqrt(float(np.mean(areas)) / math.pi)

@@ -1,0 +1,256 @@
+"""File formats of the CAD layer: deterministic STEP (AP242/AP214), STL and GLB; and `prebent check`.
+
+Units: STEP and STL in millimetres; GLB in metres, as glTF requires (the same geometry scaled by
+1e-3). Frames: each rod in its own frame (start at the origin, chord along +z); in the assembly
+the rods stand side by side along +x. No patient data goes into any file: the STEP header
+carries only the rod's name, a fixed author/organisation, ``prebent-cad <version>`` and a
+timestamp from ``SOURCE_DATE_EPOCH`` (or the study's epoch, or 0).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Literal, Sequence
+
+import numpy as np
+
+from .. import __version__
+from ..bspline import StandardCurve
+from ..errors import StudyError
+from . import kernel
+from .checks import DEFAULT_MARGIN_MM, MESH_ANGULAR_DEFLECTION_RAD, MESH_LINEAR_DEFLECTION_MM, Centre, CheckReport, check_rod, run_checks
+from .rod import CurveLike, RodGeometry, as_curve, build_rod
+
+StepSchemaName = Literal["AP242", "AP214"]
+AUTHOR = "prebent-cad"
+ORGANIZATION = "prebent-cad"
+ASSEMBLY_GAP_MM = 20.0  # free space between neighbouring rods in the assembly, mm
+CURVE_SUFFIX = "_centre_curve"
+
+
+def step_timestamp(epoch: int | None = None) -> str:
+    """ISO 8601 UTC time of ``epoch``, else of ``SOURCE_DATE_EPOCH``, else of 0 (1970-01-01)."""
+    if epoch is None:
+        env = os.environ.get("SOURCE_DATE_EPOCH")
+        if env is not None:
+            try:
+                epoch = int(env)
+            except ValueError:
+                raise StudyError("SOURCE_DATE_EPOCH", None, f"must be an integer Unix time, got {env!r}") from None
+        else:
+            epoch = 0
+    return datetime.fromtimestamp(int(epoch), tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+
+
+def _header(name: str, epoch: int | None, description: str) -> kernel.StepHeader:
+    return kernel.StepHeader(
+        name=name,
+        timestamp=step_timestamp(epoch),
+        author=AUTHOR,
+        organization=ORGANIZATION,
+        originating_system=f"prebent-cad {__version__}",
+        authorization="",
+        description=description,
+    )
+
+
+def _check_schema(step_schema: str) -> None:
+    if step_schema not in ("AP242", "AP214"):
+        raise StudyError(None, "step_schema", f"must be AP242 or AP214, got {step_schema!r}")
+
+
+def write_rod_step(rod: RodGeometry, path: str | Path, *, step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
+    """One rod's STEP: product ``<name>`` (the solid) and ``<name>_centre_curve`` (the exact centre wire)."""
+    _check_schema(step_schema)
+    parts = [kernel.StepPart(rod.name, rod.solid), kernel.StepPart(rod.name + CURVE_SUFFIX, rod.centre_wire)]
+    kernel.write_step(path, parts, _header(rod.name, epoch, f"standard pre-bent rod {rod.name}, diameter {rod.diameter_mm:g} mm"), schema=step_schema)
+
+
+def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str) -> None:
+    """Binary STL in mm with a fixed 80-byte header; facet normals from the vertex order."""
+    v = np.asarray(vertices_mm, dtype=np.float64)
+    tri = v[np.asarray(triangles)]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.divide(normals, lengths, out=np.zeros_like(normals), where=lengths > 0)
+    record = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    record["n"] = normals
+    record["v"] = tri
+    header = f"prebent-cad {__version__} rod {name} mm".encode("ascii", "replace")[:80].ljust(80, b" ")
+    Path(path).write_bytes(header + struct.pack("<I", len(tri)) + record.tobytes())
+
+
+def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str) -> None:
+    """Binary glTF 2.0 of one mesh, in metres (glTF's unit), positions float32, indices uint32."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(vertices_mm) * 1e-3, np.asarray(triangles), process=True)
+    scene = trimesh.Scene()
+    scene.add_geometry(mesh, node_name=name, geom_name=name)
+    Path(path).write_bytes(scene.export(file_type="glb"))
+
+
+def _merged_mesh(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the tessellation's duplicate vertices (faces meshed apart share edge nodes)."""
+    uniq, inverse = np.unique(np.round(vertices, 9), axis=0, return_inverse=True)
+    return uniq, inverse.reshape(-1)[triangles]
+
+
+def export_rod(rod: RodGeometry, out_dir: str | Path, *, step_schema: StepSchemaName = "AP242", epoch: int | None = None, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM) -> CheckReport:
+    """Check a built rod and write ``<name>.step``, ``<name>.stl`` and ``<name>.glb`` into ``out_dir``."""
+    _check_schema(step_schema)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tessellation = kernel.tessellate(rod.solid, MESH_LINEAR_DEFLECTION_MM, MESH_ANGULAR_DEFLECTION_RAD)
+    report = check_rod(rod, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm, tessellation=tessellation)
+    write_rod_step(rod, out_dir / f"{rod.name}.step", step_schema=step_schema, epoch=epoch)
+    verts, tris = _merged_mesh(*tessellation)
+    write_stl(verts, tris, out_dir / f"{rod.name}.stl", rod.name)
+    write_glb(verts, tris, out_dir / f"{rod.name}.glb", rod.name)
+    return report
+
+
+def export_standard_rod(
+    curve: CurveLike,
+    out_dir: str | Path,
+    *,
+    diameter_mm: float | None,
+    step_schema: StepSchemaName = "AP242",
+    epoch: int | None = None,
+    proximal_extension_mm: float = 0.0,
+    min_bend_radius_mm: float | None = None,
+) -> CheckReport:
+    """Build, check and export one standard rod; returns its check report.
+
+    Writes ``<curve.name>.step`` (``step_schema``, mm, product named after the rod, with the
+    exact centre curve as a wire beside the solid), ``<curve.name>.stl`` (mm) and
+    ``<curve.name>.glb`` (m) into ``out_dir`` — also when a check fails, so that reviewers can
+    look; ``report.passed`` says whether the rod may be released. ``epoch``: STEP header time
+    (Unix seconds), default ``SOURCE_DATE_EPOCH`` or 0.
+    """
+    c = as_curve(curve)
+    if not c.name:
+        raise StudyError(None, "name", "a standard rod needs a name for its files")
+    rod = build_rod(c, diameter_mm, proximal_extension_mm=proximal_extension_mm)
+    return export_rod(rod, out_dir, step_schema=step_schema, epoch=epoch, min_bend_radius_mm=min_bend_radius_mm)
+
+
+def assembly_offsets_mm(curves: Sequence[StandardCurve], diameter_mm: float) -> list[tuple[float, float, float]]:
+    """x offsets that stand the rods side by side with ``ASSEMBLY_GAP_MM`` between their bounding boxes."""
+    offsets, x = [], 0.0
+    for k, c in enumerate(curves):
+        pts = c.sample(400)
+        lo, hi = pts[:, 0].min() - diameter_mm, pts[:, 0].max() + diameter_mm
+        if k:
+            x += ASSEMBLY_GAP_MM - lo
+        offsets.append((x, 0.0, 0.0))
+        x += hi
+    return offsets
+
+
+def export_assembly(
+    curves: Iterable[CurveLike],
+    path: str | Path,
+    *,
+    diameter_mm: float | None,
+    step_schema: StepSchemaName = "AP242",
+    epoch: int | None = None,
+) -> None:
+    """``standard_rods.step``: one assembly product holding every rod (solid and centre curve)
+    as named instances, side by side along +x, in mm."""
+    _check_schema(step_schema)
+    cs = [as_curve(c) for c in curves]
+    if not cs:
+        raise StudyError(None, "standard_rods", "no standard rods to assemble")
+    rods = [build_rod(c, diameter_mm) for c in cs]
+    offsets = assembly_offsets_mm(cs, max(r.diameter_mm for r in rods))
+    parts = []
+    for rod, off in zip(rods, offsets):
+        parts.append(kernel.StepPart(rod.name, rod.solid, off))
+        parts.append(kernel.StepPart(rod.name + CURVE_SUFFIX, rod.centre_wire, off))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(path, parts, _header("standard_rods", epoch, f"{len(rods)} standard pre-bent rods"), schema=step_schema, assembly_name="standard_rods")
+
+
+# --------------------------------------------------------------------------------------------
+# prebent check PATH
+# --------------------------------------------------------------------------------------------
+
+
+def _centre_from_step(shapes: list, names: list[str], file: Path, diameter_mm: float) -> Centre | None:
+    """The centre curve stored beside the solid: its B-spline edge (+ the straight extension)."""
+    wires = [s for s, n in zip(shapes, names) if n.endswith(CURVE_SUFFIX)]
+    if not wires:
+        return None
+    edges = kernel.subshapes(wires[0], "edge")
+    curves = [(e, kernel.edge_bspline(e)) for e in edges]
+    splines = [(e, g) for e, g in curves if g is not None]
+    if len(splines) != 1:
+        raise StudyError(file, "centre curve", f"expected one B-spline edge, found {len(splines)}")
+    edge, g = splines[0]
+    t0, t1 = kernel.edge_range(edge)
+    curve = StandardCurve(g.Degree(), kernel.curve_knot_vector(g), kernel.curve_poles_mm(g), (t0, t1), names[0])
+    extension = sum(kernel.length_mm(e) for e, gg in curves if gg is None)
+    return Centre(curve, extension, diameter_mm)
+
+
+def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
+    """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
+    standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``."""
+    from .checks import cap_diameter_mm
+
+    path = Path(path)
+    if not path.exists():
+        raise StudyError(path, None, "file not found")
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))
+        return check_rod(rod, min_bend_radius_mm=min_bend_radius_mm)
+    if suffix not in (".step", ".stp"):
+        raise StudyError(path, None, "expected a .step/.stp file or a standard rod .json")
+    try:
+        contents = kernel.read_step(path)
+    except ValueError as exc:
+        raise StudyError(path, None, str(exc)) from None
+    solid_items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
+    if not solid_items:
+        raise StudyError(path, None, "no solid in the STEP file")
+    if len(solid_items) > 1:
+        raise StudyError(path, None, f"{len(solid_items)} solids: check one rod's file, not the assembly")
+    name, shape = solid_items[0]
+    if diameter_mm is None:
+        diameter_mm = cap_diameter_mm(shape)
+    centre = _centre_from_step(contents.shapes, contents.names, path, diameter_mm) if diameter_mm else None
+    return run_checks(name, shape, centre, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
+
+
+def _json_extension(path: Path) -> float:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        value = float(data.get("proximal_extension_mm", 0.0))
+    except (TypeError, ValueError, AttributeError):
+        raise StudyError(path, "proximal_extension_mm", "must be a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise StudyError(path, "proximal_extension_mm", f"must be zero or positive, got {value!r}")
+    return value
+
+
+def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> int:
+    """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout.
+
+    Returns 0 when every check passes, 1 when one fails. ``StudyError`` propagates (exit 2).
+    """
+    report = check_path(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
+    if as_json:
+        sys.stdout.write(report.to_json() + "\n")
+    else:
+        from rich.console import Console
+
+        Console().print(report.rich_table())
+    return 0 if report.passed else 1

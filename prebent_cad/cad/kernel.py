@@ -1,0 +1,525 @@
+"""The only module that imports OCP: thin, explicit wrappers around the OpenCASCADE calls we use.
+
+Everything here works on raw OCP objects (``TopoDS_Shape``, ``Geom_BSplineCurve``) and plain
+numpy arrays, in millimetres. The same code runs on two OCP builds:
+
+* OCP 8 (build123d 0.13): collections live in ``OCP.collections`` (``Array1_gp_Pnt``,
+  ``Array1_double``, ``Array1_int``, ``List_TopoDS_Shape``, ...); ``TColgp``/``TColStd``/``TopTools``
+  no longer export them.
+* OCP 7.9 (CadQuery 2.8): the classic ``TColgp_Array1OfPnt``, ``TColStd_Array1OfReal``,
+  ``TColStd_Array1OfInteger``, ``TopTools_ListOfShape``; and ``APIHeaderSection_MakeHeader`` on a
+  fresh writer model is not "done" until a header is applied (handled in :func:`write_step`).
+
+Names that differ are resolved once, below, by OCP version; nothing else in the package needs to know.
+Static methods carry the ``_s`` suffix in both builds, except the ``TopoDS`` down-casts: OCP 8 has
+only ``TopoDS.Edge(...)`` (7.9 has both ``Edge`` and ``Edge_s``), so we call ``TopoDS.Edge``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+import OCP
+from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
+from OCP.BRep import BRep_Builder, BRep_Tool
+from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
+from OCP.BRepAlgoAPI import BRepAlgoAPI_Check
+from OCP.BRepBuilderAPI import (
+    BRepBuilderAPI_MakeEdge,
+    BRepBuilderAPI_MakeWire,
+    BRepBuilderAPI_Transform,
+)
+from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepGProp import BRepGProp
+from OCP.BRepMesh import BRepMesh_IncrementalMesh
+from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
+from OCP.BRepTools import BRepTools
+from OCP.Geom import Geom_BSplineCurve
+from OCP.GeomAbs import GeomAbs_CurveType, GeomAbs_SurfaceType
+from OCP.GProp import GProp_GProps
+from OCP.gp import gp_Ax2, gp_Circ, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
+from OCP.IFSelect import IFSelect_ReturnStatus
+from OCP.Interface import Interface_Static
+from OCP.Message import Message, Message_Gravity
+from OCP.STEPCAFControl import STEPCAFControl_Reader, STEPCAFControl_Writer
+from OCP.StepRepr import StepRepr_NextAssemblyUsageOccurrence
+from OCP.STEPControl import STEPControl_Controller, STEPControl_StepModelType
+from OCP.TCollection import TCollection_ExtendedString, TCollection_HAsciiString
+from OCP.TDataStd import TDataStd_Name
+from OCP.TDF import TDF_Label
+from OCP.TDocStd import TDocStd_Document
+from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
+from OCP.TopExp import TopExp_Explorer
+from OCP.TopLoc import TopLoc_Location
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
+from OCP.XCAFApp import XCAFApp_Application
+from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
+from OCP.XSControl import XSControl_WorkSession
+
+OCP_VERSION: str = str(getattr(OCP, "__version__", "unknown"))
+OCP_MAJOR: int = int(OCP_VERSION.split(".")[0]) if OCP_VERSION[:1].isdigit() else 8
+
+if OCP_MAJOR >= 8:  # build123d 0.13
+    from OCP.collections import Array1_double as _ArrayReal
+    from OCP.collections import Array1_gp_Pnt as _ArrayPnt
+    from OCP.collections import Array1_int as _ArrayInt
+    from OCP.collections import Sequence_TDF_Label as TDF_LabelSequence
+else:  # CadQuery 2.8 (OCP 7.9)
+    from OCP.TColgp import TColgp_Array1OfPnt as _ArrayPnt
+    from OCP.TColStd import TColStd_Array1OfInteger as _ArrayInt
+    from OCP.TColStd import TColStd_Array1OfReal as _ArrayReal
+    from OCP.TDF import TDF_LabelSequence
+
+StepSchema = str  # "AP242" or "AP214"
+_SCHEMA_VALUES = {"AP242": "AP242DIS", "AP214": "AP214IS"}
+
+
+def _quiet() -> None:
+    """Silence OCCT's console messages (STEP translator chatter) below failures."""
+    for printer in Message.DefaultMessenger_s().Printers():
+        printer.SetTraceLevel(Message_Gravity.Message_Fail)
+
+
+# --------------------------------------------------------------------------------------------
+# Curves
+# --------------------------------------------------------------------------------------------
+
+
+def bspline_curve(control_points_mm: np.ndarray, knots: np.ndarray, degree: int) -> Geom_BSplineCurve:
+    """Non-rational, non-periodic ``Geom_BSplineCurve`` from a full knot vector.
+
+    control_points_mm : (n, 3) poles in mm.
+    knots : (n + degree + 1,) non-decreasing knot vector; equal values become multiplicities.
+    OCCT accepts the method's unclamped uniform vector as is; the curve's parameter range is
+    then [t_degree, t_n] (``FirstParameter``/``LastParameter``).
+    """
+    cp = np.asarray(control_points_mm, dtype=float)
+    knots = np.asarray(knots, dtype=float)
+    values, mults = [], []
+    for k in knots:
+        if values and k == values[-1]:
+            mults[-1] += 1
+        else:
+            values.append(float(k))
+            mults.append(1)
+    poles = _ArrayPnt(1, len(cp))
+    for i, p in enumerate(cp, start=1):
+        poles.SetValue(i, gp_Pnt(float(p[0]), float(p[1]), float(p[2])))
+    kn = _ArrayReal(1, len(values))
+    mu = _ArrayInt(1, len(values))
+    for i, (k, m) in enumerate(zip(values, mults), start=1):
+        kn.SetValue(i, k)
+        mu.SetValue(i, m)
+    return Geom_BSplineCurve(poles, kn, mu, int(degree), False)
+
+
+def clamped_copy(curve: Geom_BSplineCurve, t0: float, t1: float) -> Geom_BSplineCurve:
+    """Exact clamped equivalent of ``curve`` on [t0, t1] (a copy; ``curve`` is unchanged).
+
+    ``Segment`` inserts knots to full multiplicity at t0 and t1 and drops the poles outside, so
+    the result has end knots of multiplicity degree + 1, starts and ends at the curve's end
+    points, and keeps the same parametrisation.
+    """
+    copy = bspline_curve(curve_poles_mm(curve), curve_knot_vector(curve), curve.Degree())
+    copy.Segment(float(t0), float(t1))
+    return copy
+
+
+def curve_poles_mm(curve: Geom_BSplineCurve) -> np.ndarray:
+    """(n, 3) poles in mm."""
+    return np.array([[curve.Pole(i).X(), curve.Pole(i).Y(), curve.Pole(i).Z()] for i in range(1, curve.NbPoles() + 1)])
+
+
+def curve_knot_vector(curve: Geom_BSplineCurve) -> np.ndarray:
+    """The full (flat) knot vector, multiplicities expanded."""
+    out: list[float] = []
+    for i in range(1, curve.NbKnots() + 1):
+        out += [curve.Knot(i)] * curve.Multiplicity(i)
+    return np.asarray(out, dtype=float)
+
+
+def curve_range(curve) -> tuple[float, float]:
+    return float(curve.FirstParameter()), float(curve.LastParameter())
+
+
+def evaluate(curve, params: np.ndarray) -> np.ndarray:
+    """(k, 3) points of a ``Geom_Curve`` at parameters ``params`` (k,), mm."""
+    out = np.empty((len(params), 3))
+    for i, t in enumerate(np.asarray(params, dtype=float)):
+        p = curve.Value(float(t))
+        out[i] = (p.X(), p.Y(), p.Z())
+    return out
+
+
+def edge_from_curve(curve) -> TopoDS_Shape:
+    return BRepBuilderAPI_MakeEdge(curve).Edge()
+
+
+def line_edge(start_mm: Sequence[float], end_mm: Sequence[float]) -> TopoDS_Shape:
+    return BRepBuilderAPI_MakeEdge(gp_Pnt(*map(float, start_mm)), gp_Pnt(*map(float, end_mm))).Edge()
+
+
+def wire_from_edges(edges: Sequence[TopoDS_Shape]) -> TopoDS_Shape:
+    maker = BRepBuilderAPI_MakeWire()
+    for e in edges:
+        maker.Add(TopoDS.Edge(e))
+    if not maker.IsDone():
+        raise RuntimeError("could not build a wire from the centre-curve edges")
+    return maker.Wire()
+
+
+# --------------------------------------------------------------------------------------------
+# Sweep
+# --------------------------------------------------------------------------------------------
+
+
+def sweep_circle(spine_wire: TopoDS_Shape, start_mm: Sequence[float], tangent: Sequence[float], radius_mm: float) -> TopoDS_Shape:
+    """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` in corrected-Frenet mode.
+
+    The circle lies in the plane through ``start_mm`` normal to ``tangent`` (the spine's start
+    tangent). ``SetMode(False)`` selects ``GeomFill_IsCorrectedFrenet``; pure Frenet flips the
+    frame at the inflection of an S-shaped rod and gives a solid several % short in volume.
+    """
+    t = np.asarray(tangent, dtype=float)
+    circle = gp_Circ(gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t)))), float(radius_mm))
+    profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
+    pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
+    pipe.SetMode(False)
+    pipe.Add(profile, False, False)
+    pipe.Build()
+    if not pipe.IsDone():
+        raise RuntimeError("pipe-shell sweep failed")
+    if not pipe.MakeSolid():
+        raise RuntimeError("pipe-shell sweep did not close into a solid")
+    return pipe.Shape()
+
+
+def translated(shape: TopoDS_Shape, offset_mm: Sequence[float]) -> TopoDS_Shape:
+    trsf = gp_Trsf()
+    trsf.SetTranslation(gp_Vec(*map(float, offset_mm)))
+    return BRepBuilderAPI_Transform(shape, trsf, True).Shape()
+
+
+def compound(shapes: Sequence[TopoDS_Shape]) -> TopoDS_Shape:
+    comp = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(comp)
+    for s in shapes:
+        builder.Add(comp, s)
+    return comp
+
+
+# --------------------------------------------------------------------------------------------
+# Topology and validity
+# --------------------------------------------------------------------------------------------
+
+
+def subshapes(shape: TopoDS_Shape, kind: str) -> list[TopoDS_Shape]:
+    """Sub-shapes of one kind: "solid", "shell", "face", "wire", "edge", "vertex"."""
+    enum = getattr(TopAbs_ShapeEnum, f"TopAbs_{kind.upper()}")
+    out = []
+    exp = TopExp_Explorer(shape, enum)
+    while exp.More():
+        out.append(exp.Current())
+        exp.Next()
+    return out
+
+
+def analyzer_valid(shape: TopoDS_Shape) -> bool:
+    """``BRepCheck_Analyzer(shape).IsValid()`` (topology and geometry, no self-intersection)."""
+    return bool(BRepCheck_Analyzer(shape).IsValid())
+
+
+def boolean_check(shape: TopoDS_Shape) -> tuple[bool, int]:
+    """``BRepAlgoAPI_Check`` with small-edge and self-intersection tests: (valid, number of faults)."""
+    check = BRepAlgoAPI_Check(shape, True, True)
+    faults = check.Result()
+    return bool(check.IsValid()), int(faults.Size())
+
+
+def is_closed(shape: TopoDS_Shape) -> bool:
+    """Every shell closed (``BRep_Tool.IsClosed`` on each shell: each edge shared by two faces, or a seam).
+
+    Called per shell because on a solid ``IsClosed`` returns the ``Closed`` flag, which a STEP
+    reader does not set.
+    """
+    shells = subshapes(shape, "shell")
+    return bool(shells) and all(BRep_Tool.IsClosed_s(s) for s in shells)
+
+
+def volume_mm3(shape: TopoDS_Shape) -> float:
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props)
+    return float(props.Mass())
+
+
+def length_mm(shape: TopoDS_Shape) -> float:
+    props = GProp_GProps()
+    BRepGProp.LinearProperties_s(shape, props)
+    return float(props.Mass())
+
+
+def circle_radii_mm(shape: TopoDS_Shape) -> list[float]:
+    """Radii of all circular edges (the end caps of a swept rod), mm."""
+    radii = []
+    for e in subshapes(shape, "edge"):
+        adaptor = BRepAdaptor_Curve(TopoDS.Edge(e))
+        if adaptor.GetType() == GeomAbs_CurveType.GeomAbs_Circle:
+            radii.append(float(adaptor.Circle().Radius()))
+    return radii
+
+
+def planar_face_areas_mm2(shape: TopoDS_Shape) -> list[float]:
+    """Areas of the planar faces (a swept rod's two end caps), mm^2."""
+    areas = []
+    for f in subshapes(shape, "face"):
+        face = TopoDS.Face(f)
+        if BRepAdaptor_Surface(face).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane:
+            props = GProp_GProps()
+            BRepGProp.SurfaceProperties_s(face, props)
+            areas.append(float(props.Mass()))
+    return areas
+
+
+def edge_bspline(edge: TopoDS_Shape) -> Geom_BSplineCurve | None:
+    """The edge's 3D curve if it is a B-spline, else None (range: the edge's own parameters)."""
+    adaptor = BRepAdaptor_Curve(TopoDS.Edge(edge))
+    if adaptor.GetType() != GeomAbs_CurveType.GeomAbs_BSplineCurve:
+        return None
+    return adaptor.BSpline()
+
+
+def edge_range(edge: TopoDS_Shape) -> tuple[float, float]:
+    adaptor = BRepAdaptor_Curve(TopoDS.Edge(edge))
+    return float(adaptor.FirstParameter()), float(adaptor.LastParameter())
+
+
+def edge_points_mm(edge: TopoDS_Shape, count: int) -> np.ndarray:
+    """(count, 3) points at equally spaced parameters of an edge (location applied), mm."""
+    adaptor = BRepAdaptor_Curve(TopoDS.Edge(edge))
+    ts = np.linspace(adaptor.FirstParameter(), adaptor.LastParameter(), count)
+    out = np.empty((count, 3))
+    for i, t in enumerate(ts):
+        p = adaptor.Value(float(t))
+        out[i] = (p.X(), p.Y(), p.Z())
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Tessellation
+# --------------------------------------------------------------------------------------------
+
+
+def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflection_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate every face: (vertices (V, 3) mm, triangles (T, 3) int, outward-oriented).
+
+    Faces are meshed by ``BRepMesh_IncrementalMesh``; vertices are not merged across faces
+    (do that in the caller, e.g. manifold3d's ``Mesh.merge``). Deterministic for one input.
+    """
+    BRepTools.Clean_s(shape)
+    BRepMesh_IncrementalMesh(shape, float(linear_deflection_mm), False, float(angular_deflection_rad), False)
+    verts, tris, base = [], [], 0
+    for f in subshapes(shape, "face"):
+        face = TopoDS.Face(f)
+        loc = TopLoc_Location()
+        tri = BRep_Tool.Triangulation_s(face, loc)
+        if tri is None:
+            raise RuntimeError("face without triangulation")
+        trsf = loc.Transformation()
+        nodes = np.empty((tri.NbNodes(), 3))
+        for i in range(1, tri.NbNodes() + 1):
+            p = tri.Node(i).Transformed(trsf)
+            nodes[i - 1] = (p.X(), p.Y(), p.Z())
+        t = np.empty((tri.NbTriangles(), 3), dtype=np.int64)
+        for i in range(1, tri.NbTriangles() + 1):
+            t[i - 1] = tri.Triangle(i).Get()
+        t -= 1
+        if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
+            t = t[:, [0, 2, 1]]
+        verts.append(nodes)
+        tris.append(t + base)
+        base += len(nodes)
+    BRepTools.Clean_s(shape)
+    return np.concatenate(verts), np.concatenate(tris)
+
+
+# --------------------------------------------------------------------------------------------
+# STEP
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepHeader:
+    """Fixed FILE_NAME fields of a STEP header (ISO 10303-21)."""
+
+    name: str
+    timestamp: str  # ISO 8601, e.g. "2026-01-01T00:00:00"
+    author: str
+    organization: str
+    originating_system: str
+    authorization: str
+    description: str
+
+
+@dataclass(frozen=True)
+class StepPart:
+    """One product of a STEP file: a named shape placed at ``offset_mm`` (translation, mm)."""
+
+    name: str
+    shape: TopoDS_Shape
+    offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _new_document() -> TDocStd_Document:
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
+    app = XCAFApp_Application.GetApplication_s()
+    app.InitDocument(doc)
+    XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 0.001)  # document unit: mm, given in metres
+    return doc
+
+
+def _location(offset_mm: Sequence[float]) -> TopLoc_Location:
+    trsf = gp_Trsf()
+    trsf.SetTranslation(gp_Vec(*map(float, offset_mm)))
+    return TopLoc_Location(trsf)
+
+
+def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, *, schema: StepSchema = "AP242", assembly_name: str | None = None) -> None:
+    """Write ``parts`` to a STEP file in millimetres with a fixed header.
+
+    Without ``assembly_name`` each part is a top-level product named ``part.name``, placed by
+    its offset. With it, the parts are instances in one assembly product of that name.
+    The output depends only on the inputs: the header fields are all set here.
+    """
+    if schema not in _SCHEMA_VALUES:
+        raise ValueError(f"step schema must be one of {sorted(_SCHEMA_VALUES)}, got {schema!r}")
+    _quiet()
+    STEPControl_Controller.Init_s()
+    doc = _new_document()
+    tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    tool.SetAutoNaming_s(False)
+    root = None
+    if assembly_name is not None:
+        root = tool.NewShape()
+        TDataStd_Name.Set_s(root, TCollection_ExtendedString(assembly_name))
+    for part in parts:
+        if root is None:
+            shape = part.shape if not any(part.offset_mm) else part.shape.Moved(_location(part.offset_mm))
+            label = tool.AddShape(shape, False, False)
+            TDataStd_Name.Set_s(label, TCollection_ExtendedString(part.name))
+        else:
+            proto = tool.AddShape(part.shape, False, False)
+            TDataStd_Name.Set_s(proto, TCollection_ExtendedString(part.name))
+            comp = tool.AddComponent(root, proto, _location(part.offset_mm))
+            TDataStd_Name.Set_s(comp, TCollection_ExtendedString(part.name))
+    if root is not None:
+        tool.UpdateAssemblies()
+
+    Interface_Static.SetCVal_s("write.step.schema", _SCHEMA_VALUES[schema])
+    Interface_Static.SetCVal_s("write.step.unit", "MM")
+    Interface_Static.SetIVal_s("write.surfacecurve.mode", 1)
+    Interface_Static.SetCVal_s("write.step.product.name", header.name)
+    writer = STEPCAFControl_Writer(XSControl_WorkSession(), False)
+    writer.SetNameMode(True)
+    writer.SetColorMode(False)
+    writer.SetLayerMode(False)
+    if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
+        raise RuntimeError("STEP transfer failed")
+    model = writer.ChangeWriter().Model()
+    _renumber_assembly_occurrences(model)
+    hdr = APIHeaderSection_MakeHeader(model)
+    if not hdr.IsDone():  # OCP 7.9: the model has no header yet
+        hdr = APIHeaderSection_MakeHeader(0)
+    hdr.SetName(TCollection_HAsciiString(header.name))
+    hdr.SetTimeStamp(TCollection_HAsciiString(header.timestamp))
+    hdr.SetAuthorValue(1, TCollection_HAsciiString(header.author))
+    hdr.SetOrganizationValue(1, TCollection_HAsciiString(header.organization))
+    hdr.SetPreprocessorVersion(TCollection_HAsciiString(f"Open CASCADE STEP processor (OCP {OCP_VERSION})"))
+    hdr.SetOriginatingSystem(TCollection_HAsciiString(header.originating_system))
+    hdr.SetAuthorisation(TCollection_HAsciiString(header.authorization))
+    hdr.SetDescriptionValue(1, TCollection_HAsciiString(header.description))
+    hdr.Apply(model)
+    path = Path(path)
+    # OCCT writes through a narrow-char path; write to a plain temp name next to the target.
+    fd, tmp = tempfile.mkstemp(suffix=".step", dir=path.parent)
+    os.close(fd)
+    try:
+        status = writer.Write(tmp)
+        if status != IFSelect_ReturnStatus.IFSelect_RetDone:
+            raise RuntimeError(f"STEP write failed: {status}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _renumber_assembly_occurrences(model) -> None:
+    """Give NEXT_ASSEMBLY_USAGE_OCCURRENCEs the ids 1, 2, ... in file order.
+
+    OCCT numbers them from a process-wide static counter, so a second export in the same
+    process would otherwise differ from the first.
+    """
+    k = 0
+    for i in range(1, model.NbEntities() + 1):
+        entity = model.Value(i)
+        if isinstance(entity, StepRepr_NextAssemblyUsageOccurrence):
+            k += 1
+            entity.SetId(TCollection_HAsciiString(str(k)))
+
+
+@dataclass(frozen=True)
+class StepContents:
+    """What :func:`read_step` found: named top-level shapes, in file order."""
+
+    names: list[str]
+    shapes: list[TopoDS_Shape]
+
+
+def read_step(path: str | Path) -> StepContents:
+    """Read a STEP file with XCAF: (product names, shapes with placements applied).
+
+    Raises ``ValueError`` if the file cannot be read as STEP.
+    """
+    _quiet()
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
+    XCAFApp_Application.GetApplication_s().InitDocument(doc)
+    reader = STEPCAFControl_Reader()
+    reader.SetNameMode(True)
+    status = reader.ReadFile(str(path))
+    if status != IFSelect_ReturnStatus.IFSelect_RetDone:
+        raise ValueError(f"not a readable STEP file ({status})")
+    if not reader.Transfer(doc):
+        raise ValueError("STEP transfer failed")
+    tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    labels = TDF_LabelSequence()
+    tool.GetFreeShapes(labels)
+    names: list[str] = []
+    shapes: list[TopoDS_Shape] = []
+
+    def name_of(label: TDF_Label) -> str:
+        attr = TDataStd_Name()
+        if label.FindAttribute(TDataStd_Name.GetID_s(), attr):
+            return attr.Get().ToExtString()
+        return ""
+
+    def visit(label: TDF_Label) -> None:
+        if XCAFDoc_ShapeTool.IsAssembly_s(label):
+            comps = TDF_LabelSequence()
+            XCAFDoc_ShapeTool.GetComponents_s(label, comps, False)
+            for i in range(1, comps.Length() + 1):
+                comp = comps.Value(i)
+                names.append(name_of(comp))
+                shapes.append(XCAFDoc_ShapeTool.GetShape_s(comp))
+        else:
+            names.append(name_of(label))
+            shapes.append(XCAFDoc_ShapeTool.GetShape_s(label))
+
+    for i in range(1, labels.Length() + 1):
+        visit(labels.Value(i))
+    return StepContents(names, shapes)

@@ -1,0 +1,367 @@
+"""CAD layer: kernel curve, swept solid, release checks, deterministic STEP/STL/GLB, prebent check."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.interpolate import make_lsq_spline
+
+pytest.importorskip("build123d", reason="the CAD layer needs the 'cad' extra (build123d)")
+
+from prebent_cad.bspline import StandardCurve, knot_vector  # noqa: E402
+from prebent_cad.cad import (  # noqa: E402
+    CheckReport,
+    check_command,
+    check_path,
+    check_solid,
+    export_assembly,
+    export_standard_rod,
+    rod_solid,
+)
+from prebent_cad.cad import kernel  # noqa: E402
+from prebent_cad.cad.rod import build_rod  # noqa: E402
+from prebent_cad.errors import StudyError  # noqa: E402
+
+DIAMETER_MM = 5.5
+
+
+# ------------------------------------------------------------------------------------------
+# Curves made for the tests (mm, the standard rod frame: start at the origin, chord along +z)
+# ------------------------------------------------------------------------------------------
+
+
+def s_rod(name: str = "S1", length_mm: float = 280.0, amplitude_mm: float = 12.0) -> StandardCurve:
+    """A realistic standard rod: lordosis into kyphosis (one inflection), 5 control points,
+    the method's uniform unclamped knots, fitted to x = A sin(2 pi s), z = L s."""
+    knots = knot_vector(3, 5, "uniform")
+    s = np.linspace(0.0, 1.0, 200)
+    target = np.c_[amplitude_mm * np.sin(2 * np.pi * s), np.zeros_like(s), length_mm * s]
+    spline = make_lsq_spline(s, target, knots, k=3)
+    cp = spline.c - spline(0.0)  # start at the origin
+    return StandardCurve(3, knots, cp, (0.0, 1.0), name, {"rod_diameter_mm": DIAMETER_MM})
+
+
+def _fit_clamped(name: str, pts: np.ndarray, n_ctrl: int) -> StandardCurve:
+    t = np.linspace(0.0, 1.0, len(pts))
+    knots = np.r_[[0.0] * 3, np.linspace(0.0, 1.0, n_ctrl - 2), [1.0] * 3]
+    spline = make_lsq_spline(t, pts, knots, k=3)
+    return StandardCurve(3, knots, spline.c, (0.0, 1.0), name, {"rod_diameter_mm": DIAMETER_MM})
+
+
+def fold_rod() -> StandardCurve:
+    """An S rod with a local fold: a 6 mm high, 2 mm wide bump (radius of curvature ~1.4 mm)."""
+    z = np.linspace(0.0, 280.0, 600)
+    x = 10 * np.sin(2 * np.pi * z / 280.0) + 6 * np.exp(-(((z - 140.0) / 2.0) ** 2))
+    return _fit_clamped("FOLD", np.c_[x, 0 * x, z], 80)
+
+
+def loop_rod(gap_mm: float = 4.0) -> StandardCurve:
+    """Straight, a loop of radius 25 mm, straight again: the branches pass ``gap_mm`` apart (centre to centre)."""
+    r = 25.0
+    th = np.linspace(0.0, 2 * np.pi, 200)
+    pre = np.c_[np.zeros(99), np.zeros(99), np.linspace(0.0, 80.0, 100)[:-1]]
+    loop = np.c_[r - r * np.cos(th), gap_mm * th / (2 * np.pi), 80.0 + r * np.sin(th)]
+    post = np.c_[np.zeros(99), np.full(99, gap_mm), np.linspace(80.0, 160.0, 100)[1:]]
+    return _fit_clamped("LOOP", np.vstack([pre, loop, post]), 40)
+
+
+@pytest.fixture(scope="module")
+def good_report() -> CheckReport:
+    return check_solid(rod_solid(s_rod(), DIAMETER_MM))
+
+
+@pytest.fixture(scope="module")
+def fold_report() -> CheckReport:
+    return check_solid(rod_solid(fold_rod(), DIAMETER_MM))
+
+
+@pytest.fixture(scope="module")
+def loop_report() -> CheckReport:
+    return check_solid(rod_solid(loop_rod(), DIAMETER_MM))
+
+
+def by_name(report: CheckReport) -> dict:
+    return {c.name: c for c in report.checks}
+
+
+# ------------------------------------------------------------------------------------------
+# Curve and solid
+# ------------------------------------------------------------------------------------------
+
+
+def test_kernel_curve_matches_standard_curve_before_and_after_clamping():
+    curve = s_rod()
+    raw = kernel.bspline_curve(curve.control_points, curve.knots, curve.degree)
+    clamped = kernel.clamped_copy(raw, *curve.domain)
+    ts = np.linspace(*curve.domain, 1000)
+    expected = curve(ts)
+    assert kernel.curve_range(raw) == pytest.approx(curve.domain, abs=1e-15)  # [t3, t5] of the uniform vector
+    assert np.abs(kernel.evaluate(raw, ts) - expected).max() < 1e-9
+    assert np.abs(kernel.evaluate(clamped, ts) - expected).max() < 1e-9
+    k = kernel.curve_knot_vector(clamped)
+    assert np.all(k[:4] == k[0]) and np.all(k[-4:] == k[-1])  # clamped: end knots of multiplicity degree + 1
+    assert np.allclose(kernel.curve_poles_mm(clamped)[[0, -1]], expected[[0, -1]], atol=1e-9)  # ends interpolated
+    # the input's unclamped vector is left untouched
+    assert np.array_equal(kernel.curve_knot_vector(raw), curve.knots)
+
+
+def test_kernel_curve_on_a_sub_domain():
+    curve = s_rod()
+    sub = StandardCurve(curve.degree, curve.knots, curve.control_points, (0.2, 0.9), "sub")
+    rod = build_rod(sub, DIAMETER_MM)
+    ts = np.linspace(0.2, 0.9, 1000)
+    assert np.abs(kernel.evaluate(rod.clamped_curve, ts) - sub(ts)).max() < 1e-9
+    assert rod.centre_length_mm == pytest.approx(sub.length_mm(20001), rel=1e-7)
+
+
+def test_rod_solid_is_a_labelled_build123d_solid():
+    import build123d
+
+    solid = rod_solid(s_rod("S7"), DIAMETER_MM)
+    assert isinstance(solid, build123d.Solid)
+    assert solid.label == "S7"
+    length = s_rod().length_mm(20001)
+    assert solid.volume == pytest.approx(math.pi * (DIAMETER_MM / 2) ** 2 * length, rel=1e-5)
+    assert 270 < length < 300
+
+
+def test_rod_solid_takes_json_dict_and_path(tmp_path):
+    data = s_rod().to_json_dict()
+    a = rod_solid(data, None)  # diameter from rod_diameter_mm
+    path = tmp_path / "S1.json"
+    path.write_text(json.dumps(data))
+    b = rod_solid(path, 6.0)
+    assert a.volume == pytest.approx(math.pi * 2.75**2 * s_rod().length_mm(20001), rel=1e-5)
+    assert b.volume / a.volume == pytest.approx((6.0 / 5.5) ** 2, rel=1e-6)
+
+
+def test_proximal_extension_is_straight_and_tangent():
+    curve = s_rod()
+    rod = build_rod(curve, DIAMETER_MM, proximal_extension_mm=30.0)
+    assert rod.centre_length_mm == pytest.approx(curve.length_mm(20001) + 30.0, rel=1e-7)
+    report = check_solid(rod_solid(curve, DIAMETER_MM, proximal_extension_mm=30.0))
+    assert report.passed, report.format_table()
+    edges = kernel.subshapes(rod.centre_wire, "edge")
+    assert len(edges) == 2
+    line = kernel.edge_points_mm(edges[1], 3)
+    tangent = curve(1.0, 1) / np.linalg.norm(curve(1.0, 1))
+    assert np.allclose(line[0], curve(1.0), atol=1e-9)
+    assert np.allclose((line[-1] - line[0]) / 30.0, tangent, atol=1e-9)
+
+
+def test_bad_arguments():
+    with pytest.raises(StudyError, match="rod_diameter_mm"):
+        rod_solid(s_rod(), -1.0)
+    with pytest.raises(StudyError, match="rod_diameter_mm"):
+        rod_solid(StandardCurve(3, knot_vector(3, 5), s_rod().control_points, (0.0, 1.0), "X"), None)
+    with pytest.raises(ValueError):
+        rod_solid(s_rod(), DIAMETER_MM, proximal_extension_mm=-5.0)
+    with pytest.raises(StudyError, match="control_points"):
+        rod_solid({"degree": 3, "knots": [0] * 9, "control_points": [[0, 0]] * 5}, 5.5)
+
+
+# ------------------------------------------------------------------------------------------
+# Checks
+# ------------------------------------------------------------------------------------------
+
+
+def test_good_rod_passes_every_check(good_report):
+    checks = by_name(good_report)
+    assert good_report.passed, good_report.format_table()
+    assert all(c.passed is True for c in good_report.checks), good_report.format_table()
+    assert set(checks) >= {"brep_valid", "self_intersection", "one_closed_solid", "volume", "curvature", "global_radius", "mesh_manifold", "mesh_overlap"}
+    assert good_report.min_bend_radius_mm > 100
+    assert 0 <= good_report.min_bend_position_mm <= 290
+    assert good_report.clearance_mm is not None and good_report.clearance_mm > 0
+    assert abs(checks["volume"].value / (math.pi * 2.75**2 * s_rod().length_mm(20001)) - 1) < 1e-5
+
+
+def test_fold_fails_curvature_and_self_intersection(fold_report):
+    checks = by_name(fold_report)
+    assert not fold_report.passed
+    assert checks["curvature"].passed is False
+    assert checks["curvature"].value < DIAMETER_MM / 2  # radius of curvature below the rod radius
+    assert checks["self_intersection"].passed is False
+    assert fold_report.min_bend_position_mm == pytest.approx(140, abs=10)  # where the fold is
+    assert "FOLD" in fold_report.format_table() and "FAIL" in fold_report.format_table()
+
+
+def test_branches_4mm_apart_fail_global_thickness_and_mesh_overlap(loop_report):
+    checks = by_name(loop_report)
+    assert not loop_report.passed
+    assert checks["curvature"].passed is True  # the loop itself is gentle: the failure is global
+    assert checks["global_radius"].passed is False
+    assert checks["global_radius"].value == pytest.approx(2.0, abs=0.1)  # half of 4 mm
+    assert checks["mesh_overlap"].passed is False
+    assert loop_report.clearance_mm < 0
+    assert checks["self_intersection"].passed is False
+
+
+def test_min_bend_radius_option():
+    solid = rod_solid(s_rod(), DIAMETER_MM)
+    ok = check_solid(solid, min_bend_radius_mm=50.0)
+    too_tight = check_solid(solid, min_bend_radius_mm=5000.0)
+    assert by_name(ok)["min_bend_radius"].passed is True
+    assert by_name(too_tight)["min_bend_radius"].passed is False and not too_tight.passed
+
+
+def test_check_solid_without_curve_skips_curve_checks():
+    import build123d
+
+    bare = build123d.Solid(rod_solid(s_rod(), DIAMETER_MM).wrapped)  # forgets its rod
+    report = check_solid(bare)
+    checks = by_name(report)
+    assert checks["curvature"].passed is None and checks["self_intersection"].passed is True
+    assert report.passed
+    with_curve = check_solid(bare, curve=s_rod())
+    assert all(c.passed is True for c in with_curve.checks)
+
+
+def test_report_is_json_able_and_deterministic(good_report):
+    d = good_report.to_dict()
+    text = json.dumps(d, sort_keys=True)
+    assert json.loads(text) == d
+    assert d["passed"] is True and [c["name"] for c in d["checks"]][0] == "brep_valid"
+    again = check_solid(rod_solid(s_rod(), DIAMETER_MM)).to_dict()
+    assert json.dumps(again, sort_keys=True) == text
+
+
+# ------------------------------------------------------------------------------------------
+# Exports
+# ------------------------------------------------------------------------------------------
+
+
+def gmsh_read(path: Path) -> tuple[list[float], list[str], int]:
+    """(volumes of the 3D entities, their names, number of curves) as gmsh's own OpenCASCADE reads them."""
+    import gmsh
+
+    gmsh.initialize(["-noenv"], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.occ.importShapes(str(path))
+        gmsh.model.occ.synchronize()
+        vols = gmsh.model.getEntities(3)
+        volumes = [gmsh.model.occ.getMass(3, t) for _, t in vols]
+        names = [gmsh.model.getEntityName(3, t) for _, t in vols]
+        return volumes, names, len(gmsh.model.getEntities(1))
+    finally:
+        gmsh.finalize()
+
+
+def test_export_writes_files_read_back_by_gmsh(tmp_path):
+    curve = s_rod("S1")
+    report = export_standard_rod(curve, tmp_path, diameter_mm=DIAMETER_MM, epoch=1_700_000_000)
+    assert report.passed, report.format_table()
+    for ext in ("step", "stl", "glb"):
+        assert (tmp_path / f"S1.{ext}").stat().st_size > 1000
+    volumes, names, _ = gmsh_read(tmp_path / "S1.step")
+    expected = math.pi * (DIAMETER_MM / 2) ** 2 * curve.length_mm(20001)
+    assert len(volumes) == 1
+    assert volumes[0] == pytest.approx(expected, rel=1e-4)
+    assert names[0].split("/")[-1] == "S1"
+    text = (tmp_path / "S1.step").read_text()
+    assert "FILE_NAME('S1','2023-11-14T22:13:20',('prebent-cad'),('prebent-cad')" in text
+    assert "'prebent-cad " in text and "AP242" in text and "S1_centre_curve" in text
+    assert "SI_UNIT(.MILLI.,.METRE.)" in text
+    # the STL is in mm and watertight
+    import trimesh
+
+    stl = trimesh.load(tmp_path / "S1.stl")
+    assert stl.is_watertight and stl.volume == pytest.approx(expected, rel=2e-2)  # review mesh: 0.05 mm, 0.3 rad
+    glb = trimesh.load(tmp_path / "S1.glb")
+    assert glb.bounds[1][2] == pytest.approx(0.280 + 0.00275, abs=2e-3)  # metres
+
+
+def test_exports_byte_identical_across_runs(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1234567890")
+    export_standard_rod(s_rod(), tmp_path / "a", diameter_mm=DIAMETER_MM)
+    json_path = tmp_path / "S1.json"
+    json_path.write_text(json.dumps(s_rod().to_json_dict()))
+    code = (
+        "import sys; from prebent_cad.cad import export_standard_rod;"
+        f"export_standard_rod({str(json_path)!r}, {str(tmp_path / 'b')!r}, diameter_mm={DIAMETER_MM})"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "SOURCE_DATE_EPOCH": "1234567890"})
+    for ext in ("step", "stl", "glb"):
+        assert (tmp_path / "a" / f"S1.{ext}").read_bytes() == (tmp_path / "b" / f"S1.{ext}").read_bytes(), ext
+    assert "'2009-02-13T23:31:30'" in (tmp_path / "a" / "S1.step").read_text()
+
+
+def test_ap214_selectable(tmp_path):
+    export_standard_rod(s_rod(), tmp_path, diameter_mm=DIAMETER_MM, step_schema="AP214", epoch=0)
+    text = (tmp_path / "S1.step").read_text()
+    assert "AUTOMOTIVE_DESIGN" in text and "AP242" not in text
+    volumes, names, _ = gmsh_read(tmp_path / "S1.step")
+    assert len(volumes) == 1 and names[0].endswith("S1")
+    with pytest.raises(StudyError, match="step_schema"):
+        export_standard_rod(s_rod(), tmp_path, diameter_mm=DIAMETER_MM, step_schema="AP203")
+
+
+def test_failing_rod_is_still_written(tmp_path, fold_report):
+    report = export_standard_rod(fold_rod(), tmp_path, diameter_mm=DIAMETER_MM, epoch=0)
+    assert not report.passed
+    assert (tmp_path / "FOLD.step").exists() and (tmp_path / "FOLD.stl").exists() and (tmp_path / "FOLD.glb").exists()
+
+
+def test_assembly_side_by_side(tmp_path):
+    curves = [s_rod("S1"), s_rod("S2", 240.0, 8.0), s_rod("S3", 300.0, 15.0)]
+    path = tmp_path / "standard_rods.step"
+    export_assembly(curves, path, diameter_mm=DIAMETER_MM, epoch=0)
+    volumes, names, _ = gmsh_read(path)
+    assert [n.split("/")[-1] for n in names] == ["S1", "S2", "S3"]
+    for c, v in zip(curves, volumes):
+        assert v == pytest.approx(math.pi * 2.75**2 * c.length_mm(20001), rel=1e-4)
+    contents = kernel.read_step(path)
+    boxes = [kernel.subshapes(s, "solid") for s in contents.shapes]
+    assert sum(len(b) for b in boxes) == 3
+    first = path.read_bytes()
+    export_assembly(curves, path, diameter_mm=DIAMETER_MM, epoch=0)
+    assert path.read_bytes() == first
+
+
+# ------------------------------------------------------------------------------------------
+# prebent check PATH
+# ------------------------------------------------------------------------------------------
+
+
+def test_check_path_step_and_json(tmp_path, capsys):
+    export_standard_rod(s_rod(), tmp_path, diameter_mm=DIAMETER_MM, epoch=0, proximal_extension_mm=20.0)
+    step_report = check_path(tmp_path / "S1.step")
+    assert step_report.passed, step_report.format_table()
+    assert step_report.name == "S1"
+    assert all(c.passed is True for c in step_report.checks)  # curve recovered from the STEP wire
+    json_path = tmp_path / "S1.json"
+    json_path.write_text(json.dumps(s_rod().to_json_dict()))
+    assert check_command(json_path, as_json=True) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["passed"] is True and out["name"] == "S1"
+    assert check_command(tmp_path / "S1.step", as_json=False) == 0
+    assert "brep_valid" in capsys.readouterr().out
+
+
+def test_check_command_fails_with_1(tmp_path, capsys):
+    json_path = tmp_path / "S1.json"
+    json_path.write_text(json.dumps(s_rod().to_json_dict()))
+    assert check_command(json_path, as_json=True, min_bend_radius_mm=10_000.0) == 1
+    assert json.loads(capsys.readouterr().out)["passed"] is False
+
+
+def test_check_path_bad_input(tmp_path):
+    with pytest.raises(StudyError, match="not found"):
+        check_path(tmp_path / "missing.step")
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(StudyError, match="expected"):
+        check_path(tmp_path / "x.txt")
+    (tmp_path / "bad.step").write_text("not a step file")
+    with pytest.raises(StudyError):
+        check_path(tmp_path / "bad.step")
+    (tmp_path / "bad.json").write_text(json.dumps({"name": "B", "degree": 3}))
+    with pytest.raises(StudyError, match="knots|missing"):
+        check_path(tmp_path / "bad.json")
