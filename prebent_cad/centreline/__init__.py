@@ -1,0 +1,189 @@
+"""CT data → centre points: rod meshes and CT volumes in, sub-voxel ordered centre lines out.
+
+Steps (method paper, section 3.2, made sub-voxel): isosurface (``volume.py``), connected
+components and isotropic re-meshing to ~1 mm edges (``mesh.py``), medial axis by Laplacian
+mesh contraction and longest path (``contraction.py``), section-centroid refinement,
+end-face extension and arc-length resampling (``refine.py``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import trimesh
+
+from ..errors import StudyError
+from ..study import RodEntry, Study
+from .contraction import initial_axis
+from .mesh import Component, assign_components, check_diameter, read_mesh, remesh_isotropic, split_components
+from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
+from .volume import read_volume, volume_surface
+
+__all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "source_sha256", "STEP_MM",
+           "DIAMETER_WARNING_MM"]
+
+#: Arc-length step of the extracted centre points, mm.
+STEP_MM = 0.5
+#: Warn when the measured diameter differs from the study's by more than this, mm.
+DIAMETER_WARNING_MM = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class ExtractedCentreline:
+    """One rod's centre line from a mesh or CT volume."""
+
+    points: np.ndarray  #: (N, 3) mm, file frame (LPS for CT), from the sacral end, every 0.5 mm
+    diameter_mm: float  #: mean section diameter
+    warnings: tuple[str, ...]  #: things the user should look at; empty when all is well
+    source_sha256: str  #: hash of the mesh file or CT volume (all files of a DICOM folder)
+
+
+def source_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, or of a folder's files (sorted relative names and contents)."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        if path.is_dir():
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0")
+        with open(file, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float) -> RefinedAxis:
+    """Re-mesh, contract, refine: the unresampled centre line of one rod surface."""
+    remeshed = remesh_isotropic(mesh, target_edge_mm=target_edge_mm)
+    return refine_axis(mesh, initial_axis(remeshed))
+
+
+def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
+                         target_edge_mm: float = 1.0) -> tuple[np.ndarray, float]:
+    """Centre line and diameter of one rod surface.
+
+    Parameters
+    ----------
+    mesh : one rod's closed surface (e.g. marching cubes of a CT), vertices (V, 3) mm.
+    step_mm : arc-length spacing of the returned points, mm.
+    target_edge_mm : edge length of the isotropic re-meshing used for contraction, mm.
+
+    Returns
+    -------
+    points : (N, 3) mm, ordered from one end-face centre to the other, ``step_mm`` apart
+        (the last spacing may be shorter).
+    diameter_mm : mean section diameter, mm.
+
+    Raises
+    ------
+    refine.SectionError (a ValueError) when the surface is open where it matters.
+    """
+    if step_mm <= 0 or target_edge_mm <= 0:
+        raise ValueError("step_mm and target_edge_mm must be positive")
+    refined = _centreline(mesh, target_edge_mm=target_edge_mm)
+    return resample_curve(refined.points, step_mm), refined.diameter_mm
+
+
+@dataclass(frozen=True)
+class _Task:
+    rod: RodEntry
+    component: Component
+    sha256: str
+
+
+def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> ExtractedCentreline:
+    rod, comp = task.rod, task.component
+    warnings: list[str] = []
+    if not comp.watertight:
+        warnings.append("the rod surface has holes; sections that do not close were skipped")
+    try:
+        refined = _centreline(comp.mesh, target_edge_mm=1.0)
+    except SectionError as exc:
+        raise StudyError(rod.source, rod.field_prefix, str(exc)) from None
+    check_diameter(refined.diameter_mm, rod_diameter_mm, scale_to_mm, file=rod.source,
+                   field=rod.field_prefix, what="the rod")
+    points = resample_curve(refined.points, STEP_MM)
+    if np.linalg.norm(points[-1] - rod.sacral_point) < np.linalg.norm(points[0] - rod.sacral_point):
+        points = resample_curve(refined.points[::-1], STEP_MM)
+    if abs(refined.diameter_mm - rod_diameter_mm) > DIAMETER_WARNING_MM:
+        warnings.append(f"measured diameter {refined.diameter_mm:.2f} mm differs from rod_diameter_mm = "
+                        f"{rod_diameter_mm:g} by more than {DIAMETER_WARNING_MM:g} mm: screw head or "
+                        "cross-link merged, blooming, or wrong units")
+    if refined.open_stations:
+        warnings.append(f"{refined.open_stations} sections did not close (holes in the surface) and were bridged")
+    return ExtractedCentreline(points, float(refined.diameter_mm), tuple(warnings), task.sha256)
+
+
+def _read_surface(study: Study, kind: str, source: Path, field: str) -> trimesh.Trimesh:
+    """The whole surface of one source file, mm."""
+    if kind == "mesh":
+        return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field)
+    image = read_volume(source, field=field)
+    mesh = volume_surface(image, study.ct_threshold_hu, file=source, field=field)
+    if study.scale_to_mm != 1.0:
+        mesh.apply_scale(study.scale_to_mm)
+    return mesh
+
+
+def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = None,
+                 progress: Callable[[int], None] | None = None) -> dict[str, ExtractedCentreline]:
+    """Centre lines of rods given as meshes or CT volumes.
+
+    Entries sharing one source file are read once; the file's surface is split into
+    connected components, specks are dropped, and each entry takes its component (the
+    one nearest its ``sacral_point`` or ``component = N``).
+
+    Parameters
+    ----------
+    study : the validated study (``rod_diameter_mm``, ``ct_threshold_hu``, ``scale_to_mm``,
+        ``landmark_tolerance_mm`` are used). File coordinates are multiplied by
+        ``study.scale_to_mm`` (CT physical coordinates are LPS, normally mm).
+    rods : entries with ``source_kind`` "mesh" or "ct".
+    jobs : worker processes for the per-rod extraction; None or 1 runs in this process,
+        -1 uses every core.
+    progress : called with 1 each time a rod is done.
+
+    Returns
+    -------
+    {rod id: ExtractedCentreline}, in the order of ``rods``.
+
+    Raises
+    ------
+    StudyError naming the rod entry and the file for every bad input.
+    """
+    groups: dict[tuple[str, Path], list[RodEntry]] = {}
+    for rod in rods:
+        if rod.source_kind not in ("mesh", "ct"):
+            raise ValueError(f"{rod.field_prefix}: extract_rods takes mesh or ct entries, got {rod.source_kind!r}")
+        groups.setdefault((rod.source_kind, rod.source), []).append(rod)
+    tasks: list[_Task] = []
+    for (kind, source), entries in groups.items():
+        field = ", ".join(r.field_prefix for r in entries)
+        surface = _read_surface(study, kind, source, field)
+        components = split_components(surface)
+        chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
+                                   scale_to_mm=study.scale_to_mm,
+                                   landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
+        digest = source_sha256(source)
+        tasks += [_Task(rod, components[chosen[rod.id]], digest) for rod in entries]
+
+    results: dict[str, ExtractedCentreline] = {}
+    if jobs is None or jobs == 1 or len(tasks) <= 1:
+        for task in tasks:
+            results[task.rod.id] = _extract_one(task, study.rod_diameter_mm, study.scale_to_mm)
+            if progress is not None:
+                progress(1)
+    else:
+        from joblib import Parallel, delayed
+
+        outputs = Parallel(n_jobs=jobs, return_as="generator")(
+            delayed(_extract_one)(task, study.rod_diameter_mm, study.scale_to_mm) for task in tasks)
+        for task, out in zip(tasks, outputs):
+            results[task.rod.id] = out
+            if progress is not None:
+                progress(1)
+    return {rod.id: results[rod.id] for rod in rods}

@@ -1,0 +1,157 @@
+"""CT volumes: SimpleITK reading (DICOM series, NIfTI, NRRD, MHA) and the metal isosurface.
+
+Physical coordinates are patient LPS in millimetres, as DICOM and SimpleITK use them
+(ITK converts NIfTI's RAS to LPS on reading).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+import trimesh
+from skimage.measure import marching_cubes
+
+from ..errors import StudyError
+
+__all__ = ["read_volume", "dicom_series_files", "volume_surface"]
+
+#: Relative deviation of a slice gap from the median gap that counts as uneven.
+_SLICE_GAP_TOLERANCE = 0.05
+
+
+def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
+    """The files of the one DICOM series in ``folder``, sorted along the slice normal.
+
+    Checks that the folder holds exactly one series and that its slices are evenly
+    spaced with none missing. Only geometry tags (Image Position and Orientation) are
+    read; no patient attribute is looked at or kept.
+
+    Raises
+    ------
+    StudyError (file = folder) for no series, several series, duplicate, missing or
+    unevenly spaced slices.
+    """
+    folder = Path(folder)
+    series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder))
+    if not series_ids:
+        raise StudyError(folder, field, "no DICOM series found in this folder")
+    if len(series_ids) > 1:
+        raise StudyError(folder, field, f"the folder holds {len(series_ids)} DICOM series; "
+                         "give a folder with one series (or a NIfTI/NRRD/MHA file)")
+    files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), series_ids[0]))
+    if len(files) < 2:
+        raise StudyError(folder, field, "the DICOM series has fewer than 2 slices")
+    positions, normal = [], None
+    reader = sitk.ImageFileReader()
+    for name in files:
+        reader.SetFileName(name)
+        try:
+            reader.ReadImageInformation()
+            pos = np.array([float(v) for v in reader.GetMetaData("0020|0032").split("\\")])
+            ori = np.array([float(v) for v in reader.GetMetaData("0020|0037").split("\\")])
+        except (RuntimeError, ValueError):
+            raise StudyError(folder, field, f"slice {Path(name).name} has no readable "
+                             "Image Position/Orientation (Patient)") from None
+        if normal is None:
+            normal = np.cross(ori[:3], ori[3:6])
+        positions.append(float(pos @ normal))
+    order = np.argsort(positions)
+    z = np.asarray(positions)[order]
+    names = [Path(files[i]).name for i in order]
+    gaps = np.diff(z)
+    if np.any(gaps < 1e-3):
+        k = int(np.argmin(gaps))
+        raise StudyError(folder, field, f"duplicate slice position: {names[k]} and {names[k + 1]} "
+                         f"both at {z[k]:.3f} mm along the slice normal")
+    median = float(np.median(gaps))
+    bad = np.abs(gaps - median) > _SLICE_GAP_TOLERANCE * median
+    if np.any(bad):
+        k = int(np.argmax(np.abs(gaps - median)))
+        ratio = gaps[k] / median
+        if abs(ratio - round(ratio)) < _SLICE_GAP_TOLERANCE and round(ratio) >= 2:
+            raise StudyError(folder, field, f"{int(round(ratio)) - 1} slice(s) missing between "
+                             f"{names[k]} and {names[k + 1]} (gap {gaps[k]:.3f} mm, spacing {median:.3f} mm)")
+        raise StudyError(folder, field, f"unevenly spaced slices: gap {gaps[k]:.3f} mm between "
+                         f"{names[k]} and {names[k + 1]}, others {median:.3f} mm")
+    return [files[i] for i in order]
+
+
+def read_volume(path: str | Path, *, field: str | None = None) -> sitk.Image:
+    """Read a CT volume in Hounsfield units.
+
+    Parameters
+    ----------
+    path : a DICOM series folder, or a NIfTI (``.nii``, ``.nii.gz``), NRRD or MHA file.
+    field : how error messages name the study entry.
+
+    Returns
+    -------
+    SimpleITK image, sitkFloat32 HU (rescale slope/intercept applied), with spacing,
+    origin and direction: index (i, j, k) maps to LPS mm ``origin + D @ (spacing * ijk)``.
+
+    Raises
+    ------
+    StudyError for unreadable files and broken DICOM series.
+    """
+    path = Path(path)
+    warn = sitk.ProcessObject.GetGlobalWarningDisplay()
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
+    try:
+        if path.is_dir():
+            files = dicom_series_files(path, field=field)
+            reader = sitk.ImageSeriesReader()
+            reader.SetFileNames(files)
+            reader.SetOutputPixelType(sitk.sitkFloat32)
+            image = reader.Execute()
+        else:
+            image = sitk.ReadImage(str(path), sitk.sitkFloat32)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"
+        raise StudyError(path, field, f"cannot read CT volume: {first}") from None
+    finally:
+        sitk.ProcessObject.SetGlobalWarningDisplay(warn)
+    if image.GetDimension() != 3:
+        raise StudyError(path, field, f"expected a 3-D volume, got {image.GetDimension()}-D")
+    return image
+
+
+def volume_surface(image: sitk.Image, threshold_hu: float, *, file: str | Path | None = None,
+                   field: str | None = None) -> trimesh.Trimesh:
+    """The isosurface at ``threshold_hu`` by marching cubes, in LPS physical millimetres.
+
+    The volume is cropped to the voxels above the threshold (plus a margin, padded with
+    background so that surfaces touching the edge of the scan still close), then
+    scikit-image's marching cubes runs in index space and the vertices are mapped through
+    the image's spacing, origin and direction. Faces are oriented with outward normals.
+
+    Returns
+    -------
+    trimesh.Trimesh, vertices (V, 3) mm LPS, faces (F, 3).
+
+    Raises
+    ------
+    StudyError when no voxel is above the threshold.
+    """
+    arr = sitk.GetArrayViewFromImage(image)  # (z, y, x)
+    above = arr > threshold_hu
+    if not np.any(above):
+        raise StudyError(file, field, f"no voxel above ct_threshold_hu = {threshold_hu:g} HU "
+                         f"(maximum {float(arr.max()):g} HU): is this the rod scan, or is the threshold too high?")
+    lo = np.array([np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))[0] for ax in range(3)])
+    hi = np.array([np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))[-1] for ax in range(3)])
+    lo = np.maximum(lo - 2, 0)
+    hi = np.minimum(hi + 3, np.array(arr.shape))
+    crop = np.asarray(arr[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], dtype=np.float32)
+    background = float(min(crop.min(), threshold_hu - 1.0))
+    crop = np.pad(crop, 1, mode="constant", constant_values=background)
+    verts_kji, faces, _, _ = marching_cubes(crop, level=float(threshold_hu), allow_degenerate=False)
+    ijk = (verts_kji + lo - 1)[:, ::-1]
+    spacing = np.asarray(image.GetSpacing())
+    direction = np.asarray(image.GetDirection()).reshape(3, 3)
+    verts = np.asarray(image.GetOrigin()) + (ijk * spacing) @ direction.T
+    mesh = trimesh.Trimesh(verts, faces, process=True)
+    if mesh.volume < 0:  # orientation depends on the handedness of the index frame
+        mesh.invert()
+    return mesh

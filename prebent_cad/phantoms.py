@@ -1,0 +1,299 @@
+"""CT-like test data with known answers: voxelised flat-ended rods, written as DICOM, NIfTI and meshes.
+
+All coordinates are patient LPS physical coordinates in millimetres, as DICOM and
+SimpleITK use them. Volumes are SimpleITK images of signed 16-bit Hounsfield units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import SimpleITK as sitk
+from scipy.ndimage import gaussian_filter
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "TubeAxis", "planar_arc", "s_curve", "rod_volume", "write_dicom_series",
+    "write_nifti", "rod_mesh",
+]
+
+#: Metal in 12-bit CT is clipped here.
+METAL_HU = 3071.0
+#: Axis samples used for distances, mm (distance error below 1e-4 mm at rod radii).
+_AXIS_SAMPLE_MM = 0.05
+
+
+def planar_arc(length_mm: float = 300.0, radius_mm: float = 150.0, *, step_mm: float = 0.5,
+               start_mm: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """A circular arc in the x-z plane, running mostly along +z (cranio-caudal, across slices).
+
+    Returns
+    -------
+    points : (N, 3) array, mm, LPS, ordered, spaced ``step_mm`` apart along the arc.
+    """
+    n = int(np.ceil(length_mm / step_mm)) + 1
+    s = np.linspace(0.0, length_mm, n)
+    phi = s / radius_mm - 0.5 * length_mm / radius_mm
+    x = radius_mm * (1.0 - np.cos(phi))
+    z = radius_mm * np.sin(phi)
+    pts = np.stack([x - x[0], np.zeros(n), z - z[0]], axis=1)
+    return pts + np.asarray(start_mm, dtype=float)
+
+
+def s_curve(length_mm: float = 300.0, *, amplitude_x_mm: float = 12.0, amplitude_y_mm: float = 18.0,
+            step_mm: float = 0.5, start_mm: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """A spatial S-curve (coronal S plus sagittal lordosis/kyphosis), mostly along +z.
+
+    The default amplitudes keep the smallest radius of curvature above 100 mm.
+
+    Returns
+    -------
+    points : (N, 3) array, mm, LPS, ordered, resampled ``step_mm`` apart along the curve
+    (the last spacing may be shorter so that the curve is exactly ``length_mm`` long).
+    """
+    t = np.linspace(0.0, 1.0, 20001)
+    zspan = length_mm * 0.95
+    for _ in range(30):  # scale the z span until the arc length matches
+        x = amplitude_x_mm * np.sin(2.0 * np.pi * t)
+        y = amplitude_y_mm * np.sin(np.pi * t)
+        z = zspan * t
+        dense = np.stack([x, y, z], axis=1)
+        arc = np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1))
+        zspan *= length_mm / arc
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    q = np.append(np.arange(0.0, s[-1], step_mm), s[-1])
+    pts = np.stack([np.interp(q, s, dense[:, k]) for k in range(3)], axis=1)
+    return pts + np.asarray(start_mm, dtype=float)
+
+
+@dataclass(frozen=True)
+class TubeAxis:
+    """A flat-ended tube: its centre polyline densely resampled, and its radius.
+
+    ``samples`` is (M, 3) mm, spaced at most ``_AXIS_SAMPLE_MM`` apart.
+    """
+
+    samples: np.ndarray
+    radius_mm: float
+
+    @classmethod
+    def from_polyline(cls, points_mm: np.ndarray, diameter_mm: float) -> "TubeAxis":
+        pts = np.asarray(points_mm, dtype=float)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        q = np.linspace(0.0, s[-1], int(np.ceil(s[-1] / _AXIS_SAMPLE_MM)) + 1)
+        dense = np.stack([np.interp(q, s, pts[:, k]) for k in range(3)], axis=1)
+        return cls(dense, 0.5 * float(diameter_mm))
+
+    def inside(self, points_mm: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
+        """(P,) bool: which of the (P, 3) mm points lie inside the flat-ended tube."""
+        tree = tree or cKDTree(self.samples)
+        dist, idx = tree.query(points_mm, workers=-1)
+        inside = dist <= self.radius_mm
+        a = self.samples
+        out0 = a[0] - a[1]
+        out1 = a[-1] - a[-2]
+        at0 = idx == 0
+        at1 = idx == len(a) - 1
+        inside[at0] &= (points_mm[at0] - a[0]) @ out0 <= 0.0
+        inside[at1] &= (points_mm[at1] - a[-1]) @ out1 <= 0.0
+        return inside
+
+
+def _grid_geometry(axes: Sequence[TubeAxis], spacing: np.ndarray, direction: np.ndarray,
+                   margin_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (3,) mm and size (3,) voxels (x, y, z) of a grid covering all tubes plus a margin."""
+    pts = np.concatenate([a.samples for a in axes])
+    local = pts @ direction  # coordinates along the grid axes (direction columns)
+    r = max(a.radius_mm for a in axes)
+    lo = local.min(axis=0) - r - margin_mm
+    hi = local.max(axis=0) + r + margin_mm
+    size = np.ceil((hi - lo) / spacing).astype(int) + 1
+    origin = direction @ lo
+    return origin, size
+
+
+def rod_volume(centrelines_mm: Sequence[np.ndarray], *, diameter_mm: float = 5.5,
+               spacing_mm: Sequence[float] = (0.68, 0.68, 1.0), direction: np.ndarray | None = None,
+               margin_mm: float = 4.0, supersample: int = 4, blur_sigma_mm: float = 0.4,
+               noise_hu: float = 20.0, metal_hu: float = METAL_HU, background_hu: float = 0.0,
+               specks: int = 3, seed: int = 0) -> sitk.Image:
+    """Voxelise flat-ended rods around centre polylines into a CT-like volume.
+
+    Each voxel takes the metal fraction of its cell (``supersample``³ sub-samples, partial
+    volume), the volume is blurred with a Gaussian point-spread function, Gaussian noise
+    is added and the values are clipped to [-1024, 3071] HU, as in 12-bit CT.
+
+    Parameters
+    ----------
+    centrelines_mm : sequence of (N_i, 3) arrays, mm, LPS: the rods' true centre polylines.
+    diameter_mm : rod diameter, mm.
+    spacing_mm : voxel spacing (x, y, z), mm.
+    direction : (3, 3) orthonormal direction matrix (columns: grid axes in LPS), identity if None.
+    margin_mm : background margin around the rods, mm (the volume is cropped to the rods).
+    supersample : sub-samples per voxel and axis for partial volume.
+    blur_sigma_mm : Gaussian point-spread sigma, mm (isotropic in physical space).
+    noise_hu : standard deviation of the added noise, HU.
+    metal_hu, background_hu : values of fully metal and empty voxels before blur, HU.
+    specks : number of small metal specks (< 10 mm³) scattered near the rods.
+    seed : random seed; the same arguments give the same volume.
+
+    Returns
+    -------
+    SimpleITK image, sitkInt16 HU, with spacing, origin and direction set (LPS, mm).
+    """
+    rng = np.random.default_rng(seed)
+    spacing = np.asarray(spacing_mm, dtype=float)
+    direction = np.eye(3) if direction is None else np.asarray(direction, dtype=float)
+    axes = [TubeAxis.from_polyline(c, diameter_mm) for c in centrelines_mm]
+    origin, size = _grid_geometry(axes, spacing, direction, margin_mm)
+    frac = np.zeros(size[::-1], dtype=np.float32)  # (z, y, x)
+
+    def to_phys(ijk: np.ndarray) -> np.ndarray:
+        return origin + (ijk * spacing) @ direction.T
+
+    half_diag = 0.5 * float(np.linalg.norm(spacing))
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+    sub_offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), axis=-1).reshape(-1, 3)
+    for axis in axes:
+        tree = cKDTree(axis.samples)
+        # Candidate voxels: index boxes around axis samples every ~0.5 mm.
+        coarse = axis.samples[:: max(1, int(0.5 / _AXIS_SAMPLE_MM))]
+        reach = axis.radius_mm + 2.0 * half_diag
+        centre_idx = np.rint(((coarse - origin) @ direction) / spacing).astype(int)
+        span = np.ceil(reach / spacing).astype(int)
+        box = np.stack(np.meshgrid(*[np.arange(-s, s + 1) for s in span], indexing="ij"), -1).reshape(-1, 3)
+        cand = (centre_idx[:, None, :] + box[None, :, :]).reshape(-1, 3)
+        cand = cand[np.all((cand >= 0) & (cand < size), axis=1)]
+        flat = np.unique(np.ravel_multi_index(cand.T[::-1], size[::-1]))
+        kji = np.stack(np.unravel_index(flat, size[::-1]), axis=1)
+        ijk = kji[:, ::-1].astype(float)
+        centres = to_phys(ijk)
+        dist, idx = tree.query(centres, workers=-1)
+        near_end = (idx * _AXIS_SAMPLE_MM < reach) | ((len(axis.samples) - 1 - idx) * _AXIS_SAMPLE_MM < reach)
+        boundary = (np.abs(dist - axis.radius_mm) < half_diag) | (near_end & (dist < reach))
+        value = axis.inside(centres, tree).astype(np.float32)
+        # Partial volume: supersample the voxels the surface may cross.
+        bidx = ijk[boundary]
+        subpts = to_phys((bidx[:, None, :] + sub_offsets[None, :, :]).reshape(-1, 3))
+        value[boundary] = axis.inside(subpts, tree).reshape(len(bidx), -1).mean(axis=1)
+        k, j, i = kji.T
+        frac[k, j, i] = np.maximum(frac[k, j, i], value)
+
+    # Specks: tiny metal balls away from the rods (binary, the blur makes them round).
+    all_samples = np.concatenate([a.samples for a in axes])
+    all_tree = cKDTree(all_samples)
+    placed = 0
+    while placed < specks:
+        p = all_samples[rng.integers(len(all_samples))] + rng.uniform(-1.0, 1.0, 3) * (margin_mm + 8.0)
+        if all_tree.query(p)[0] < axes[0].radius_mm + 3.0:
+            continue
+        ijk = np.rint(((p - origin) @ direction) / spacing).astype(int)
+        if np.any(ijk < 2) or np.any(ijk >= size - 2):
+            continue
+        rad = rng.uniform(0.7, 1.1)
+        box = np.stack(np.meshgrid(*[np.arange(-3, 4)] * 3, indexing="ij"), -1).reshape(-1, 3) + ijk
+        box = box[np.all((box >= 0) & (box < size), axis=1)]
+        inside = np.linalg.norm(to_phys(box.astype(float)) - p, axis=1) <= rad
+        frac[box[inside, 2], box[inside, 1], box[inside, 0]] = 1.0
+        placed += 1
+
+    hu = background_hu + frac.astype(np.float64) * (metal_hu - background_hu)
+    sigma_vox = blur_sigma_mm / spacing[::-1]  # (z, y, x)
+    hu = gaussian_filter(hu, sigma=sigma_vox, mode="nearest")
+    hu += rng.normal(0.0, noise_hu, hu.shape)
+    hu = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+    image = sitk.GetImageFromArray(hu)
+    image.SetSpacing(tuple(float(s) for s in spacing))
+    image.SetOrigin(tuple(float(o) for o in origin))
+    image.SetDirection(tuple(float(d) for d in direction.ravel()))
+    return image
+
+
+#: Synthetic, non-identifying DICOM attributes written on every slice.
+_SYNTHETIC_TAGS = {
+    "0008|0060": "CT",                 # Modality
+    "0008|0008": "DERIVED\\SECONDARY",  # Image Type
+    "0008|0020": "20000101",           # Study Date (synthetic)
+    "0008|0030": "000000",             # Study Time
+    "0008|0021": "20000101",           # Series Date
+    "0008|0031": "000000",             # Series Time
+    "0008|103e": "prebent-cad phantom",  # Series Description
+    "0010|0010": "PHANTOM^ROD",        # Patient Name (synthetic)
+    "0010|0020": "PHANTOM",            # Patient ID (synthetic)
+    "0018|0015": "SPINE",              # Body Part Examined
+    "0028|1052": "0",                  # Rescale Intercept
+    "0028|1053": "1",                  # Rescale Slope
+    "0028|1054": "HU",                 # Rescale Type
+}
+
+
+def write_dicom_series(image: sitk.Image, folder: str | Path, *, uid_root: str = "1.2.826.0.1.3680043.10.543",
+                       seed: int = 0, skip_slices: Sequence[int] = (), slice_shift_mm: dict[int, float] | None = None) -> list[Path]:
+    """Write a 3-D image as a DICOM CT series, one file per slice (``slice_0000.dcm`` ...).
+
+    Every slice gets its Image Position (Patient), Image Orientation, Instance Number,
+    Slice Thickness and the same synthetic study/series UIDs; patient attributes are
+    fixed placeholders. ``skip_slices`` and ``slice_shift_mm`` make broken series for tests
+    (missing slices; a slice moved along the slice normal by the given mm).
+
+    Returns
+    -------
+    The written file paths, in slice order.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    d = image.GetDirection()
+    orientation = "\\".join(f"{v:.6f}" for v in (d[0], d[3], d[6], d[1], d[4], d[7]))
+    normal = np.array([d[2], d[5], d[8]])
+    study_uid = f"{uid_root}.1.{seed}"
+    series_uid = f"{uid_root}.2.{seed}"
+    frame_uid = f"{uid_root}.3.{seed}"
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    shifts = slice_shift_mm or {}
+    paths = []
+    for k in range(image.GetDepth()):
+        if k in skip_slices:
+            continue
+        sl = image[:, :, k]
+        for tag, value in _SYNTHETIC_TAGS.items():
+            sl.SetMetaData(tag, value)
+        pos = np.array(image.TransformIndexToPhysicalPoint((0, 0, k))) + shifts.get(k, 0.0) * normal
+        sl.SetMetaData("0020|000d", study_uid)
+        sl.SetMetaData("0020|000e", series_uid)
+        sl.SetMetaData("0020|0052", frame_uid)
+        sl.SetMetaData("0008|0018", f"{uid_root}.4.{seed}.{k + 1}")  # SOP Instance UID
+        sl.SetMetaData("0020|0037", orientation)
+        sl.SetMetaData("0020|0032", "\\".join(f"{v:.6f}" for v in pos))
+        sl.SetMetaData("0020|0013", str(k + 1))
+        sl.SetMetaData("0018|0050", f"{image.GetSpacing()[2]:.6f}")
+        path = folder / f"slice_{k:04d}.dcm"
+        writer.SetFileName(str(path))
+        writer.Execute(sl)
+        paths.append(path)
+    return paths
+
+
+def write_nifti(image: sitk.Image, path: str | Path) -> Path:
+    """Write the image as NIfTI (``.nii`` or ``.nii.gz``); ITK stores LPS as the file's RAS."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sitk.WriteImage(image, str(path))
+    return path
+
+
+def rod_mesh(centreline_mm: np.ndarray, *, diameter_mm: float = 5.5, threshold_hu: float = 1500.0,
+             seed: int = 0, **volume_options):
+    """Marching-cubes surface (trimesh, mm, LPS) of one voxelised rod (no specks).
+
+    ``volume_options`` go to :func:`rod_volume`.
+    """
+    from .centreline.volume import volume_surface
+
+    volume_options.setdefault("specks", 0)
+    image = rod_volume([centreline_mm], diameter_mm=diameter_mm, seed=seed, **volume_options)
+    return volume_surface(image, threshold_hu)

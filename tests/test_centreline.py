@@ -1,0 +1,294 @@
+"""Centre lines from CT: accuracy on CT-like phantoms, the volume paths end to end, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+import trimesh
+from scipy.spatial import cKDTree
+
+from prebent_cad import phantoms as ph
+from prebent_cad.centreline import ExtractedCentreline, centreline_from_mesh, extract_rods
+from prebent_cad.centreline.volume import volume_surface
+from prebent_cad.errors import StudyError
+from prebent_cad.study import load_study
+
+DIAMETER_MM = 5.5
+
+
+def axis_errors(points: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """Mean and largest distance of ``points`` to the true axis, and the worse end error (mm)."""
+    tree = cKDTree(ph.TubeAxis.from_polyline(truth, DIAMETER_MM).samples)
+    dist = tree.query(points)[0]
+    if np.linalg.norm(points[0] - truth[0]) > np.linalg.norm(points[0] - truth[-1]):
+        points = points[::-1]
+    end = max(np.linalg.norm(points[0] - truth[0]), np.linalg.norm(points[-1] - truth[-1]))
+    return float(dist.mean()), float(dist.max()), float(end)
+
+
+def oblique(degrees: float) -> np.ndarray:
+    return np.reshape(sitk.VersorTransform((1.0, 0.3, 0.0), np.deg2rad(degrees)).GetMatrix(), (3, 3))
+
+
+CASES = {
+    "planar-arc-R150": dict(curve=ph.planar_arc(300.0, 150.0), seed=1),
+    "s-curve-3d": dict(curve=ph.s_curve(300.0), seed=2),
+    "tight-arc-R100-oblique": dict(curve=ph.planar_arc(250.0, 100.0), seed=3, direction=oblique(20.0)),
+    "long-s-curve": dict(curve=ph.s_curve(330.0, amplitude_x_mm=15.0, amplitude_y_mm=-20.0), seed=4),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_accuracy_on_ct_like_meshes(name):
+    case = CASES[name]
+    mesh = ph.rod_mesh(case["curve"], diameter_mm=DIAMETER_MM, seed=case["seed"],
+                       direction=case.get("direction"))
+    points, diameter = centreline_from_mesh(mesh)
+    mean, largest, end = axis_errors(points, case["curve"])
+    assert mean <= 0.03, f"mean distance {mean:.4f} mm"
+    assert largest <= 0.10, f"largest distance {largest:.4f} mm"
+    assert end <= 0.3, f"end error {end:.4f} mm"
+    assert abs(diameter - DIAMETER_MM) <= 0.1
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    assert np.allclose(steps[:-1], 0.5, atol=1e-3) and 0 < steps[-1] <= 0.5 + 1e-3
+
+
+# --- the volume paths end to end --------------------------------------------------------
+
+LEFT = ph.planar_arc(280.0, 160.0, start_mm=(-20.0, 40.0, -350.0))
+RIGHT = ph.s_curve(290.0, start_mm=(25.0, 40.0, -350.0))
+
+
+def write_study(folder: Path, rods: list[dict], **study) -> Path:
+    lines = ["[study]", 'name = "extraction test"']
+    lines += [f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"' for k, v in study.items()]
+    for rod in rods:
+        lines.append("[[rods]]")
+        for key, value in rod.items():
+            if isinstance(value, str):
+                lines.append(f'{key} = "{value}"')
+            elif isinstance(value, (list, tuple, np.ndarray)):
+                lines.append(f"{key} = [{', '.join(f'{float(v):.6f}' for v in value)}]")
+            else:
+                lines.append(f"{key} = {value}")
+    path = folder / "study.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def rod_pair(kind: str, source: str, left=LEFT, right=RIGHT, **extra) -> list[dict]:
+    return [
+        dict(id="P01-L", patient="P01", side="left", **{kind: source}, sacral_point=left[0] + [0.0, 1.0, 3.0],
+             t10_point=left[-40], **extra),
+        dict(id="P01-R", patient="P01", side="right", **{kind: source}, sacral_point=right[0] + [1.0, 0.0, 4.0],
+             t10_point=right[-40], **extra),
+    ]
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    """Both rods of a patient in one oblique scan with specks, as DICOM, NIfTI and STL."""
+    folder = tmp_path_factory.mktemp("scan")
+    image = ph.rod_volume([LEFT, RIGHT], diameter_mm=DIAMETER_MM, direction=oblique(8.0), specks=4, seed=11)
+    ph.write_dicom_series(image, folder / "ct_dicom", seed=11)
+    ph.write_nifti(image, folder / "ct.nii.gz")
+    volume_surface(image, 1500.0).export(folder / "rods.stl")
+    return folder
+
+
+def run(folder: Path, rods: list[dict], **study) -> dict[str, ExtractedCentreline]:
+    st = load_study(write_study(folder, rods, **study))
+    return extract_rods(st, st.rods)
+
+
+@pytest.fixture(scope="module")
+def from_mesh(scan):
+    return run(scan, rod_pair("mesh", "rods.stl"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("source", ["ct_dicom", "ct.nii.gz"])
+def test_volume_sources_give_the_mesh_centre_line(scan, from_mesh, source):
+    done = []
+    st = load_study(write_study(scan, rod_pair("ct", source)))
+    result = extract_rods(st, st.rods, progress=done.append)
+    assert done == [1, 1]
+    for rod_id, truth in (("P01-L", LEFT), ("P01-R", RIGHT)):
+        got, ref = result[rod_id], from_mesh[rod_id]
+        assert got.points.shape == ref.points.shape
+        assert np.abs(got.points - ref.points).max() < 1e-3
+        assert got.diameter_mm == pytest.approx(ref.diameter_mm, abs=1e-6)
+        assert got.warnings == ()
+        assert len(got.source_sha256) == 64
+        mean, largest, end = axis_errors(got.points, truth)
+        assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+
+
+def test_mesh_source_orders_from_the_sacral_end(from_mesh):
+    for rod_id, truth in (("P01-L", LEFT), ("P01-R", RIGHT)):
+        pts = from_mesh[rod_id].points
+        assert np.linalg.norm(pts[0] - truth[0]) < 0.3
+        assert abs(from_mesh[rod_id].diameter_mm - DIAMETER_MM) < 0.1
+
+
+def test_explicit_component_and_reversed_landmarks(scan):
+    from prebent_cad.centreline.mesh import split_components
+
+    comps = [c for c in split_components(trimesh.load(scan / "rods.stl")) if c.volume_mm3 > 100.0]
+    left_index = int(np.argmin([cKDTree(c.mesh.vertices).query(LEFT[100])[0] for c in comps]))
+    rods = rod_pair("mesh", "rods.stl", left=LEFT[::-1], right=RIGHT[::-1])
+    rods[0]["component"], rods[1]["component"] = left_index, 1 - left_index
+    rods[0]["sacral_point"] = RIGHT[0]  # the explicit component wins over the nearest one
+    rods[1]["sacral_point"] = RIGHT[-1]
+    result = run(scan, rods, landmark_tolerance_mm=100.0)
+    assert np.linalg.norm(result["P01-L"].points[0] - LEFT[0]) < 0.3  # the end nearest RIGHT[0] comes first
+    assert np.linalg.norm(result["P01-R"].points[0] - RIGHT[-1]) < 0.3
+
+
+def test_jobs_give_the_same_result(scan, from_mesh):
+    st = load_study(write_study(scan, rod_pair("mesh", "rods.stl")))
+    result = extract_rods(st, st.rods, jobs=2)
+    for rod_id in from_mesh:
+        assert np.array_equal(result[rod_id].points, from_mesh[rod_id].points)
+
+
+# --- bad input -------------------------------------------------------------------------
+
+SHORT = ph.planar_arc(60.0, 120.0)
+SHORT_B = ph.planar_arc(60.0, 120.0, start_mm=(30.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def short_mesh():
+    return ph.rod_mesh(SHORT, diameter_mm=DIAMETER_MM, seed=5)
+
+
+@pytest.fixture(scope="module")
+def other_mesh():
+    return ph.rod_mesh(SHORT_B, diameter_mm=DIAMETER_MM, seed=6)
+
+
+def short_pair(kind: str, source: str, other: str | None = None, **extra) -> list[dict]:
+    return [
+        dict(id="A", **{kind: source}, sacral_point=SHORT[0], t10_point=SHORT[-1], **extra),
+        dict(id="B", **{kind: other or source}, sacral_point=SHORT_B[0], t10_point=SHORT_B[-1]),
+    ]
+
+
+def expect_error(folder: Path, rods: list[dict], rod_field: str, words: str, **study) -> StudyError:
+    with pytest.raises(StudyError) as info:
+        run(folder, rods, **study)
+    err = info.value
+    assert rod_field in (err.field or ""), str(err)
+    assert err.file and Path(err.file).name, str(err)
+    assert words.lower() in err.reason.lower(), str(err)
+    return err
+
+
+def test_unreadable_mesh(tmp_path, short_mesh, other_mesh):
+    (tmp_path / "bad.stl").write_bytes(b"solid x\nthis is not an stl\x00\xff" * 3)
+    other_mesh.export(tmp_path / "ok.stl")
+    err = expect_error(tmp_path, short_pair("mesh", "bad.stl", "ok.stl"), "rods[id=A]", "mesh")
+    assert err.file.endswith("bad.stl")
+
+
+def test_empty_mesh(tmp_path, short_mesh, other_mesh):
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    other_mesh.export(tmp_path / "ok.stl")
+    expect_error(tmp_path, short_pair("mesh", "empty.obj", "ok.stl"), "rods[id=A]", "empty")
+
+
+def test_nan_vertices(tmp_path, short_mesh, other_mesh):
+    mesh = short_mesh.copy()
+    lines = trimesh.exchange.obj.export_obj(mesh).splitlines()
+    first_v = next(i for i, l in enumerate(lines) if l.startswith("v "))
+    lines[first_v] = "v nan 0.0 0.0"
+    (tmp_path / "nan.obj").write_text("\n".join(lines) + "\n")
+    other_mesh.export(tmp_path / "ok.stl")
+    expect_error(tmp_path, short_pair("mesh", "nan.obj", "ok.stl"), "rods[id=A]", "NaN")
+
+
+def test_no_voxel_above_threshold(tmp_path):
+    image = ph.rod_volume([SHORT], diameter_mm=DIAMETER_MM, metal_hu=1000.0, specks=0)
+    ph.write_nifti(image, tmp_path / "dim.nii.gz")
+    expect_error(tmp_path, short_pair("ct", "dim.nii.gz"), "rods[id=A]", "no voxel above")
+
+
+@pytest.fixture(scope="module")
+def short_image():
+    return ph.rod_volume([SHORT, SHORT_B], diameter_mm=DIAMETER_MM, specks=0, seed=6)
+
+
+@pytest.mark.parametrize("broken, words", [(dict(skip_slices=(20,)), "missing"),
+                                           (dict(slice_shift_mm={20: 0.4}), "unevenly spaced")])
+def test_broken_dicom_series(tmp_path, short_image, broken, words):
+    ph.write_dicom_series(short_image, tmp_path / "ct", **broken)
+    expect_error(tmp_path, short_pair("ct", "ct"), "rods[id=A]", words)
+
+
+def test_mesh_in_metres_suggests_units(tmp_path, short_mesh):
+    metres = short_mesh.copy()
+    metres.apply_scale(1e-3)
+    metres.export(tmp_path / "m.stl")
+    err = expect_error(tmp_path, short_pair("mesh", "m.stl"), "rods[id=A]", 'units = "m"')
+    assert "diameter" in err.reason
+
+
+def test_landmark_far_from_every_component(tmp_path, short_mesh):
+    short_mesh.export(tmp_path / "a.stl")
+    rods = short_pair("mesh", "a.stl")
+    rods[1]["mesh"] = "a.stl"
+    rods[1]["sacral_point"] = SHORT[0] + [0.0, 100.0, 0.0]
+    expect_error(tmp_path, rods, "rods[id=B].sacral_point", "from the nearest rod surface")
+
+
+def test_two_entries_on_one_component(tmp_path, short_mesh):
+    short_mesh.export(tmp_path / "a.stl")
+    rods = short_pair("mesh", "a.stl")
+    rods[1]["sacral_point"] = SHORT[5]
+    expect_error(tmp_path, rods, "rods[id=B]", "already taken by rods[id=A]")
+
+
+def test_component_index_out_of_range(tmp_path, short_mesh):
+    short_mesh.export(tmp_path / "a.stl")
+    rods = short_pair("mesh", "a.stl", component=3)
+    rods[1]["mesh"] = "a.stl"
+    expect_error(tmp_path, rods, "rods[id=A].component", "does not exist")
+
+
+def test_component_far_from_rod_diameter(tmp_path, short_mesh):
+    short_mesh.export(tmp_path / "a.stl")
+    expect_error(tmp_path, short_pair("mesh", "a.stl"), "rods[id=A]", "far from rod_diameter_mm",
+                 rod_diameter_mm=12.0)
+
+
+def _cut(mesh: trimesh.Trimesh, keep) -> trimesh.Trimesh:
+    centres = mesh.triangles_center
+    out = mesh.copy()
+    out.update_faces(keep(centres))
+    out.remove_unreferenced_vertices()
+    return out
+
+
+def test_small_hole_is_bridged_with_a_warning(tmp_path, short_mesh, other_mesh):
+    mid = SHORT[len(SHORT) // 2]
+    holed = _cut(short_mesh, lambda c: np.linalg.norm(c - (mid + [2.75, 0.0, 0.0]), axis=1) > 1.2)
+    assert not holed.is_watertight
+    holed.export(tmp_path / "holed.ply")
+    other_mesh.export(tmp_path / "ok.stl")
+    result = run(tmp_path, short_pair("mesh", "holed.ply", "ok.stl"))
+    assert any("holes" in w for w in result["A"].warnings)
+    mean, largest, end = axis_errors(result["A"].points, SHORT)
+    assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+
+
+def test_large_hole_names_the_broken_part(tmp_path, short_mesh, other_mesh):
+    mid = SHORT[len(SHORT) // 2]
+    holed = _cut(short_mesh, lambda c: ~((np.abs(c[:, 2] - mid[2]) < 6.0) & (c[:, 0] > mid[0])))
+    holed.export(tmp_path / "holed.ply")
+    other_mesh.export(tmp_path / "ok.stl")
+    err = expect_error(tmp_path, short_pair("mesh", "holed.ply", "ok.stl"), "rods[id=A]", "hole")
+    assert "near (" in err.reason
