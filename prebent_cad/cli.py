@@ -165,9 +165,15 @@ def report(
     out.print(f"report: {path}")
 
 
+_GLOBAL_FLAGS = ("--quiet", "-q", "--verbose", "-v")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one clear line and exit 2 for bad input; --verbose adds the traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    # The global flags may stand anywhere on the line: move them before the subcommand.
+    flags = [a for a in argv if a in _GLOBAL_FLAGS]
+    argv = flags + [a for a in argv if a not in _GLOBAL_FLAGS]
     verbose = "--verbose" in argv or "-v" in argv
     try:
         code = app(args=argv, standalone_mode=False)
@@ -182,13 +188,13 @@ def main(argv: list[str] | None = None) -> int:
     except (typer.Abort, KeyboardInterrupt):
         err.print("aborted", markup=False)
         return 130
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return 2
-        raise
+    except typer.TyperException as exc:  # usage errors: print typer's own message
+        show = getattr(exc, "show", None)
+        if show:
+            show()
+        else:
+            err.print(f"error: {exc}", markup=False)
+        return int(getattr(exc, "exit_code", 2) or 2)
 
 
 if __name__ == "__main__":

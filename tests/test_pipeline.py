@@ -1,0 +1,116 @@
+"""End to end: the demo study through run_study and the CLI."""
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import cluster, dissimilarity_matrix, run_study, synthetic
+from prebent_cad.cli import DEMO_STUDY, main
+from prebent_cad.curves import cut_interval, order_points
+
+from conftest import small_study
+
+
+def _hashes(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    result = run_study(DEMO_STUDY, out, report=False)
+    return out, result
+
+
+def test_demo_reproduces_the_case_study_counts(demo_out):
+    out, result = demo_out
+    s = json.loads((out / "summary.json").read_text())
+    assert len(s["rods"]) == 26 and len({r["patient"] for r in s["rods"].values()}) == 13
+    sizes = [len(c["members"]) for c in s["clusters"]]
+    assert sizes == [8, 7, 6, 4, 1]
+    assert len(s["standard_rods"]) == 4 and s["clusters"][-1]["standard_rod"] is None
+    assert result.exit_code == 0 and s["checks_passed"] is True
+
+
+def test_demo_clusters_equal_the_known_families(demo_out, demo_rods):
+    out, _ = demo_out
+    with open(out / "clusters.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    family = {r.id: r.family for r in demo_rods}
+    pairs = {(family[r["rod_id"]], int(r["cluster"])) for r in rows}
+    assert len(pairs) == len({f for f, _ in pairs}) == len({c for _, c in pairs}) == 5
+
+
+def test_outputs_and_formats(demo_out):
+    out, _ = demo_out
+    for rel in ["summary.json", "dissimilarity.csv", "clusters.csv", "linkage.csv", "centrelines/P01-L.csv",
+                "standard_rods/S1.json"]:
+        assert (out / rel).is_file(), rel
+    with open(out / "dissimilarity.csv") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][0] == "rod_id" and len(rows) == 27
+    d = np.array([[float(v) for v in r[1:]] for r in rows[1:]])
+    assert np.allclose(d, d.T) and np.all(np.diag(d) == 0)
+    rod = json.loads((out / "standard_rods" / "S1.json").read_text())
+    for key in ["name", "cluster", "members", "degree", "knots", "control_points", "domain", "rod_diameter_mm",
+                "fit_rms_mm", "members_fit"]:
+        assert key in rod
+    assert len(rod["control_points"]) == 5 and len(rod["knots"]) == 9 and rod["domain"] == [0.0, 1.0]
+    s = json.loads((out / "summary.json").read_text())
+    r = s["rods"]["P01-L"]
+    assert len(r["sha256"]) == 64 and 250 < r["interval_length_mm"] < 330 and r["chord_mm"] < r["interval_length_mm"]
+    assert sorted(s["files"]) == sorted(_hashes(out))
+
+
+def test_runs_are_byte_identical(demo_out, tmp_path):
+    out, _ = demo_out
+    again = tmp_path / "again"
+    run_study(DEMO_STUDY, again, report=False)
+    assert _hashes(again) == _hashes(out)
+
+
+def test_existing_out_refused_then_force_keeps_foreign_files(study_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(study_dir), "-o", str(out), "--quiet"]) == 0
+    (out / "my-notes.txt").write_text("mine")
+    assert main(["run", str(study_dir), "-o", str(out), "--quiet"]) == 2
+    assert "use --force" in capsys.readouterr().err
+    # a tighter tolerance gives more clusters; stale files of the previous run go, mine stay
+    before = set(_hashes(out))
+    assert main(["run", str(study_dir), "-o", str(out), "--force", "--tolerance", "0.5", "--quiet"]) == 0
+    after = set(_hashes(out))
+    assert (out / "my-notes.txt").read_text() == "mine"
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["files"]) | {"my-notes.txt"} == after
+    assert summary["parameters"]["tolerance_mm"] == 0.5 and before != after
+
+
+def test_well_separated_families_are_recovered():
+    patients = [(f"P{i:02d}", i % 4, i % 4) for i in range(12)]
+    rods = synthetic.make_cohort(patients, families=synthetic.DEMO_FAMILIES[:4], seed=11, shuffle=True)
+    curves = [cut_interval(order_points(r.points, r.sacral_point), r.sacral_point, r.t10_point).points for r in rods]
+    d = dissimilarity_matrix(curves, jobs=2)
+    labels = cluster(d, 6.0, [r.id for r in rods]).labels
+    fam = np.array([r.family for r in rods])
+    for f in range(4):
+        assert len(set(labels[fam == f])) == 1
+    assert len(set(labels)) == 4
+
+
+def test_cut_is_inclusive_and_numbering_by_size():
+    d = np.array([[0, 2, 9, 9], [2, 0, 9, 9], [9, 9, 0, 9], [9, 9, 9, 0.0]])
+    c = cluster(d, 2.0, ["d", "c", "b", "a"])
+    assert list(c.labels) == [1, 1, 3, 2]  # size first, then the first member id ("a" < "b")
+    assert cluster(d, 1.999, ["d", "c", "b", "a"]).count == 4
+
+
+def test_prebent_run_without_argument_runs_the_demo(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--quiet"]) == 0
+    assert (tmp_path / "prebent-out" / "summary.json").is_file()
+    assert "results:" in capsys.readouterr().out
