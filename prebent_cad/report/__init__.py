@@ -1,0 +1,210 @@
+"""The design review report: OUT/report.html and OUT/figures/*.png from an output folder.
+
+- ``write_report(out_dir, summary) -> Path``: called by run_study on the finished (temporary)
+  output folder; draws every figure and writes the page. Works with zero standard rods.
+- ``rebuild_report(out_dir) -> Path``: ``prebent report OUT``; reads OUT/summary.json and the
+  files beside it, rewrites report.html and figures/ without recomputing anything.
+
+The page is self-contained and offline: styles, scripts and the 3D meshes are inlined, figures
+are PNG files under figures/ referenced relatively. Same OUT in, byte-identical files out.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ..errors import StudyError
+from . import figures, html
+from .inputs import ReportInputs, curvature_profile, load_inputs, read_mesh, read_summary
+
+__all__ = ["write_report", "rebuild_report"]
+
+FIGURES = "figures"
+REPORT = "report.html"
+
+
+def write_report(out_dir: Path, summary: dict) -> Path:
+    """Write ``out_dir/report.html`` and ``out_dir/figures/*.png``; return the page's path.
+
+    ``summary`` is the run's summary.json content; the other inputs (dissimilarity.csv,
+    linkage.csv, intervals/ or centrelines/, standard_rods/) are read from ``out_dir``.
+    A missing or malformed input raises StudyError naming the file and field.
+    """
+    out_dir = Path(out_dir)
+    inputs = load_inputs(out_dir, summary)
+    fig_dir = out_dir / FIGURES
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    context = _context(out_dir, inputs, fig_dir)
+    page = out_dir / REPORT
+    page.write_text(html.render(context), encoding="utf-8", newline="\n")
+    return page
+
+
+def rebuild_report(out_dir: Path) -> Path:
+    """Rebuild report.html and figures/ of an existing output folder without recomputing.
+
+    Figures a previous report wrote that this one does not are removed, and summary.json's
+    ``files`` list is brought up to date so that ``prebent run --force`` keeps cleaning up.
+    Raises StudyError when OUT or one of its files is missing or malformed.
+    """
+    out_dir = Path(out_dir)
+    summary = read_summary(out_dir)
+    before = {p.relative_to(out_dir).as_posix() for p in (out_dir / FIGURES).glob("*.png")}
+    page = write_report(out_dir, summary)
+    after = set(_written(out_dir))
+    for rel in sorted(before - after):
+        (out_dir / rel).unlink()
+    files = summary.get("files")
+    if isinstance(files, list):
+        new = sorted((set(f for f in files if isinstance(f, str) and not f.startswith(FIGURES + "/"))
+                      | after | {REPORT}))
+        if new != files:
+            summary["files"] = new
+            (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n",
+                                                  encoding="utf-8")
+    return page
+
+
+def _written(out_dir: Path) -> list[str]:
+    return sorted(p.relative_to(out_dir).as_posix() for p in (out_dir / FIGURES).glob("*.png"))
+
+
+def _rel(out_dir: Path, path: Path) -> str:
+    return path.relative_to(out_dir).as_posix()
+
+
+def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
+    s = inp.summary
+    params = s["parameters"]
+    tol = float(params["tolerance_mm"])
+    rods = s["rods"]
+
+    figs = {
+        "planarity": figures.planarity_boxplot(inp.planarity, inp.labels, fig_dir / "planarity.png",
+                                               whole_rod=inp.planarity_source != "intervals"),
+    }
+    order = figures.dendrogram(inp.linkage, inp.ids, inp.labels, tol, fig_dir / "dendrogram.png")
+    if len(inp.ids) >= 2:
+        figs["dendrogram"] = fig_dir / "dendrogram.png"
+    figs["heatmap"] = figures.heatmap(inp.matrix, inp.ids, order, inp.labels, fig_dir / "dissimilarity.png")
+    figs["rods_vs_tolerance"] = figures.rods_vs_tolerance(s["rods_vs_tolerance"], tol,
+                                                          fig_dir / "rods_vs_tolerance.png")
+
+    standard = []
+    for name, rod in inp.standard.items():
+        entry = s["standard_rods"][name]
+        fit = entry["members_fit"]
+        beyond = {rid for rid, m in fit.items() if m.get("beyond_tolerance")}
+        curve_pts = rod.curve.sample(400)
+        views = figures.cluster_views(name, rod.aligned, curve_pts, sorted(beyond), fig_dir / f"{name}_views.png")
+        checks = rod.data.get("checks") or None
+        s_mm, kappa = curvature_profile(rod.curve)
+        limit = params.get("min_bend_radius_mm")
+        limit_label = "study minimum"
+        if not limit:
+            limit, limit_label = float(params.get("rod_diameter_mm", 0.0)) / 2 or None, "rod radius"
+        curv = figures.curvature(name, s_mm, kappa, fig_dir / f"{name}_curvature.png",
+                                 min_bend_radius_mm=checks.get("min_bend_radius_mm") if checks else None,
+                                 min_bend_position_mm=checks.get("min_bend_position_mm") if checks else None,
+                                 limit_radius_mm=limit, limit_label=limit_label)
+        downloads = []
+        for label, rel in (("STEP", f"standard_rods/{name}.step"), ("STL", f"standard_rods/{name}.stl"),
+                           ("GLB", f"standard_rods/{name}.glb"), ("JSON", f"standard_rods/{name}.json")):
+            if (out_dir / rel).is_file():
+                downloads.append({"label": label, "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
+        mesh = None
+        if rod.mesh_path is not None:
+            vertices, triangles = read_mesh(rod.mesh_path)
+            mesh = html.mesh_payload(name, vertices, triangles, curve_pts, rod.aligned, beyond)
+        standard.append({
+            "name": name,
+            "cluster": entry.get("cluster"),
+            "colour": figures.cluster_colour(int(entry.get("cluster") or 1)),
+            "length_mm": entry.get("length_mm"),
+            "fit_rms_mm": entry.get("fit_rms_mm"),
+            "fit_iterations": entry.get("fit_iterations"),
+            "fit_converged": entry.get("fit_converged"),
+            "reference_member": rod.data.get("reference_member"),
+            "members": [{"id": rid, "patient": rods.get(rid, {}).get("patient", ""),
+                         "side": rods.get(rid, {}).get("side", ""),
+                         "rms_mm": m.get("rms_mm"), "max_mm": m.get("max_mm"), "beyond": rid in beyond}
+                        for rid, m in fit.items()],
+            "beyond": sorted(beyond),
+            "views": _rel(out_dir, views),
+            "curvature": _rel(out_dir, curv),
+            "checks": checks,
+            "checks_passed": entry.get("checks_passed"),
+            "downloads": downloads,
+            "mesh": mesh,
+        })
+
+    clusters = [{"number": c["cluster"], "colour": figures.cluster_colour(c["cluster"]),
+                 "members": c["members"], "standard_rod": c.get("standard_rod")} for c in s["clusters"]]
+    assembly = "standard_rods.step" if (out_dir / "standard_rods.step").is_file() else None
+    return {
+        "title": f"prebent-cad design review: {s['study'].get('name') or s['study'].get('file', '')}",
+        "tool": s.get("tool", "prebent-cad"),
+        "version": s.get("version", ""),
+        "study": s["study"],
+        "n_rods": len(rods),
+        "n_patients": len({r.get("patient") for r in rods.values()}),
+        "parameters": _flatten(params),
+        "tolerance_mm": tol,
+        "verdict": _verdict(s, standard, clusters),
+        "figures": {k: _rel(out_dir, v) for k, v in figs.items()},
+        "planarity_source": inp.planarity_source,
+        "rods": [{"id": rid, **{k: rods[rid].get(k) for k in ("patient", "side", "cluster", "interval_length_mm",
+                                                                "chord_mm", "interval_points", "warnings")},
+                  "planarity_max": rods[rid].get("planarity_mm", {}).get("max"),
+                  "planarity_median": rods[rid].get("planarity_mm", {}).get("median"),
+                  "colour": figures.cluster_colour(inp.labels[rid])} for rid in inp.ids],
+        "clusters": clusters,
+        "standard_rods": standard,
+        "unstandardised": [c for c in clusters if not c["standard_rod"]],
+        "assembly": assembly,
+        "min_cluster_size": params.get("min_cluster_size"),
+    }
+
+
+def _flatten(params: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for key in sorted(params):
+        value = params[key]
+        if isinstance(value, dict):
+            out += _flatten(value, f"{prefix}{key}.")
+        else:
+            out.append((prefix + key, "–" if value is None else value))
+    return out
+
+
+def _verdict(s: dict, standard: list[dict], clusters: list[dict]) -> dict[str, Any]:
+    """Headline and details: released / failed checks / checks not run / no standard rods."""
+    failed = []
+    not_run = []
+    for rod in standard:
+        if rod["checks"] is None:
+            not_run.append(rod["name"])
+        elif not rod["checks"].get("passed"):
+            names = [c.get("name", "?") for c in rod["checks"].get("checks", []) if c.get("passed") is False]
+            failed.append({"name": rod["name"], "checks": names})
+    notes = []
+    for rod in standard:
+        if rod["beyond"]:
+            notes.append(f"{rod['name']}: {len(rod['beyond'])} member(s) deviate beyond the "
+                         f"{s['parameters']['tolerance_mm']:g} mm tolerance ({', '.join(rod['beyond'])})")
+    lonely = [m for c in clusters if not c["standard_rod"] for m in c["members"]]
+    if lonely:
+        notes.append(f"{len(lonely)} rod(s) in clusters below the minimum size get no standard rod: {', '.join(lonely)}")
+    if not standard:
+        state, headline = "none", "No standard rods: no cluster reached the minimum cluster size"
+    elif failed:
+        state = "fail"
+        headline = (f"CHECKS FAILED for {len(failed)} of {len(standard)} standard rods: "
+                    + "; ".join(f"{f['name']} ({', '.join(f['checks']) or 'see table'})" for f in failed))
+    elif not_run:
+        state, headline = "none", f"CAD checks not run for {', '.join(not_run)}: not released"
+    else:
+        state, headline = "pass", f"All {len(standard)} standard rods released: every CAD check passed"
+    return {"state": state, "headline": headline, "failed": failed, "not_run": not_run, "notes": notes}

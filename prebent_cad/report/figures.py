@@ -1,0 +1,233 @@
+"""The report's figures as PNG files (matplotlib Agg, no pyplot state, fixed metadata).
+
+Every function takes plain arrays in millimetres and writes one PNG; the same inputs give
+byte-identical files.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_hex
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
+from scipy.cluster.hierarchy import dendrogram as _dendrogram
+
+DPI = 110
+STYLE = {"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "svg.hashsalt": "prebent"}
+BEYOND = "#c0392b"
+CURVE = "#111111"
+GREY = "#9a9a9a"
+
+
+def cluster_colour(number: int) -> str:
+    """A fixed colour per cluster number (1-based), shared by every figure and the HTML."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10"]
+    palette = [cmap(i) for i in (0, 1, 2, 4, 5, 6, 8, 9)]  # tab10 without red (beyond tolerance) and grey
+    return to_hex(palette[(number - 1) % len(palette)])
+
+
+def _figure(width_in: float, height_in: float) -> Figure:
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
+    return path
+
+
+def planarity_boxplot(distances: dict[str, np.ndarray], labels: dict[str, int], path: Path, *,
+                      whole_rod: bool = False) -> Path:
+    """Box plot per rod of its centre points' distances (mm) from its best-fit plane (figure 12).
+
+    ``distances``: rod id -> (K,) mm; ``labels``: rod id -> cluster number (box colour).
+    """
+    ids = list(distances)
+    fig = _figure(max(6.0, 0.32 * len(ids) + 1.5), 3.6)
+    ax = fig.add_subplot()
+    bp = ax.boxplot([distances[i] for i in ids], patch_artist=True, widths=0.6,
+                    medianprops={"color": CURVE}, flierprops={"markersize": 2.5, "markeredgecolor": GREY})
+    for patch, rid in zip(bp["boxes"], ids):
+        patch.set_facecolor(cluster_colour(labels.get(rid, 1)))
+        patch.set_alpha(0.75)
+    ax.set_xticks(range(1, len(ids) + 1), ids, rotation=90)
+    ax.set_ylabel("distance from best-fit plane (mm)")
+    ax.set_title("Planarity of each rod's centre points" + (" (whole rod)" if whole_rod else " in $I_e$"))
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_ylim(bottom=0)
+    return _save(fig, path)
+
+
+def _dendrogram_data(z: np.ndarray, ids: Sequence[str], labels: dict[str, int]):
+    """Leaf order and a colour per linkage node: the cluster's colour when all its leaves are in
+    one cluster, grey otherwise."""
+    n = len(ids)
+    node_cluster: dict[int, int | None] = {i: labels[ids[i]] for i in range(n)}
+    for k, (a, b, _h, _s) in enumerate(z):
+        ca, cb = node_cluster[int(a)], node_cluster[int(b)]
+        node_cluster[n + k] = ca if ca is not None and ca == cb else None
+    return node_cluster
+
+
+def dendrogram(z: np.ndarray, ids: Sequence[str], labels: dict[str, int], tolerance_mm: float, path: Path) -> list[int]:
+    """Complete-linkage dendrogram (figure 14), clusters coloured, the tolerance as a line.
+
+    ``z``: (n - 1, 4) scipy linkage matrix, heights in mm. Returns the leaf order (indices into ids).
+    """
+    n = len(ids)
+    if n < 2:
+        return list(range(n))
+    node_cluster = _dendrogram_data(z, ids, labels)
+    fig = _figure(max(6.0, 0.3 * n + 1.5), 4.0)
+    ax = fig.add_subplot()
+
+    def colour(k: int) -> str:
+        c = node_cluster.get(k)
+        return cluster_colour(c) if c is not None else GREY
+
+    d = _dendrogram(z, labels=list(ids), ax=ax, link_color_func=colour, leaf_rotation=90)
+    for tick in ax.get_xticklabels():
+        tick.set_color(cluster_colour(labels[tick.get_text()]))
+    ax.axhline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
+    ax.annotate(f"tolerance {tolerance_mm:g} mm", (1.0, tolerance_mm), xycoords=("axes fraction", "data"),
+                xytext=(-4, 4), textcoords="offset points", ha="right", va="bottom", color=BEYOND)
+    ax.set_ylabel("complete-linkage height $D_{rms}$ (mm)")
+    ax.set_title("Complete-linkage clustering of the rods")
+    ax.grid(axis="y", alpha=0.3)
+    _save(fig, path)
+    return [int(i) for i in d["leaves"]]
+
+
+def heatmap(matrix: np.ndarray, ids: Sequence[str], order: Sequence[int], labels: dict[str, int], path: Path) -> Path:
+    """The (n, n) mm dissimilarity matrix in dendrogram order, clusters framed."""
+    order = list(order)
+    m = matrix[np.ix_(order, order)]
+    names = [ids[i] for i in order]
+    size = max(5.0, 0.24 * len(ids) + 2.0)
+    fig = _figure(size + 1.0, size)
+    ax = fig.add_subplot()
+    im = ax.imshow(m, cmap="viridis", interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="$D_{rms}$ (mm)", shrink=0.85)
+    ax.set_xticks(range(len(names)), names, rotation=90)
+    ax.set_yticks(range(len(names)), names)
+    start = 0
+    for i in range(1, len(names) + 1):
+        if i == len(names) or labels[names[i]] != labels[names[start]]:
+            ax.add_patch(Rectangle((start - 0.5, start - 0.5), i - start, i - start, fill=False,
+                                   edgecolor="white", linewidth=1.4))
+            start = i
+    ax.set_title("Dissimilarity matrix in dendrogram order")
+    return _save(fig, path)
+
+
+def rods_vs_tolerance(rows: Sequence[dict], tolerance_mm: float, path: Path) -> Path:
+    """Standard rods (and clusters) needed as a function of the tolerance, chosen tolerance marked.
+
+    ``rows``: summary.json's ``rods_vs_tolerance`` (tolerance_mm, clusters, standard_rods),
+    each count holding from its tolerance up to the next.
+    """
+    fig = _figure(6.4, 3.6)
+    ax = fig.add_subplot()
+    if rows:
+        tol = np.array([r["tolerance_mm"] for r in rows], dtype=float)
+        rods = np.array([r["standard_rods"] for r in rows])
+        clusters = np.array([r["clusters"] for r in rows])
+        right = max(tol.max(), tolerance_mm) * 1.08 + 0.5
+        x = np.append(tol, right)
+        ax.step(x, np.append(rods, rods[-1]), where="post", color=CURVE, label="standard rods")
+        ax.step(x, np.append(clusters, clusters[-1]), where="post", color=GREY, linestyle=":",
+                label="clusters (incl. too small)")
+        at = int(rods[np.searchsorted(tol, tolerance_mm, side="right") - 1]) if tolerance_mm >= tol[0] else int(rods[0])
+        ax.axvline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
+        ax.plot([tolerance_mm], [at], "o", color=BEYOND)
+        ax.annotate(f"{tolerance_mm:g} mm → {at} standard rod{'s' if at != 1 else ''}", (tolerance_mm, at),
+                    xytext=(6, 8), textcoords="offset points", color=BEYOND)
+        ax.set_xlim(0, right)
+        ax.set_ylim(bottom=0)
+        ax.legend(loc="upper right", frameon=False)
+    ax.set_xlabel("tolerance (mm)")
+    ax.set_ylabel("count")
+    ax.set_title("Number of standard rods needed vs tolerance")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+# Views of the rod frame: +z along the chord (sacral end at the origin), +x towards the point
+# farthest from the chord (the main bend), +y = z × x.
+VIEWS = (("sagittal", 0, 2), ("coronal", 1, 2), ("axial", 0, 1))
+AXIS = "xyz"
+
+
+def cluster_views(name: str, aligned: dict[str, np.ndarray], curve_points: np.ndarray,
+                  beyond: Sequence[str], path: Path) -> Path:
+    """Aligned member centre lines and the standard curve in three views (figure 15).
+
+    ``aligned``: member id -> (K, 3) mm in the rod frame; ``curve_points``: (M, 3) mm samples
+    of the standard curve; members in ``beyond`` are drawn in red.
+    """
+    fig = _figure(9.6, 4.6)
+    axes = fig.subplots(1, 3, width_ratios=[1, 1, 1.3])
+    for ax, (view, i, j) in zip(axes, VIEWS):
+        for rid, pts in aligned.items():
+            bad = rid in beyond
+            ax.plot(pts[:, i], pts[:, j], color=BEYOND if bad else "#5b8cc0", linewidth=1.4 if bad else 0.9,
+                    alpha=0.9 if bad else 0.7)
+        ax.plot(curve_points[:, i], curve_points[:, j], color=CURVE, linewidth=2.0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{view} ({AXIS[i]}–{AXIS[j]})")
+        ax.set_xlabel(f"{AXIS[i]} (mm)")
+        ax.set_ylabel(f"{AXIS[j]} (mm)")
+        ax.grid(alpha=0.3)
+    handles = [Line2D([], [], color="#5b8cc0", label=f"members ({len(aligned)})"),
+               Line2D([], [], color=CURVE, linewidth=2.0, label=f"standard curve {name}")]
+    if beyond:
+        handles.append(Line2D([], [], color=BEYOND, label="beyond tolerance"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    fig.suptitle(f"{name}: aligned members and the standard curve (rod frame)")
+    return _save(fig, path)
+
+
+def curvature(name: str, s_mm: np.ndarray, kappa: np.ndarray, path: Path, *, min_bend_radius_mm: float | None,
+              min_bend_position_mm: float | None, limit_radius_mm: float | None,
+              limit_label: str = "limit") -> Path:
+    """Curvature (1/mm) along the arc length (mm) of the standard curve, the minimum bend radius
+    marked; ``limit_radius_mm`` (the smallest allowed bend radius) drawn as a line when given."""
+    fig = _figure(6.4, 3.4)
+    ax = fig.add_subplot()
+    ax.plot(s_mm, kappa, color=CURVE, linewidth=1.4)
+    if min_bend_radius_mm is None or min_bend_position_mm is None:
+        k = int(np.argmax(kappa))
+        min_bend_radius_mm, min_bend_position_mm = 1.0 / max(kappa[k], 1e-12), float(s_mm[k])
+    k_min = 1.0 / min_bend_radius_mm
+    top = max(float(kappa.max()), k_min) * 1.15
+    ax.plot([min_bend_position_mm], [k_min], "o", color=BEYOND)
+    ax.annotate(f"min bend radius {min_bend_radius_mm:.1f} mm at s = {min_bend_position_mm:.1f} mm",
+                (min_bend_position_mm, k_min), xytext=(0.5, 0.93), textcoords="axes fraction",
+                ha="center", va="top", color=BEYOND,
+                arrowprops={"arrowstyle": "-", "color": BEYOND, "linewidth": 0.8})
+    if limit_radius_mm:
+        k_lim = 1.0 / limit_radius_mm
+        if k_lim <= 1.6 * top:
+            top = max(top, k_lim * 1.1)
+            ax.axhline(k_lim, color=BEYOND, linestyle="--", linewidth=1.0)
+            ax.annotate(f"{limit_label}: radius {limit_radius_mm:g} mm", (0.0, k_lim), xycoords=("axes fraction", "data"),
+                        xytext=(4, 3), textcoords="offset points", color=BEYOND)
+        else:
+            ax.text(0.01, 0.02, f"{limit_label}: 1/{limit_radius_mm:g} mm = {k_lim:.3f} /mm (off scale)",
+                    transform=ax.transAxes, color=BEYOND)
+    ax.set_ylim(0, top)
+    ax.set_xlim(s_mm[0], s_mm[-1])
+    ax.set_xlabel("arc length s from the sacral end (mm)")
+    ax.set_ylabel("curvature κ (1/mm)")
+    ax.set_title(f"{name}: curvature along the arc length")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
