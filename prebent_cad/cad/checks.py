@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -192,15 +193,11 @@ def _orthonormal_frames(tan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(tan, u)
 
 
-def mesh_checks(vertices: np.ndarray, triangles: np.ndarray, centre: Centre | None, margin_mm: float) -> tuple[list[Check], float | None]:
-    """manifold3d checks on the tessellated solid: status and genus; segment overlap and clearance.
+def mesh_manifold(vertices: np.ndarray, triangles: np.ndarray):
+    """manifold3d on the tessellated solid: merge, require status NoError and genus 0.
 
     vertices (V, 3) mm, triangles (T, 3): the solid's tessellation (not merged across faces).
-    The tube is cut into segments of about ``SEGMENT_LENGTH_MM`` by intersecting it with the
-    convex hull of slightly inflated cross-section rings at the segment's ends and between them;
-    the sum of segment volumes exceeds the volume of their union when the rod overlaps itself
-    (an overlap counts twice in the sum, once in the union). The clearance is the smallest gap
-    between segments at least two segments apart along the rod.
+    Returns (check, the ``manifold3d.Manifold`` or None when it is not a valid manifold).
     """
     import manifold3d
 
@@ -210,13 +207,22 @@ def mesh_checks(vertices: np.ndarray, triangles: np.ndarray, centre: Centre | No
     status = tube.status()
     ok = status == manifold3d.Error.NoError
     genus = tube.genus() if ok else -1
-    checks = [Check("mesh_manifold", ok and genus == 0, f"manifold3d status {status.name}, genus {genus}, {tube.num_tri()} triangles", float(genus))]
-    if not ok:
-        checks.append(Check("mesh_overlap", None, "skipped: the mesh is not a manifold"))
-        return checks, None
-    if centre is None:
-        checks.append(Check("mesh_overlap", None, "skipped: no centre curve"))
-        return checks, None
+    check = Check("mesh_manifold", ok and genus == 0, f"manifold3d status {status.name}, genus {genus}, {tube.num_tri()} triangles", float(genus))
+    return check, (tube if ok else None)
+
+
+def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
+    """Cut the tube into segments and compare the sum of their volumes with their union's.
+
+    The tube is cut into segments of about ``SEGMENT_LENGTH_MM`` by intersecting it with the
+    convex hull of slightly inflated cross-section rings at the segment's ends and between them;
+    the sum of segment volumes exceeds the volume of their union when the rod overlaps itself
+    (an overlap counts twice in the sum, once in the union). manifold3d has no self-intersection
+    query of its own. The clearance is the smallest gap between segments at least two segments
+    apart (centre distance - diameter; measured with ``min_gap`` below ``MIN_GAP_SEARCH_MM``).
+    Returns (check, clearance mm or None).
+    """
+    import manifold3d
 
     r = 0.5 * centre.diameter_mm
     pts, arc, tan = centre.points(max(64, int(arc_len_estimate(centre) / 0.5)))
@@ -254,8 +260,9 @@ def mesh_checks(vertices: np.ndarray, triangles: np.ndarray, centre: Centre | No
     ok = overlap <= OVERLAP_TOLERANCE * union and abs(coverage - 1) < 1e-3 and (clearance is None or clearance > 0)
     clr = "none (fewer than 3 segments)" if clearance is None else f"{clearance:.3f} mm"
     detail = f"{n_seg} segments: overlap {overlap:.3f} mm^3 ({overlap / union:.2e} of the union), clearance between non-adjacent segments {clr}"
-    checks.append(Check("mesh_overlap", ok, detail, overlap))
-    return checks, clearance
+    return Check("mesh_overlap", ok, detail, overlap), clearance
+
+
 
 
 def arc_len_estimate(centre: Centre) -> float:
@@ -267,6 +274,20 @@ def arc_len_estimate(centre: Centre) -> float:
 # --------------------------------------------------------------------------------------------
 
 
+class _Stopwatch:
+    """Adds the seconds spent in each named step to ``timings`` (if given)."""
+
+    def __init__(self, timings: dict[str, float] | None):
+        self.timings = timings
+        self.t = time.perf_counter()
+
+    def lap(self, key: str) -> None:
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[key] = self.timings.get(key, 0.0) + now - self.t
+        self.t = now
+
+
 def run_checks(
     name: str,
     shape: Any,
@@ -276,36 +297,48 @@ def run_checks(
     min_bend_radius_mm: float | None = None,
     margin_mm: float = DEFAULT_MARGIN_MM,
     tessellation: tuple[np.ndarray, np.ndarray] | None = None,
+    timings: dict[str, float] | None = None,
 ) -> CheckReport:
-    """Run every check on a raw kernel ``shape`` (TopoDS_Shape) with its centre (or None)."""
+    """Run every check on a raw kernel ``shape`` (TopoDS_Shape) with its centre (or None).
+
+    ``tessellation``: (vertices, triangles) of ``shape`` if already made (the exports reuse it).
+    ``timings``: if given, receives the seconds spent per check.
+    """
+    watch = _Stopwatch(timings)
     checks: list[Check] = []
     checks.append(Check("brep_valid", kernel.analyzer_valid(shape), "BRepCheck_Analyzer"))
+    watch.lap("check brep_valid")
     si_ok, faults = kernel.boolean_check(shape)
     checks.append(Check("self_intersection", si_ok, f"BRepAlgoAPI_Check with self-intersection test: {faults} fault(s)", float(faults)))
+    watch.lap("check self_intersection")
     solids = kernel.subshapes(shape, "solid")
     closed = len(solids) == 1 and kernel.is_closed(solids[0])
     checks.append(Check("one_closed_solid", closed, f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}", float(len(solids))))
+    watch.lap("check one_closed_solid")
     volume = kernel.volume_mm3(shape)
-    r = None if diameter_mm is None else 0.5 * diameter_mm
-    if centre is not None and r is not None:
+    if centre is not None:
+        r = 0.5 * centre.diameter_mm
         length = centre.curve.length_mm(20001) + centre.extension_mm
         expected = math.pi * r * r * length
         rel = volume / expected - 1
         checks.append(Check("volume", abs(rel) <= VOLUME_TOLERANCE, f"{volume:.3f} mm^3, pi r^2 L = {expected:.3f} mm^3 (L = {length:.3f} mm), {rel:+.2e}", volume))
     else:
         checks.append(Check("volume", None, f"{volume:.3f} mm^3; skipped: no centre curve or diameter", volume))
+    watch.lap("check volume")
 
     bend_r = bend_pos = None
-    if centre is not None and r is not None:
-        limit = r + margin_mm
+    if centre is not None:
+        limit = 0.5 * centre.diameter_mm + margin_mm
         bend_r, bend_pos = curvature_radius(centre.curve)
         checks.append(Check("curvature", bend_r > limit, f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r))
+        watch.lap("check curvature")
         pts, arc, _ = centre.points(1000)
         half, s1, s2 = global_radius(pts, arc)
         where = "no chord normal at both ends" if not math.isfinite(half) else f"between {s1:.1f} mm and {s2:.1f} mm along the rod"
         checks.append(Check("global_radius", half > limit, f"half the shortest double-normal chord {half:.3f} mm ({where}); needs > {limit:.3f} mm", half))
         if min_bend_radius_mm is not None:
             checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
+        watch.lap("check global_radius")
     else:
         checks.append(Check("curvature", None, "skipped: no centre curve"))
         checks.append(Check("global_radius", None, "skipped: no centre curve"))
@@ -314,15 +347,26 @@ def run_checks(
 
     if tessellation is None:
         tessellation = kernel.tessellate(shape, MESH_LINEAR_DEFLECTION_MM, MESH_ANGULAR_DEFLECTION_RAD)
-    mesh, clearance = mesh_checks(*tessellation, centre if r is not None else None, margin_mm)
-    checks += mesh
+        watch.lap("tessellate")
+    manifold_check, tube = mesh_manifold(*tessellation)
+    checks.append(manifold_check)
+    watch.lap("check mesh_manifold")
+    clearance = None
+    if tube is None:
+        checks.append(Check("mesh_overlap", None, "skipped: the mesh is not a manifold"))
+    elif centre is None:
+        checks.append(Check("mesh_overlap", None, "skipped: no centre curve"))
+    else:
+        overlap_check, clearance = mesh_overlap(tube, centre)
+        checks.append(overlap_check)
+        watch.lap("check mesh_overlap")
     return CheckReport(name, tuple(checks), bend_r, bend_pos, clearance)
 
 
-def check_rod(rod: RodGeometry, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM, tessellation=None) -> CheckReport:
+def check_rod(rod: RodGeometry, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM, tessellation=None, timings=None) -> CheckReport:
     """All checks of a rod built by :func:`prebent_cad.cad.rod.build_rod`."""
     centre = Centre(rod.curve, rod.proximal_extension_mm, rod.diameter_mm)
-    return run_checks(rod.name, rod.solid, centre, diameter_mm=rod.diameter_mm, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm, tessellation=tessellation)
+    return run_checks(rod.name, rod.solid, centre, diameter_mm=rod.diameter_mm, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm, tessellation=tessellation, timings=timings)
 
 
 def check_solid(
