@@ -132,6 +132,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
                          "rms_mm": m.get("rms_mm"), "max_mm": m.get("max_mm"), "beyond": rid in beyond}
                         for rid, m in fit.items()],
             "beyond": sorted(beyond),
+            "max_deviation_mm": max((m.get("max_mm") or 0.0 for m in fit.values()), default=None),
             "views": _rel(out_dir, views),
             "curvature": _rel(out_dir, curv),
             "checks": checks,

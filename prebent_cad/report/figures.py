@@ -174,8 +174,13 @@ def cluster_views(name: str, aligned: dict[str, np.ndarray], curve_points: np.nd
     ``aligned``: member id -> (K, 3) mm in the rod frame; ``curve_points``: (M, 3) mm samples
     of the standard curve; members in ``beyond`` are drawn in red.
     """
-    fig = _figure(9.6, 4.6)
-    axes = fig.subplots(1, 3, width_ratios=[1, 1, 1.3])
+    every = np.vstack([curve_points, *aligned.values()])
+    extent = np.maximum(np.ptp(every, axis=0), 1.0)
+    # Equal scales in every view: panel widths follow the data's extents (z is the long axis).
+    ratios = [max(extent[i] / extent[j], 0.3) for _view, i, j in VIEWS]
+    ratios[2] = min(max(ratios[2], 1.0), 2.0) * 1.3
+    fig = _figure(min(3.2 * sum(ratios) + 1.5, 11.0), 4.8)
+    axes = fig.subplots(1, 3, width_ratios=ratios)
     for ax, (view, i, j) in zip(axes, VIEWS):
         for rid, pts in aligned.items():
             bad = rid in beyond
@@ -222,8 +227,8 @@ def curvature(name: str, s_mm: np.ndarray, kappa: np.ndarray, path: Path, *, min
             ax.annotate(f"{limit_label}: radius {limit_radius_mm:g} mm", (0.0, k_lim), xycoords=("axes fraction", "data"),
                         xytext=(4, 3), textcoords="offset points", color=BEYOND)
         else:
-            ax.text(0.01, 0.02, f"{limit_label}: 1/{limit_radius_mm:g} mm = {k_lim:.3f} /mm (off scale)",
-                    transform=ax.transAxes, color=BEYOND)
+            ax.text(0.01, 0.80, f"{limit_label} {limit_radius_mm:g} mm: κ = {k_lim:.3f} /mm, off scale",
+                    transform=ax.transAxes, color=BEYOND, va="top")
     ax.set_ylim(0, top)
     ax.set_xlim(s_mm[0], s_mm[-1])
     ax.set_xlabel("arc length s from the sacral end (mm)")
