@@ -10,14 +10,23 @@ from joblib import Parallel, delayed
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import squareform
 
-from .registration import dissimilarity
+from .registration import PreparedCurve, align_prepared, prepare_curve
 
 
-def _row_block(curves: Sequence[np.ndarray], rows: Sequence[int]) -> list[tuple[int, int, float]]:
+#: Sources aligned at once against one target (bounds the memory of a batch to ~100 MB).
+_BATCH = 256
+
+
+def _target_rows(prepared: Sequence[PreparedCurve], order: np.ndarray, rows: Sequence[int]):
+    """D of every pair (target = order[p], sources = order[p+1:]) for the given positions p."""
     out = []
-    for i in rows:
-        for j in range(i + 1, len(curves)):
-            out.append((i, j, dissimilarity(curves[i], curves[j]).rms_mm))
+    for p in rows:
+        target = prepared[order[p]]
+        later = order[p + 1:]
+        for b in range(0, len(later), _BATCH):
+            chunk = later[b: b + _BATCH]
+            _, rms = align_prepared(target, [prepared[q] for q in chunk])
+            out.extend((int(order[p]), int(q), float(d)) for q, d in zip(chunk, rms))
     return out
 
 
@@ -31,15 +40,21 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
     jobs : joblib workers (None: 1; -1: all cores). Run inside
         ``joblib.parallel_config(backend="dask")`` to spread it over a Dask cluster.
     progress : called with the number of pairs finished, block by block.
+
+    Each rod is resampled once; each target (the longer chord of a pair) is then aligned with
+    all its sources in one batch (:func:`prebent_cad.registration.align_prepared`).
     """
     n = len(curves)
-    curves = [np.ascontiguousarray(c, dtype=float) for c in curves]
-    # Interleave rows so that blocks have similar numbers of pairs.
-    blocks = max(1, min(n - 1, 4 * (jobs if jobs and jobs > 0 else 2)))
+    prepared = [prepare_curve(c) for c in curves]
+    # Targets in order of descending chord (ties: input order): every later rod is a source.
+    order = np.array(sorted(range(n), key=lambda i: (-prepared[i].chord_mm, i)), dtype=int)
+    workers = jobs if jobs and jobs > 0 else (1 if not jobs else -1)
+    blocks = max(1, min(n - 1, 8 * (2 if workers == -1 else workers)))
+    # Interleave target positions so that blocks hold similar numbers of pairs.
     rows = [list(range(b, n - 1, blocks)) for b in range(blocks)]
     matrix = np.zeros((n, n))
-    parallel = Parallel(n_jobs=jobs or 1, return_as="generator")
-    for result in parallel(delayed(_row_block)(curves, r) for r in rows):
+    parallel = Parallel(n_jobs=workers, return_as="generator")
+    for result in parallel(delayed(_target_rows)(prepared, order, r) for r in rows if r):
         for i, j, d in result:
             matrix[i, j] = matrix[j, i] = d
         if progress:

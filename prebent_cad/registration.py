@@ -121,6 +121,154 @@ def _residuals(source_moved: np.ndarray, target: np.ndarray) -> np.ndarray:
     return project_to_polyline(target, source_moved)[2]
 
 
+@dataclass(frozen=True)
+class PreparedCurve:
+    """A curve made ready for many alignments (built once per rod, reused for every pair).
+
+    All arrays are mm with the start point moved to the origin.
+    """
+
+    start: np.ndarray  #: (3,) the start point in the input frame
+    chord_mm: float
+    line: np.ndarray  #: (L, 3) the curve resampled at TARGET_STEP_MM, as a target polyline
+    mirrored: np.ndarray  #: (2L - 1, 3) the line and its reflection through the start
+    fine: np.ndarray  #: (F, 3) resampled at SOURCE_STEP_MM, as a source
+    coarse: np.ndarray  #: (C, 3) resampled at COARSE_STEP_MM, for the search over starts
+
+
+#: Step mm of the target polyline (closest points are taken on its segments).
+TARGET_STEP_MM = 0.5
+#: Step mm of the source points used to search the starting rotations.
+COARSE_STEP_MM = 6.0
+
+
+def prepare_curve(curve: np.ndarray) -> PreparedCurve:
+    """Resample an ordered curve (N, 3) mm for :func:`align_prepared`."""
+    curve = _prepare(curve)
+    rel = curve - curve[0]
+    line = resample(rel, TARGET_STEP_MM)
+    return PreparedCurve(curve[0].copy(), chord_length(curve), line, _mirrored(line, np.zeros(3)),
+                         resample(rel, SOURCE_STEP_MM), resample(rel, COARSE_STEP_MM))
+
+
+def _pad(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack (m_j, 3) arrays into (J, m, 3), padding with each array's last point; weights (J, m)."""
+    m = max(len(a) for a in arrays)
+    out = np.empty((len(arrays), m, 3))
+    weight = np.zeros((len(arrays), m))
+    for j, a in enumerate(arrays):
+        out[j, : len(a)] = a
+        out[j, len(a):] = a[-1]
+        weight[j, : len(a)] = 1.0 / len(a)
+    return out, weight
+
+
+def _closest_batch(line: np.ndarray, tree: cKDTree, points: np.ndarray):
+    """Closest points on a polyline (L, 3) to points (J, m, 3), on its segments.
+
+    Returns the foot points (J, m, 3) and the unit directions of their segments (J, m, 3),
+    zero where the foot is an end of the polyline (there the whole distance counts).
+    """
+    flat = points.reshape(-1, 3)
+    s, foot, _ = project_to_polyline(line, flat, tree)
+    seg = np.clip(np.searchsorted(tree.arc_mm, s, side="right") - 1, 0, len(line) - 2)
+    direction = line[seg + 1] - line[seg]
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+    at_end = (s <= 0.0) | (s >= tree.arc_mm[-1])
+    direction[at_end] = 0.0
+    return foot.reshape(points.shape), direction.reshape(points.shape)
+
+
+class _LineTree(cKDTree):
+    """A KD-tree of a polyline's vertices that also keeps their arc lengths (mm)."""
+
+    def __init__(self, line: np.ndarray):
+        super().__init__(line)
+        self.arc_mm = arc_length(line)
+
+
+def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Rotations (J, 3, 3) about the origin minimising sum w |R src - dst|^2 per row."""
+    h = np.einsum("jm,jmk,jml->jkl", weight, src, dst)
+    u, _, vt = np.linalg.svd(h)
+    fix = np.ones((len(h), 3))
+    fix[:, 2] = np.where(np.linalg.det(u) * np.linalg.det(vt) < 0, -1.0, 1.0)  # no reflections
+    return np.einsum("jkl,jk,jmk->jlm", vt, fix, u)  # V diag(1, 1, d) U^T
+
+
+def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    return np.einsum("jkl,jml->jmk", rotation, points)
+
+
+def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple[np.ndarray, np.ndarray]:
+    """Align many sources onto one target, start points coincident (direct form, batched).
+
+    The starting rotations (see :func:`_initial_rotations`) get two rounds of rotation-only ICP
+    on the coarse source points; the best goes on for six more and is then polished on the fine points by Gauss-Newton on
+    the point-to-segment distances (which converges to the same minimum as ICP, quadratically),
+    with correspondences on the target and its reflection through the start point, as in the
+    method's mirrored ICP.
+
+    Returns
+    -------
+    rotations : (J, 3, 3) about the common start point.
+    rms_mm : (J,) D_rms of each source against the target polyline.
+    """
+    line, mirrored = target.line, target.mirrored
+    mirrored_tree, line_tree = _LineTree(mirrored), _LineTree(line)
+    coarse, w_coarse = _pad([s.coarse for s in sources])
+    fine, w_fine = _pad([s.fine for s in sources])
+    starts = [np.stack(r) for r in zip(*[_initial_rotations(s.fine, line) for s in sources])]
+
+    def icp(rotation, iterations):
+        for _ in range(iterations):
+            foot, _ = _closest_batch(mirrored, mirrored_tree, _rotate(coarse, rotation))
+            rotation = _kabsch_batch(coarse, foot, w_coarse)
+        return rotation
+
+    def coarse_rms(rotation):
+        # Scored against the target alone: against the merged target, a source laid along the
+        # reflected copy scores as well as one laid along the target itself.
+        moved = _rotate(coarse, rotation)
+        foot, _ = _closest_batch(line, line_tree, moved)
+        return np.sqrt(np.einsum("jm,jm->j", w_coarse, np.sum((moved - foot) ** 2, -1)))
+
+    # Each start gets two ICP rounds; the best start per pair goes on.
+    candidates = [icp(r, 2) for r in starts]
+    scores = np.stack([coarse_rms(r) for r in candidates])  # (starts, J)
+    rotation = np.stack(candidates)[np.argmin(scores, axis=0), np.arange(len(sources))]
+    rotation = icp(rotation, 6)
+    for _ in range(20):
+        x = _rotate(fine, rotation)
+        foot, tangent = _closest_batch(mirrored, mirrored_tree, x)
+        # Point-to-segment residual r = (I - t t^T)(x - foot); for a small rotation omega,
+        # d x = omega cross x. Normal equations: A = sum w (|x|^2 I - x x^T - c c^T) with
+        # c = x cross t, and b = -sum w (x cross r).
+        e = x - foot
+        r = e - tangent * np.sum(e * tangent, axis=-1)[..., None]
+        c = np.cross(x, tangent)
+        xx = np.einsum("jm,jmk,jmk->j", w_fine, x, x)
+        a = (xx[:, None, None] * np.eye(3) - np.einsum("jm,jmk,jml->jkl", w_fine, x, x)
+             - np.einsum("jm,jmk,jml->jkl", w_fine, c, c) + 1e-12 * np.eye(3))
+        b = -np.einsum("jm,jmk->jk", w_fine, np.cross(x, r))
+        omega = np.linalg.solve(a, b[..., None])[..., 0]
+        rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
+        if np.max(np.abs(omega)) < 1e-10:
+            break
+    x = _rotate(fine, rotation)
+    # D against the target alone (the mirrored copy removed)
+    foot, _ = _closest_batch(line, line_tree, x)
+    rms = np.sqrt(np.einsum("jm,jm->j", w_fine, np.sum((x - foot) ** 2, -1)))
+    return rotation, rms
+
+
+def _rotvec_matrices(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrices (J, 3, 3) of rotation vectors (J, 3) (Rodrigues)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(omega).as_matrix().reshape(len(omega), 3, 3)
+
+
 def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Best rotation of ``source`` about its start point onto ``target`` (start points coincident).
 
@@ -131,22 +279,11 @@ def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
     Returns
     -------
     rotation (3, 3), translation (3,) such that x -> R x + t maps the source onto the target
-    (t = p1_T - R p1_S), and the number of ICP iterations of the best start.
+    (t = p1_T - R p1_S), and 0 (iterations are not counted in the batched form).
     """
-    source, target = _prepare(source), _prepare(target)
-    s0, t0 = source[0], target[0]
-    src = resample(source, SOURCE_STEP_MM) - s0
-    tgt = target - t0
-    match_line = _mirrored(tgt, np.zeros(3))
-    tree = cKDTree(match_line)
-    best = None
-    for r0 in _initial_rotations(src, tgt):
-        rotation, iterations = _icp_direct(src, match_line, tree, r0)
-        rms = float(np.sqrt(np.mean(_residuals(src @ rotation.T, tgt) ** 2)))
-        if best is None or rms < best[0] - 1e-12:
-            best = (rms, rotation, iterations)
-    _, rotation, iterations = best
-    return rotation, t0 - rotation @ s0, iterations
+    s, t = prepare_curve(source), prepare_curve(target)
+    rotation, _ = align_prepared(t, [s])
+    return rotation[0], t.start - rotation[0] @ s.start, 0
 
 
 def align_mirrored(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -159,6 +296,7 @@ def align_mirrored(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, 
     """
     source, target = _prepare(source), _prepare(target)
     t0 = target[0]
+    target = resample(target - t0, TARGET_STEP_MM) + t0  # the same target polyline as the direct form
     src = resample(source, SOURCE_STEP_MM) - source[0] + t0
     q_source = np.concatenate([src, 2.0 * t0 - src])
     q_target = _mirrored(target, t0)
@@ -202,7 +340,7 @@ def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Di
     source, target, target_index = _order_pair(a, b)
     align = {"direct": align_direct, "mirrored": align_mirrored}[method]
     rotation, translation, iterations = align(source, target)
-    src = resample(source, SOURCE_STEP_MM)
-    d = _residuals(src @ rotation.T + translation, target)
+    tgt = resample(target - target[0], TARGET_STEP_MM) + target[0]
+    d = _residuals(resample(source, SOURCE_STEP_MM) @ rotation.T + translation, tgt)
     return Dissimilarity(float(np.sqrt(np.mean(d**2))), float(d.max()), target_index,
                          rotation, translation, iterations)
