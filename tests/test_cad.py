@@ -365,3 +365,43 @@ def test_check_path_bad_input(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"name": "B", "degree": 3}))
     with pytest.raises(StudyError, match="knots|missing"):
         check_path(tmp_path / "bad.json")
+
+
+# ------------------------------------------------------------------------------------------
+# Why corrected Frenet, degenerate input, sweep failure
+# ------------------------------------------------------------------------------------------
+
+
+def test_pure_frenet_is_short_and_still_called_valid_corrected_frenet_is_exact():
+    curve = s_rod()
+    rod = build_rod(curve, DIAMETER_MM)
+    expected = math.pi * (DIAMETER_MM / 2) ** 2 * curve.length_mm(20001)
+    frenet = kernel.sweep_circle(rod.centre_wire, curve(0.0), curve(0.0, 1), DIAMETER_MM / 2, mode="frenet")
+    assert kernel.analyzer_valid(frenet)  # the analyzer does not notice ...
+    assert kernel.volume_mm3(frenet) / expected - 1 < -0.01  # ... that it is several % short
+    assert abs(kernel.volume_mm3(rod.solid) / expected - 1) < 1e-6
+
+
+def test_degenerate_curve_is_bad_input():
+    knots = np.r_[[0.0] * 3, np.linspace(0.0, 1.0, 3), [1.0] * 3]
+    with pytest.raises(StudyError, match="degenerate"):
+        rod_solid(StandardCurve(3, knots, np.zeros((5, 3)), (0.0, 1.0), "D"), DIAMETER_MM)
+
+
+def test_sweep_failure_gives_a_failed_report_and_no_files(tmp_path, monkeypatch):
+    def fail(*args, **kwargs):
+        raise kernel.SweepError("pipe-shell sweep failed")
+
+    monkeypatch.setattr(kernel, "sweep_circle", fail)
+    report = export_standard_rod(fold_rod(), tmp_path, diameter_mm=DIAMETER_MM, epoch=0)
+    checks = by_name(report)
+    assert not report.passed and checks["sweep"].passed is False and checks["curvature"].passed is False
+    assert not list(tmp_path.iterdir())
+
+
+def test_check_command_json_on_step_is_clean(tmp_path, capfd):
+    export_standard_rod(s_rod(), tmp_path, diameter_mm=DIAMETER_MM, epoch=0)
+    capfd.readouterr()
+    assert check_command(tmp_path / "S1.step", as_json=True) == 0
+    out = capfd.readouterr().out  # also what OCCT itself might print to the process's stdout
+    assert json.loads(out)["passed"] is True

@@ -363,6 +363,20 @@ def run_checks(
     return CheckReport(name, tuple(checks), bend_r, bend_pos, clearance)
 
 
+def sweep_failure_report(name: str, centre: Centre, reason: str, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM) -> CheckReport:
+    """Report for a rod whose solid could not be built: a failed ``sweep`` check and the
+    curve-based checks (which usually say why: a fold tighter than the rod radius)."""
+    limit = 0.5 * centre.diameter_mm + margin_mm
+    bend_r, bend_pos = curvature_radius(centre.curve)
+    checks = [
+        Check("sweep", False, f"no solid: {reason}"),
+        Check("curvature", bend_r > limit, f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r),
+    ]
+    if min_bend_radius_mm is not None:
+        checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
+    return CheckReport(name, tuple(checks), bend_r, bend_pos, None)
+
+
 def check_rod(rod: RodGeometry, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM, tessellation=None, timings=None) -> CheckReport:
     """All checks of a rod built by :func:`prebent_cad.cad.rod.build_rod`."""
     centre = Centre(rod.curve, rod.proximal_extension_mm, rod.diameter_mm)

@@ -24,8 +24,17 @@ from .. import __version__
 from ..bspline import StandardCurve
 from ..errors import StudyError
 from . import kernel
-from .checks import DEFAULT_MARGIN_MM, MESH_ANGULAR_DEFLECTION_RAD, MESH_LINEAR_DEFLECTION_MM, Centre, CheckReport, check_rod, run_checks
-from .rod import CurveLike, RodGeometry, as_curve, build_rod
+from .checks import (
+    DEFAULT_MARGIN_MM,
+    MESH_ANGULAR_DEFLECTION_RAD,
+    MESH_LINEAR_DEFLECTION_MM,
+    Centre,
+    CheckReport,
+    check_rod,
+    run_checks,
+    sweep_failure_report,
+)
+from .rod import CurveLike, RodGeometry, as_curve, build_rod, rod_diameter
 
 StepSchemaName = Literal["AP242", "AP214"]
 AUTHOR = "prebent-cad"
@@ -132,12 +141,17 @@ def export_standard_rod(
     exact centre curve as a wire beside the solid), ``<curve.name>.stl`` (mm) and
     ``<curve.name>.glb`` (m) into ``out_dir`` — also when a check fails, so that reviewers can
     look; ``report.passed`` says whether the rod may be released. ``epoch``: STEP header time
-    (Unix seconds), default ``SOURCE_DATE_EPOCH`` or 0.
+    (Unix seconds), default ``SOURCE_DATE_EPOCH`` or 0. If the kernel cannot sweep the rod at
+    all, nothing is written and the report has a failed ``sweep`` check.
     """
     c = as_curve(curve)
     if not c.name:
         raise StudyError(None, "name", "a standard rod needs a name for its files")
-    rod = build_rod(c, diameter_mm, proximal_extension_mm=proximal_extension_mm)
+    try:
+        rod = build_rod(c, diameter_mm, proximal_extension_mm=proximal_extension_mm)
+    except kernel.SweepError as exc:  # nothing to write; the report says why
+        centre = Centre(c, float(proximal_extension_mm), rod_diameter(c, diameter_mm))
+        return sweep_failure_report(c.name, centre, str(exc), min_bend_radius_mm=min_bend_radius_mm)
     return export_rod(rod, out_dir, step_schema=step_schema, epoch=epoch, min_bend_radius_mm=min_bend_radius_mm)
 
 

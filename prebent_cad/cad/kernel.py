@@ -21,7 +21,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -48,6 +48,7 @@ from OCP.IFSelect import IFSelect_ReturnStatus
 from OCP.Interface import Interface_Static
 from OCP.Message import Message, Message_Gravity
 from OCP.STEPCAFControl import STEPCAFControl_Reader, STEPCAFControl_Writer
+from OCP.Standard import Standard_Failure
 from OCP.StepRepr import StepRepr_NextAssemblyUsageOccurrence
 from OCP.STEPControl import STEPControl_Controller, STEPControl_StepModelType
 from OCP.TCollection import TCollection_ExtendedString, TCollection_HAsciiString
@@ -179,24 +180,40 @@ def wire_from_edges(edges: Sequence[TopoDS_Shape]) -> TopoDS_Shape:
 # --------------------------------------------------------------------------------------------
 
 
-def sweep_circle(spine_wire: TopoDS_Shape, start_mm: Sequence[float], tangent: Sequence[float], radius_mm: float) -> TopoDS_Shape:
-    """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` in corrected-Frenet mode.
+class SweepError(RuntimeError):
+    """The kernel could not sweep the rod's cross-section along its centre curve."""
+
+
+def sweep_circle(
+    spine_wire: TopoDS_Shape,
+    start_mm: Sequence[float],
+    tangent: Sequence[float],
+    radius_mm: float,
+    *,
+    mode: Literal["corrected_frenet", "frenet"] = "corrected_frenet",
+) -> TopoDS_Shape:
+    """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` (corrected-Frenet mode).
 
     The circle lies in the plane through ``start_mm`` normal to ``tangent`` (the spine's start
-    tangent). ``SetMode(False)`` selects ``GeomFill_IsCorrectedFrenet``; pure Frenet flips the
-    frame at the inflection of an S-shaped rod and gives a solid several % short in volume.
+    tangent). ``SetMode(False)`` selects ``GeomFill_IsCorrectedFrenet``. ``mode="frenet"``
+    (``SetMode(True)``) exists only to show why not: the Frenet frame turns over at the
+    inflection of an S-shaped rod and the solid comes out several % short in volume, while
+    ``BRepCheck_Analyzer`` still calls it valid (tests/test_cad.py). Raises ``SweepError``.
     """
     t = np.asarray(tangent, dtype=float)
     circle = gp_Circ(gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t)))), float(radius_mm))
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
-    pipe.SetMode(False)
+    pipe.SetMode(mode == "frenet")
     pipe.Add(profile, False, False)
-    pipe.Build()
+    try:
+        pipe.Build()
+    except Standard_Failure as exc:
+        raise SweepError(f"pipe-shell sweep failed: {exc}") from exc
     if not pipe.IsDone():
-        raise RuntimeError("pipe-shell sweep failed")
+        raise SweepError("pipe-shell sweep failed")
     if not pipe.MakeSolid():
-        raise RuntimeError("pipe-shell sweep did not close into a solid")
+        raise SweepError("pipe-shell sweep did not close into a solid")
     return pipe.Shape()
 
 

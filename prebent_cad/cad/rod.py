@@ -73,6 +73,14 @@ def rod_diameter(curve: StandardCurve, diameter_mm: float | None) -> float:
     return d
 
 
+def _check_regular(curve: StandardCurve, samples: int = 2001) -> None:
+    """The centre curve must be regular (non-zero tangent everywhere) to be swept; OCCT may crash otherwise."""
+    speed = np.linalg.norm(curve(np.linspace(*curve.domain, samples), 1), axis=1)
+    length = curve.length_mm(samples)
+    if not (length > 1e-3 and speed.min() > 1e-9 * max(length, 1.0)):
+        raise StudyError(curve.name or None, "control_points", f"degenerate centre curve (length {length:.3g} mm, a zero tangent): cannot sweep a rod along it")
+
+
 def kernel_curves(curve: StandardCurve):
     """(unclamped ``Geom_BSplineCurve`` on the full knot vector, exact clamped copy on the domain)."""
     raw = kernel.bspline_curve(curve.control_points, curve.knots, curve.degree)
@@ -91,6 +99,7 @@ def build_rod(curve: CurveLike, diameter_mm: float | None = None, *, proximal_ex
     ext = float(proximal_extension_mm)
     if not (math.isfinite(ext) and ext >= 0):
         raise ValueError(f"proximal_extension_mm must be zero or positive, got {proximal_extension_mm!r}")
+    _check_regular(c)
     raw, clamped = kernel_curves(c)
     t0, t1 = c.domain
     edges = [kernel.edge_from_curve(clamped)]
