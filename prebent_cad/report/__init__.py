@@ -32,43 +32,46 @@ def write_report(out_dir: Path, summary: dict) -> Path:
     linkage.csv, intervals/ or centrelines/, standard_rods/) are read from ``out_dir``.
     A missing or malformed input raises StudyError naming the file and field.
     """
-    out_dir = Path(out_dir)
+    return _write(Path(out_dir), summary)[0]
+
+
+def _write(out_dir: Path, summary: dict) -> tuple[Path, list[str]]:
+    """The page and the figures written (paths relative to OUT)."""
     inputs = load_inputs(out_dir, summary)
     fig_dir = out_dir / FIGURES
     fig_dir.mkdir(parents=True, exist_ok=True)
     context = _context(out_dir, inputs, fig_dir)
     page = out_dir / REPORT
     page.write_text(html.render(context), encoding="utf-8", newline="\n")
-    return page
+    return page, context["written"]
 
 
 def rebuild_report(out_dir: Path) -> Path:
     """Rebuild report.html and figures/ of an existing output folder without recomputing.
 
-    Figures a previous report wrote that this one does not are removed, and summary.json's
-    ``files`` list is brought up to date so that ``prebent run --force`` keeps cleaning up.
-    Raises StudyError when OUT or one of its files is missing or malformed.
+    Figures the previous report wrote (listed in summary.json's ``files``) that this one does not
+    are removed; files the tool did not write are kept. The ``files`` list is brought up to date
+    so that ``prebent run --force`` keeps cleaning up. Raises StudyError when OUT or one of its
+    files is missing or malformed.
     """
     out_dir = Path(out_dir)
     summary = read_summary(out_dir)
-    before = {p.relative_to(out_dir).as_posix() for p in (out_dir / FIGURES).glob("*.png")}
-    page = write_report(out_dir, summary)
-    after = set(_written(out_dir))
-    for rel in sorted(before - after):
-        (out_dir / rel).unlink()
     files = summary.get("files")
+    listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
+    before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
+    page, written = _write(out_dir, summary)
+    after = set(written)
+    for rel in sorted(before - after):
+        stale = out_dir / rel
+        if stale.is_file() and out_dir.resolve() in stale.resolve().parents:
+            stale.unlink()
     if isinstance(files, list):
-        new = sorted((set(f for f in files if isinstance(f, str) and not f.startswith(FIGURES + "/"))
-                      | after | {REPORT}))
+        new = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
         if new != files:
             summary["files"] = new
             (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n",
                                                   encoding="utf-8")
     return page
-
-
-def _written(out_dir: Path) -> list[str]:
-    return sorted(p.relative_to(out_dir).as_posix() for p in (out_dir / FIGURES).glob("*.png"))
 
 
 def _rel(out_dir: Path, path: Path) -> str:
@@ -144,7 +147,10 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     clusters = [{"number": c["cluster"], "colour": figures.cluster_colour(c["cluster"]),
                  "members": c["members"], "standard_rod": c.get("standard_rod")} for c in s["clusters"]]
     assembly = "standard_rods.step" if (out_dir / "standard_rods.step").is_file() else None
+    written = [_rel(out_dir, p) for p in figs.values()]
+    written += [r[k] for r in standard for k in ("views", "curvature")]
     return {
+        "written": sorted(written),
         "title": f"prebent-cad design review: {s['study'].get('name') or s['study'].get('file', '')}",
         "tool": s.get("tool", "prebent-cad"),
         "version": s.get("version", ""),

@@ -1,0 +1,179 @@
+"""prebent_cad.report: the demo's report.html and figures, rebuilding, determinism, bad OUT folders."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+
+import prebent_cad
+from prebent_cad.errors import StudyError
+from prebent_cad.report import rebuild_report, write_report
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "fixtures" / "demo" / "study.toml"
+STUDY_FIGURES = ["figures/dendrogram.png", "figures/dissimilarity.png", "figures/planarity.png",
+                 "figures/rods_vs_tolerance.png"]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "out"
+    result = prebent_cad.run_study(DEMO, out, report=True)
+    return result
+
+
+class _Refs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs: list[tuple[str, str]] = []
+        self.ids: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        for key in ("src", "href"):
+            if a.get(key):
+                self.refs.append((tag, a[key]))
+        if a.get("id"):
+            self.ids.append(a["id"])
+
+
+def _refs(page: str) -> _Refs:
+    p = _Refs()
+    p.feed(page)
+    return p
+
+
+def test_report_written_by_run_study(demo):
+    out = demo.out
+    page = (out / "report.html").read_text(encoding="utf-8")
+    names = sorted(demo.summary["standard_rods"])
+    expected = STUDY_FIGURES + [f"figures/{n}_{k}.png" for n in names for k in ("curvature", "views")]
+    for rel in expected:
+        data = (out / rel).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, rel
+    files = json.loads((out / "summary.json").read_text())["files"]
+    assert "report.html" in files and set(expected) <= set(files)
+    assert sorted(p.relative_to(out).as_posix() for p in (out / "figures").iterdir()) == sorted(expected)
+    assert 'id="verdict"' in page
+    for n in names:
+        assert f'id="viewer-{n}"' in page and f'id="mesh-{n}"' in page
+        assert f'href="standard_rods/{n}.step"' in page and f'href="standard_rods/{n}.stl"' in page
+        assert f'href="standard_rods/{n}.glb"' in page
+
+
+def test_html_is_offline(demo):
+    page = (demo.out / "report.html").read_text(encoding="utf-8")
+    assert re.findall(r"(?i)(?:https?:)?//[a-z0-9.-]+\.[a-z]{2,}", page) == []
+    assert "http://" not in page and "https://" not in page
+    for tag, ref in _refs(page).refs:
+        assert not re.match(r"(?i)[a-z][a-z0-9+.-]*:", ref), (tag, ref)  # relative links only
+        if not ref.startswith("#"):
+            assert (demo.out / ref).is_file(), ref
+    p = _refs(page)
+    for tag, ref in p.refs:
+        if ref.startswith("#"):
+            assert ref[1:] in p.ids, ref
+    assert "<script src" not in page and "<link" not in page
+
+
+def test_verdict_and_tables(demo):
+    page = (demo.out / "report.html").read_text(encoding="utf-8")
+    if demo.checks_passed:
+        assert f"All {len(demo.summary['standard_rods'])} standard rods released" in page
+    else:
+        assert "CHECKS FAILED" in page
+    assert page.count("<table class=\"data checks\">") == len(demo.summary["standard_rods"])
+    for name, rod in demo.summary["standard_rods"].items():
+        for rid, m in rod["members_fit"].items():
+            assert f"<td>{rid}</td>" in page
+            assert f"{m['max_mm']:.3f}" in page
+    assert demo.summary["version"] in page and demo.summary["study"]["name"] in page
+
+
+def test_rebuild_is_byte_identical(demo, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    before = {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    (out / "figures" / "planarity.png").unlink()
+    (out / "report.html").write_text("stale")
+    assert rebuild_report(out) == out / "report.html"
+    after = {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after.keys() == before.keys()
+    assert [k for k in before if before[k] != after[k]] == []
+
+
+def test_rebuild_removes_only_its_stale_figures(demo, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    summary = json.loads((out / "summary.json").read_text())
+    summary["files"].append("figures/S9_views.png")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    (out / "figures" / "S9_views.png").write_bytes(b"old")
+    (out / "figures" / "mine.png").write_bytes(b"user's")
+    rebuild_report(out)
+    assert not (out / "figures" / "S9_views.png").exists()
+    assert (out / "figures" / "mine.png").read_bytes() == b"user's"
+    assert "figures/S9_views.png" not in json.loads((out / "summary.json").read_text())["files"]
+
+
+def test_beyond_tolerance_highlighted(demo, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    summary = json.loads((out / "summary.json").read_text())
+    name = sorted(summary["standard_rods"])[0]
+    rid = summary["standard_rods"][name]["members"][0]
+    summary["standard_rods"][name]["members_fit"][rid]["beyond_tolerance"] = True
+    write_report(out, summary)
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert f'<tr class="beyond"><td>{rid}</td>' in page
+    assert "deviate beyond the" in page
+
+
+def test_zero_standard_rods(tmp_path):
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True)
+    assert result.summary["standard_rods"] == {}
+    page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
+    assert "No standard rods" in page and "<canvas" not in page
+    assert sorted(p.name for p in (tmp_path / "out" / "figures").iterdir()) == sorted(Path(f).name for f in STUDY_FIGURES)
+
+
+def test_without_cad(tmp_path):
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", cad=False, report=True)
+    page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
+    assert result.summary["standard_rods"]
+    assert "CAD checks not run" in page and "<canvas" not in page
+
+
+@pytest.mark.parametrize("damage, field", [
+    (lambda out: shutil.rmtree(out), None),
+    (lambda out: (out / "summary.json").unlink(), "summary.json"),
+    (lambda out: (out / "summary.json").write_text("{not json"), "summary.json"),
+    (lambda out: (out / "summary.json").write_text('{"rods": {}}'), "summary.json"),
+    (lambda out: (out / "dissimilarity.csv").unlink(), "dissimilarity.csv"),
+    (lambda out: (out / "linkage.csv").write_text("a,b\n"), "linkage.csv"),
+    (lambda out: (out / "standard_rods" / "S1.json").write_text("[]"), "S1.json"),
+])
+def test_rebuild_bad_out(demo, tmp_path, damage, field):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    damage(out)
+    with pytest.raises(StudyError) as exc:
+        rebuild_report(out)
+    assert field is None or field in str(exc.value)
+
+
+def test_cli_report(demo, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    exe = Path(sys.executable).with_name("prebent")
+    ok = subprocess.run([str(exe), "report", str(out)], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    bad = subprocess.run([str(exe), "report", str(tmp_path / "missing")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "missing" in bad.stderr
