@@ -99,21 +99,24 @@ def project_to_polyline(polyline: np.ndarray, points: np.ndarray, tree: cKDTree 
     points = np.atleast_2d(np.asarray(points, dtype=float))
     m = len(polyline)
     tree = tree or cKDTree(polyline)
-    k = min(3, m)
+    k = min(2, m)
     _, idx = tree.query(points, k=k)
     idx = idx.reshape(len(points), k)
-    # segments i..i+1 adjacent to each candidate vertex
+    # segments i-1..i and i..i+1 next to each candidate vertex
     seg = np.concatenate([idx - 1, idx], axis=1).clip(0, m - 2)
     a = polyline[seg]
     ab = polyline[seg + 1] - a
-    denom = np.maximum(np.einsum("nkj,nkj->nk", ab, ab), 1e-300)
-    u = np.clip(np.einsum("nkj,nkj->nk", points[:, None, :] - a, ab) / denom, 0.0, 1.0)
-    cand = a + u[..., None] * ab
-    d2 = np.einsum("nkj,nkj->nk", cand - points[:, None, :], cand - points[:, None, :])
+    ap = points[:, None, :] - a
+    denom = np.maximum((ab * ab).sum(-1), 1e-300)
+    u = np.clip((ap * ab).sum(-1) / denom, 0.0, 1.0)
+    off = ap - u[..., None] * ab
+    d2 = (off * off).sum(-1)
     best = np.argmin(d2, axis=1)
     rows = np.arange(len(points))
-    foot = cand[rows, best]
-    s_vertex = arc_length(polyline)
+    foot = a[rows, best] + u[rows, best][:, None] * ab[rows, best]
+    s_vertex = getattr(tree, "arc_mm", None)
+    if s_vertex is None:
+        s_vertex = arc_length(polyline)
     seg_best = seg[rows, best]
     s = s_vertex[seg_best] + u[rows, best] * (s_vertex[seg_best + 1] - s_vertex[seg_best])
     return s, foot, np.sqrt(d2[rows, best])

@@ -253,7 +253,7 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
         b = -np.einsum("jm,jmk->jk", w_fine, np.cross(x, r))
         omega = np.linalg.solve(a, b[..., None])[..., 0]
         rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
-        if np.max(np.abs(omega)) < 1e-10:
+        if np.max(np.abs(omega)) < 1e-9:  # D is stationary here: its error is ~|omega|^2
             break
     x = _rotate(fine, rotation)
     # D against the target alone (the mirrored copy removed)
@@ -338,8 +338,15 @@ def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Di
     """
     a, b = _prepare(a), _prepare(b)
     source, target, target_index = _order_pair(a, b)
-    align = {"direct": align_direct, "mirrored": align_mirrored}[method]
-    rotation, translation, iterations = align(source, target)
+    if method == "direct":
+        s, t = prepare_curve(source), prepare_curve(target)
+        rotations, _ = align_prepared(t, [s])
+        rotation, iterations = rotations[0], 0
+        translation = t.start - rotation @ s.start
+    elif method == "mirrored":
+        rotation, translation, iterations = align_mirrored(source, target)
+    else:
+        raise ValueError(f"method must be 'direct' or 'mirrored', got {method!r}")
     tgt = resample(target - target[0], TARGET_STEP_MM) + target[0]
     d = _residuals(resample(source, SOURCE_STEP_MM) @ rotation.T + translation, tgt)
     return Dissimilarity(float(np.sqrt(np.mean(d**2))), float(d.max()), target_index,

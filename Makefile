@@ -1,0 +1,34 @@
+# Two commands for a fresh machine with Python 3.11:  make demo  and  make test.
+# Both create (or reuse) .venv and install the project with what it needs.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+
+.PHONY: demo test test-fast bench cadquery-test clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[cad,test]'
+	touch $@
+
+demo: $(BIN)/.installed  ## run the bundled demo study into ./prebent-out
+	$(BIN)/prebent run --force
+
+test: $(BIN)/.installed  ## the whole test suite (the browser test needs Debian's chromium)
+	$(BIN)/python -m pytest
+
+test-fast: $(BIN)/.installed  ## everything but the tests marked slow
+	$(BIN)/python -m pytest -m 'not slow'
+
+bench: $(BIN)/.installed  ## the benchmarks whose figures are in the README
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'
+	$(BIN)/python benchmarks/bench_dissimilarity.py
+	$(BIN)/python benchmarks/bench_centreline.py
+	$(BIN)/python benchmarks/bench_cad.py
+
+cadquery-test:  ## the CadQuery plugin, in its own environment (.venv-cq)
+	bash .ci/cadquery.sh
+
+clean:
+	rm -rf $(VENV) .venv-cq prebent-out .pytest_cache
