@@ -405,3 +405,20 @@ def test_check_command_json_on_step_is_clean(tmp_path, capfd):
     assert check_command(tmp_path / "S1.step", as_json=True) == 0
     out = capfd.readouterr().out  # also what OCCT itself might print to the process's stdout
     assert json.loads(out)["passed"] is True
+
+
+def test_report_summary_names_rod_and_failures(fold_report, good_report):
+    assert good_report.summary() == "S1: pass"
+    assert fold_report.summary().startswith("FOLD: FAIL ") and "curvature" in fold_report.summary()
+
+
+def test_kernel_is_the_only_module_importing_ocp():
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "prebent_cad"
+    offenders = [
+        str(p.relative_to(root))
+        for p in root.rglob("*.py")
+        if p.name != "kernel.py" and re.search(r"^\s*(from|import)\s+OCP\b", p.read_text(encoding="utf-8"), re.M)
+    ]
+    assert offenders == []

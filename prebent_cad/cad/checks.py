@@ -66,6 +66,11 @@ class CheckReport:
     def failures(self) -> list[Check]:
         return [c for c in self.checks if c.passed is False]
 
+    def summary(self) -> str:
+        """One line: ``S1: pass`` or ``S1: FAIL curvature, self_intersection``."""
+        failed = [c.name for c in self.failures]
+        return f"{self.name or '?'}: " + ("pass" if not failed else "FAIL " + ", ".join(failed))
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able, deterministic content (floats to 6 significant digits)."""
 
@@ -334,8 +339,11 @@ def run_checks(
         watch.lap("check curvature")
         pts, arc, _ = centre.points(1000)
         half, s1, s2 = global_radius(pts, arc)
-        where = "no chord normal at both ends" if not math.isfinite(half) else f"between {s1:.1f} mm and {s2:.1f} mm along the rod"
-        checks.append(Check("global_radius", half > limit, f"half the shortest double-normal chord {half:.3f} mm ({where}); needs > {limit:.3f} mm", half))
+        if math.isfinite(half):
+            text = f"half the shortest double-normal chord {half:.3f} mm (between {s1:.1f} mm and {s2:.1f} mm along the rod); needs > {limit:.3f} mm"
+        else:
+            text = "no double-normal chord: the rod never comes back towards itself"
+        checks.append(Check("global_radius", half > limit, text, half))
         if min_bend_radius_mm is not None:
             checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
         watch.lap("check global_radius")
