@@ -91,7 +91,7 @@ def run(
 
     progress = _RichProgress(enabled=not _state["quiet"])
     result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
-                       jobs=jobs, progress=progress, report=_report_available())
+                       jobs=jobs, progress=progress)
     s = result.summary
     for w in result.warnings:
         err.print(f"[yellow]warning[/]: {w}")
@@ -106,12 +106,6 @@ def run(
                   f"{n_std} standard rods; {verdict}")
     out.print(f"results: {result.out}")
     raise typer.Exit(result.exit_code)
-
-
-def _report_available() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("prebent_cad.report") is not None
 
 
 @app.command()
