@@ -123,8 +123,8 @@ def rod_volume(centrelines_mm: Sequence[np.ndarray], *, diameter_mm: float = 5.5
                specks: int = 3, seed: int = 0) -> sitk.Image:
     """Voxelise flat-ended rods around centre polylines into a CT-like volume.
 
-    Each voxel takes the metal fraction of its cell (``supersample``³ sub-samples, partial
-    volume), the volume is blurred with a Gaussian point-spread function, Gaussian noise
+    Each voxel takes the metal fraction of its cell (``supersample``³ jittered sub-samples,
+    one per sub-cell: partial volume without the bias of a regular sub-grid), the volume is blurred with a Gaussian point-spread function, Gaussian noise
     is added and the values are clipped to [-1024, 3071] HU, as in 12-bit CT.
 
     Parameters
@@ -178,7 +178,8 @@ def rod_volume(centrelines_mm: Sequence[np.ndarray], *, diameter_mm: float = 5.5
         value = axis.inside(centres, tree).astype(np.float32)
         # Partial volume: supersample the voxels the surface may cross.
         bidx = ijk[boundary]
-        subpts = to_phys((bidx[:, None, :] + sub_offsets[None, :, :]).reshape(-1, 3))
+        jitter = rng.uniform(-0.5, 0.5, (len(bidx), len(sub_offsets), 3)) / supersample
+        subpts = to_phys((bidx[:, None, :] + sub_offsets[None, :, :] + jitter).reshape(-1, 3))
         value[boundary] = axis.inside(subpts, tree).reshape(len(bidx), -1).mean(axis=1)
         k, j, i = kji.T
         frac[k, j, i] = np.maximum(frac[k, j, i], value)
@@ -186,15 +187,16 @@ def rod_volume(centrelines_mm: Sequence[np.ndarray], *, diameter_mm: float = 5.5
     # Specks: tiny metal balls away from the rods (binary, the blur makes them round).
     all_samples = np.concatenate([a.samples for a in axes])
     all_tree = cKDTree(all_samples)
+    speck_rng = np.random.default_rng([seed, 1])  # independent of the rods' jitter
     placed = 0
     while placed < specks:
-        p = all_samples[rng.integers(len(all_samples))] + rng.uniform(-1.0, 1.0, 3) * (margin_mm + 8.0)
+        p = all_samples[speck_rng.integers(len(all_samples))] + speck_rng.uniform(-1.0, 1.0, 3) * (margin_mm + 8.0)
         if all_tree.query(p)[0] < axes[0].radius_mm + 3.0:
             continue
         ijk = np.rint(((p - origin) @ direction) / spacing).astype(int)
         if np.any(ijk < 2) or np.any(ijk >= size - 2):
             continue
-        rad = rng.uniform(0.7, 1.1)
+        rad = speck_rng.uniform(0.9, 1.3)
         box = np.stack(np.meshgrid(*[np.arange(-3, 4)] * 3, indexing="ij"), -1).reshape(-1, 3) + ijk
         box = box[np.all((box >= 0) & (box < size), axis=1)]
         inside = np.linalg.norm(to_phys(box.astype(float)) - p, axis=1) <= rad

@@ -191,14 +191,14 @@ def expect_error(folder: Path, rods: list[dict], rod_field: str, words: str, **s
 def test_unreadable_mesh(tmp_path, short_mesh, other_mesh):
     (tmp_path / "bad.stl").write_bytes(b"solid x\nthis is not an stl\x00\xff" * 3)
     other_mesh.export(tmp_path / "ok.stl")
-    err = expect_error(tmp_path, short_pair("mesh", "bad.stl", "ok.stl"), "rods[id=A]", "mesh")
+    err = expect_error(tmp_path, short_pair("mesh", "bad.stl", "ok.stl"), "rods[id=A]", "not a valid mesh")
     assert err.file.endswith("bad.stl")
 
 
 def test_empty_mesh(tmp_path, short_mesh, other_mesh):
     (tmp_path / "empty.obj").write_text("# nothing\n")
     other_mesh.export(tmp_path / "ok.stl")
-    expect_error(tmp_path, short_pair("mesh", "empty.obj", "ok.stl"), "rods[id=A]", "empty")
+    expect_error(tmp_path, short_pair("mesh", "empty.obj", "ok.stl"), "rods[id=A]", "no triangles")
 
 
 def test_nan_vertices(tmp_path, short_mesh, other_mesh):

@@ -83,8 +83,7 @@ def contract(mesh: trimesh.Trimesh, *, iterations: int = 8, contraction_scale: f
         lap = _cotangent_laplacian(v, faces)
         wh2 = sp.diags(w_h ** 2)
         lhs = (w_l ** 2) * (lap.T @ lap) + wh2
-        rhs = wh2 @ v
-        v = splu(lhs.tocsc()).solve(np.ascontiguousarray(rhs))
+        v = splu(lhs.tocsc()).solve(np.ascontiguousarray(wh2 @ v))
         area = _one_ring_areas(v, faces)
         if area.sum() < area_ratio_stop * total0:
             break

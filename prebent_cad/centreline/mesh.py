@@ -49,10 +49,10 @@ def read_mesh(path: str | Path, *, scale_to_mm: float = 1.0, field: str | None =
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=float)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     if len(vertices) == 0 or len(faces) == 0:
-        raise StudyError(path, field, "the mesh is empty (no triangles)")
+        raise StudyError(path, field, "no triangles found: the mesh is empty or not a valid mesh file")
     if not np.all(np.isfinite(vertices)):
         bad = int(np.count_nonzero(~np.all(np.isfinite(vertices), axis=1)))
-        raise StudyError(path, field, f"the mesh has {bad} vertices with NaN or infinite coordinates")
+        raise StudyError(path, field, f"the mesh has NaN or infinite coordinates ({bad} of {len(vertices)} vertices)")
     mesh = trimesh.Trimesh(vertices * float(scale_to_mm), faces, process=True)
     mesh.remove_unreferenced_vertices()
     if len(mesh.faces) == 0:
@@ -71,8 +71,16 @@ class Component:
 
     @property
     def diameter_estimate_mm(self) -> float:
-        """4 V / A: the diameter of a long tube (end caps ignored)."""
-        return 4.0 * self.volume_mm3 / self.area_mm2 if self.area_mm2 > 0 else 0.0
+        """Diameter of the flat-ended cylinder with this volume and area (the thin one).
+
+        From V = π r² L and A = 2 π r L + 2 π r²: 2 π r³ − A r + 2 V = 0, smaller positive
+        root; 4 V / A (caps ignored) when the equation has no positive root.
+        """
+        if self.area_mm2 <= 0 or self.volume_mm3 <= 0:
+            return 0.0
+        roots = np.roots([2.0 * np.pi, 0.0, -self.area_mm2, 2.0 * self.volume_mm3])
+        real = roots[(np.abs(roots.imag) < 1e-9 * np.abs(roots).max()) & (roots.real > 0)].real
+        return 2.0 * float(real.min()) if len(real) else 4.0 * self.volume_mm3 / self.area_mm2
 
 
 def split_components(mesh: trimesh.Trimesh) -> list[Component]:
@@ -145,7 +153,7 @@ def assign_components(components: Sequence[Component], rods: Sequence[RodEntry],
         if rod.component is not None:
             if rod.component >= len(kept):
                 raise StudyError(file, f"{rod.field_prefix}.component", f"component {rod.component} does not exist: "
-                                 f"the surface has {len(kept)} components after dropping specks (numbered 0.. by decreasing volume)")
+                                 f"the surface has {len(kept)} component(s) after dropping specks, numbered from 0 by decreasing volume")
             k = rod.component
             dist = float(trees[k].query(rod.sacral_point)[0])
         else:

@@ -47,16 +47,31 @@ class SectionCutter:
         self.n_edges = len(mesh.edges_unique)
         self.vertices = np.asarray(mesh.vertices)
         self.reach_mm = float(reach_mm)
-        self._face_tree = cKDTree(np.asarray(mesh.triangles_center))
+        self.centres = np.asarray(mesh.triangles_center)
+        self.face_extent = np.linalg.norm(self.triangles - self.centres[:, None, :], axis=2).max(axis=1)
+        self._face_tree = cKDTree(self.centres)
         self._vertex_tree = cKDTree(self.vertices)
 
     def cut(self, centres: np.ndarray, normals: np.ndarray) -> Sections:
-        """Sections through (M, 3) mm ``centres`` with (M, 3) unit ``normals``."""
+        """Sections through (M, 3) mm ``centres`` with (M, 3) unit ``normals``.
+
+        The centres must be ordered along the rod about evenly spaced: each face goes to
+        its nearest station, and a station's plane is cut with the faces of the stations
+        within ``reach_mm`` of arc length.
+        """
         m = len(centres)
-        lists = self._face_tree.query_ball_point(centres, self.reach_mm, workers=-1)
-        counts = np.array([len(x) for x in lists])
-        station = np.repeat(np.arange(m), counts)
-        face = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists]) if counts.sum() else np.zeros(0, np.int64)
+        spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) if m > 1 else 1.0
+        k = int(np.ceil(self.reach_mm / max(spacing, 1e-6)))
+        nearest = cKDTree(centres).query(self.centres, workers=1)[1]
+        offsets = np.arange(-k, k + 1)
+        station = (nearest[:, None] + offsets[None, :]).ravel()
+        face = np.repeat(np.arange(len(nearest)), len(offsets))
+        valid = (station >= 0) & (station < m)
+        station, face = station[valid], face[valid]
+        # Only faces whose centroid is within their own size of the plane can be cut.
+        gap = np.einsum("pj,pj->p", self.centres[face] - centres[station], normals[station])
+        near = np.abs(gap) <= self.face_extent[face]
+        station, face = station[near], face[near]
         tri = self.triangles[face] - centres[station][:, None, :]  # (P, 3, 3), relative to the station
         n = normals[station]
         d = np.einsum("pkj,pj->pk", tri, n)
@@ -139,15 +154,26 @@ def _tangents(points: np.ndarray) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def _end_direction(points: np.ndarray, fit_mm: float = 8.0) -> np.ndarray:
-    """Outward unit tangent at ``points[-1]`` from a quadratic fit over the last ``fit_mm``."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points[::-1], axis=0), axis=1))])
+def _end_line(points: np.ndarray, fit_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothed position (3,) and outward unit tangent (3,) at ``points[-1]``.
+
+    A quadratic in arc length is fitted to the last ``fit_mm`` of the (M, 3) polyline, so
+    that the noise of single section centroids does not tilt the end.
+    """
+    rev = points[::-1]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rev, axis=0), axis=1))])
     use = s <= fit_mm
-    if np.count_nonzero(use) < 4:
-        use[: min(4, len(s))] = True
-    coef = np.polyfit(s[use], points[::-1][use], deg=2 if np.count_nonzero(use) >= 5 else 1)
-    slope = -coef[-2]  # d/ds at s = 0, reversed parameter points outward
-    return slope / np.linalg.norm(slope)
+    use[: min(4, len(s))] = True
+    coef = np.polyfit(s[use], rev[use], deg=2 if np.count_nonzero(use) >= 6 else 1)
+    slope = -coef[-2]  # d/ds at s = 0; the reversed parameter points outward
+    return coef[-1], slope / np.linalg.norm(slope)
+
+
+def _respace(points: np.ndarray, max_step_mm: float) -> np.ndarray:
+    """(K, 3): the polyline cut into equal arc-length pieces no longer than ``max_step_mm``."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / max_step_mm)) + 1))
+    return np.stack([np.interp(q, s, points[:, k]) for k in range(3)], axis=1)
 
 
 def resample_curve(points: np.ndarray, step_mm: float) -> np.ndarray:
@@ -195,6 +221,44 @@ def _open_runs(closed: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
+def _centroid_iteration(cutter: SectionCutter, stations: np.ndarray, max_iterations: int,
+                        tolerance_mm: float) -> tuple[np.ndarray, Sections]:
+    """Move (M, 3) stations onto their section centroids until stable; (stations, last sections)."""
+    for _ in range(max_iterations):
+        sec = cutter.cut(stations, _tangents(stations))
+        if not np.any(sec.closed):
+            raise SectionError("no section of the surface closes: not a closed rod surface")
+        shift = np.linalg.norm(sec.centroid - stations, axis=1)
+        stations = np.where(sec.closed[:, None], sec.centroid, stations)
+        if shift[sec.closed].max() < tolerance_mm:
+            break
+    return stations, sec
+
+
+def _end_face(cutter: SectionCutter, origin: np.ndarray, direction: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Centre (3,) mm of the flat end face ahead of ``origin`` along the unit ``direction``.
+
+    Seven rays parallel to the axis (the axis and six at 0.4 radius around it) meet the
+    face; their mean distance cancels a slight tilt and averages the surface noise.
+    """
+    helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(direction, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(direction, u)
+    angles = np.arange(6) * np.pi / 3.0
+    offsets = np.vstack([np.zeros(3), 0.4 * radius_mm * (np.outer(np.cos(angles), u) + np.outer(np.sin(angles), v))])
+    reach = 4.0 * radius_mm + 10.0  # ray length, mm
+    hits = [cutter.ray_hit(origin + o, direction, max_mm=reach) for o in offsets]
+    if hits[0] is None or sum(h is not None for h in hits) < 5:
+        raise SectionError(f"the end face near ({origin[0]:.1f}, {origin[1]:.1f}, {origin[2]:.1f}) mm "
+                           "is open: no surface found beyond the last section")
+    if all(h is not None for h in hits):
+        t = float(np.mean(hits))
+    else:
+        t = hits[0]
+    return origin + t * direction
+
+
 @dataclass(frozen=True)
 class RefinedAxis:
     """Result of :func:`refine_axis`."""
@@ -205,7 +269,7 @@ class RefinedAxis:
 
 
 def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float = 1.0,
-                end_clearance_mm: float = 1.5, max_iterations: int = 12, tolerance_mm: float = 1e-4,
+                end_clearance_mm: float = 0.75, max_iterations: int = 12, tolerance_mm: float = 1e-4,
                 max_open_gap_mm: float = 6.0) -> RefinedAxis:
     """Move stations onto section centroids and extend the axis to the end-face centres.
 
@@ -230,59 +294,47 @@ def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float
     """
     pts = np.asarray(initial, dtype=float)
     radius_guess = float(np.median(cKDTree(pts).query(mesh.vertices)[0]))
-    cutter = SectionCutter(mesh, reach_mm=2.5 * radius_guess + 3.0)
-    stations = resample_curve(pts, station_mm) if len(pts) >= 2 else pts
-    closed = np.ones(len(stations), dtype=bool)
-    ends: list[np.ndarray] = []
-    for extension_pass in range(3):
-        for _ in range(max_iterations):
-            normals = _tangents(stations)
-            sec = cutter.cut(stations, normals)
-            closed = sec.closed
-            if not np.any(closed):
-                raise SectionError("no section of the surface closes: not a closed rod surface")
-            shift = np.linalg.norm(sec.centroid - stations, axis=1)
-            stations = np.where(closed[:, None], sec.centroid, stations)
-            if shift[closed].max() < tolerance_mm:
-                break
-        # End faces: cast the end tangent of the closed stations onto the surface.
-        good = stations[closed]
-        ends = []
-        changed = False
-        new_stations = stations
+    cutter = SectionCutter(mesh, reach_mm=0.5 * radius_guess + 2.0)
+    stations = _respace(pts, station_mm)
+    previous_ends = None
+    for _ in range(5):
+        stations, sec = _centroid_iteration(cutter, stations, 4, 1e-3)
+        closed = sec.closed
+        # Planes beyond an end face have no section: trim them, keep interior holes for later.
+        first, last = np.flatnonzero(closed)[[0, -1]]
+        stations, closed = stations[first:last + 1], closed[first:last + 1]
+        ends, inner = [], []
         for side in (0, 1):
-            chain = good if side == 1 else good[::-1]
-            direction = _end_direction(chain)
-            origin = chain[-1]
-            t = cutter.ray_hit(origin, direction, max_mm=4.0 * radius_guess + 10.0)
-            if t is None:
-                raise SectionError(f"the end face near ({origin[0]:.1f}, {origin[1]:.1f}, {origin[2]:.1f}) mm "
-                                   "is open: no surface found beyond the last section")
-            end = origin + t * direction
+            chain = stations[closed][::-1] if side == 0 else stations[closed]
+            origin, direction = _end_line(chain)
+            end = _end_face(cutter, origin, direction, radius_guess)
             ends.append(end)
-            if t > end_clearance_mm + station_mm:
-                add = origin + np.outer(np.arange(station_mm, t - end_clearance_mm, station_mm), direction)
-                new_stations = np.vstack([new_stations, add]) if side == 1 else np.vstack([add[::-1], new_stations])
-                changed = True
-        if not changed:
+            inner.append(end - end_clearance_mm * direction)
+            keep = (stations - inner[-1]) @ direction < 0.0
+            stations, closed = stations[keep], closed[keep]
+        ends_now = np.array(ends)
+        stations = _respace(np.vstack([inner[0], stations, inner[1]]), station_mm)
+        if previous_ends is not None and np.abs(ends_now - previous_ends).max() < 0.01:
             break
-        stations = new_stations
-        closed = np.ones(len(stations), dtype=bool)
-    # Drop stations too close to an end face (their planes may cut the cap), and open ones.
-    dist_start = np.linalg.norm(stations - ends[0], axis=1)
-    dist_end = np.linalg.norm(stations - ends[1], axis=1)
-    usable = closed & (dist_start >= 0.5 * end_clearance_mm) & (dist_end >= 0.5 * end_clearance_mm)
+        previous_ends = ends_now
+    stations, sec = _centroid_iteration(cutter, stations, max_iterations, tolerance_mm)
+    closed = sec.closed
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stations, axis=0), axis=1))])
     for first, last in _open_runs(closed):
         lo, hi = s[max(first - 1, 0)], s[min(last + 1, len(s) - 1)]
         if hi - lo > max_open_gap_mm or first == 0 or last == len(closed) - 1:
             p = stations[(first + last) // 2]
-            raise SectionError(f"the surface has a hole: sections do not close over {hi - lo:.1f} mm of the rod "
-                               f"near ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm")
-    stations = stations[usable]
+            raise SectionError(f"the surface has a hole: sections do not close over {max(hi - lo, station_mm):.1f} mm "
+                               f"of the rod near ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm")
+    # Sections that reach the rounded edge of an end face are smaller and less centred.
+    near_end = (np.linalg.norm(stations - ends[0], axis=1) < 3.0) | (np.linalg.norm(stations - ends[1], axis=1) < 3.0)
+    full = sec.area_mm2 >= 0.97 * np.median(sec.area_mm2[closed])
+    stations = stations[closed & (full | ~near_end)]
     normals = _tangents(stations)
-    sec = cutter.cut(stations, normals)
     radii = cutter.radii(stations, normals)
-    diameter = 2.0 * float(np.nanmean(radii[sec.closed])) if np.any(sec.closed) else float("nan")
+    away = (np.linalg.norm(stations - ends[0], axis=1) > radius_guess + 1.0) & \
+        (np.linalg.norm(stations - ends[1], axis=1) > radius_guess + 1.0)
+    use = away & np.isfinite(radii)
+    diameter = 2.0 * float(np.mean(radii[use] if np.any(use) else radii[np.isfinite(radii)]))
     points = np.vstack([ends[0], stations, ends[1]])
     return RefinedAxis(points, diameter, int(np.count_nonzero(~closed)))
