@@ -136,6 +136,25 @@ def test_beyond_tolerance_highlighted(demo, tmp_path):
     assert "deviate beyond the" in page
 
 
+def test_failed_checks_verdict(demo, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    summary = json.loads((out / "summary.json").read_text())
+    name = sorted(summary["standard_rods"])[-1]
+    rod_file = out / "standard_rods" / f"{name}.json"
+    rod = json.loads(rod_file.read_text())
+    rod["checks"]["passed"] = False
+    rod["checks"]["checks"][0]["passed"] = False
+    rod_file.write_text(json.dumps(rod))
+    summary["standard_rods"][name]["checks_passed"] = False
+    summary["checks_passed"] = False
+    write_report(out, summary)
+    page = (out / "report.html").read_text(encoding="utf-8")
+    failed = rod["checks"]["checks"][0]["name"]
+    assert f"CHECKS FAILED for 1 of {len(summary['standard_rods'])} standard rods: {name} ({failed})" in page
+    assert 'class="verdict fail"' in page and '<tr class="failed">' in page
+
+
 def test_zero_standard_rods(tmp_path):
     result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True)
     assert result.summary["standard_rods"] == {}
