@@ -422,3 +422,27 @@ def test_kernel_is_the_only_module_importing_ocp():
         if p.name != "kernel.py" and re.search(r"^\s*(from|import)\s+OCP\b", p.read_text(encoding="utf-8"), re.M)
     ]
     assert offenders == []
+
+
+def test_step_centre_curve_is_exact(tmp_path):
+    from prebent_cad.cad.export import _centre_from_step
+
+    curve = s_rod()
+    export_standard_rod(curve, tmp_path, diameter_mm=DIAMETER_MM, epoch=0, proximal_extension_mm=12.0)
+    contents = kernel.read_step(tmp_path / "S1.step")
+    assert contents.names == ["S1", "S1_centre_curve"]
+    centre = _centre_from_step(contents.shapes, contents.names, tmp_path / "S1.step", DIAMETER_MM)
+    ts = np.linspace(*centre.curve.domain, 1000)
+    assert np.abs(centre.curve(ts) - curve(ts)).max() < 1e-9
+    assert centre.extension_mm == pytest.approx(12.0, abs=1e-9)
+
+
+def test_curvature_radius_of_a_circle_arc():
+    from prebent_cad.cad.checks import curvature_radius
+
+    # a quarter circle of radius 50 mm as a least-squares clamped cubic B-spline (curvature to ~0.5 %)
+    th = np.linspace(0.0, np.pi / 2, 200)
+    curve = _fit_clamped("ARC", np.c_[50 * (1 - np.cos(th)), 0 * th, 50 * np.sin(th)], 12)
+    r, s = curvature_radius(curve)
+    assert r == pytest.approx(50.0, rel=1e-2)
+    assert 0 <= s <= 50 * np.pi / 2 + 0.1

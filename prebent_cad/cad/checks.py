@@ -144,17 +144,29 @@ class Centre:
 
 
 def curvature_radius(curve: StandardCurve, count: int = 4001) -> tuple[float, float]:
-    """Smallest radius of curvature |C'|^3 / |C' x C''| of the curve, mm, and its arc length from t0, mm."""
+    """Smallest radius of curvature |C'|^3 / |C' x C''| of the curve, mm, and its arc length from t0, mm.
+
+    Sampled at ``count`` parameters, then refined between the neighbours of the smallest sample.
+    """
+    from scipy.optimize import minimize_scalar
+
+    def radius(t: np.ndarray) -> np.ndarray:
+        d1, d2 = curve(t, 1), curve(t, 2)
+        cross = np.linalg.norm(np.cross(d1, d2), axis=-1)
+        with np.errstate(divide="ignore"):
+            return np.where(cross > 0, np.linalg.norm(d1, axis=-1) ** 3 / np.maximum(cross, 1e-300), np.inf)
+
     ts = np.linspace(*curve.domain, count)
-    d1, d2 = curve(ts, 1), curve(ts, 2)
-    speed = np.linalg.norm(d1, axis=1)
-    cross = np.linalg.norm(np.cross(d1, d2), axis=1)
-    with np.errstate(divide="ignore"):
-        radius = np.where(cross > 0, speed**3 / np.maximum(cross, 1e-300), np.inf)
-    i = int(np.argmin(radius))
-    pts = curve(ts)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-    return float(radius[i]), float(arc[i])
+    samples = radius(ts)
+    i = int(np.argmin(samples))
+    t_min, r_min = float(ts[i]), float(samples[i])
+    if math.isfinite(r_min):
+        lo, hi = ts[max(i - 1, 0)], ts[min(i + 1, count - 1)]
+        res = minimize_scalar(lambda t: float(radius(np.array([t]))[0]), bounds=(lo, hi), method="bounded", options={"xatol": 1e-12})
+        if res.fun < r_min:
+            t_min, r_min = float(res.x), float(res.fun)
+    pts = curve(np.linspace(curve.domain[0], t_min, 2001))
+    return r_min, float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
 def global_radius(pts: np.ndarray, arc: np.ndarray) -> tuple[float, float, float]:
