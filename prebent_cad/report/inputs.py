@@ -79,7 +79,7 @@ def read_linkage(path: Path, n: int) -> np.ndarray:
     header, rows = _read_csv(path)
     if header != ["cluster_a", "cluster_b", "height_mm", "size"]:
         raise StudyError(path, "header", "must be cluster_a,cluster_b,height_mm,size")
-    z = _numbers(path, rows, 4).reshape(-1, 4)
+    z = _numbers(path, rows, 4)
     if len(z) != max(n - 1, 0):
         raise StudyError(path, None, f"needs {n - 1} rows for {n} rods, has {len(z)}")
     return z
@@ -99,12 +99,13 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
 
 
 def _numbers(path: Path, rows: list[list[str]], width: int) -> np.ndarray:
+    for i, r in enumerate(rows, start=1):
+        if len(r) != width:
+            raise StudyError(path, None, f"data row {i} has {len(r)} values, needs {width}")
     try:
-        arr = np.array([[float(c) for c in r] for r in rows], dtype=float).reshape(len(rows), -1)
+        arr = np.array([[float(c) for c in r] for r in rows], dtype=float).reshape(len(rows), width)
     except ValueError as exc:
         raise StudyError(path, None, f"not a number: {exc}") from None
-    if len(rows) and arr.shape[1] != width:
-        raise StudyError(path, None, f"every row needs {width} values")
     if not np.all(np.isfinite(arr)):
         raise StudyError(path, None, "NaN or infinite value")
     return arr
