@@ -34,7 +34,7 @@ FLAGS = [
 def find_chromium() -> str | None:
     env = os.environ.get("PREBENT_CHROMIUM")
     if env:
-        return env
+        return env if Path(env).is_file() else None
     for c in CHROMIUM_CANDIDATES:
         if Path(c).is_file():
             return c

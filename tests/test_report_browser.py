@@ -37,11 +37,12 @@ def demo_out(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(demo_out):
+def page(request):
     exe = find_chromium()
     if exe is None:
         pytest.fail("chromium not found (/usr/bin/chromium): install Debian's chromium package "
                     "(apt-get install chromium), set PREBENT_CHROMIUM, or PREBENT_SKIP_BROWSER=1 to skip")
+    demo_out = request.getfixturevalue("demo_out")  # after the check: fail fast without a browser
     browser = Browser(exe)
     try:
         for domain in ("Runtime", "Log", "Network", "Page"):
