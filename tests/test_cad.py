@@ -69,7 +69,7 @@ def loop_rod(gap_mm: float = 4.0) -> StandardCurve:
     pre = np.c_[np.zeros(99), np.zeros(99), np.linspace(0.0, 80.0, 100)[:-1]]
     loop = np.c_[r - r * np.cos(th), gap_mm * th / (2 * np.pi), 80.0 + r * np.sin(th)]
     post = np.c_[np.zeros(99), np.full(99, gap_mm), np.linspace(80.0, 160.0, 100)[1:]]
-    return _fit_clamped("LOOP", np.vstack([pre, loop, post]), 40)
+    return _fit_clamped("LOOP", np.vstack([pre, loop, post]), 24)
 
 
 @pytest.fixture(scope="module")

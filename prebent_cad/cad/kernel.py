@@ -3,16 +3,17 @@
 Everything here works on raw OCP objects (``TopoDS_Shape``, ``Geom_BSplineCurve``) and plain
 numpy arrays, in millimetres. The same code runs on two OCP builds:
 
-* OCP 8 (build123d 0.13): collections live in ``OCP.collections`` (``Array1_gp_Pnt``,
-  ``Array1_double``, ``Array1_int``, ``List_TopoDS_Shape``, ...); ``TColgp``/``TColStd``/``TopTools``
-  no longer export them.
+* OCP 8 (build123d 0.13): the NCollection instantiations live in ``OCP.collections``
+  (``Array1_gp_Pnt``, ``Array1_double``, ``Array1_int``, ``Sequence_TDF_Label``); ``TColgp``,
+  ``TColStd``, ``TopTools`` and ``TDF`` no longer export them. The ``TopoDS`` down-casts exist only
+  without the ``_s`` suffix (``TopoDS.Edge(shape)``).
 * OCP 7.9 (CadQuery 2.8): the classic ``TColgp_Array1OfPnt``, ``TColStd_Array1OfReal``,
-  ``TColStd_Array1OfInteger``, ``TopTools_ListOfShape``; and ``APIHeaderSection_MakeHeader`` on a
-  fresh writer model is not "done" until a header is applied (handled in :func:`write_step`).
+  ``TColStd_Array1OfInteger``, ``TDF_LabelSequence``; ``TopoDS.Edge`` and ``TopoDS.Edge_s`` both.
 
-Names that differ are resolved once, below, by OCP version; nothing else in the package needs to know.
-Static methods carry the ``_s`` suffix in both builds, except the ``TopoDS`` down-casts: OCP 8 has
-only ``TopoDS.Edge(...)`` (7.9 has both ``Edge`` and ``Edge_s``), so we call ``TopoDS.Edge``.
+The differing names are resolved once, below, by OCP version; we call ``TopoDS.Edge`` (both have it).
+Other static methods carry the ``_s`` suffix in both builds (``BRepGProp.VolumeProperties_s``,
+``Interface_Static.SetCVal_s``, ``BRep_Tool.Triangulation_s``); ``APIHeaderSection_MakeHeader``
+on a writer's model may report not-done in 7.9 (handled in :func:`write_step`).
 """
 
 from __future__ import annotations
@@ -27,13 +28,12 @@ import numpy as np
 
 import OCP
 from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
-from OCP.BRep import BRep_Builder, BRep_Tool
+from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Check
 from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeEdge,
     BRepBuilderAPI_MakeWire,
-    BRepBuilderAPI_Transform,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
 from OCP.BRepGProp import BRepGProp
@@ -58,7 +58,7 @@ from OCP.TDocStd import TDocStd_Document
 from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
+from OCP.TopoDS import TopoDS, TopoDS_Shape
 from OCP.XCAFApp import XCAFApp_Application
 from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 from OCP.XSControl import XSControl_WorkSession
@@ -217,26 +217,6 @@ def sweep_circle(
     return pipe.Shape()
 
 
-def translated(shape: TopoDS_Shape, offset_mm: Sequence[float]) -> TopoDS_Shape:
-    trsf = gp_Trsf()
-    trsf.SetTranslation(gp_Vec(*map(float, offset_mm)))
-    return BRepBuilderAPI_Transform(shape, trsf, True).Shape()
-
-
-def compound(shapes: Sequence[TopoDS_Shape]) -> TopoDS_Shape:
-    comp = TopoDS_Compound()
-    builder = BRep_Builder()
-    builder.MakeCompound(comp)
-    for s in shapes:
-        builder.Add(comp, s)
-    return comp
-
-
-# --------------------------------------------------------------------------------------------
-# Topology and validity
-# --------------------------------------------------------------------------------------------
-
-
 def subshapes(shape: TopoDS_Shape, kind: str) -> list[TopoDS_Shape]:
     """Sub-shapes of one kind: "solid", "shell", "face", "wire", "edge", "vertex"."""
     enum = getattr(TopAbs_ShapeEnum, f"TopAbs_{kind.upper()}")
@@ -280,16 +260,6 @@ def length_mm(shape: TopoDS_Shape) -> float:
     props = GProp_GProps()
     BRepGProp.LinearProperties_s(shape, props)
     return float(props.Mass())
-
-
-def circle_radii_mm(shape: TopoDS_Shape) -> list[float]:
-    """Radii of all circular edges (the end caps of a swept rod), mm."""
-    radii = []
-    for e in subshapes(shape, "edge"):
-        adaptor = BRepAdaptor_Curve(TopoDS.Edge(e))
-        if adaptor.GetType() == GeomAbs_CurveType.GeomAbs_Circle:
-            radii.append(float(adaptor.Circle().Radius()))
-    return radii
 
 
 def planar_face_areas_mm2(shape: TopoDS_Shape) -> list[float]:

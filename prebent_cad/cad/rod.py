@@ -123,24 +123,6 @@ def build_rod(curve: CurveLike, diameter_mm: float | None = None, *, proximal_ex
     )
 
 
-def extended_points_mm(rod: RodGeometry, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points along the rod's centre (curve, then extension): ((count, 3) mm, (count,) arc length mm).
-
-    The curve part is sampled densely in its parameter; the straight extension linearly.
-    """
-    c = rod.curve
-    n_ext = 0 if rod.proximal_extension_mm == 0 else max(2, int(count * rod.proximal_extension_mm / rod.centre_length_mm))
-    n_curve = max(count - n_ext, 16)
-    pts = c(np.linspace(*c.domain, n_curve))
-    if n_ext:
-        tangent = c(c.domain[1], 1)
-        tangent = tangent / np.linalg.norm(tangent)
-        s = np.linspace(0.0, rod.proximal_extension_mm, n_ext + 1)[1:]
-        pts = np.vstack([pts, pts[-1] + s[:, None] * tangent])
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-    return pts, arc
-
-
 def rod_solid(curve: CurveLike, diameter_mm: float | None, *, proximal_extension_mm: float = 0.0):
     """The rod as a ``build123d.Solid`` (mm, the rod's own frame), labelled with the rod's name.
 
