@@ -292,3 +292,20 @@ def test_large_hole_names_the_broken_part(tmp_path, short_mesh, other_mesh):
     other_mesh.export(tmp_path / "ok.stl")
     err = expect_error(tmp_path, short_pair("mesh", "holed.ply", "ok.stl"), "rods[id=A]", "hole")
     assert "near (" in err.reason
+
+
+def test_inward_normals_and_inconsistent_winding(tmp_path, short_mesh, other_mesh):
+    inward = short_mesh.copy()
+    inward.invert()
+    points, diameter = centreline_from_mesh(inward)
+    mean, largest, end = axis_errors(points, SHORT)
+    assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+    mixed = short_mesh.copy()
+    faces = mixed.faces.copy()
+    faces[::7] = faces[::7, ::-1]  # every seventh triangle flipped, as some exporters do
+    trimesh.Trimesh(mixed.vertices, faces, process=False).export(tmp_path / "mixed.stl")
+    other_mesh.export(tmp_path / "ok.stl")
+    result = run(tmp_path, short_pair("mesh", "mixed.stl", "ok.stl"))
+    mean, largest, end = axis_errors(result["A"].points, SHORT)
+    assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+    assert abs(result["A"].diameter_mm - DIAMETER_MM) < 0.1

@@ -68,7 +68,8 @@ def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
 
     Parameters
     ----------
-    mesh : one rod's closed surface (e.g. marching cubes of a CT), vertices (V, 3) mm.
+    mesh : one rod's closed surface (one connected component, e.g. marching cubes of a CT
+        split by ``mesh.split_components``), vertices (V, 3) mm.
     step_mm : arc-length spacing of the returned points, mm.
     target_edge_mm : edge length of the isotropic re-meshing used for contraction, mm.
 
@@ -84,6 +85,11 @@ def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
     """
     if step_mm <= 0 or target_edge_mm <= 0:
         raise ValueError("step_mm and target_edge_mm must be positive")
+    if len(mesh.faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError("the mesh is empty or has non-finite vertices")
+    if mesh.volume < 0:  # inward normals: cut the outward-oriented copy
+        mesh = mesh.copy()
+        mesh.invert()
     refined = _centreline(mesh, target_edge_mm=target_edge_mm)
     return resample_curve(refined.points, step_mm), refined.diameter_mm
 

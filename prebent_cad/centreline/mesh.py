@@ -55,6 +55,8 @@ def read_mesh(path: str | Path, *, scale_to_mm: float = 1.0, field: str | None =
         raise StudyError(path, field, f"the mesh has NaN or infinite coordinates ({bad} of {len(vertices)} vertices)")
     mesh = trimesh.Trimesh(vertices * float(scale_to_mm), faces, process=True)
     mesh.remove_unreferenced_vertices()
+    if not mesh.is_winding_consistent:  # badly exported STL: sections need one orientation
+        trimesh.repair.fix_winding(mesh)
     if len(mesh.faces) == 0:
         raise StudyError(path, field, "the mesh has only degenerate triangles")
     return mesh

@@ -42,7 +42,9 @@ class SectionCutter:
 
     def __init__(self, mesh: trimesh.Trimesh, reach_mm: float):
         self.triangles = np.asarray(mesh.triangles)  # (F, 3, 3)
-        self.face_normals = np.asarray(mesh.face_normals)  # (F, 3), outward
+        # (F, 3) outward normals from the winding itself (cached normals may be stale).
+        cross = np.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
+        self.face_normals = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
         self.face_edges = np.asarray(mesh.faces_unique_edges)  # (F, 3): edges (0,1), (1,2), (2,0)
         self.n_edges = len(mesh.edges_unique)
         self.vertices = np.asarray(mesh.vertices)
@@ -269,7 +271,7 @@ class RefinedAxis:
 
 
 def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float = 1.0,
-                end_clearance_mm: float = 0.75, max_iterations: int = 12, tolerance_mm: float = 1e-4,
+                end_clearance_mm: float = 0.75, max_iterations: int = 12, tolerance_mm: float = 5e-4,
                 max_open_gap_mm: float = 6.0) -> RefinedAxis:
     """Move stations onto section centroids and extend the axis to the end-face centres.
 
