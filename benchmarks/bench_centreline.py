@@ -87,22 +87,26 @@ def main() -> None:
     for name, curve, diameter, direction in CASES[: args.rods]:
         mesh = ph.rod_mesh(curve, diameter_mm=diameter, direction=direction, seed=len(rows))
         for method, run in methods:
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             points, measured = run(mesh)
-            seconds = time.perf_counter() - start
+            seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
             mean, largest, end = errors(points, curve, diameter)
-            rows.append((method, name, len(mesh.faces), mean, largest, end, measured - diameter, seconds))
-    header = f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} {'diam err':>8} {'time s':>7}"
+            rows.append((method, name, len(mesh.faces), mean, largest, end, measured - diameter, seconds, cpu))
+    header = (f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} "
+              f"{'diam err':>8} {'wall s':>7} {'cpu s':>6}")
     print(header)
     print("-" * len(header))
-    for method, name, faces, mean, largest, end, derr, seconds in rows:
-        print(f"{method:<12} {name:<28} {faces:>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} {derr:>+8.3f} {seconds:>7.2f}")
+    for method, name, faces, mean, largest, end, derr, seconds, cpu in rows:
+        print(f"{method:<12} {name:<28} {faces:>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} {derr:>+8.3f} "
+              f"{seconds:>7.2f} {cpu:>6.2f}")
     print()
     for method, _ in methods:
         sel = [r for r in rows if r[0] == method]
         print(f"{method:<12} worst: mean {max(r[3] for r in sel):.4f} mm, max {max(r[4] for r in sel):.4f} mm, "
               f"end {max(r[5] for r in sel):.3f} mm, |diam err| {max(abs(r[6]) for r in sel):.3f} mm, "
-              f"time {np.mean([r[7] for r in sel]):.2f} s/rod (max {max(r[7] for r in sel):.2f})")
+              f"wall {np.mean([r[7] for r in sel]):.2f} s/rod (max {max(r[7] for r in sel):.2f}), "
+              f"cpu {np.mean([r[8] for r in sel]):.2f} s/rod")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes slow the wall times)")
 
 
 if __name__ == "__main__":

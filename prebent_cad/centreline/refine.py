@@ -31,8 +31,9 @@ class Sections:
 class SectionCutter:
     """Cuts a triangle surface with many planes at once.
 
-    A plane through station c with unit normal n meets the triangles near c (face
-    centroids within ``reach_mm``) in segments. Oriented along n × (outward face normal),
+    A plane through station c with unit normal n meets the triangles near c (faces whose
+    nearest station is within ``reach_mm`` of arc length) in segments. Oriented along
+    n × (outward face normal),
     the segments run counter-clockwise around the solid's section seen from +n, so the
     area and area centroid follow from Green's theorem without assembling loops:
     A = ½ Σ (p × q)·n and C = Σ (p + q)(p × q)·n / (6 A). A section is closed when each
@@ -40,7 +41,7 @@ class SectionCutter:
     a hole of the mesh (or at the edge of the reach).
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, reach_mm: float):
+    def __init__(self, mesh: trimesh.Trimesh, reach_mm: float, radius_mm: float):
         self.triangles = np.asarray(mesh.triangles)  # (F, 3, 3)
         # (F, 3) outward normals from the winding itself (cached normals may be stale).
         cross = np.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
@@ -49,6 +50,7 @@ class SectionCutter:
         self.n_edges = len(mesh.edges_unique)
         self.vertices = np.asarray(mesh.vertices)
         self.reach_mm = float(reach_mm)
+        self.radius_mm = float(radius_mm)  # about the rod's radius
         self.centres = np.asarray(mesh.triangles_center)
         self.face_extent = np.linalg.norm(self.triangles - self.centres[:, None, :], axis=2).max(axis=1)
         self._face_tree = cKDTree(self.centres)
@@ -117,7 +119,7 @@ class SectionCutter:
         inward bias of the section polygon's chords.
         """
         out = np.full(len(centres), np.nan)
-        lists = self._vertex_tree.query_ball_point(centres, self.reach_mm, workers=-1)
+        lists = self._vertex_tree.query_ball_point(centres, 2.0 * self.radius_mm + slab_mm + 1.0, workers=-1)
         for i, idx in enumerate(lists):
             rel = self.vertices[idx] - centres[i]
             axial = rel @ normals[i]
@@ -129,7 +131,7 @@ class SectionCutter:
 
     def ray_hit(self, origin: np.ndarray, direction: np.ndarray, max_mm: float) -> float | None:
         """Distance along the unit ``direction`` from ``origin`` to the first surface hit, or None."""
-        idx = self._face_tree.query_ball_point(origin, max_mm + self.reach_mm)
+        idx = self._face_tree.query_ball_point(origin, max_mm + 2.0 * self.radius_mm)
         if not idx:
             return None
         tri = self.triangles[idx]
@@ -266,7 +268,7 @@ class RefinedAxis:
     """Result of :func:`refine_axis`."""
 
     points: np.ndarray  #: (N, 3) mm, end face centre, section centroids, end face centre
-    diameter_mm: float  #: mean section diameter
+    diameter_mm: float  #: mean section diameter, from the surface vertices near each section
     open_stations: int  #: stations skipped because their section does not close
 
 
@@ -296,7 +298,7 @@ def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float
     """
     pts = np.asarray(initial, dtype=float)
     radius_guess = float(np.median(cKDTree(pts).query(mesh.vertices)[0]))
-    cutter = SectionCutter(mesh, reach_mm=0.5 * radius_guess + 2.0)
+    cutter = SectionCutter(mesh, reach_mm=0.5 * radius_guess + 2.0, radius_mm=radius_guess)
     stations = _respace(pts, station_mm)
     previous_ends = None
     for _ in range(5):
@@ -324,7 +326,11 @@ def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stations, axis=0), axis=1))])
     for first, last in _open_runs(closed):
         lo, hi = s[max(first - 1, 0)], s[min(last + 1, len(s) - 1)]
-        if hi - lo > max_open_gap_mm or first == 0 or last == len(closed) - 1:
+        if first == 0:
+            lo = -float(np.linalg.norm(stations[0] - ends[0]))  # a hole at an end reaches the end face
+        if last == len(closed) - 1:
+            hi = s[-1] + float(np.linalg.norm(stations[-1] - ends[1]))
+        if hi - lo > max_open_gap_mm:
             p = stations[(first + last) // 2]
             raise SectionError(f"the surface has a hole: sections do not close over {max(hi - lo, station_mm):.1f} mm "
                                f"of the rod near ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm")
