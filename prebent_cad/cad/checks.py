@@ -249,15 +249,39 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
     idx = np.searchsorted(arc, bounds)
     idx[0], idx[-1] = 0, len(arc) - 1
     theta = np.linspace(0.0, 2 * math.pi, 32, endpoint=False)
-    ring_r = 1.05 * r + 0.05
-    rings = pts[:, None, :] + ring_r * (np.cos(theta)[None, :, None] * u[:, None, :] + np.sin(theta)[None, :, None] * v[:, None, :])
-    pieces = []
+    circle = np.cos(theta)[None, :, None] * u[:, None, :] + np.sin(theta)[None, :, None] * v[:, None, :]
+    hulls = []
     for k in range(n_seg):
-        hull = manifold3d.Manifold.hull_points(rings[idx[k] : idx[k + 1] + 1].reshape(-1, 3))
-        pieces.append(tube ^ hull)
-    vols = np.array([p.volume() for p in pieces])
-    union = manifold3d.Manifold.batch_boolean(pieces, manifold3d.OpType.Add).volume()
-    overlap = float(vols.sum() - union)
+        sl = slice(idx[k], idx[k + 1] + 1)
+        # ring radius 1.05 r + 0.05 mm at the segment ends, bulging by 1 % towards its middle so
+        # that the points are in strictly convex position even along a straight piece (collinear
+        # rings make a degenerate hull and wrong booleans)
+        w = (arc[sl] - arc[idx[k]]) / max(arc[idx[k + 1]] - arc[idx[k]], 1e-12)
+        ring_r = (1.05 * r + 0.05) * (1.0 + 0.04 * w * (1.0 - w))
+        hulls.append(manifold3d.Manifold.hull_points((pts[sl, None, :] + ring_r[:, None, None] * circle[sl]).reshape(-1, 3)))
+    pieces: dict[int, Any] = {}
+
+    def piece(k: int):
+        """Segment k of the tube: the tube cut by the k-th hull."""
+        if k not in pieces:
+            pieces[k] = tube ^ hulls[k]
+        return pieces[k]
+
+    # Sum of the segment volumes. Every other hull is disjoint from the next but one on a sound
+    # rod, so the segments of one parity are cut in a single boolean; where two hulls of a
+    # parity do overlap (the rod comes back near itself), those segments are cut one by one.
+    add = manifold3d.OpType.Add
+    total = 0.0
+    merged = []
+    for parity in (0, 1):
+        group = list(range(parity, n_seg, 2))
+        merged.append(manifold3d.Manifold.batch_boolean([hulls[k] for k in group], add))
+        if abs(merged[-1].volume() - sum(hulls[k].volume() for k in group)) <= 1e-9 * merged[-1].volume():
+            total += (tube ^ merged[-1]).volume()
+        else:
+            total += sum(piece(k).volume() for k in group)
+    union = (tube ^ (merged[0] + merged[1])).volume()  # = volume of the union of the segments
+    overlap = float(total - union)
     coverage = union / tube.volume()
     # Clearance between segments at least two apart: estimated from the centre points
     # (centre distance - diameter), measured on the mesh with min_gap where it is small.
@@ -272,7 +296,7 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
         clearance = float(seg_dist.min() - 2 * r)
         search = MIN_GAP_SEARCH_MM
         for i, j in zip(*np.nonzero(np.triu(seg_dist - 2 * r < search))):
-            gap = pieces[i].min_gap(pieces[j], search)
+            gap = piece(int(i)).min_gap(piece(int(j)), search)
             clearance = min(clearance, gap) if gap < search else clearance
     ok = overlap <= OVERLAP_TOLERANCE * union and abs(coverage - 1) < 1e-3 and (clearance is None or clearance > 0)
     clr = "none (fewer than 3 segments)" if clearance is None else f"{clearance:.3f} mm"
