@@ -1,0 +1,92 @@
+"""A study of CT volumes and meshes runs to the same clusters as the same study given as centre-point CSVs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import phantoms as ph
+from prebent_cad.centreline.volume import volume_surface
+from prebent_cad.pipeline import run_study
+from prebent_cad.synthetic import DEMO_FAMILIES, make_cohort, write_study
+
+pytestmark = pytest.mark.slow
+
+PATIENTS = (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1))
+
+
+def _fmt(p: np.ndarray) -> str:
+    return "[" + ", ".join(f"{v:.3f}" for v in p) + "]"
+
+
+@pytest.fixture(scope="module")
+def studies(tmp_path_factory):
+    """The same cohort as CSVs, as one STL per patient, and as DICOM / NIfTI scans."""
+    root = tmp_path_factory.mktemp("e2e")
+    rods = make_cohort(PATIENTS, DEMO_FAMILIES, seed=3, random_pose=False)
+    csv_study = write_study(root / "csv", rods)
+    lines = {kind: [] for kind in ("mesh", "ct")}
+    for patient, *_ in PATIENTS:
+        pair = [r for r in rods if r.patient == patient]
+        image = ph.rod_volume([r.true_curve for r in pair], diameter_mm=5.5, specks=2, seed=len(lines["ct"]))
+        (root / "scan").mkdir(exist_ok=True)
+        volume_surface(image, 1500.0).export(root / "scan" / f"{patient}.stl")
+        if patient == "P02":
+            ph.write_nifti(image, root / "scan" / f"{patient}.nii.gz")
+            ct = f"scan/{patient}.nii.gz"
+        else:
+            ph.write_dicom_series(image, root / "scan" / patient, seed=int(patient[1:]))
+            ct = f"scan/{patient}"
+        for rod in pair:
+            for kind, source in (("mesh", f"scan/{patient}.stl"), ("ct", ct)):
+                lines[kind] += ["[[rods]]", f'id = "{rod.id}"', f'patient = "{rod.patient}"', f'side = "{rod.side}"',
+                                f'{kind} = "{source}"', f"sacral_point = {_fmt(rod.sacral_point)}",
+                                f"t10_point = {_fmt(rod.t10_point)}", ""]
+    head = csv_study.read_text(encoding="utf-8").split("[[rods]]")[0]
+    paths = {"csv": csv_study}
+    for kind, body in lines.items():
+        paths[kind] = root / f"study_{kind}.toml"
+        paths[kind].write_text(head + "\n".join(body), encoding="utf-8")
+    return paths
+
+
+def _curve_gap_mm(a: dict, b: dict) -> float:
+    """Largest distance from standard curve ``a`` to ``b`` (both in the standard rod frame)."""
+    from scipy.interpolate import BSpline
+    from scipy.spatial import cKDTree
+
+    def sample(data: dict) -> np.ndarray:
+        curve = BSpline(np.array(data["knots"]), np.array(data["control_points"]), data["degree"])
+        return curve(np.linspace(*data["domain"], 2000))
+
+    pa, pb = sample(a), sample(b)
+    return float(max(cKDTree(pb).query(pa)[0].max(), cKDTree(pa).query(pb)[0].max()))
+
+
+def _clusters(summary: dict) -> list[list[str]]:
+    return sorted(sorted(c["members"]) for c in summary["clusters"])
+
+
+def test_mesh_and_ct_studies_give_the_csv_clusters(studies, tmp_path):
+    results = {kind: run_study(path, tmp_path / kind, cad=False, report=False) for kind, path in studies.items()}
+    expected = _clusters(results["csv"].summary)
+    assert expected == [["P01-L", "P01-R", "P02-L", "P02-R"], ["P03-L", "P03-R"]]
+    for kind in ("mesh", "ct"):
+        assert _clusters(results[kind].summary) == expected, kind
+    assert not any("patient" in w.lower() for w in results["ct"].warnings)
+    for kind in ("mesh", "ct"):
+        got, ref = results[kind].summary["standard_rods"], results["csv"].summary["standard_rods"]
+        assert sorted(got) == sorted(ref), kind
+        for name in ref:
+            assert sorted(got[name]["members"]) == sorted(ref[name]["members"])
+            assert got[name]["length_mm"] == pytest.approx(ref[name]["length_mm"], abs=1.0)
+            a = json.loads((tmp_path / kind / "standard_rods" / f"{name}.json").read_text(encoding="utf-8"))
+            b = json.loads((tmp_path / "csv" / "standard_rods" / f"{name}.json").read_text(encoding="utf-8"))
+            gap = _curve_gap_mm(a, b)
+            print(kind, name, "standard curves differ by", gap, "mm")
+            assert gap < 0.3, (kind, name, gap)
+    summary_text = (tmp_path / "ct" / "summary.json").read_text(encoding="utf-8")
+    assert "PHANTOM" not in summary_text  # no DICOM patient attribute reaches the outputs
