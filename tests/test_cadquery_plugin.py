@@ -73,3 +73,12 @@ def test_checks_and_step_on_ocp_7_9(tmp_path):
     assert (tmp_path / "S1.step").read_bytes() == first
     again = check_path(tmp_path / "S1.step")
     assert again.passed and again.name == "S1" and all(c.passed is True for c in again.checks), again.format_table()
+
+
+def test_check_solid_on_a_cadquery_solid():
+    from prebent_cad.cad import check_solid
+
+    curve = s_rod()
+    solid = cq.Workplane("XY").prebentRod(curve, DIAMETER_MM).val()
+    report = check_solid(solid, curve=curve, diameter_mm=DIAMETER_MM)
+    assert report.passed and all(c.passed is True for c in report.checks), report.format_table()
