@@ -309,3 +309,23 @@ def test_inward_normals_and_inconsistent_winding(tmp_path, short_mesh, other_mes
     mean, largest, end = axis_errors(result["A"].points, SHORT)
     assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
     assert abs(result["A"].diameter_mm - DIAMETER_MM) < 0.1
+
+
+def test_rod_cut_by_the_scan_edge_is_flagged(tmp_path, short_image):
+    cropped = short_image[:, :, 8:]  # the field of view starts 4 mm into both rods
+    ph.write_nifti(cropped, tmp_path / "cut.nii.gz")
+    result = run(tmp_path, short_pair("ct", "cut.nii.gz"))
+    for rod_id in ("A", "B"):
+        assert any("edge of the scan" in w and "sacral" in w for w in result[rod_id].warnings), result[rod_id].warnings
+    ph.write_nifti(short_image, tmp_path / "whole.nii.gz")
+    whole = run(tmp_path, short_pair("ct", "whole.nii.gz"))
+    assert all(r.warnings == () for r in whole.values())
+
+
+@pytest.mark.parametrize("suffix", [".nrrd", ".mha"])
+def test_nrrd_and_mha_volumes(tmp_path, short_image, suffix):
+    sitk.WriteImage(short_image, str(tmp_path / f"scan{suffix}"))
+    result = run(tmp_path, short_pair("ct", f"scan{suffix}"))
+    for rod_id, truth in (("A", SHORT), ("B", SHORT_B)):
+        mean, largest, end = axis_errors(result[rod_id].points, truth)
+        assert mean <= 0.03 and largest <= 0.10 and end <= 0.3

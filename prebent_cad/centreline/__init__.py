@@ -21,7 +21,7 @@ from ..study import RodEntry, Study
 from .contraction import initial_axis
 from .mesh import Component, assign_components, check_diameter, read_mesh, remesh_isotropic, split_components
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
-from .volume import read_volume, volume_surface
+from .volume import ScanBox, read_volume, volume_surface
 
 __all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "source_sha256", "STEP_MM",
            "DIAMETER_WARNING_MM"]
@@ -99,6 +99,7 @@ class _Task:
     rod: RodEntry
     component: Component
     sha256: str
+    scan: ScanBox | None = None  #: the CT volume's geometry, for edge checks
 
 
 def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> ExtractedCentreline:
@@ -119,20 +120,25 @@ def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> Ext
         warnings.append(f"measured diameter {refined.diameter_mm:.2f} mm differs from rod_diameter_mm = "
                         f"{rod_diameter_mm:g} by more than {DIAMETER_WARNING_MM:g} mm: screw head or "
                         "cross-link merged, blooming, or wrong units")
+    if task.scan is not None:
+        edge_mm = task.scan.edge_distance_mm(points[[0, -1]] / scale_to_mm)
+        for which, gap in zip(("sacral", "far"), edge_mm):
+            if gap < 1.5 * max(task.scan.spacing):
+                warnings.append(f"the {which} end lies at the edge of the scan: the rod may be cut off there")
     if refined.open_stations:
         warnings.append(f"{refined.open_stations} sections did not close (holes in the surface) and were bridged")
     return ExtractedCentreline(points, float(refined.diameter_mm), tuple(warnings), task.sha256)
 
 
-def _read_surface(study: Study, kind: str, source: Path, field: str) -> trimesh.Trimesh:
-    """The whole surface of one source file, mm."""
+def _read_surface(study: Study, kind: str, source: Path, field: str) -> tuple[trimesh.Trimesh, ScanBox | None]:
+    """The whole surface of one source file, mm, and for CT the scan's geometry."""
     if kind == "mesh":
-        return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field)
+        return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field), None
     image = read_volume(source, field=field)
     mesh = volume_surface(image, study.ct_threshold_hu, file=source, field=field)
     if study.scale_to_mm != 1.0:
         mesh.apply_scale(study.scale_to_mm)
-    return mesh
+    return mesh, ScanBox.of(image)
 
 
 def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = None,
@@ -169,13 +175,13 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
     tasks: list[_Task] = []
     for (kind, source), entries in groups.items():
         field = ", ".join(r.field_prefix for r in entries)
-        surface = _read_surface(study, kind, source, field)
+        surface, scan = _read_surface(study, kind, source, field)
         components = split_components(surface)
         chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
                                    scale_to_mm=study.scale_to_mm,
                                    landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
         digest = source_sha256(source)
-        tasks += [_Task(rod, components[chosen[rod.id]], digest) for rod in entries]
+        tasks += [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
 
     results: dict[str, ExtractedCentreline] = {}
     if jobs is None or jobs == 1 or len(tasks) <= 1:

@@ -6,6 +6,7 @@ Physical coordinates are patient LPS in millimetres, as DICOM and SimpleITK use 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from skimage.measure import marching_cubes
 
 from ..errors import StudyError
 
-__all__ = ["read_volume", "dicom_series_files", "volume_surface"]
+__all__ = ["read_volume", "dicom_series_files", "volume_surface", "ScanBox"]
 
 #: Relative deviation of a slice gap from the median gap that counts as uneven.
 _SLICE_GAP_TOLERANCE = 0.05
@@ -144,7 +145,8 @@ def volume_surface(image: sitk.Image, threshold_hu: float, *, file: str | Path |
     lo = np.maximum(lo - 2, 0)
     hi = np.minimum(hi + 3, np.array(arr.shape))
     crop = np.asarray(arr[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], dtype=np.float32)
-    background = float(min(crop.min(), threshold_hu - 1.0))
+    background = float(min(np.nanmin(crop), threshold_hu - 1.0))
+    crop = np.nan_to_num(crop, nan=background)
     crop = np.pad(crop, 1, mode="constant", constant_values=background)
     verts_kji, faces, _, _ = marching_cubes(crop, level=float(threshold_hu), allow_degenerate=False)
     ijk = (verts_kji + lo - 1)[:, ::-1]
@@ -155,3 +157,30 @@ def volume_surface(image: sitk.Image, threshold_hu: float, *, file: str | Path |
     if mesh.volume < 0:  # orientation depends on the handedness of the index frame
         mesh.invert()
     return mesh
+
+
+@dataclass(frozen=True)
+class ScanBox:
+    """The geometry of a scan without its voxels: index (i, j, k) ↔ LPS mm."""
+
+    origin: tuple[float, float, float]
+    spacing: tuple[float, float, float]
+    direction: tuple[float, ...]  #: 9 numbers, row-major; columns are the grid axes in LPS
+    size: tuple[int, int, int]
+
+    @classmethod
+    def of(cls, image: sitk.Image) -> "ScanBox":
+        return cls(tuple(image.GetOrigin()), tuple(image.GetSpacing()), tuple(image.GetDirection()),
+                   tuple(image.GetSize()))
+
+    def edge_distance_mm(self, points_mm: np.ndarray) -> np.ndarray:
+        """(P,) distance, mm, from (P, 3) LPS points to the nearest face of the scanned box.
+
+        A rod end closer than about one voxel to the edge was cut by the field of view:
+        its flat "end face" is the edge of the scan, not the rod's end.
+        """
+        spacing = np.asarray(self.spacing)
+        direction = np.asarray(self.direction).reshape(3, 3)
+        ijk = ((np.atleast_2d(points_mm) - np.asarray(self.origin)) @ direction) / spacing
+        gap_vox = np.minimum(ijk, (np.asarray(self.size) - 1) - ijk)
+        return (gap_vox * spacing).min(axis=1)
