@@ -105,8 +105,6 @@ class _Task:
 def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> ExtractedCentreline:
     rod, comp = task.rod, task.component
     warnings: list[str] = []
-    if not comp.watertight:
-        warnings.append("the rod surface has holes; sections that do not close were skipped")
     try:
         refined = _centreline(comp.mesh, target_edge_mm=1.0)
     except SectionError as exc:
@@ -126,7 +124,10 @@ def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> Ext
             if gap < 1.5 * max(task.scan.spacing):
                 warnings.append(f"the {which} end lies at the edge of the scan: the rod may be cut off there")
     if refined.open_stations:
-        warnings.append(f"{refined.open_stations} sections did not close (holes in the surface) and were bridged")
+        warnings.append(f"the surface has holes: {refined.open_stations} sections did not close and were "
+                        "bridged by their neighbours")
+    elif not comp.watertight:
+        warnings.append("the surface has holes, but every section closes (the centre line is not affected)")
     return ExtractedCentreline(points, float(refined.diameter_mm), tuple(warnings), task.sha256)
 
 
