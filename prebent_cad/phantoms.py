@@ -15,6 +15,8 @@ import SimpleITK as sitk
 from scipy.ndimage import gaussian_filter
 from scipy.spatial import cKDTree
 
+from .curves import arc_length, point_at_arc_length, resample
+
 __all__ = [
     "TubeAxis", "planar_arc", "s_curve", "rod_volume", "write_dicom_series",
     "write_nifti", "rod_mesh",
@@ -61,11 +63,10 @@ def s_curve(length_mm: float = 300.0, *, amplitude_x_mm: float = 12.0, amplitude
         y = amplitude_y_mm * np.sin(np.pi * t)
         z = zspan * t
         dense = np.stack([x, y, z], axis=1)
-        arc = np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1))
+        arc = arc_length(dense)[-1]
         zspan *= length_mm / arc
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    q = np.append(np.arange(0.0, s[-1], step_mm), s[-1])
-    pts = np.stack([np.interp(q, s, dense[:, k]) for k in range(3)], axis=1)
+    s = arc_length(dense)
+    pts = point_at_arc_length(dense, np.append(np.arange(0.0, s[-1], step_mm), s[-1]))
     return pts + np.asarray(start_mm, dtype=float)
 
 
@@ -82,11 +83,7 @@ class TubeAxis:
     @classmethod
     def from_polyline(cls, points_mm: np.ndarray, diameter_mm: float) -> "TubeAxis":
         pts = np.asarray(points_mm, dtype=float)
-        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        q = np.linspace(0.0, s[-1], int(np.ceil(s[-1] / _AXIS_SAMPLE_MM)) + 1)
-        dense = np.stack([np.interp(q, s, pts[:, k]) for k in range(3)], axis=1)
-        return cls(dense, 0.5 * float(diameter_mm))
+        return cls(resample(pts, _AXIS_SAMPLE_MM), 0.5 * float(diameter_mm))
 
     def inside(self, points_mm: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
         """(P,) bool: which of the (P, 3) mm points lie inside the flat-ended tube."""

@@ -23,6 +23,8 @@ import trimesh
 from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
+from ..curves import arc_length
+
 __all__ = ["contract", "longest_path", "initial_axis"]
 
 
@@ -127,7 +129,7 @@ def initial_axis(mesh: trimesh.Trimesh, *, station_mm: float = 1.0, smooth_mm: f
     """
     contracted = contract(mesh)
     path = contracted[longest_path(mesh, contracted)]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s = arc_length(path)
     # Moving average over ±smooth_mm of arc length, then uniform resampling.
     q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / station_mm)) + 1))
     lo = np.searchsorted(s, q - smooth_mm)

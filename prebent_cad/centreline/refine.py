@@ -12,6 +12,8 @@ import trimesh
 from scipy.interpolate import CubicSpline
 from scipy.spatial import cKDTree
 
+from ..curves import arc_length, resample
+
 __all__ = ["SectionError", "Sections", "SectionCutter", "refine_axis", "resample_curve"]
 
 
@@ -165,19 +167,12 @@ def _end_line(points: np.ndarray, fit_mm: float = 15.0) -> tuple[np.ndarray, np.
     that the noise of single section centroids does not tilt the end.
     """
     rev = points[::-1]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rev, axis=0), axis=1))])
+    s = arc_length(rev)
     use = s <= fit_mm
     use[: min(4, len(s))] = True
     coef = np.polyfit(s[use], rev[use], deg=2 if np.count_nonzero(use) >= 6 else 1)
     slope = -coef[-2]  # d/ds at s = 0; the reversed parameter points outward
     return coef[-1], slope / np.linalg.norm(slope)
-
-
-def _respace(points: np.ndarray, max_step_mm: float) -> np.ndarray:
-    """(K, 3): the polyline cut into equal arc-length pieces no longer than ``max_step_mm``."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / max_step_mm)) + 1))
-    return np.stack([np.interp(q, s, points[:, k]) for k in range(3)], axis=1)
 
 
 def resample_curve(points: np.ndarray, step_mm: float) -> np.ndarray:
@@ -196,12 +191,12 @@ def resample_curve(points: np.ndarray, step_mm: float) -> np.ndarray:
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-9])
     points = points[keep]
-    u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    u = arc_length(points)
     spline = CubicSpline(u, points, axis=0) if len(points) >= 4 else None
     dense_u = np.linspace(0.0, u[-1], max(2, int(np.ceil(u[-1] / 0.02)) + 1))
     dense = spline(dense_u) if spline is not None else np.stack(
         [np.interp(dense_u, u, points[:, k]) for k in range(3)], axis=1)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    s = arc_length(dense)
     q = np.arange(0.0, s[-1], step_mm)
     if s[-1] - q[-1] > 1e-6:
         q = np.append(q, s[-1])
@@ -299,7 +294,7 @@ def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float
     pts = np.asarray(initial, dtype=float)
     radius_guess = float(np.median(cKDTree(pts).query(mesh.vertices)[0]))
     cutter = SectionCutter(mesh, reach_mm=0.5 * radius_guess + 2.0, radius_mm=radius_guess)
-    stations = _respace(pts, station_mm)
+    stations = resample(pts, station_mm)
     previous_ends = None
     for _ in range(5):
         stations, sec = _centroid_iteration(cutter, stations, 4, 1e-3)
@@ -317,13 +312,13 @@ def refine_axis(mesh: trimesh.Trimesh, initial: np.ndarray, *, station_mm: float
             keep = (stations - inner[-1]) @ direction < 0.0
             stations, closed = stations[keep], closed[keep]
         ends_now = np.array(ends)
-        stations = _respace(np.vstack([inner[0], stations, inner[1]]), station_mm)
+        stations = resample(np.vstack([inner[0], stations, inner[1]]), station_mm)
         if previous_ends is not None and np.abs(ends_now - previous_ends).max() < 0.01:
             break
         previous_ends = ends_now
     stations, sec = _centroid_iteration(cutter, stations, max_iterations, tolerance_mm)
     closed = sec.closed
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stations, axis=0), axis=1))])
+    s = arc_length(stations)
     for first, last in _open_runs(closed):
         lo, hi = s[max(first - 1, 0)], s[min(last + 1, len(s) - 1)]
         if first == 0:
