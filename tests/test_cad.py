@@ -446,3 +446,24 @@ def test_curvature_radius_of_a_circle_arc():
     r, s = curvature_radius(curve)
     assert r == pytest.approx(50.0, rel=1e-2)
     assert 0 <= s <= 50 * np.pi / 2 + 0.1
+
+
+def test_check_solid_follows_a_moved_solid_and_rejects_a_foreign_curve():
+    import build123d
+
+    solid = rod_solid(s_rod(), DIAMETER_MM)
+    moved = solid.moved(build123d.Location((40.0, -10.0, 5.0), (0.0, 0.0, 1.0), 30.0))
+    report = check_solid(moved, curve=s_rod())
+    assert all(c.passed is True for c in report.checks), report.format_table()
+    with pytest.raises(ValueError, match="frame"):
+        check_solid(solid, curve=s_rod().transformed(np.eye(3), [5.0, 0.0, 0.0]))
+
+
+def test_build123d_die_block_minus_rod():
+    import build123d
+
+    rod = rod_solid(s_rod(), DIAMETER_MM)
+    block = build123d.Box(60, 20, 100).moved(build123d.Location((0, 0, 150)))
+    die = block - rod
+    assert die.volume < block.volume
+    assert die.volume == pytest.approx(block.volume - (block & rod).volume, rel=1e-6)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..bspline import StandardCurve
 from . import kernel
-from .rod import RodGeometry
+from .rod import RodGeometry, RodSpec
 
 DEFAULT_MARGIN_MM = 0.5
 VOLUME_TOLERANCE = 1e-3  # relative, against pi r^2 L
@@ -437,15 +437,17 @@ def check_solid(
 ) -> CheckReport:
     """Check a rod solid: a ``build123d.Solid`` (or any object with ``.wrapped``, or a raw TopoDS_Shape).
 
-    ``curve``: the centre curve (``StandardCurve``, JSON dict or path) for the curve-based checks;
-    a solid made by :func:`rod_solid` remembers its own. ``diameter_mm``: defaults to the rod's,
+    ``curve``: the centre curve (``StandardCurve``, JSON dict or path) for the curve-based checks,
+    in the solid's own frame (a ``Location`` on the solid, as after build123d's ``moved``, is
+    applied to it); a solid made by :func:`rod_solid` remembers its own. A curve that does not
+    start at an end cap of the solid raises ``ValueError``. ``diameter_mm``: defaults to the rod's,
     else to the curve's ``rod_diameter_mm``, else is measured from the planar end caps.
     ``margin_mm``: required excess of the tube thickness over the rod radius.
     """
     from .rod import as_curve
 
     shape = getattr(solid, "wrapped", solid)
-    rod: RodGeometry | None = getattr(solid, "prebent_rod", None)
+    rod: RodSpec | None = getattr(solid, "prebent_rod", None)
     name = getattr(solid, "label", "") or (rod.name if rod else "")
     extension = 0.0
     if curve is not None:
@@ -462,8 +464,29 @@ def check_solid(
             diameter_mm = float(c.meta["rod_diameter_mm"])
         else:
             diameter_mm = cap_diameter_mm(shape)
-    centre = None if c is None or diameter_mm is None else Centre(c, extension, float(diameter_mm))
+    centre = None
+    if c is not None and diameter_mm is not None:
+        rot, shift = kernel.placement(shape)  # a moved solid carries its rod-frame curve along
+        if not (np.allclose(rot, np.eye(3), atol=1e-12) and np.allclose(shift, 0.0, atol=1e-12)):
+            c = c.transformed(rot, shift)
+        _require_same_frame(shape, c)
+        centre = Centre(c, extension, float(diameter_mm))
     return run_checks(name, shape, centre, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm, margin_mm=margin_mm)
+
+
+def _require_same_frame(shape: Any, curve: StandardCurve, tol_mm: float = 1e-3) -> None:
+    """The curve must start at the centre of one of the solid's end caps (else ``ValueError``).
+
+    Guards the curve-based checks against a curve given in another frame than the solid (for
+    example a solid whose geometry was transformed after :func:`rod_solid`).
+    """
+    centres = kernel.planar_face_centres_mm(shape)
+    start = curve(curve.domain[0])
+    if len(centres) and np.linalg.norm(centres - start, axis=1).min() > tol_mm:
+        raise ValueError(
+            f"the centre curve starts at {np.round(start, 3).tolist()} mm, not at an end cap of the solid "
+            f"({np.round(centres, 3).tolist()}): pass the curve in the solid's frame"
+        )
 
 
 def cap_diameter_mm(shape: Any) -> float | None:

@@ -274,6 +274,26 @@ def planar_face_areas_mm2(shape: TopoDS_Shape) -> list[float]:
     return areas
 
 
+def planar_face_centres_mm(shape: TopoDS_Shape) -> np.ndarray:
+    """(k, 3) centroids of the planar faces (a swept rod's end caps), with placements applied, mm."""
+    out = []
+    for f in subshapes(shape, "face"):
+        face = TopoDS.Face(f)
+        if BRepAdaptor_Surface(face).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane:
+            props = GProp_GProps()
+            BRepGProp.SurfaceProperties_s(face, props)
+            c = props.CentreOfMass()
+            out.append((c.X(), c.Y(), c.Z()))
+    return np.asarray(out, dtype=float).reshape(-1, 3)
+
+
+def placement(shape: TopoDS_Shape) -> tuple[np.ndarray, np.ndarray]:
+    """The shape's location as x -> R x + t: (R (3, 3), t (3,) mm)."""
+    trsf = shape.Location().Transformation()
+    rot = np.array([[trsf.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)])
+    return rot, np.array([trsf.Value(i, 4) for i in (1, 2, 3)])
+
+
 def edge_bspline(edge: TopoDS_Shape) -> Geom_BSplineCurve | None:
     """The edge's 3D curve if it is a B-spline, else None (range: the edge's own parameters)."""
     adaptor = BRepAdaptor_Curve(TopoDS.Edge(edge))

@@ -47,6 +47,20 @@ class RodGeometry:
         return 0.5 * self.diameter_mm
 
 
+@dataclass(frozen=True)
+class RodSpec:
+    """What a solid from :func:`rod_solid` remembers of its rod (``solid.prebent_rod``).
+
+    Plain data only (no kernel handles), so that build123d can copy the solid (``moved``,
+    booleans deep-copy it).
+    """
+
+    name: str
+    curve: StandardCurve
+    diameter_mm: float
+    proximal_extension_mm: float
+
+
 def as_curve(curve: CurveLike) -> StandardCurve:
     """A ``StandardCurve`` from a curve, a standard rod's JSON dict, or the path of its JSON file."""
     if isinstance(curve, StandardCurve):
@@ -128,13 +142,13 @@ def rod_solid(curve: CurveLike, diameter_mm: float | None, *, proximal_extension
 
     ``curve``: a ``StandardCurve``, a standard rod JSON dict, or the path of its JSON file.
     ``diameter_mm``: rod diameter; ``None`` takes ``rod_diameter_mm`` from the JSON.
-    The returned solid remembers its rod (``solid.prebent_rod``), so ``check_solid(solid)`` can
-    run the curve-based checks without being given the curve again.
+    The returned solid remembers its rod (``solid.prebent_rod``, a :class:`RodSpec`), so
+    ``check_solid(solid)`` can run the curve-based checks without being given the curve again.
     """
     import build123d  # the build123d extra; the CadQuery plugin wraps build_rod instead
 
     rod = build_rod(curve, diameter_mm, proximal_extension_mm=proximal_extension_mm)
     solid = build123d.Solid(rod.solid)
     solid.label = rod.name
-    solid.prebent_rod = rod
+    solid.prebent_rod = RodSpec(rod.name, rod.curve, rod.diameter_mm, rod.proximal_extension_mm)
     return solid
