@@ -20,9 +20,9 @@ import time
 import networkx as nx
 import numpy as np
 import SimpleITK as sitk
-from scipy.spatial import cKDTree
 
 from prebent_cad import phantoms as ph
+from prebent_cad.phantoms import axis_errors
 from prebent_cad.centreline import centreline_from_mesh
 from prebent_cad.centreline.mesh import remesh_isotropic
 
@@ -40,16 +40,6 @@ CASES = [
     ("arc R200 L330 d5.5", ph.planar_arc(330.0, 200.0), 5.5, None),
     ("S-curve L300 d5.5", ph.s_curve(300.0, amplitude_x_mm=10.0, amplitude_y_mm=25.0), 5.5, _oblique(10.0)),
 ]
-
-
-def errors(points: np.ndarray, truth: np.ndarray, diameter_mm: float) -> tuple[float, float, float]:
-    """Mean and largest distance to the true axis and the worse end error, mm."""
-    tree = cKDTree(ph.TubeAxis.from_polyline(truth, diameter_mm).samples)
-    dist = tree.query(points)[0]
-    if np.linalg.norm(points[0] - truth[0]) > np.linalg.norm(points[0] - truth[-1]):
-        points = points[::-1]
-    end = max(np.linalg.norm(points[0] - truth[0]), np.linalg.norm(points[-1] - truth[-1]))
-    return float(dist.mean()), float(dist.max()), float(end)
 
 
 def skeletor_centreline(mesh) -> tuple[np.ndarray, float]:
@@ -90,7 +80,7 @@ def main() -> None:
             start, cpu = time.perf_counter(), time.process_time()
             points, measured = run(mesh)
             seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
-            mean, largest, end = errors(points, curve, diameter)
+            mean, largest, end = axis_errors(points, curve)
             rows.append((method, name, len(mesh.faces), mean, largest, end, measured - diameter, seconds, cpu))
     header = (f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} "
               f"{'diam err':>8} {'wall s':>7} {'cpu s':>6}")

@@ -19,7 +19,7 @@ from .curves import arc_length, point_at_arc_length, resample
 
 __all__ = [
     "TubeAxis", "planar_arc", "s_curve", "rod_volume", "write_dicom_series",
-    "write_nifti", "rod_mesh",
+    "write_nifti", "rod_mesh", "axis_errors",
 ]
 
 #: Metal in 12-bit CT is clipped here.
@@ -296,3 +296,24 @@ def rod_mesh(centreline_mm: np.ndarray, *, diameter_mm: float = 5.5, threshold_h
     volume_options.setdefault("specks", 0)
     image = rod_volume([centreline_mm], diameter_mm=diameter_mm, seed=seed, **volume_options)
     return volume_surface(image, threshold_hu)
+
+
+def axis_errors(points_mm: np.ndarray, truth_mm: np.ndarray) -> tuple[float, float, float]:
+    """How far an extracted centre line is from the known one.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) mm, extracted centre points in either order.
+    truth_mm : (M, 3) mm, the true centre polyline the phantom was made from.
+
+    Returns
+    -------
+    mean and largest distance of the points to the true axis, and the larger distance of
+    the two ends from the true ends (all mm).
+    """
+    tree = cKDTree(TubeAxis.from_polyline(truth_mm, 1.0).samples)
+    dist = tree.query(points_mm)[0]
+    if np.linalg.norm(points_mm[0] - truth_mm[0]) > np.linalg.norm(points_mm[0] - truth_mm[-1]):
+        points_mm = points_mm[::-1]
+    end = max(np.linalg.norm(points_mm[0] - truth_mm[0]), np.linalg.norm(points_mm[-1] - truth_mm[-1]))
+    return float(dist.mean()), float(dist.max()), float(end)

@@ -11,22 +11,13 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from prebent_cad import phantoms as ph
+from prebent_cad.phantoms import axis_errors
 from prebent_cad.centreline import ExtractedCentreline, centreline_from_mesh, extract_rods
 from prebent_cad.centreline.volume import volume_surface
 from prebent_cad.errors import StudyError
 from prebent_cad.study import load_study
 
 DIAMETER_MM = 5.5
-
-
-def axis_errors(points: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
-    """Mean and largest distance of ``points`` to the true axis, and the worse end error (mm)."""
-    tree = cKDTree(ph.TubeAxis.from_polyline(truth, DIAMETER_MM).samples)
-    dist = tree.query(points)[0]
-    if np.linalg.norm(points[0] - truth[0]) > np.linalg.norm(points[0] - truth[-1]):
-        points = points[::-1]
-    end = max(np.linalg.norm(points[0] - truth[0]), np.linalg.norm(points[-1] - truth[-1]))
-    return float(dist.mean()), float(dist.max()), float(end)
 
 
 def oblique(degrees: float) -> np.ndarray:
