@@ -25,7 +25,7 @@ def _target_rows(prepared: Sequence[PreparedCurve], order: np.ndarray, rows: Seq
         later = order[p + 1:]
         for b in range(0, len(later), _BATCH):
             chunk = later[b: b + _BATCH]
-            _, rms = align_prepared(target, [prepared[q] for q in chunk])
+            _, rms, _ = align_prepared(target, [prepared[q] for q in chunk])
             out.extend((int(order[p]), int(q), float(d)) for q, d in zip(chunk, rms))
     return out
 

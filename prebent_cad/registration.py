@@ -30,7 +30,7 @@ from .curves import arc_length, chord_length, point_at_arc_length, project_to_po
 
 #: Arc-length step mm at which source curves are resampled before alignment.
 SOURCE_STEP_MM = 1.0
-_MAX_ITERATIONS = 200
+_MAX_ITERATIONS = 200  # of the mirrored ICP
 _RMS_TOLERANCE_MM = 1e-10
 
 
@@ -71,34 +71,6 @@ def _kabsch_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _mirrored(polyline: np.ndarray, start: np.ndarray) -> np.ndarray:
     """The polyline and its reflection through ``start`` joined into one polyline through it."""
     return np.concatenate([(2.0 * start - polyline)[:0:-1], polyline])
-
-
-def _initial_rotations(source: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
-    """Starting rotations about the origin for the ICP search.
-
-    Kabsch on arc-length correspondences (same arc length, and proportional arc length)
-    recovers any rotation of a similar curve, up to 180 degrees, in closed form; the identity
-    covers curves that are already aligned.
-    """
-    s_src = arc_length(source)
-    len_t = arc_length(target)[-1]
-    same = point_at_arc_length(target, np.minimum(s_src, len_t))
-    prop = point_at_arc_length(target, s_src * (len_t / max(s_src[-1], 1e-12)))
-    return [_kabsch(source, same), _kabsch(source, prop), np.eye(3)]
-
-
-def _icp_direct(source: np.ndarray, match_line: np.ndarray, tree: cKDTree, rotation: np.ndarray):
-    """Rotation-only ICP about the origin against a polyline. Returns (R, iterations)."""
-    previous = np.inf
-    for iteration in range(1, _MAX_ITERATIONS + 1):
-        moved = source @ rotation.T
-        _, foot, dist = project_to_polyline(match_line, moved, tree)
-        rms = float(np.sqrt(np.mean(dist**2)))
-        rotation = _kabsch(source, foot)
-        if previous - rms < _RMS_TOLERANCE_MM:
-            break
-        previous = rms
-    return rotation, iteration
 
 
 def _prepare(curve: np.ndarray) -> np.ndarray:
@@ -163,28 +135,86 @@ def _pad(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return out, weight
 
 
-def _closest_batch(line: np.ndarray, tree: cKDTree, points: np.ndarray):
-    """Closest points on a polyline (L, 3) to points (J, m, 3), on its segments.
+class _UniformLine:
+    """A polyline with equal segments, for fast closest points near a guess.
 
-    Returns the foot points (J, m, 3) and the unit directions of their segments (J, m, 3),
-    zero where the foot is an end of the polyline (there the whole distance counts).
+    The closest vertex is found by Newton steps on the arc length (the offset of a point
+    along the local tangent, divided by the step), then the segments beside it are searched.
+    Along a smooth rod the distance from a point has a single minimum near the guess, so this
+    finds the closest point on the segments; a test checks it against a KD-tree search.
     """
-    flat = points.reshape(-1, 3)
-    s, foot, _ = project_to_polyline(line, flat, tree)
-    seg = np.clip(np.searchsorted(tree.arc_mm, s, side="right") - 1, 0, len(line) - 2)
-    direction = line[seg + 1] - line[seg]
-    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
-    at_end = (s <= 0.0) | (s >= tree.arc_mm[-1])
-    direction[at_end] = 0.0
-    return foot.reshape(points.shape), direction.reshape(points.shape)
 
+    def __init__(self, vertices: np.ndarray):
+        self.vertices = vertices
+        self.last = len(vertices) - 1
+        seg = np.diff(vertices, axis=0)
+        self.step = float(np.linalg.norm(seg, axis=1).mean())
+        tangent = np.empty_like(vertices)
+        tangent[1:-1] = vertices[2:] - vertices[:-2]
+        tangent[0], tangent[-1] = seg[0], seg[-1]
+        self.tangents = tangent / np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+        self.seg = seg
+        self.seg_dir = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-300)
+        self.seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-300)
+        self.tree = cKDTree(vertices)
+        # curvature vector kappa * n at each vertex, from the change of the unit tangents
+        curvature = np.zeros_like(vertices)
+        curvature[1:-1] = (self.tangents[2:] - self.tangents[:-2]) / (2.0 * self.step)
+        self.curvature = curvature
 
-class _LineTree(cKDTree):
-    """A KD-tree of a polyline's vertices that also keeps their arc lengths (mm)."""
+    def foot(self, points: np.ndarray, guess: np.ndarray, newton: bool = True):
+        """Closest points on the segments to points (N, 3) from vertex guesses (N,).
 
-    def __init__(self, line: np.ndarray):
-        super().__init__(line)
-        self.arc_mm = arc_length(line)
+        ``newton`` (for rough guesses) first jumps along the tangent; from good guesses (the
+        previous iteration's, or a KD-tree's) only the walk to the nearest vertex runs.
+
+        Returns the foot points (N, 3), the unit direction of their segment (N, 3; zero where
+        the foot is an end of the line, so the whole distance counts), and the nearest vertex.
+        """
+        v, last = self.vertices, self.last
+        j = np.clip(guess, 0, last)
+        for _ in range(6 if newton else 0):
+            offset = np.einsum("ij,ij->i", points - v[j], self.tangents[j])
+            j_new = np.clip(j + np.rint(offset / self.step).astype(np.intp), 0, last)
+            if np.array_equal(j_new, j):
+                break
+            j = j_new
+        # Newton can stop one step off (far points, curved rods): walk down to the nearest vertex.
+        d2_here = np.einsum("ij,ij->i", points - v[j], points - v[j])
+        for _ in range(64):
+            moved = False
+            for step in (-1, 1):
+                k = np.clip(j + step, 0, last)
+                d2 = np.einsum("ij,ij->i", points - v[k], points - v[k])
+                better = d2 < d2_here
+                if better.any():
+                    moved = True
+                    j = np.where(better, k, j)
+                    d2_here = np.where(better, d2, d2_here)
+            if not moved:
+                break
+        best_d2 = foot = seg_k = u_k = None
+        for k in (np.clip(j - 1, 0, last - 1), np.clip(j, 0, last - 1), np.clip(j + 1, 0, last - 1)):
+            ap = points - v[k]
+            u = np.clip(np.einsum("ij,ij->i", ap, self.seg[k]) / self.seg_len2[k], 0.0, 1.0)
+            f = v[k] + u[:, None] * self.seg[k]
+            d2 = np.einsum("ij,ij->i", points - f, points - f)
+            if best_d2 is None:
+                best_d2, foot, seg_k, u_k = d2, f, k, u
+            else:
+                better = d2 < best_d2
+                best_d2 = np.where(better, d2, best_d2)
+                foot = np.where(better[:, None], f, foot)
+                seg_k = np.where(better, k, seg_k)
+                u_k = np.where(better, u, u_k)
+        direction = self.seg_dir[seg_k]
+        at_end = ((seg_k == 0) & (u_k <= 0.0)) | ((seg_k == last - 1) & (u_k >= 1.0))
+        direction = np.where(at_end[:, None], 0.0, direction)
+        return foot, direction, np.where(u_k < 0.5, seg_k, seg_k + 1)
+
+    def curvature_at(self, index: np.ndarray) -> np.ndarray:
+        """Curvature vectors (N, 3) 1/mm at vertices (N,)."""
+        return self.curvature[index]
 
 
 def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -200,66 +230,117 @@ def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return np.einsum("jkl,jml->jmk", rotation, points)
 
 
-def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple[np.ndarray, np.ndarray]:
+def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Align many sources onto one target, start points coincident (direct form, batched).
 
-    The starting rotations (see :func:`_initial_rotations`) get two rounds of rotation-only ICP
-    on the coarse source points; the best goes on for six more and is then polished on the fine points by Gauss-Newton on
-    the point-to-segment distances (which converges to the same minimum as ICP, quadratically),
-    with correspondences on the target and its reflection through the start point, as in the
-    method's mirrored ICP.
+    Each closed-form start (see :func:`_initial_rotations_batch`) is refined on the coarse source
+    points; the best per pair is then refined on the fine points. Both stages are Newton's
+    method on the rotation about the common start point, with closest points on the segments
+    of the target and its reflection through the start point, as in the method's mirrored ICP.
 
     Returns
     -------
     rotations : (J, 3, 3) about the common start point.
     rms_mm : (J,) D_rms of each source against the target polyline.
+    max_mm : (J,) the largest closest-point distance of each source.
     """
-    line, mirrored = target.line, target.mirrored
-    mirrored_tree, line_tree = _LineTree(mirrored), _LineTree(line)
+    line = _UniformLine(target.line)
+    mirrored = _UniformLine(target.mirrored)
+    origin = len(target.line) - 1  # the start point's index on the mirrored line
     coarse, w_coarse = _pad([s.coarse for s in sources])
     fine, w_fine = _pad([s.fine for s in sources])
-    starts = [np.stack(r) for r in zip(*[_initial_rotations(s.fine, line) for s in sources])]
 
-    def icp(rotation, iterations):
-        for _ in range(iterations):
-            foot, _ = _closest_batch(mirrored, mirrored_tree, _rotate(coarse, rotation))
-            rotation = _kabsch_batch(coarse, foot, w_coarse)
-        return rotation
+    def guesses(points: np.ndarray, offset: int) -> np.ndarray:
+        """Vertex guesses (J*m,): the vertex at the same arc length as each source point."""
+        return (offset + np.rint(_arc_lengths(points) / line.step).astype(np.intp)).ravel()
 
-    def coarse_rms(rotation):
-        # Scored against the target alone: against the merged target, a source laid along the
-        # reflected copy scores as well as one laid along the target itself.
-        moved = _rotate(coarse, rotation)
-        foot, _ = _closest_batch(line, line_tree, moved)
-        return np.sqrt(np.einsum("jm,jm->j", w_coarse, np.sum((moved - foot) ** 2, -1)))
+    def residuals(on: _UniformLine, points: np.ndarray, rotation: np.ndarray, guess: np.ndarray,
+                  newton: bool = False):
+        x = _rotate(points, rotation)
+        foot, direction, index = on.foot(x.reshape(-1, 3), guess, newton)
+        return x, foot.reshape(x.shape), direction.reshape(x.shape), index
 
-    # Each start gets two ICP rounds; the best start per pair goes on.
-    candidates = [icp(r, 2) for r in starts]
-    scores = np.stack([coarse_rms(r) for r in candidates])  # (starts, J)
-    rotation = np.stack(candidates)[np.argmin(scores, axis=0), np.arange(len(sources))]
-    rotation = icp(rotation, 6)
-    for _ in range(20):
-        x = _rotate(fine, rotation)
-        foot, tangent = _closest_batch(mirrored, mirrored_tree, x)
-        # Point-to-segment residual r = (I - t t^T)(x - foot); for a small rotation omega,
-        # d x = omega cross x. Normal equations: A = sum w (|x|^2 I - x x^T - c c^T) with
-        # c = x cross t, and b = -sum w (x cross r).
-        e = x - foot
-        r = e - tangent * np.sum(e * tangent, axis=-1)[..., None]
-        c = np.cross(x, tangent)
-        xx = np.einsum("jm,jmk,jmk->j", w_fine, x, x)
-        a = (xx[:, None, None] * np.eye(3) - np.einsum("jm,jmk,jml->jkl", w_fine, x, x)
-             - np.einsum("jm,jmk,jml->jkl", w_fine, c, c) + 1e-12 * np.eye(3))
-        b = -np.einsum("jm,jmk->jk", w_fine, np.cross(x, r))
-        omega = np.linalg.solve(a, b[..., None])[..., 0]
-        rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
-        if np.max(np.abs(omega)) < 1e-9:  # D is stationary here: its error is ~|omega|^2
-            break
-    x = _rotate(fine, rotation)
+    def nearest(on: _UniformLine, points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        return on.tree.query(_rotate(points, rotation).reshape(-1, 3))[1]
+
+    on_curvature = mirrored.curvature_at
+
+    def gauss_newton(points, weight, rotation, guess, iterations, newton=False):
+        for iteration in range(iterations):
+            x, foot, tangent, guess = residuals(mirrored, points, rotation, guess, newton and iteration == 0)
+            # Newton's method on the rotation. For a small rotation omega, d x = omega cross x.
+            # The gradient of the squared distances is g = sum w (x cross e), e = x - foot (the
+            # foot may move: the distance's derivative does not see it). The Hessian of half a
+            # squared distance to a curve is I - t t^T / (1 - e . kappa n), so with c = x cross t
+            # and mu = 1 / (1 - e . kappa n), A = sum w (|x|^2 I - x x^T - mu c c^T), plus the
+            # second-order term of the rotation itself, sum w ((e x^T + x e^T) / 2 - (e . x) I).
+            # Points whose foot is an end of the line have t = 0: their distance is to a point.
+            e = x - foot
+            c = np.cross(x, tangent)
+            bend = np.einsum("jmk,jmk->jm", e, on_curvature(guess).reshape(e.shape))
+            mu = 1.0 / np.clip(1.0 - bend, 0.2, None)
+            ex = np.einsum("jm,jmk,jml->jkl", weight, e, x)
+            xx = np.einsum("jm,jmk,jmk->j", weight, x, x)
+            a = (xx[:, None, None] * np.eye(3) - np.einsum("jm,jmk,jml->jkl", weight, x, x)
+                 - np.einsum("jm,jm,jmk,jml->jkl", weight, mu, c, c)
+                 + 0.5 * (ex + ex.transpose(0, 2, 1))
+                 - np.einsum("jm,jmk,jmk->j", weight, e, x)[:, None, None] * np.eye(3)
+                 + 1e-12 * np.eye(3))
+            b = -np.einsum("jm,jmk->jk", weight, np.cross(x, e))
+            omega = np.linalg.solve(a, b[..., None])[..., 0]
+            rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
+            if np.max(np.abs(omega)) < 1e-9:  # D is stationary here: its error is ~|omega|^2
+                break
+        return rotation, guess
+
+    # Every closed-form start is refined on the coarse points and scored there against the
+    # target alone (against the merged target, a source laid along the reflected copy would
+    # score as well); the best per pair goes on.
+    coarse_guess = guesses(coarse, 0)
+    best_rotation, best_score = None, None
+    for start in _initial_rotations_batch(fine, w_fine, target.line, line.step):
+        rotation, _ = gauss_newton(coarse, w_coarse, start, coarse_guess + origin, 6, newton=True)
+        x, foot, _, _ = residuals(line, coarse, rotation, nearest(line, coarse, rotation))
+        score = np.einsum("jm,jm->j", w_coarse, np.sum((x - foot) ** 2, -1))
+        if best_rotation is None:
+            best_rotation, best_score = rotation, score
+        else:
+            better = score < best_score
+            best_rotation = np.where(better[:, None, None], rotation, best_rotation)
+            best_score = np.where(better, score, best_score)
+    rotation = best_rotation
+    # The fine stage and the final distances start from the exact nearest vertices (KD-tree):
+    # far from the target (D of 10 mm and more) the distance along an S-shaped rod can have
+    # more than one local minimum, and a walk from the arc-length guess may end in the wrong one.
+    rotation, _ = gauss_newton(fine, w_fine, rotation, nearest(mirrored, fine, rotation), 30)
     # D against the target alone (the mirrored copy removed)
-    foot, _ = _closest_batch(line, line_tree, x)
-    rms = np.sqrt(np.einsum("jm,jm->j", w_fine, np.sum((x - foot) ** 2, -1)))
-    return rotation, rms
+    x, foot, _, _ = residuals(line, fine, rotation, nearest(line, fine, rotation))
+    d = np.linalg.norm(x - foot, axis=-1)
+    rms = np.sqrt(np.einsum("jm,jm->j", w_fine, d**2))
+    return rotation, rms, np.max(np.where(w_fine > 0, d, 0.0), axis=1)
+
+
+def _arc_lengths(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc lengths (J, m) mm of stacked polylines (J, m, 3)."""
+    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
+    return np.concatenate([np.zeros((len(points), 1)), np.cumsum(steps, axis=1)], axis=1)
+
+
+def _initial_rotations_batch(fine: np.ndarray, weight: np.ndarray, line: np.ndarray, step: float):
+    """Starting rotations about the origin, (J, 3, 3) each, for sources (J, m, 3) (padded,
+    weights (J, m)) against a target line of equal steps (mm), both from the origin.
+
+    Kabsch on arc-length correspondences (same arc length, and proportional arc length)
+    recovers any rotation of a similar curve, up to 180 degrees, in closed form; the identity
+    covers curves that are already aligned.
+    """
+    arc = _arc_lengths(fine)
+    total_t = step * (len(line) - 1)
+    total_s = np.maximum(arc.max(axis=1, keepdims=True), 1e-12)
+    same = point_at_arc_length(line, np.clip(arc, 0.0, total_t))
+    prop = point_at_arc_length(line, np.clip(arc * (total_t / total_s), 0.0, total_t))
+    identity = np.broadcast_to(np.eye(3), (len(fine), 3, 3)).copy()
+    return [_kabsch_batch(fine, same, weight), _kabsch_batch(fine, prop, weight), identity]
 
 
 def _rotvec_matrices(omega: np.ndarray) -> np.ndarray:
@@ -282,7 +363,7 @@ def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
     (t = p1_T - R p1_S), and 0 (iterations are not counted in the batched form).
     """
     s, t = prepare_curve(source), prepare_curve(target)
-    rotation, _ = align_prepared(t, [s])
+    rotation, _, _ = align_prepared(t, [s])
     return rotation[0], t.start - rotation[0] @ s.start, 0
 
 
@@ -302,7 +383,9 @@ def align_mirrored(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, 
     q_target = _mirrored(target, t0)
     tree = cKDTree(q_target)
     best = None
-    for r0 in _initial_rotations(src - t0, target - t0):
+    rel = (src - t0)[None]
+    for r0 in _initial_rotations_batch(rel, np.full((1, len(src)), 1.0 / len(src)), target - t0, TARGET_STEP_MM):
+        r0 = r0[0]
         rotation, translation = r0, t0 - r0 @ t0
         previous = np.inf
         for iteration in range(1, _MAX_ITERATIONS + 1):
@@ -340,10 +423,10 @@ def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Di
     source, target, target_index = _order_pair(a, b)
     if method == "direct":
         s, t = prepare_curve(source), prepare_curve(target)
-        rotations, _ = align_prepared(t, [s])
-        rotation, iterations = rotations[0], 0
-        translation = t.start - rotation @ s.start
-    elif method == "mirrored":
+        rotations, rms, largest = align_prepared(t, [s])
+        translation = t.start - rotations[0] @ s.start
+        return Dissimilarity(float(rms[0]), float(largest[0]), target_index, rotations[0], translation, 0)
+    if method == "mirrored":
         rotation, translation, iterations = align_mirrored(source, target)
     else:
         raise ValueError(f"method must be 'direct' or 'mirrored', got {method!r}")

@@ -109,3 +109,45 @@ def test_property_reversed_point_order(demo_rods, seed):
     shuffled = dissimilarity(interval(r1, r1.points), interval(r2, r2.points[rng.permutation(len(r2.points))])).rms_mm
     assert abs(reversed_ - reference) < 0.01
     assert abs(shuffled - reference) < 0.01
+
+
+def _demo_intervals(demo_rods):
+    return [cut_interval(order_points(r.points, r.sacral_point), r.sacral_point, r.t10_point).points for r in demo_rods]
+
+
+def test_mirrored_and_direct_agree_on_noisy_scanned_rods(demo_rods):
+    """Within a family (the pairs clustering decides on) to 1e-6 mm. Between families (D of
+    7-15 mm) the two optimisers can settle in different, nearly equal minima of the flat
+    valley such dissimilar S-shapes have: there they agree to 5e-5 of D (under 1 um)."""
+    curves = _demo_intervals(demo_rods)
+    rng = np.random.default_rng(5)
+    same = [(i, j) for i in range(26) for j in range(i + 1, 26) if demo_rods[i].family == demo_rods[j].family]
+    other = [(i, j) for i in range(26) for j in range(i + 1, 26) if demo_rods[i].family != demo_rods[j].family]
+    for k in rng.choice(len(same), 12, replace=False):
+        i, j = same[k]
+        assert abs(dissimilarity(curves[i], curves[j]).rms_mm
+                   - dissimilarity(curves[i], curves[j], method="mirrored").rms_mm) < 1e-6
+    for k in rng.choice(len(other), 12, replace=False):
+        i, j = other[k]
+        direct = dissimilarity(curves[i], curves[j]).rms_mm
+        assert abs(direct - dissimilarity(curves[i], curves[j], method="mirrored").rms_mm) < 5e-5 * direct
+
+
+def test_matrix_equals_pairwise_and_exact_closest_points(demo_rods):
+    from prebent_cad import dissimilarity_matrix
+    from prebent_cad.curves import project_to_polyline
+    from prebent_cad.registration import SOURCE_STEP_MM, TARGET_STEP_MM
+
+    curves = _demo_intervals(demo_rods)[:10]
+    d = dissimilarity_matrix(curves, jobs=2)
+    assert np.allclose(d, d.T) and np.all(np.diag(d) == 0)
+    for i in range(10):
+        for j in range(i + 1, 10):
+            pair = dissimilarity(curves[i], curves[j])
+            assert abs(pair.rms_mm - d[i, j]) < 1e-9
+            source, target = (curves[j], curves[i]) if pair.target == 0 else (curves[i], curves[j])
+            # closest points by a KD-tree search over the whole target polyline
+            line = resample(target - target[0], TARGET_STEP_MM) + target[0]
+            exact = project_to_polyline(line, pair.apply(resample(source, SOURCE_STEP_MM)))[2]
+            assert abs(np.sqrt(np.mean(exact**2)) - pair.rms_mm) < 1e-4
+            assert abs(exact.max() - pair.max_mm) < 1e-3
