@@ -1,6 +1,18 @@
 """Release checks of a rod solid: B-rep validity, self-intersection, tube thickness, mesh overlap.
 
-All lengths in mm, in the rod's own frame. A rod is released only when every check passes.
+All lengths in mm, in the rod's own frame; arc lengths are measured from the sacral end (t0).
+A rod is released only when every check passes. The checks, in report order:
+
+``brep_valid``         ``BRepCheck_Analyzer`` (topology and geometry; blind to self-intersection)
+``self_intersection``  ``BRepAlgoAPI_Check`` with its self-intersection test
+``one_closed_solid``   exactly one solid, every shell closed
+``volume``             within 0.1 % of pi r^2 L (L: centre length incl. the extension)
+``curvature``          minimum radius of curvature of the centre curve > r + margin
+``global_radius``      half the shortest chord normal to the curve at both ends > r + margin
+``min_bend_radius``    (only with the study's ``min_bend_radius_mm``) minimum radius >= it
+``mesh_manifold``      manifold3d: the merged tessellation is a manifold of genus 0
+``mesh_overlap``       manifold3d: segments' volumes sum to their union's (no overlap)
+
 Checks that need the centre curve are reported as skipped (``passed=None``) when it is unknown.
 """
 
@@ -300,7 +312,7 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
             clearance = min(clearance, gap) if gap < search else clearance
     ok = overlap <= OVERLAP_TOLERANCE * union and abs(coverage - 1) < 1e-3 and (clearance is None or clearance > 0)
     clr = "none (fewer than 3 segments)" if clearance is None else f"{clearance:.3f} mm"
-    detail = f"{n_seg} segments: overlap {overlap:.3f} mm^3 ({overlap / union:.2e} of the union), clearance between non-adjacent segments {clr}"
+    detail = f"{n_seg} segments of {arc[-1] / n_seg:.1f} mm: overlap {overlap:.3f} mm^3 ({overlap / union:.2e} of the union), clearance between segments 2+ apart {clr}"
     return Check("mesh_overlap", ok, detail, overlap), clearance
 
 
