@@ -320,3 +320,15 @@ def test_nrrd_and_mha_volumes(tmp_path, short_image, suffix):
     for rod_id, truth in (("A", SHORT), ("B", SHORT_B)):
         mean, largest, end = axis_errors(result[rod_id].points, truth)
         assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+
+
+def test_left_handed_grid(tmp_path):
+    """A NIfTI whose index axes form a left-handed frame (y flipped) still gives outward surfaces."""
+    flipped = np.diag([1.0, -1.0, 1.0])
+    image = ph.rod_volume([SHORT, SHORT_B], diameter_mm=DIAMETER_MM, direction=flipped, specks=0, seed=8)
+    ph.write_nifti(image, tmp_path / "flipped.nii.gz")
+    result = run(tmp_path, short_pair("ct", "flipped.nii.gz"))
+    for rod_id, truth in (("A", SHORT), ("B", SHORT_B)):
+        mean, largest, end = axis_errors(result[rod_id].points, truth)
+        assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+        assert np.linalg.norm(result[rod_id].points[0] - truth[0]) < 0.3

@@ -167,8 +167,9 @@ def assign_components(components: Sequence[Component], rods: Sequence[RodEntry],
                              f"{dist:.1f} mm from the nearest rod surface (component {k}); "
                              "landmarks must be in the file's coordinates (LPS mm for CT)")
         if k in taken:
-            raise StudyError(file, rod.field_prefix, f"takes component {k}, already taken by {taken[k]}; "
-                             "give `component = N` or move sacral_point onto its own rod")
+            raise StudyError(file, rod.field_prefix, f"takes component {k}, already taken by {taken[k]}: "
+                             "move sacral_point onto its own rod or give `component = N` (if the rods touch "
+                             "or a cross-link joins them, they are one piece and must be separated first)")
         taken[k] = rod.field_prefix
         comp = components[kept[k]]
         check_diameter(comp.diameter_estimate_mm, rod_diameter_mm, scale_to_mm, file=file,
