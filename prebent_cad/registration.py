@@ -299,7 +299,7 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
     coarse_guess = guesses(coarse, 0)
     best_rotation, best_score = None, None
     for start in _initial_rotations_batch(fine, w_fine, target.line, line.step):
-        rotation, _ = gauss_newton(coarse, w_coarse, start, coarse_guess + origin, 6, newton=True)
+        rotation, _ = gauss_newton(coarse, w_coarse, start, coarse_guess + origin, 4, newton=True)
         x, foot, _, _ = residuals(line, coarse, rotation, nearest(line, coarse, rotation))
         score = np.einsum("jm,jm->j", w_coarse, np.sum((x - foot) ** 2, -1))
         if best_rotation is None:
