@@ -332,3 +332,12 @@ def test_left_handed_grid(tmp_path):
         mean, largest, end = axis_errors(result[rod_id].points, truth)
         assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
         assert np.linalg.norm(result[rod_id].points[0] - truth[0]) < 0.3
+
+
+def test_open_end_face_is_named(tmp_path, short_mesh, other_mesh):
+    end = SHORT[-1]
+    holed = _cut(short_mesh, lambda c: np.linalg.norm(c - end, axis=1) > 2.0)  # the far end cap is gone
+    holed.export(tmp_path / "open.ply")
+    other_mesh.export(tmp_path / "ok.stl")
+    err = expect_error(tmp_path, short_pair("mesh", "open.ply", "ok.stl"), "rods[id=A]", "end face")
+    assert "open" in err.reason
