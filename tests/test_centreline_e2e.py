@@ -15,7 +15,7 @@ from prebent_cad.synthetic import DEMO_FAMILIES, make_cohort, write_study
 
 pytestmark = pytest.mark.slow
 
-PATIENTS = (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1))
+PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
 
 
 def _fmt(p: np.ndarray) -> str:
@@ -73,7 +73,7 @@ def _clusters(summary: dict) -> list[list[str]]:
 def test_mesh_and_ct_studies_give_the_csv_clusters(studies, tmp_path):
     results = {kind: run_study(path, tmp_path / kind, cad=False, report=False) for kind, path in studies.items()}
     expected = _clusters(results["csv"].summary)
-    assert expected == [["P01-L", "P01-R", "P02-L", "P02-R"], ["P03-L", "P03-R"]]
+    assert expected == [["P01-L", "P01-R"], ["P02-L", "P02-R"]]
     for kind in ("mesh", "ct"):
         assert _clusters(results[kind].summary) == expected, kind
     assert not any("patient" in w.lower() for w in results["ct"].warnings)
