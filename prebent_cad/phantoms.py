@@ -12,9 +12,11 @@ from typing import Sequence
 
 import numpy as np
 import SimpleITK as sitk
+import trimesh
 from scipy.ndimage import gaussian_filter
 from scipy.spatial import cKDTree
 
+from .centreline.volume import volume_surface
 from .curves import arc_length, point_at_arc_length, resample
 
 __all__ = [
@@ -185,8 +187,9 @@ def rod_volume(centrelines_mm: Sequence[np.ndarray], *, diameter_mm: float = 5.5
     all_samples = np.concatenate([a.samples for a in axes])
     all_tree = cKDTree(all_samples)
     speck_rng = np.random.default_rng([seed, 1])  # independent of the rods' jitter
-    placed = 0
-    while placed < specks:
+    placed, attempts = 0, 0
+    while placed < specks and attempts < 1000 * max(specks, 1):
+        attempts += 1
         p = all_samples[speck_rng.integers(len(all_samples))] + speck_rng.uniform(-1.0, 1.0, 3) * (margin_mm + 8.0)
         if all_tree.query(p)[0] < axes[0].radius_mm + 3.0:
             continue
@@ -286,13 +289,11 @@ def write_nifti(image: sitk.Image, path: str | Path) -> Path:
 
 
 def rod_mesh(centreline_mm: np.ndarray, *, diameter_mm: float = 5.5, threshold_hu: float = 1500.0,
-             seed: int = 0, **volume_options):
+             seed: int = 0, **volume_options) -> trimesh.Trimesh:
     """Marching-cubes surface (trimesh, mm, LPS) of one voxelised rod (no specks).
 
     ``volume_options`` go to :func:`rod_volume`.
     """
-    from .centreline.volume import volume_surface
-
     volume_options.setdefault("specks", 0)
     image = rod_volume([centreline_mm], diameter_mm=diameter_mm, seed=seed, **volume_options)
     return volume_surface(image, threshold_hu)
