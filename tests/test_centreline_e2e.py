@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from prebent_cad import phantoms as ph
-from prebent_cad.centreline.volume import volume_surface
 from prebent_cad.pipeline import run_study
 from prebent_cad.synthetic import DEMO_FAMILIES, make_cohort, write_study
 
@@ -18,39 +17,14 @@ pytestmark = pytest.mark.slow
 PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
 
 
-def _fmt(p: np.ndarray) -> str:
-    return "[" + ", ".join(f"{v:.3f}" for v in p) + "]"
-
-
 @pytest.fixture(scope="module")
 def studies(tmp_path_factory):
-    """The same cohort as CSVs, as one STL per patient, and as DICOM / NIfTI scans."""
+    """The same cohort (random poses) as CSVs, as one STL per patient, and as DICOM / NIfTI scans."""
     root = tmp_path_factory.mktemp("e2e")
-    rods = make_cohort(PATIENTS, DEMO_FAMILIES, seed=3, random_pose=False)
-    csv_study = write_study(root / "csv", rods)
-    lines = {kind: [] for kind in ("mesh", "ct")}
-    for patient, *_ in PATIENTS:
-        pair = [r for r in rods if r.patient == patient]
-        image = ph.rod_volume([r.true_curve for r in pair], diameter_mm=5.5, specks=2, seed=len(lines["ct"]))
-        (root / "scan").mkdir(exist_ok=True)
-        volume_surface(image, 1500.0).export(root / "scan" / f"{patient}.stl")
-        if patient == "P02":
-            ph.write_nifti(image, root / "scan" / f"{patient}.nii.gz")
-            ct = f"scan/{patient}.nii.gz"
-        else:
-            ph.write_dicom_series(image, root / "scan" / patient, seed=int(patient[1:]))
-            ct = f"scan/{patient}"
-        for rod in pair:
-            for kind, source in (("mesh", f"scan/{patient}.stl"), ("ct", ct)):
-                lines[kind] += ["[[rods]]", f'id = "{rod.id}"', f'patient = "{rod.patient}"', f'side = "{rod.side}"',
-                                f'{kind} = "{source}"', f"sacral_point = {_fmt(rod.sacral_point)}",
-                                f"t10_point = {_fmt(rod.t10_point)}", ""]
-    head = csv_study.read_text(encoding="utf-8").split("[[rods]]")[0]
-    paths = {"csv": csv_study}
-    for kind, body in lines.items():
-        paths[kind] = root / f"study_{kind}.toml"
-        paths[kind].write_text(head + "\n".join(body), encoding="utf-8")
-    return paths
+    rods = make_cohort(PATIENTS, DEMO_FAMILIES, seed=3)
+    return {"csv": write_study(root / "csv", rods),
+            "mesh": ph.write_scan_study(root / "mesh", rods, source="mesh", seed=1),
+            "ct": ph.write_scan_study(root / "ct", rods, source="mixed", seed=1)}
 
 
 def _curve_gap_mm(a: dict, b: dict) -> float:
