@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
+from joblib import Parallel, delayed
 
 from ..errors import StudyError
 from ..study import RodEntry, Study
@@ -191,8 +192,6 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
             if progress is not None:
                 progress(1)
     else:
-        from joblib import Parallel, delayed
-
         outputs = Parallel(n_jobs=jobs, return_as="generator")(
             delayed(_extract_one)(task, study.rod_diameter_mm, study.scale_to_mm) for task in tasks)
         for task, out in zip(tasks, outputs):
