@@ -29,7 +29,8 @@ out = Console()
 _state = {"verbose": False, "quiet": False}
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEMO_STUDY = PROJECT_ROOT / "fixtures" / "demo" / "study.toml"
+DEMO_STUDY = PROJECT_ROOT / "fixtures" / "demo" / "study.toml"  # CT-like meshes: runs extraction
+DEMO_CSV_STUDY = PROJECT_ROOT / "fixtures" / "demo-csv" / "study.toml"  # the same cohort as centre points
 TEMPLATE = PROJECT_ROOT / "templates" / "study.toml"
 
 
@@ -81,7 +82,7 @@ def run(
     output: Path = typer.Option(Path("prebent-out"), "--output", "-o", help="Output folder."),
     tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Override study.tolerance_mm (mm)."),
     force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Parallel workers (-1: all cores)."),
+    jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers (default -1: all cores)."),
 ) -> None:
     """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
 

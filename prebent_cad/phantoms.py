@@ -335,7 +335,7 @@ def _pair_frame(curves: Sequence[np.ndarray]) -> np.ndarray:
 
 def write_scan_study(folder: str | Path, rods: Sequence, *, source: str = "mesh", name: str = "synthetic-scans",
                      rod_diameter_mm: float = 5.5, tolerance_mm: float = 6.0, threshold_hu: float = 1500.0,
-                     specks: int = 2, seed: int = 0) -> Path:
+                     specks: int = 2, seed: int = 0, mesh_suffix: str = ".stl") -> Path:
     """Write a study whose rods come from CT-like scans, one scan per patient.
 
     Parameters
@@ -345,7 +345,9 @@ def write_scan_study(folder: str | Path, rods: Sequence, *, source: str = "mesh"
         true_curve, sacral_point, t10_point); each patient's rods share one scan.
     source : "mesh" (one STL per patient), "dicom" (a DICOM series folder per patient),
         "nifti" (``.nii.gz`` per patient) or "mixed" (DICOM and NIfTI alternately).
-    threshold_hu : isosurface level for the STL meshes.
+    threshold_hu : isosurface level for the meshes.
+    mesh_suffix : mesh file format for source "mesh": ".stl" or ".ply" (binary PLY keeps
+        shared vertices: less than half the size).
     specks, seed : noise specks per scan; random seed.
 
     The scan grid follows each patient's rods (principal axes), so rods in any pose stay
@@ -368,8 +370,8 @@ def write_scan_study(folder: str | Path, rods: Sequence, *, source: str = "mesh"
                            specks=specks, seed=seed + number)
         kind = source if source != "mixed" else ("dicom", "nifti")[number % 2]
         if kind == "mesh":
-            volume_surface(image, threshold_hu).export(folder / "scans" / f"{patient}.stl")
-            key, rel = "mesh", f"scans/{patient}.stl"
+            volume_surface(image, threshold_hu).export(folder / "scans" / f"{patient}{mesh_suffix}")
+            key, rel = "mesh", f"scans/{patient}{mesh_suffix}"
         elif kind == "dicom":
             write_dicom_series(image, folder / "scans" / patient, seed=seed + number)
             key, rel = "ct", f"scans/{patient}"

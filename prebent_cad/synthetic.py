@@ -127,17 +127,18 @@ def _sample_unevenly(curve: np.ndarray, rng: np.random.Generator, spacing_mm: tu
 def make_patient(patient: str, shapes: dict[str, tuple[int, RodShape]], rng: np.random.Generator, *,
                  landmark_noise_mm: float = 1.0, point_noise_mm: float = 0.05,
                  spacing_mm: tuple[float, float] = (0.4, 1.6), shuffle: bool = False,
-                 random_pose: bool = True) -> list[SyntheticRod]:
+                 random_pose: bool = True, lateral_mm: float = 22.5) -> list[SyntheticRod]:
     """Both rods of a patient, placed side by side and posed together as in one CT scan.
 
-    ``shapes`` maps side ("left"/"right") to (family, shape).
+    ``shapes`` maps side ("left"/"right") to (family, shape); the rods start ``lateral_mm``
+    to either side of the midline.
     """
     rotation = Rotation.random(random_state=rng).as_matrix() if random_pose else np.eye(3)
     offset = rng.uniform(-100.0, 100.0, size=3) if random_pose else np.zeros(3)
     rods = []
     for side, (family, shape) in shapes.items():
         curve, s0, s1 = rod_curve(shape)
-        lateral = np.array([22.5 if side == "left" else -22.5, 0.0, 0.0])
+        lateral = np.array([lateral_mm if side == "left" else -lateral_mm, 0.0, 0.0])
         true_curve = (curve + lateral) @ rotation.T + offset
         from .curves import point_at_arc_length
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from prebent_cad import cluster, dissimilarity_matrix, run_study, synthetic
-from prebent_cad.cli import DEMO_STUDY, main
+from prebent_cad.cli import DEMO_CSV_STUDY, main
 from prebent_cad.curves import cut_interval, order_points
 
 from conftest import small_study
@@ -23,7 +23,7 @@ def _hashes(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
-    result = run_study(DEMO_STUDY, out, report=False)
+    result = run_study(DEMO_CSV_STUDY, out, report=False)
     return out, result
 
 
@@ -70,7 +70,7 @@ def test_outputs_and_formats(demo_out):
 def test_runs_are_byte_identical(demo_out, tmp_path):
     out, _ = demo_out
     again = tmp_path / "again"
-    run_study(DEMO_STUDY, again, report=False)
+    run_study(DEMO_CSV_STUDY, again, report=False)
     assert _hashes(again) == _hashes(out)
 
 
@@ -109,8 +109,36 @@ def test_cut_is_inclusive_and_numbering_by_size():
     assert cluster(d, 1.999, ["d", "c", "b", "a"]).count == 4
 
 
-def test_prebent_run_without_argument_runs_the_demo(tmp_path, monkeypatch, capsys):
+@pytest.mark.slow
+def test_prebent_run_without_argument_runs_the_mesh_demo_to_the_same_rods(demo_out, tmp_path, monkeypatch, capsys):
+    """The default demo lists CT-like meshes: extraction gives the clusters and standard rods
+    of the same cohort given as centre-point CSVs."""
     monkeypatch.chdir(tmp_path)
-    assert main(["run", "--quiet"]) == 0
-    assert (tmp_path / "prebent-out" / "summary.json").is_file()
+    assert main(["run", "--quiet", "--jobs", "2"]) == 0
     assert "results:" in capsys.readouterr().out
+    mesh_out, (csv_out, _) = tmp_path / "prebent-out", demo_out
+    mesh, csv_ = (json.loads((o / "summary.json").read_text()) for o in (mesh_out, csv_out))
+    assert [c["members"] for c in mesh["clusters"]] == [c["members"] for c in csv_["clusters"]]
+    assert all(r["source_kind"] == "mesh" and abs(r["measured_diameter_mm"] - 5.5) < 0.1 for r in mesh["rods"].values())
+    from prebent_cad.bspline import StandardCurve
+
+    for name in csv_["standard_rods"]:
+        a, b = (StandardCurve.load(o / "standard_rods" / f"{name}.json") for o in (mesh_out, csv_out))
+        assert np.abs(a.sample(200) - b.sample(200)).max() < 1.0  # mm, with fit RMS ~0.7 mm
+
+
+def test_failed_cad_check_exits_1_after_writing_everything(tmp_path, capsys):
+    """A minimum bend radius no rod can meet: every standard rod fails that check."""
+    study = small_study(tmp_path / "study", extra="min_bend_radius_mm = 5000.0")
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out)]) == 1
+    assert "CHECKS FAILED" in capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    assert s["checks_passed"] is False
+    for name, rod in s["standard_rods"].items():
+        assert rod["checks_passed"] is False
+        checks = json.loads((out / "standard_rods" / f"{name}.json").read_text())["checks"]
+        failed = [c["name"] for c in checks["checks"] if c["passed"] is False]
+        assert failed == ["min_bend_radius"]
+        assert (out / "standard_rods" / f"{name}.step").is_file()
+    assert (out / "report.html").is_file()

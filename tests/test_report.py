@@ -17,7 +17,7 @@ from prebent_cad.errors import StudyError
 from prebent_cad.report import rebuild_report, write_report
 
 ROOT = Path(__file__).resolve().parent.parent
-DEMO = ROOT / "fixtures" / "demo" / "study.toml"
+DEMO = ROOT / "fixtures" / "demo-csv" / "study.toml"
 STUDY_FIGURES = ["figures/dendrogram.png", "figures/dissimilarity.png", "figures/planarity.png",
                  "figures/rods_vs_tolerance.png"]
 

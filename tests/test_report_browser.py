@@ -22,7 +22,7 @@ from cdp import Browser, find_chromium  # noqa: E402
 import prebent_cad  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-DEMO = ROOT / "fixtures" / "demo" / "study.toml"
+DEMO = ROOT / "fixtures" / "demo-csv" / "study.toml"
 BACKGROUND = (244, 246, 248)  # the viewer's clear colour, templates/report/viewer.js
 
 pytestmark = pytest.mark.skipif(os.environ.get("PREBENT_SKIP_BROWSER") == "1",
