@@ -41,6 +41,23 @@ def _knn_tree_graph(points: np.ndarray):
         k = min(2 * k, n - 1)
 
 
+def longest_shortest_path(graph) -> np.ndarray:
+    """Vertex indices (M,) of a longest shortest path in a weighted graph (sparse (n, n)).
+
+    Double sweep: the farthest vertex from vertex 0, then the farthest from that one. Exact
+    on a tree (a minimum spanning tree, a rod's contracted mesh without branches); it runs
+    over the component of vertex 0.
+    """
+    d0 = shortest_path(graph, directed=False, indices=0)
+    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
+    da, pred = shortest_path(graph, directed=False, indices=a, return_predecessors=True)
+    b = int(np.argmax(np.where(np.isfinite(da), da, -1)))
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    return np.asarray(path[::-1])
+
+
 def order_points(points: np.ndarray, start_hint: np.ndarray) -> np.ndarray:
     """Order unordered, unevenly spaced centre points of one rod into a polyline.
 
@@ -61,15 +78,7 @@ def order_points(points: np.ndarray, start_hint: np.ndarray) -> np.ndarray:
     pts = np.unique(np.asarray(points, dtype=float), axis=0)
     if len(pts) < 3:
         return pts
-    mst = _knn_tree_graph(pts)
-    d0 = shortest_path(mst, directed=False, indices=0)
-    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
-    da, pred = shortest_path(mst, directed=False, indices=a, return_predecessors=True)
-    b = int(np.argmax(np.where(np.isfinite(da), da, -1)))
-    path = [b]
-    while path[-1] != a:
-        path.append(int(pred[path[-1]]))
-    backbone = pts[path[::-1]]
+    backbone = pts[longest_shortest_path(_knn_tree_graph(pts))]
     s, _, _ = project_to_polyline(backbone, pts)
     ordered = pts[np.argsort(s, kind="stable")]
     if np.linalg.norm(ordered[-1] - start_hint) < np.linalg.norm(ordered[0] - start_hint):

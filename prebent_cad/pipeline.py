@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import shutil
@@ -20,7 +19,7 @@ from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_toler
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from .errors import StudyError
 from .standard import StandardFit, fit_standard_curve
-from .study import RodEntry, Study, load_study
+from .study import RodEntry, Study, file_sha256, load_study
 
 
 class Progress:
@@ -63,19 +62,6 @@ class RunResult:
     @property
     def exit_code(self) -> int:
         return 0 if self.checks_passed else 1
-
-
-def sha256_of(path: Path) -> str:
-    """SHA-256 of a file, or of a folder's files in sorted order (DICOM series)."""
-    h = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for p in files:
-        if path.is_dir():
-            h.update(p.relative_to(path).as_posix().encode() + b"\0")
-        with open(p, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-    return h.hexdigest()
 
 
 def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -> np.ndarray:
@@ -133,7 +119,7 @@ def load_rods(study: Study, progress: Progress | None = None, jobs: int | None =
     for entry in study.rods:
         if entry.source_kind == "centreline":
             pts = read_centreline_csv(entry.source, f"{entry.field_prefix}.centreline", study.scale_to_mm)
-            sha, diameter, warnings = sha256_of(entry.source), None, ()
+            sha, diameter, warnings = file_sha256(entry.source), None, ()
             progress.advance(1)
         else:
             ex = extracted[entry.id]
@@ -230,7 +216,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     summary = {
         "tool": "prebent-cad",
         "version": __version__,
-        "study": {"name": study.name, "file": study.path.name, "sha256": sha256_of(study.path)},
+        "study": {"name": study.name, "file": study.path.name, "sha256": file_sha256(study.path)},
         "parameters": {
             "units": study.units, "rod_diameter_mm": study.rod_diameter_mm, "tolerance_mm": study.tolerance_mm,
             "min_cluster_size": study.min_cluster_size, "landmark_tolerance_mm": study.landmark_tolerance_mm,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -12,7 +13,7 @@ import numpy as np
 
 from .errors import StudyError
 
-__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "UNITS_TO_MM"]
+__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "file_sha256", "UNITS_TO_MM"]
 
 #: Scale from a study's ``units`` to millimetres.
 UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -89,6 +90,20 @@ class Study:
         from dataclasses import replace
 
         return replace(self, tolerance_mm=float(tolerance_mm))
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, or of a folder's files (a DICOM series): sorted relative names and contents."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        if path.is_dir():
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0")
+        with open(file, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
 
 
 def _check_positive(file: Path, name: str, value: float) -> float:

@@ -262,29 +262,27 @@ def length_mm(shape: TopoDS_Shape) -> float:
     return float(props.Mass())
 
 
-def planar_face_areas_mm2(shape: TopoDS_Shape) -> list[float]:
-    """Areas of the planar faces (a swept rod's two end caps), mm^2."""
-    areas = []
-    for f in subshapes(shape, "face"):
-        face = TopoDS.Face(f)
-        if BRepAdaptor_Surface(face).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane:
-            props = GProp_GProps()
-            BRepGProp.SurfaceProperties_s(face, props)
-            areas.append(float(props.Mass()))
-    return areas
-
-
-def planar_face_centres_mm(shape: TopoDS_Shape) -> np.ndarray:
-    """(k, 3) centroids of the planar faces (a swept rod's end caps), with placements applied, mm."""
+def _planar_face_props(shape: TopoDS_Shape) -> list[GProp_GProps]:
+    """Surface properties of the planar faces (a swept rod's two end caps)."""
     out = []
     for f in subshapes(shape, "face"):
         face = TopoDS.Face(f)
         if BRepAdaptor_Surface(face).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane:
             props = GProp_GProps()
             BRepGProp.SurfaceProperties_s(face, props)
-            c = props.CentreOfMass()
-            out.append((c.X(), c.Y(), c.Z()))
-    return np.asarray(out, dtype=float).reshape(-1, 3)
+            out.append(props)
+    return out
+
+
+def planar_face_areas_mm2(shape: TopoDS_Shape) -> list[float]:
+    """Areas of the planar faces (a swept rod's two end caps), mm^2."""
+    return [float(p.Mass()) for p in _planar_face_props(shape)]
+
+
+def planar_face_centres_mm(shape: TopoDS_Shape) -> np.ndarray:
+    """(k, 3) centroids of the planar faces (a swept rod's end caps), with placements applied, mm."""
+    centres = [p.CentreOfMass() for p in _planar_face_props(shape)]
+    return np.asarray([(c.X(), c.Y(), c.Z()) for c in centres], dtype=float).reshape(-1, 3)
 
 
 def placement(shape: TopoDS_Shape) -> tuple[np.ndarray, np.ndarray]:

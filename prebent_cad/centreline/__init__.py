@@ -8,7 +8,6 @@ end-face extension and arc-length resampling (``refine.py``).
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -18,13 +17,13 @@ import trimesh
 from joblib import Parallel, delayed
 
 from ..errors import StudyError
-from ..study import RodEntry, Study
+from ..study import RodEntry, Study, file_sha256
 from .contraction import initial_axis
 from .mesh import Component, assign_components, check_diameter, read_mesh, remesh_isotropic, split_components
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
 from .volume import ScanBox, read_volume, volume_surface
 
-__all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "source_sha256", "STEP_MM",
+__all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "STEP_MM",
            "DIAMETER_WARNING_MM"]
 
 #: Arc-length step of the extracted centre points, mm.
@@ -41,20 +40,6 @@ class ExtractedCentreline:
     diameter_mm: float  #: mean section diameter
     warnings: tuple[str, ...]  #: things the user should look at; empty when all is well
     source_sha256: str  #: hash of the mesh file or CT volume (all files of a DICOM folder)
-
-
-def source_sha256(path: str | Path) -> str:
-    """SHA-256 of a file, or of a folder's files (sorted relative names and contents)."""
-    path = Path(path)
-    digest = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for file in files:
-        if path.is_dir():
-            digest.update(file.relative_to(path).as_posix().encode() + b"\0")
-        with open(file, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
-    return digest.hexdigest()
 
 
 def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float) -> RefinedAxis:
@@ -182,7 +167,7 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
                                    scale_to_mm=study.scale_to_mm,
                                    landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
-        digest = source_sha256(source)
+        digest = file_sha256(source)
         tasks += [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
 
     results: dict[str, ExtractedCentreline] = {}

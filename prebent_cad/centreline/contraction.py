@@ -20,10 +20,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import trimesh
-from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
-from ..curves import arc_length
+from ..curves import arc_length, longest_shortest_path
 
 __all__ = ["contract", "longest_path", "initial_axis"]
 
@@ -109,14 +108,7 @@ def longest_path(mesh: trimesh.Trimesh, positions: np.ndarray) -> np.ndarray:
     length += 1e-3 * np.asarray(mesh.edges_unique_length)
     n = len(positions)
     graph = sp.coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    d0 = dijkstra(graph, directed=False, indices=0)
-    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
-    da, pred = dijkstra(graph, directed=False, indices=a, return_predecessors=True)
-    b = int(np.argmax(np.where(np.isfinite(da), da, -1)))
-    path = [b]
-    while path[-1] != a:
-        path.append(int(pred[path[-1]]))
-    return np.asarray(path[::-1])
+    return longest_shortest_path(graph)
 
 
 def initial_axis(mesh: trimesh.Trimesh, *, station_mm: float = 1.0, smooth_mm: float = 4.0) -> np.ndarray:
