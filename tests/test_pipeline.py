@@ -142,3 +142,18 @@ def test_failed_cad_check_exits_1_after_writing_everything(tmp_path, capsys):
         assert failed == ["min_bend_radius"]
         assert (out / "standard_rods" / f"{name}.step").is_file()
     assert (out / "report.html").is_file()
+
+
+def test_demo_step_files_read_back_by_an_independent_reader(demo_out):
+    """gmsh (its own OpenCASCADE build) opens every standard rod's STEP: one solid, the rod's
+    name, and the volume pi r^2 L of the rod's centre curve."""
+    from test_cad import gmsh_read
+
+    out, _ = demo_out
+    s = json.loads((out / "summary.json").read_text())
+    for name in s["standard_rods"]:
+        rod = json.loads((out / "standard_rods" / f"{name}.json").read_text())
+        volumes, names, _ = gmsh_read(out / "standard_rods" / f"{name}.step")
+        assert len(volumes) == 1 and name in names[0]
+        expected = np.pi * (rod["rod_diameter_mm"] / 2) ** 2 * rod["length_mm"]
+        assert abs(volumes[0] - expected) / expected < 1e-4
