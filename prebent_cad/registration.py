@@ -267,7 +267,7 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
 
     def gauss_newton(points, weight, rotation, guess, iterations, newton=False):
         for iteration in range(iterations):
-            x, foot, tangent, guess = residuals(mirrored, points, rotation, guess, newton and iteration == 0)
+            x, foot, tangent, guess = residuals(mirrored, points, rotation, guess, newton)
             # Newton's method on the rotation. For a small rotation omega, d x = omega cross x.
             # The gradient of the squared distances is g = sum w (x cross e), e = x - foot (the
             # foot may move: the distance's derivative does not see it). The Hessian of half a
