@@ -213,6 +213,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
                                                 "members_beyond_tolerance")}
         standard[name]["checks_passed"] = None if checks.get(name) is None else bool(checks[name]["passed"])
 
+    flatness = {r.entry.id: planarity(r.interval) for r in rods}
     summary = {
         "tool": "prebent-cad",
         "version": __version__,
@@ -220,7 +221,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
         "parameters": {
             "units": study.units, "rod_diameter_mm": study.rod_diameter_mm, "tolerance_mm": study.tolerance_mm,
             "min_cluster_size": study.min_cluster_size, "landmark_tolerance_mm": study.landmark_tolerance_mm,
-            "resample_step_mm": study.resample_step_mm, "proximal_extension_mm": study.proximal_extension_mm,
+            "proximal_extension_mm": study.proximal_extension_mm,
             "min_bend_radius_mm": study.min_bend_radius_mm, "step_schema": study.step_schema,
             "source_date_epoch": epoch,
             "fit": {"degree": study.fit.degree, "control_points": study.fit.control_points,
@@ -233,8 +234,8 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
                 "source_kind": r.entry.source_kind, "sha256": r.sha256,
                 "points": int(len(r.points)), "interval_points": int(len(r.interval)),
                 "interval_length_mm": _f(r.interval_length_mm), "chord_mm": _f(r.chord_mm),
-                "planarity_mm": {"max": _f(planarity(r.interval).max()),
-                                 "median": _f(float(np.median(planarity(r.interval))))},
+                "planarity_mm": {"max": _f(flatness[r.entry.id].max()),
+                                 "median": _f(float(np.median(flatness[r.entry.id])))},
                 "measured_diameter_mm": None if r.diameter_mm is None else _f(r.diameter_mm),
                 "warnings": list(r.warnings),
                 "cluster": int(lab),

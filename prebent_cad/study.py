@@ -23,7 +23,7 @@ MAX_CT_THRESHOLD_HU = 3071.0
 
 _STUDY_KEYS = {
     "name", "units", "rod_diameter_mm", "tolerance_mm", "min_cluster_size",
-    "landmark_tolerance_mm", "min_interval_points", "resample_step_mm",
+    "landmark_tolerance_mm", "min_interval_points",
     "ct_threshold_hu", "proximal_extension_mm", "min_bend_radius_mm",
     "step_schema", "source_date_epoch",
 }
@@ -71,7 +71,6 @@ class Study:
     min_cluster_size: int
     landmark_tolerance_mm: float
     min_interval_points: int
-    resample_step_mm: float
     ct_threshold_hu: float
     proximal_extension_mm: float
     min_bend_radius_mm: float | None
@@ -192,7 +191,6 @@ def load_study(path: str | Path) -> Study:
     rod_diameter_mm = positive("rod_diameter_mm", 5.5)
     tolerance_mm = positive("tolerance_mm", 6.0)
     landmark_tolerance_mm = positive("landmark_tolerance_mm", 5.0)
-    resample_step_mm = positive("resample_step_mm", 1.0)
     min_bend_radius_mm = positive("min_bend_radius_mm", None)
     ct_threshold_hu = _get(st, "ct_threshold_hu", (int, float), 1500.0, file, "study.ct_threshold_hu")
     if not math.isfinite(ct_threshold_hu) or ct_threshold_hu > MAX_CT_THRESHOLD_HU:
@@ -280,7 +278,7 @@ def load_study(path: str | Path) -> Study:
         path=file, name=name, units=units, scale_to_mm=scale,
         rod_diameter_mm=rod_diameter_mm, tolerance_mm=tolerance_mm,
         min_cluster_size=min_cluster_size, landmark_tolerance_mm=landmark_tolerance_mm,
-        min_interval_points=min_interval_points, resample_step_mm=resample_step_mm,
+        min_interval_points=min_interval_points,
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
         source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods),
