@@ -9,7 +9,7 @@ import numpy as np
 
 from .bspline import CurveFit, KnotMode, StandardCurve, fit_bspline, project_to_curve
 from .curves import chord_length, resample, standard_frame
-from .registration import align_direct
+from .registration import align_prepared, prepare_curve
 
 #: Arc-length step mm at which members are resampled for the fit, so that every member
 #: counts by its length, not by how densely it was sampled.
@@ -55,14 +55,11 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
         raise ValueError("a cluster needs at least one curve")
     curves = [np.asarray(c, dtype=float) for c in curves]
     reference = max(range(len(curves)), key=lambda i: chord_length(curves[i]))
-    target = curves[reference]
-    aligned = []
-    for i, c in enumerate(curves):
-        if i == reference:
-            aligned.append(c - c[0] + target[0])
-        else:
-            r, t, _ = align_direct(c, target)
-            aligned.append(c @ r.T + t)
+    target = prepare_curve(curves[reference])
+    rotations, _, _ = align_prepared(target, [prepare_curve(c) for c in curves])
+    # x -> R (x - p1) + p1_reference: start points coincident, rotated about them
+    aligned = [(c - c[0]) @ r.T + target.start for c, r in zip(curves, rotations)]
+    aligned[reference] = curves[reference]
     samples = [resample(c, FIT_STEP_MM) for c in aligned]
     starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
     end = [starts[reference] + len(samples[reference]) - 1]
