@@ -46,8 +46,11 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
         I_e only, in any pose.
 
     Every member is aligned (start points coincident, best rotation about them) to the member
-    with the longest chord; one B-spline is fitted to all their points resampled every 1 mm
-    (every start point anchored at the domain start, the reference's end at the domain end);
+    with the longest chord; one B-spline is fitted to all their points resampled every 1 mm,
+    every member's start point anchored at the domain start (they coincide). Anchoring the far
+    end too would force one member's end onto the curve's last parameter, and the curve then
+    curls into a tight hook over its last millimetres to reach it (seen: a bend radius of 8 mm);
+    so the far end is free, and the domain is cut where the members' points end;
     the curve and the aligned members are then moved into the rod frame: S(t_start) at the
     origin, the chord to S(t_end) along +z, +x towards the curve point farthest from the chord.
     """
@@ -62,11 +65,14 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     aligned[reference] = curves[reference]
     samples = [resample(c, FIT_STEP_MM) for c in aligned]
     starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
-    end = [starts[reference] + len(samples[reference]) - 1]
     fit: CurveFit = fit_bspline(np.concatenate(samples), degree=degree, control_points=control_points,
-                                knots=knots, start_points=starts, end_points=end,
+                                knots=knots, start_points=starts,
                                 rel_tolerance=rel_tolerance, max_iterations=max_iterations)
-    curve = fit.curve
+    # The rod ends where the members' points end: the domain is cut at the largest foot
+    # parameter, so no part of the curve runs on past the data.
+    t0, t1 = fit.curve.domain
+    curve = StandardCurve(fit.curve.degree, fit.curve.knots, fit.curve.control_points,
+                          (t0, min(t1, float(fit.parameters.max()))))
     dense = curve.sample(2001)
     rotation, translation = standard_frame(dense[0], dense[-1], dense)
     curve = curve.transformed(rotation, translation)

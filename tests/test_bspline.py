@@ -86,3 +86,18 @@ def test_standard_curve_json_round_trip(tmp_path):
     path.write_text(json.dumps(c.to_json_dict()))
     back = StandardCurve.load(path)
     assert np.allclose(back.control_points, cp) and back.name == "S1" and back.meta["cluster"] == 1
+
+
+def test_standard_curves_end_with_the_data_and_without_a_hook(demo_rods):
+    """The far end is free and the domain is cut where the members end: anchoring one member's
+    end at the last parameter made the demo's second rod curl to an 8 mm bend radius there."""
+    for family in range(4):
+        curves, *_ = _cluster_points(demo_rods, family)
+        fit = fit_standard_curve(curves)
+        c = fit.curve
+        t = np.linspace(*c.domain, 4001)
+        d1, d2 = c(t, 1), c(t, 2)
+        radius = np.linalg.norm(d1, axis=1) ** 3 / np.linalg.norm(np.cross(d1, d2), axis=1)
+        assert radius.min() > 25.0, (family, radius.min())
+        ends = [project_to_curve(c, a[-1:])[0][0] for a in fit.aligned]
+        assert max(ends) == pytest.approx(c.domain[1], abs=1e-9)
