@@ -26,7 +26,7 @@ app = typer.Typer(
 )
 err = Console(stderr=True)
 out = Console()
-_state = {"verbose": False, "quiet": False}
+_state = {"quiet": False}
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEMO_STUDY = PROJECT_ROOT / "fixtures" / "demo" / "study.toml"  # CT-like meshes: runs extraction
@@ -67,13 +67,13 @@ class _RichProgress:
 @app.callback()
 def _global(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only errors and the final result line."),
-    verbose: bool = typer.Option(False, "--verbose", "-v", help="Show tracebacks with errors, and timings."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Add the traceback to an error (read by main())."),
     version: bool = typer.Option(False, "--version", help="Print the version and exit."),
 ) -> None:
     if version:
         out.print(f"prebent-cad {__version__}")
         raise typer.Exit(0)
-    _state["quiet"], _state["verbose"] = quiet, verbose
+    _state["quiet"] = quiet
 
 
 @app.command()
