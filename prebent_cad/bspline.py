@@ -220,8 +220,8 @@ class CurveFit:
 
 def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
                 knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
-                end_points: np.ndarray | None = None, rel_tolerance: float = 1e-6,
-                max_iterations: int = 200) -> CurveFit:
+                end_points: np.ndarray | None = None, start_parameter: float | None = None,
+                rel_tolerance: float = 1e-6, max_iterations: int = 200) -> CurveFit:
     """Fit one B-spline to points (K, 3) mm (section 3.5).
 
     Steps: principal-axis line for the initial parameters; least squares for the control
@@ -234,9 +234,9 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
 
     Distances alone do not say where a curve ends: a curve running on beyond the points
     fits them as well, and that free sliding is what makes the plain alternation crawl.
-    So the points given by index in ``start_points`` keep the parameter of the domain start
-    (for a cluster: every member's start point, which coincide) and those in ``end_points``
-    the domain end (the reference member's last point).
+    So the points given by index in ``start_points`` keep the parameter ``start_parameter``
+    (default: the domain start; for a cluster: every member's start point, which coincide)
+    and those in ``end_points`` the domain end.
     """
     points = np.asarray(points, dtype=float)
     kv = knot_vector(degree, control_points, knots)
@@ -245,7 +245,8 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         raise ValueError(f"need more than {control_points} points to fit {control_points} control points")
     fixed = np.zeros(len(points), dtype=bool)
     fixed_t = np.zeros(len(points))
-    for indices, value in ((start_points, domain[0]), (end_points, domain[1])):
+    start_t = domain[0] if start_parameter is None else float(start_parameter)
+    for indices, value in ((start_points, start_t), (end_points, domain[1])):
         if indices is not None:
             fixed[np.asarray(indices, dtype=int)] = True
             fixed_t[np.asarray(indices, dtype=int)] = value
@@ -255,7 +256,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         t = np.where(fixed, fixed_t, t)
         return t, np.linalg.norm(curve(t) - points, axis=1)
 
-    t = np.where(fixed, fixed_t, initial_parameters(points, domain, start_points))
+    t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
     cp = _least_squares_control_points(points, t, kv, degree)
     curve = StandardCurve(degree, kv, cp, domain)
     t, dist = project(curve, t)

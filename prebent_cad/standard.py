@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .bspline import CurveFit, KnotMode, StandardCurve, fit_bspline, project_to_curve
+from .bspline import KnotMode, StandardCurve, fit_bspline, knot_vector, project_to_curve
 from .curves import chord_length, resample, standard_frame
 from .registration import align_prepared, prepare_curve
 
@@ -46,13 +46,19 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
         I_e only, in any pose.
 
     Every member is aligned (start points coincident, best rotation about them) to the member
-    with the longest chord; one B-spline is fitted to all their points resampled every 1 mm,
-    every member's start point anchored at the domain start (they coincide). Anchoring the far
-    end too would force one member's end onto the curve's last parameter, and the curve then
-    curls into a tight hook over its last millimetres to reach it (seen: a bend radius of 8 mm);
-    so the far end is free, and the domain is cut where the members' points end;
-    the curve and the aligned members are then moved into the rod frame: S(t_start) at the
-    origin, the chord to S(t_end) along +z, +x towards the curve point farthest from the chord.
+    with the longest chord; one B-spline is fitted to all their points resampled every 1 mm
+    (section 3.5), and the curve and the aligned members are moved into the rod frame:
+    S(t_start) at the origin, the chord to S(t_end) along +z, +x towards the curve point
+    farthest from the chord.
+
+    Where the curve starts and ends on its knot vector is chosen, not assumed. Distances
+    alone leave it open, and forcing the members' ends onto the ends of the domain bends
+    the curve into a tight hook there (seen on the demo: bend radii of 8 mm at the T10 end and
+    29 mm at the sacral end, where the member rods bend at 80 mm and more). So every
+    member's start point (they coincide) is anchored at a start parameter chosen by least
+    squares on a grid (:func:`_start_parameters`), the far end is free, and the domain is cut
+    where the members' points end. The knots stay the method's; only ``domain`` moves inside
+    [t_n, t_(m-n)].
     """
     if len(curves) < 1:
         raise ValueError("a cluster needs at least one curve")
@@ -64,15 +70,16 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     aligned = [(c - c[0]) @ r.T + target.start for c, r in zip(curves, rotations)]
     aligned[reference] = curves[reference]
     samples = [resample(c, FIT_STEP_MM) for c in aligned]
+    points = np.concatenate(samples)
     starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
-    fit: CurveFit = fit_bspline(np.concatenate(samples), degree=degree, control_points=control_points,
-                                knots=knots, start_points=starts,
-                                rel_tolerance=rel_tolerance, max_iterations=max_iterations)
-    # The rod ends where the members' points end: the domain is cut at the largest foot
-    # parameter, so no part of the curve runs on past the data.
-    t0, t1 = fit.curve.domain
+    fits = [fit_bspline(points, degree=degree, control_points=control_points, knots=knots,
+                        start_points=starts, start_parameter=a, rel_tolerance=rel_tolerance,
+                        max_iterations=max_iterations)
+            for a in _start_parameters(degree, control_points, knots)]
+    fit = min(fits, key=lambda f: (not f.converged, f.rms_mm))
+    start_t = float(fit.parameters[starts[0]])
     curve = StandardCurve(fit.curve.degree, fit.curve.knots, fit.curve.control_points,
-                          (t0, min(t1, float(fit.parameters.max()))))
+                          (start_t, min(fit.curve.domain[1], float(fit.parameters.max()))))
     dense = curve.sample(2001)
     rotation, translation = standard_frame(dense[0], dense[-1], dense)
     curve = curve.transformed(rotation, translation)
@@ -82,3 +89,11 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
         _, d = project_to_curve(curve, a)
         members.append(MemberFit(float(np.sqrt(np.mean(d**2))), float(d.max())))
     return StandardFit(curve, reference, aligned, members, fit.rms_mm, fit.iterations, fit.converged)
+
+
+def _start_parameters(degree: int, control_points: int, knots: KnotMode) -> np.ndarray:
+    """Candidate start parameters: the first span of the domain in tenths (past it a span
+    would only be wasted; its last tenth is left out, where the fit slides without end)."""
+    kv = knot_vector(degree, control_points, knots)
+    first, second = float(kv[degree]), float(kv[degree + 1])
+    return first + (second - first) * np.arange(9) / 10.0

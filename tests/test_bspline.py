@@ -89,8 +89,9 @@ def test_standard_curve_json_round_trip(tmp_path):
 
 
 def test_standard_curves_end_with_the_data_and_without_a_hook(demo_rods):
-    """The far end is free and the domain is cut where the members end: anchoring one member's
-    end at the last parameter made the demo's second rod curl to an 8 mm bend radius there."""
+    """Start parameter chosen by least squares, far end free, domain cut where the members end.
+    Anchoring the members' ends on the ends of the domain bent the demo's rods to 8 mm (T10
+    end) and 29 mm (sacral end); their members bend at 40 mm and more."""
     for family in range(4):
         curves, *_ = _cluster_points(demo_rods, family)
         fit = fit_standard_curve(curves)
@@ -98,6 +99,6 @@ def test_standard_curves_end_with_the_data_and_without_a_hook(demo_rods):
         t = np.linspace(*c.domain, 4001)
         d1, d2 = c(t, 1), c(t, 2)
         radius = np.linalg.norm(d1, axis=1) ** 3 / np.linalg.norm(np.cross(d1, d2), axis=1)
-        assert radius.min() > 25.0, (family, radius.min())
+        assert radius.min() > 40.0, (family, radius.min())
         ends = [project_to_curve(c, a[-1:])[0][0] for a in fit.aligned]
         assert max(ends) == pytest.approx(c.domain[1], abs=1e-9)

@@ -60,7 +60,8 @@ def test_outputs_and_formats(demo_out):
     for key in ["name", "cluster", "members", "degree", "knots", "control_points", "domain", "rod_diameter_mm",
                 "fit_rms_mm", "members_fit"]:
         assert key in rod
-    assert len(rod["control_points"]) == 5 and len(rod["knots"]) == 9 and rod["domain"] == [0.0, 1.0]
+    assert len(rod["control_points"]) == 5 and len(rod["knots"]) == 9
+    assert rod["knots"][3] <= rod["domain"][0] < rod["domain"][1] <= rod["knots"][5]  # inside [t_n, t_(m-n)]
     s = json.loads((out / "summary.json").read_text())
     r = s["rods"]["P01-L"]
     assert len(r["sha256"]) == 64 and 250 < r["interval_length_mm"] < 330 and r["chord_mm"] < r["interval_length_mm"]
