@@ -91,7 +91,7 @@ def test_standard_curve_json_round_trip(tmp_path):
 def test_standard_curves_end_with_the_data_and_without_a_hook(demo_rods):
     """Start parameter chosen by least squares, far end free, domain cut where the members end.
     Anchoring the members' ends on the ends of the domain bent the demo's rods to 8 mm (T10
-    end) and 29 mm (sacral end); their members bend at 40 mm and more."""
+    end) and 29 mm (sacral end); the shapes they were generated from bend at 58 mm and more."""
     for family in range(4):
         curves, *_ = _cluster_points(demo_rods, family)
         fit = fit_standard_curve(curves)
