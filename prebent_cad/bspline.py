@@ -292,8 +292,8 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
 
 def fit_bspline_joint(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
                       knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
-                      end_points: np.ndarray | None = None, start: CurveFit | None = None,
-                      max_evaluations: int = 2000) -> CurveFit:
+                      end_points: np.ndarray | None = None, start_parameter: float | None = None,
+                      start: CurveFit | None = None, max_evaluations: int = 2000) -> CurveFit:
     """Reference optimum: joint nonlinear least squares over control points and parameters.
 
     scipy.optimize.least_squares with a sparse Jacobian (each point's residual depends on its
@@ -307,13 +307,14 @@ def fit_bspline_joint(points: np.ndarray, *, degree: int = 3, control_points: in
     kv = knot_vector(degree, control_points, knots)
     domain = (float(kv[degree]), float(kv[control_points]))
     fixed_t = np.full(len(points), np.nan)
+    start_t = domain[0] if start_parameter is None else float(start_parameter)
     if start_points is not None:
-        fixed_t[np.asarray(start_points, dtype=int)] = domain[0]
+        fixed_t[np.asarray(start_points, dtype=int)] = start_t
     if end_points is not None:
         fixed_t[np.asarray(end_points, dtype=int)] = domain[1]
     free = np.isnan(fixed_t)
     if start is None:
-        t0 = np.where(free, initial_parameters(points, domain, start_points), fixed_t)
+        t0 = np.where(free, initial_parameters(points, (start_t, domain[1]), start_points), fixed_t)
         cp0 = _least_squares_control_points(points, t0, kv, degree)
         t0, _ = project_to_curve(StandardCurve(degree, kv, cp0, domain), points, t0)
     else:

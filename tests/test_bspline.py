@@ -102,3 +102,15 @@ def test_standard_curves_end_with_the_data_and_without_a_hook(demo_rods):
         assert radius.min() > 40.0, (family, radius.min())
         ends = [project_to_curve(c, a[-1:])[0][0] for a in fit.aligned]
         assert max(ends) == pytest.approx(c.domain[1], abs=1e-9)
+
+
+def test_standard_fit_as_run_is_within_one_percent_of_the_joint_optimum(demo_rods):
+    """The configuration the pipeline uses: start anchored at the chosen start parameter, far
+    end free. The joint optimum has the same anchors."""
+    curves, q, starts, _ = _cluster_points(demo_rods, 0)
+    fit = fit_standard_curve(curves)
+    a = fit.curve.domain[0]
+    ours = fit_bspline(q, start_points=starts, start_parameter=a)
+    joint = fit_bspline_joint(q, start_points=starts, start_parameter=a, max_evaluations=400)
+    assert ours.converged
+    assert ours.rms_mm <= joint.rms_mm * 1.01
