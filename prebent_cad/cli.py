@@ -59,10 +59,6 @@ class _RichProgress:
             self.bar.stop()
             self.bar = None
 
-    def log(self, message: str) -> None:
-        if not _state["quiet"]:
-            err.print(message)
-
 
 @app.callback()
 def _global(

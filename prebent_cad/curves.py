@@ -145,12 +145,6 @@ def resample(polyline: np.ndarray, step_mm: float) -> np.ndarray:
     return point_at_arc_length(polyline, np.linspace(0.0, total, count))
 
 
-def resample_count(polyline: np.ndarray, count: int) -> np.ndarray:
-    """Resample a polyline at ``count`` equally spaced arc lengths, end points included."""
-    total = arc_length(polyline)[-1]
-    return point_at_arc_length(polyline, np.linspace(0.0, total, count))
-
-
 @dataclass(frozen=True)
 class Interval:
     """The evaluation interval I_e cut from a rod's ordered centre points (mm)."""

@@ -10,7 +10,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +28,6 @@ class Progress:
     def start(self, stage: str, total: int) -> None: ...
     def advance(self, count: int = 1) -> None: ...
     def end(self) -> None: ...
-    def log(self, message: str) -> None: ...
 
 
 @dataclass(frozen=True)

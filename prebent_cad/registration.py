@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .curves import arc_length, chord_length, point_at_arc_length, project_to_polyline, resample
+from .curves import chord_length, point_at_arc_length, project_to_polyline, resample
 
 #: Arc-length step mm at which source curves are resampled before alignment.
 SOURCE_STEP_MM = 1.0

@@ -4,8 +4,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from prebent_cad import dissimilarity
-from prebent_cad.curves import arc_length, cut_interval, order_points, point_at_arc_length, resample
-from prebent_cad.registration import align_direct, align_mirrored
+from prebent_cad.curves import cut_interval, order_points, resample
+from prebent_cad.registration import align_mirrored
 
 
 def test_mirrored_and_direct_icp_agree(family_curves):

@@ -15,7 +15,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..errors import StudyError
 from . import figures, html
 from .inputs import ReportInputs, curvature_profile, load_inputs, read_mesh, read_summary
 
