@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _kernels
 from .curves import chord_length, point_at_arc_length, project_to_polyline, resample
 
 #: Arc-length step mm at which source curves are resampled before alignment.
@@ -117,104 +118,8 @@ COARSE_STEP_MM = 6.0
 def prepare_curve(curve: np.ndarray) -> PreparedCurve:
     """Resample an ordered curve (N, 3) mm for :func:`align_prepared`."""
     curve = _prepare(curve)
-    rel = curve - curve[0]
-    line = resample(rel, TARGET_STEP_MM)
-    return PreparedCurve(curve[0].copy(), chord_length(curve), line, _mirrored(line, np.zeros(3)),
-                         resample(rel, SOURCE_STEP_MM), resample(rel, COARSE_STEP_MM))
-
-
-def _pad(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Stack (m_j, 3) arrays into (J, m, 3), padding with each array's last point; weights (J, m)."""
-    m = max(len(a) for a in arrays)
-    out = np.empty((len(arrays), m, 3))
-    weight = np.zeros((len(arrays), m))
-    for j, a in enumerate(arrays):
-        out[j, : len(a)] = a
-        out[j, len(a):] = a[-1]
-        weight[j, : len(a)] = 1.0 / len(a)
-    return out, weight
-
-
-class _UniformLine:
-    """A polyline with equal segments, for fast closest points near a guess.
-
-    The closest vertex is found by Newton steps on the arc length (the offset of a point
-    along the local tangent, divided by the step), then the segments beside it are searched.
-    Along a smooth rod the distance from a point has a single minimum near the guess, so this
-    finds the closest point on the segments; a test checks it against a KD-tree search.
-    """
-
-    def __init__(self, vertices: np.ndarray):
-        self.vertices = vertices
-        self.last = len(vertices) - 1
-        seg = np.diff(vertices, axis=0)
-        self.step = float(np.linalg.norm(seg, axis=1).mean())
-        tangent = np.empty_like(vertices)
-        tangent[1:-1] = vertices[2:] - vertices[:-2]
-        tangent[0], tangent[-1] = seg[0], seg[-1]
-        self.tangents = tangent / np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
-        self.seg = seg
-        self.seg_dir = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-300)
-        self.seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-300)
-        self.tree = cKDTree(vertices)
-        # curvature vector kappa * n at each vertex, from the change of the unit tangents
-        curvature = np.zeros_like(vertices)
-        curvature[1:-1] = (self.tangents[2:] - self.tangents[:-2]) / (2.0 * self.step)
-        self.curvature = curvature
-
-    def foot(self, points: np.ndarray, guess: np.ndarray, newton: bool = True):
-        """Closest points on the segments to points (N, 3) from vertex guesses (N,).
-
-        ``newton`` (for rough guesses) first jumps along the tangent; from good guesses (the
-        previous iteration's, or a KD-tree's) only the walk to the nearest vertex runs.
-
-        Returns the foot points (N, 3), the unit direction of their segment (N, 3; zero where
-        the foot is an end of the line, so the whole distance counts), and the nearest vertex.
-        """
-        v, last = self.vertices, self.last
-        j = np.clip(guess, 0, last)
-        for _ in range(6 if newton else 0):
-            offset = np.einsum("ij,ij->i", points - v[j], self.tangents[j])
-            j_new = np.clip(j + np.rint(offset / self.step).astype(np.intp), 0, last)
-            if np.array_equal(j_new, j):
-                break
-            j = j_new
-        # Newton can stop one step off (far points, curved rods): walk down to the nearest vertex.
-        d2_here = np.einsum("ij,ij->i", points - v[j], points - v[j])
-        for _ in range(64):
-            moved = False
-            for step in (-1, 1):
-                k = np.clip(j + step, 0, last)
-                d2 = np.einsum("ij,ij->i", points - v[k], points - v[k])
-                better = d2 < d2_here
-                if better.any():
-                    moved = True
-                    j = np.where(better, k, j)
-                    d2_here = np.where(better, d2, d2_here)
-            if not moved:
-                break
-        best_d2 = foot = seg_k = u_k = None
-        for k in (np.clip(j - 1, 0, last - 1), np.clip(j, 0, last - 1), np.clip(j + 1, 0, last - 1)):
-            ap = points - v[k]
-            u = np.clip(np.einsum("ij,ij->i", ap, self.seg[k]) / self.seg_len2[k], 0.0, 1.0)
-            f = v[k] + u[:, None] * self.seg[k]
-            d2 = np.einsum("ij,ij->i", points - f, points - f)
-            if best_d2 is None:
-                best_d2, foot, seg_k, u_k = d2, f, k, u
-            else:
-                better = d2 < best_d2
-                best_d2 = np.where(better, d2, best_d2)
-                foot = np.where(better[:, None], f, foot)
-                seg_k = np.where(better, k, seg_k)
-                u_k = np.where(better, u, u_k)
-        direction = self.seg_dir[seg_k]
-        at_end = ((seg_k == 0) & (u_k <= 0.0)) | ((seg_k == last - 1) & (u_k >= 1.0))
-        direction = np.where(at_end[:, None], 0.0, direction)
-        return foot, direction, np.where(u_k < 0.5, seg_k, seg_k + 1)
-
-    def curvature_at(self, index: np.ndarray) -> np.ndarray:
-        """Curvature vectors (N, 3) 1/mm at vertices (N,)."""
-        return self.curvature[index]
+    line, mirrored, fine, coarse = _kernels.prepare(curve, TARGET_STEP_MM, SOURCE_STEP_MM, COARSE_STEP_MM)
+    return PreparedCurve(curve[0].copy(), chord_length(curve), line, mirrored, fine, coarse)
 
 
 def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -226,17 +131,15 @@ def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.nd
     return np.einsum("jkl,jk,jmk->jlm", vt, fix, u)  # V diag(1, 1, d) U^T
 
 
-def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    return np.einsum("jkl,jml->jmk", rotation, points)
-
-
 def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Align many sources onto one target, start points coincident (direct form, batched).
 
-    Each closed-form start (see :func:`_initial_rotations_batch`) is refined on the coarse source
-    points; the best per pair is then refined on the fine points. Both stages are Newton's
+    Each closed-form start (Kabsch on same and proportional arc-length correspondences, and
+    the identity) is refined on the coarse source points and scored there against the target
+    alone; the best per pair is then refined on the fine points. Both stages are Newton's
     method on the rotation about the common start point, with closest points on the segments
     of the target and its reflection through the start point, as in the method's mirrored ICP.
+    The loops are compiled (:func:`prebent_cad._kernels.align_batch`).
 
     Returns
     -------
@@ -244,80 +147,14 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
     rms_mm : (J,) D_rms of each source against the target polyline.
     max_mm : (J,) the largest closest-point distance of each source.
     """
-    line = _UniformLine(target.line)
-    mirrored = _UniformLine(target.mirrored)
-    origin = len(target.line) - 1  # the start point's index on the mirrored line
-    coarse, w_coarse = _pad([s.coarse for s in sources])
-    fine, w_fine = _pad([s.fine for s in sources])
+    def stacked(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        start = np.zeros(len(arrays) + 1, dtype=np.int64)
+        np.cumsum([len(a) for a in arrays], out=start[1:])
+        return np.concatenate(arrays), start
 
-    def guesses(points: np.ndarray, offset: int) -> np.ndarray:
-        """Vertex guesses (J*m,): the vertex at the same arc length as each source point."""
-        return (offset + np.rint(_arc_lengths(points) / line.step).astype(np.intp)).ravel()
-
-    def residuals(on: _UniformLine, points: np.ndarray, rotation: np.ndarray, guess: np.ndarray,
-                  newton: bool = False):
-        x = _rotate(points, rotation)
-        foot, direction, index = on.foot(x.reshape(-1, 3), guess, newton)
-        return x, foot.reshape(x.shape), direction.reshape(x.shape), index
-
-    def nearest(on: _UniformLine, points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-        return on.tree.query(_rotate(points, rotation).reshape(-1, 3))[1]
-
-    on_curvature = mirrored.curvature_at
-
-    def gauss_newton(points, weight, rotation, guess, iterations, newton=False):
-        for iteration in range(iterations):
-            x, foot, tangent, guess = residuals(mirrored, points, rotation, guess, newton)
-            # Newton's method on the rotation. For a small rotation omega, d x = omega cross x.
-            # The gradient of the squared distances is g = sum w (x cross e), e = x - foot (the
-            # foot may move: the distance's derivative does not see it). The Hessian of half a
-            # squared distance to a curve is I - t t^T / (1 - e . kappa n), so with c = x cross t
-            # and mu = 1 / (1 - e . kappa n), A = sum w (|x|^2 I - x x^T - mu c c^T), plus the
-            # second-order term of the rotation itself, sum w ((e x^T + x e^T) / 2 - (e . x) I).
-            # Points whose foot is an end of the line have t = 0: their distance is to a point.
-            e = x - foot
-            c = np.cross(x, tangent)
-            bend = np.einsum("jmk,jmk->jm", e, on_curvature(guess).reshape(e.shape))
-            mu = 1.0 / np.clip(1.0 - bend, 0.2, None)
-            ex = np.einsum("jm,jmk,jml->jkl", weight, e, x)
-            xx = np.einsum("jm,jmk,jmk->j", weight, x, x)
-            a = (xx[:, None, None] * np.eye(3) - np.einsum("jm,jmk,jml->jkl", weight, x, x)
-                 - np.einsum("jm,jm,jmk,jml->jkl", weight, mu, c, c)
-                 + 0.5 * (ex + ex.transpose(0, 2, 1))
-                 - np.einsum("jm,jmk,jmk->j", weight, e, x)[:, None, None] * np.eye(3)
-                 + 1e-12 * np.eye(3))
-            b = -np.einsum("jm,jmk->jk", weight, np.cross(x, e))
-            omega = np.linalg.solve(a, b[..., None])[..., 0]
-            rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
-            if np.max(np.abs(omega)) < 1e-9:  # D is stationary here: its error is ~|omega|^2
-                break
-        return rotation, guess
-
-    # Every closed-form start is refined on the coarse points and scored there against the
-    # target alone (against the merged target, a source laid along the reflected copy would
-    # score as well); the best per pair goes on.
-    coarse_guess = guesses(coarse, 0)
-    best_rotation, best_score = None, None
-    for start in _initial_rotations_batch(fine, w_fine, target.line, line.step):
-        rotation, _ = gauss_newton(coarse, w_coarse, start, coarse_guess + origin, 4, newton=True)
-        x, foot, _, _ = residuals(line, coarse, rotation, nearest(line, coarse, rotation))
-        score = np.einsum("jm,jm->j", w_coarse, np.sum((x - foot) ** 2, -1))
-        if best_rotation is None:
-            best_rotation, best_score = rotation, score
-        else:
-            better = score < best_score
-            best_rotation = np.where(better[:, None, None], rotation, best_rotation)
-            best_score = np.where(better, score, best_score)
-    rotation = best_rotation
-    # The fine stage and the final distances start from the exact nearest vertices (KD-tree):
-    # far from the target (D of 10 mm and more) the distance along an S-shaped rod can have
-    # more than one local minimum, and a walk from the arc-length guess may end in the wrong one.
-    rotation, _ = gauss_newton(fine, w_fine, rotation, nearest(mirrored, fine, rotation), 30)
-    # D against the target alone (the mirrored copy removed)
-    x, foot, _, _ = residuals(line, fine, rotation, nearest(line, fine, rotation))
-    d = np.linalg.norm(x - foot, axis=-1)
-    rms = np.sqrt(np.einsum("jm,jm->j", w_fine, d**2))
-    return rotation, rms, np.max(np.where(w_fine > 0, d, 0.0), axis=1)
+    coarse, coarse_start = stacked([s.coarse for s in sources])
+    fine, fine_start = stacked([s.fine for s in sources])
+    return _kernels.align_batch(target.mirrored, len(target.line) - 1, coarse, coarse_start, fine, fine_start)
 
 
 def _arc_lengths(points: np.ndarray) -> np.ndarray:
@@ -341,13 +178,6 @@ def _initial_rotations_batch(fine: np.ndarray, weight: np.ndarray, line: np.ndar
     prop = point_at_arc_length(line, np.clip(arc * (total_t / total_s), 0.0, total_t))
     identity = np.broadcast_to(np.eye(3), (len(fine), 3, 3)).copy()
     return [_kabsch_batch(fine, same, weight), _kabsch_batch(fine, prop, weight), identity]
-
-
-def _rotvec_matrices(omega: np.ndarray) -> np.ndarray:
-    """Rotation matrices (J, 3, 3) of rotation vectors (J, 3) (Rodrigues)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(omega).as_matrix().reshape(len(omega), 3, 3)
 
 
 def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

@@ -1,0 +1,436 @@
+"""Start-anchored ICP (section 3.3) and the curve dissimilarity D_rms.
+
+Frames: every curve is an (N, 3) array in mm, ordered from its start point (the sacral
+fixation point). The alignment moves the source so that its start point coincides with
+the target's and rotates it about that common point.
+
+Two forms are implemented:
+
+* ``align_mirrored``: the method's form. Both point sets are reflected through their
+  start points (p' = 2 p_1 - p), so that the centroid of each merged set is its start point,
+  and ordinary rigid ICP (rotation and translation) aligns the merged sets.
+* ``align_direct``: the equivalent direct form. By the symmetry of the merged sets the
+  translation of the method's ICP is zero about the common start point, so each iteration
+  is a best rotation about that point (Kabsch without centring) against the same
+  correspondences. Both forms give the same D (a test shows it to 1e-6 mm).
+
+Closest points are taken on the target polyline's segments, not only its samples, so D
+does not depend on how densely the target is sampled; the source is resampled at a fixed
+arc-length step, so D does not depend on its sampling either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from prebent_cad.curves import chord_length, point_at_arc_length, project_to_polyline, resample
+
+#: Arc-length step mm at which source curves are resampled before alignment.
+SOURCE_STEP_MM = 1.0
+_MAX_ITERATIONS = 200  # of the mirrored ICP
+_RMS_TOLERANCE_MM = 1e-10
+
+
+@dataclass(frozen=True)
+class Dissimilarity:
+    """Result of aligning two rods' evaluation intervals."""
+
+    rms_mm: float  #: D_rms: RMS of the source's closest-point distances to the target
+    max_mm: float  #: largest of those distances
+    target: int  #: 0 if the first curve given was the target (the longer chord), else 1
+    rotation: np.ndarray  #: (3, 3) rotation of the source about its start point
+    translation: np.ndarray  #: (3,) so that x -> R x + t maps source onto target (mm)
+    iterations: int
+
+    def __float__(self) -> float:
+        return self.rms_mm
+
+    def apply(self, source_points: np.ndarray) -> np.ndarray:
+        """Move source points (N, 3) mm onto the target."""
+        return source_points @ self.rotation.T + self.translation
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rotation R minimising sum |R src_i - dst_i|^2 (no centring: rotation about the origin)."""
+    h = src.T @ dst
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+
+
+def _kabsch_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising sum |R src_i + t - dst_i|^2 (centred Kabsch)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    r = _kabsch(src - cs, dst - cd)
+    return r, cd - r @ cs
+
+
+def _mirrored(polyline: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """The polyline and its reflection through ``start`` joined into one polyline through it."""
+    return np.concatenate([(2.0 * start - polyline)[:0:-1], polyline])
+
+
+def _prepare(curve: np.ndarray) -> np.ndarray:
+    curve = np.asarray(curve, dtype=float)
+    if curve.ndim != 2 or curve.shape[1] != 3 or len(curve) < 2:
+        raise ValueError("a curve must be an (N, 3) array with N >= 2")
+    if not np.all(np.isfinite(curve)):
+        raise ValueError("a curve must not contain NaN or infinite coordinates")
+    return curve
+
+
+def _order_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(source, target, index of target): the longer chord is the target (ties: a)."""
+    if chord_length(b) > chord_length(a):
+        return a, b, 1
+    return b, a, 0
+
+
+def _residuals(source_moved: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return project_to_polyline(target, source_moved)[2]
+
+
+@dataclass(frozen=True)
+class PreparedCurve:
+    """A curve made ready for many alignments (built once per rod, reused for every pair).
+
+    All arrays are mm with the start point moved to the origin.
+    """
+
+    start: np.ndarray  #: (3,) the start point in the input frame
+    chord_mm: float
+    line: np.ndarray  #: (L, 3) the curve resampled at TARGET_STEP_MM, as a target polyline
+    mirrored: np.ndarray  #: (2L - 1, 3) the line and its reflection through the start
+    fine: np.ndarray  #: (F, 3) resampled at SOURCE_STEP_MM, as a source
+    coarse: np.ndarray  #: (C, 3) resampled at COARSE_STEP_MM, for the search over starts
+
+
+#: Step mm of the target polyline (closest points are taken on its segments).
+TARGET_STEP_MM = 0.5
+#: Step mm of the source points used to search the starting rotations.
+COARSE_STEP_MM = 6.0
+
+
+def prepare_curve(curve: np.ndarray) -> PreparedCurve:
+    """Resample an ordered curve (N, 3) mm for :func:`align_prepared`."""
+    curve = _prepare(curve)
+    rel = curve - curve[0]
+    line = resample(rel, TARGET_STEP_MM)
+    return PreparedCurve(curve[0].copy(), chord_length(curve), line, _mirrored(line, np.zeros(3)),
+                         resample(rel, SOURCE_STEP_MM), resample(rel, COARSE_STEP_MM))
+
+
+def _pad(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack (m_j, 3) arrays into (J, m, 3), padding with each array's last point; weights (J, m)."""
+    m = max(len(a) for a in arrays)
+    out = np.empty((len(arrays), m, 3))
+    weight = np.zeros((len(arrays), m))
+    for j, a in enumerate(arrays):
+        out[j, : len(a)] = a
+        out[j, len(a):] = a[-1]
+        weight[j, : len(a)] = 1.0 / len(a)
+    return out, weight
+
+
+class _UniformLine:
+    """A polyline with equal segments, for fast closest points near a guess.
+
+    The closest vertex is found by Newton steps on the arc length (the offset of a point
+    along the local tangent, divided by the step), then the segments beside it are searched.
+    Along a smooth rod the distance from a point has a single minimum near the guess, so this
+    finds the closest point on the segments; a test checks it against a KD-tree search.
+    """
+
+    def __init__(self, vertices: np.ndarray):
+        self.vertices = vertices
+        self.last = len(vertices) - 1
+        seg = np.diff(vertices, axis=0)
+        self.step = float(np.linalg.norm(seg, axis=1).mean())
+        tangent = np.empty_like(vertices)
+        tangent[1:-1] = vertices[2:] - vertices[:-2]
+        tangent[0], tangent[-1] = seg[0], seg[-1]
+        self.tangents = tangent / np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+        self.seg = seg
+        self.seg_dir = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-300)
+        self.seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-300)
+        self.tree = cKDTree(vertices)
+        # curvature vector kappa * n at each vertex, from the change of the unit tangents
+        curvature = np.zeros_like(vertices)
+        curvature[1:-1] = (self.tangents[2:] - self.tangents[:-2]) / (2.0 * self.step)
+        self.curvature = curvature
+
+    def foot(self, points: np.ndarray, guess: np.ndarray, newton: bool = True):
+        """Closest points on the segments to points (N, 3) from vertex guesses (N,).
+
+        ``newton`` (for rough guesses) first jumps along the tangent; from good guesses (the
+        previous iteration's, or a KD-tree's) only the walk to the nearest vertex runs.
+
+        Returns the foot points (N, 3), the unit direction of their segment (N, 3; zero where
+        the foot is an end of the line, so the whole distance counts), and the nearest vertex.
+        """
+        v, last = self.vertices, self.last
+        j = np.clip(guess, 0, last)
+        for _ in range(6 if newton else 0):
+            offset = np.einsum("ij,ij->i", points - v[j], self.tangents[j])
+            j_new = np.clip(j + np.rint(offset / self.step).astype(np.intp), 0, last)
+            if np.array_equal(j_new, j):
+                break
+            j = j_new
+        # Newton can stop one step off (far points, curved rods): walk down to the nearest vertex.
+        d2_here = np.einsum("ij,ij->i", points - v[j], points - v[j])
+        for _ in range(64):
+            moved = False
+            for step in (-1, 1):
+                k = np.clip(j + step, 0, last)
+                d2 = np.einsum("ij,ij->i", points - v[k], points - v[k])
+                better = d2 < d2_here
+                if better.any():
+                    moved = True
+                    j = np.where(better, k, j)
+                    d2_here = np.where(better, d2, d2_here)
+            if not moved:
+                break
+        best_d2 = foot = seg_k = u_k = None
+        for k in (np.clip(j - 1, 0, last - 1), np.clip(j, 0, last - 1), np.clip(j + 1, 0, last - 1)):
+            ap = points - v[k]
+            u = np.clip(np.einsum("ij,ij->i", ap, self.seg[k]) / self.seg_len2[k], 0.0, 1.0)
+            f = v[k] + u[:, None] * self.seg[k]
+            d2 = np.einsum("ij,ij->i", points - f, points - f)
+            if best_d2 is None:
+                best_d2, foot, seg_k, u_k = d2, f, k, u
+            else:
+                better = d2 < best_d2
+                best_d2 = np.where(better, d2, best_d2)
+                foot = np.where(better[:, None], f, foot)
+                seg_k = np.where(better, k, seg_k)
+                u_k = np.where(better, u, u_k)
+        direction = self.seg_dir[seg_k]
+        at_end = ((seg_k == 0) & (u_k <= 0.0)) | ((seg_k == last - 1) & (u_k >= 1.0))
+        direction = np.where(at_end[:, None], 0.0, direction)
+        return foot, direction, np.where(u_k < 0.5, seg_k, seg_k + 1)
+
+    def curvature_at(self, index: np.ndarray) -> np.ndarray:
+        """Curvature vectors (N, 3) 1/mm at vertices (N,)."""
+        return self.curvature[index]
+
+
+def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Rotations (J, 3, 3) about the origin minimising sum w |R src - dst|^2 per row."""
+    h = np.einsum("jm,jmk,jml->jkl", weight, src, dst)
+    u, _, vt = np.linalg.svd(h)
+    fix = np.ones((len(h), 3))
+    fix[:, 2] = np.where(np.linalg.det(u) * np.linalg.det(vt) < 0, -1.0, 1.0)  # no reflections
+    return np.einsum("jkl,jk,jmk->jlm", vt, fix, u)  # V diag(1, 1, d) U^T
+
+
+def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    return np.einsum("jkl,jml->jmk", rotation, points)
+
+
+def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align many sources onto one target, start points coincident (direct form, batched).
+
+    Each closed-form start (see :func:`_initial_rotations_batch`) is refined on the coarse source
+    points; the best per pair is then refined on the fine points. Both stages are Newton's
+    method on the rotation about the common start point, with closest points on the segments
+    of the target and its reflection through the start point, as in the method's mirrored ICP.
+
+    Returns
+    -------
+    rotations : (J, 3, 3) about the common start point.
+    rms_mm : (J,) D_rms of each source against the target polyline.
+    max_mm : (J,) the largest closest-point distance of each source.
+    """
+    line = _UniformLine(target.line)
+    mirrored = _UniformLine(target.mirrored)
+    origin = len(target.line) - 1  # the start point's index on the mirrored line
+    coarse, w_coarse = _pad([s.coarse for s in sources])
+    fine, w_fine = _pad([s.fine for s in sources])
+
+    def guesses(points: np.ndarray, offset: int) -> np.ndarray:
+        """Vertex guesses (J*m,): the vertex at the same arc length as each source point."""
+        return (offset + np.rint(_arc_lengths(points) / line.step).astype(np.intp)).ravel()
+
+    def residuals(on: _UniformLine, points: np.ndarray, rotation: np.ndarray, guess: np.ndarray,
+                  newton: bool = False):
+        x = _rotate(points, rotation)
+        foot, direction, index = on.foot(x.reshape(-1, 3), guess, newton)
+        return x, foot.reshape(x.shape), direction.reshape(x.shape), index
+
+    def nearest(on: _UniformLine, points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        return on.tree.query(_rotate(points, rotation).reshape(-1, 3))[1]
+
+    on_curvature = mirrored.curvature_at
+
+    def gauss_newton(points, weight, rotation, guess, iterations, newton=False):
+        for iteration in range(iterations):
+            x, foot, tangent, guess = residuals(mirrored, points, rotation, guess, newton)
+            # Newton's method on the rotation. For a small rotation omega, d x = omega cross x.
+            # The gradient of the squared distances is g = sum w (x cross e), e = x - foot (the
+            # foot may move: the distance's derivative does not see it). The Hessian of half a
+            # squared distance to a curve is I - t t^T / (1 - e . kappa n), so with c = x cross t
+            # and mu = 1 / (1 - e . kappa n), A = sum w (|x|^2 I - x x^T - mu c c^T), plus the
+            # second-order term of the rotation itself, sum w ((e x^T + x e^T) / 2 - (e . x) I).
+            # Points whose foot is an end of the line have t = 0: their distance is to a point.
+            e = x - foot
+            c = np.cross(x, tangent)
+            bend = np.einsum("jmk,jmk->jm", e, on_curvature(guess).reshape(e.shape))
+            mu = 1.0 / np.clip(1.0 - bend, 0.2, None)
+            ex = np.einsum("jm,jmk,jml->jkl", weight, e, x)
+            xx = np.einsum("jm,jmk,jmk->j", weight, x, x)
+            a = (xx[:, None, None] * np.eye(3) - np.einsum("jm,jmk,jml->jkl", weight, x, x)
+                 - np.einsum("jm,jm,jmk,jml->jkl", weight, mu, c, c)
+                 + 0.5 * (ex + ex.transpose(0, 2, 1))
+                 - np.einsum("jm,jmk,jmk->j", weight, e, x)[:, None, None] * np.eye(3)
+                 + 1e-12 * np.eye(3))
+            b = -np.einsum("jm,jmk->jk", weight, np.cross(x, e))
+            omega = np.linalg.solve(a, b[..., None])[..., 0]
+            rotation = np.einsum("jkl,jlm->jkm", _rotvec_matrices(omega), rotation)
+            if np.max(np.abs(omega)) < 1e-9:  # D is stationary here: its error is ~|omega|^2
+                break
+        return rotation, guess
+
+    # Every closed-form start is refined on the coarse points and scored there against the
+    # target alone (against the merged target, a source laid along the reflected copy would
+    # score as well); the best per pair goes on.
+    coarse_guess = guesses(coarse, 0)
+    best_rotation, best_score = None, None
+    for start in _initial_rotations_batch(fine, w_fine, target.line, line.step):
+        rotation, _ = gauss_newton(coarse, w_coarse, start, coarse_guess + origin, 4, newton=True)
+        x, foot, _, _ = residuals(line, coarse, rotation, nearest(line, coarse, rotation))
+        score = np.einsum("jm,jm->j", w_coarse, np.sum((x - foot) ** 2, -1))
+        if best_rotation is None:
+            best_rotation, best_score = rotation, score
+        else:
+            better = score < best_score
+            best_rotation = np.where(better[:, None, None], rotation, best_rotation)
+            best_score = np.where(better, score, best_score)
+    rotation = best_rotation
+    # The fine stage and the final distances start from the exact nearest vertices (KD-tree):
+    # far from the target (D of 10 mm and more) the distance along an S-shaped rod can have
+    # more than one local minimum, and a walk from the arc-length guess may end in the wrong one.
+    rotation, _ = gauss_newton(fine, w_fine, rotation, nearest(mirrored, fine, rotation), 30)
+    # D against the target alone (the mirrored copy removed)
+    x, foot, _, _ = residuals(line, fine, rotation, nearest(line, fine, rotation))
+    d = np.linalg.norm(x - foot, axis=-1)
+    rms = np.sqrt(np.einsum("jm,jm->j", w_fine, d**2))
+    return rotation, rms, np.max(np.where(w_fine > 0, d, 0.0), axis=1)
+
+
+def _arc_lengths(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc lengths (J, m) mm of stacked polylines (J, m, 3)."""
+    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
+    return np.concatenate([np.zeros((len(points), 1)), np.cumsum(steps, axis=1)], axis=1)
+
+
+def _initial_rotations_batch(fine: np.ndarray, weight: np.ndarray, line: np.ndarray, step: float):
+    """Starting rotations about the origin, (J, 3, 3) each, for sources (J, m, 3) (padded,
+    weights (J, m)) against a target line of equal steps (mm), both from the origin.
+
+    Kabsch on arc-length correspondences (same arc length, and proportional arc length)
+    recovers any rotation of a similar curve, up to 180 degrees, in closed form; the identity
+    covers curves that are already aligned.
+    """
+    arc = _arc_lengths(fine)
+    total_t = step * (len(line) - 1)
+    total_s = np.maximum(arc.max(axis=1, keepdims=True), 1e-12)
+    same = point_at_arc_length(line, np.clip(arc, 0.0, total_t))
+    prop = point_at_arc_length(line, np.clip(arc * (total_t / total_s), 0.0, total_t))
+    identity = np.broadcast_to(np.eye(3), (len(fine), 3, 3)).copy()
+    return [_kabsch_batch(fine, same, weight), _kabsch_batch(fine, prop, weight), identity]
+
+
+def _rotvec_matrices(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrices (J, 3, 3) of rotation vectors (J, 3) (Rodrigues)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(omega).as_matrix().reshape(len(omega), 3, 3)
+
+
+def align_direct(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Best rotation of ``source`` about its start point onto ``target`` (start points coincident).
+
+    Parameters
+    ----------
+    source, target : (N, 3), (M, 3) mm, ordered from their start points.
+
+    Returns
+    -------
+    rotation (3, 3), translation (3,) such that x -> R x + t maps the source onto the target
+    (t = p1_T - R p1_S), and 0 (iterations are not counted in the batched form).
+    """
+    s, t = prepare_curve(source), prepare_curve(target)
+    rotation, _, _ = align_prepared(t, [s])
+    return rotation[0], t.start - rotation[0] @ s.start, 0
+
+
+def align_mirrored(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The method's alignment: reflect both sets through their start points, then rigid ICP.
+
+    The source is first translated so that its start point lies on the target's (without
+    that, the start points drift apart). Rigid ICP (rotation and translation, centred Kabsch)
+    then aligns the merged source ``Q_S = P_S ∪ P'_S`` to the merged target ``Q_T``, whose
+    centroids are the start points. Same return values as :func:`align_direct`.
+    """
+    source, target = _prepare(source), _prepare(target)
+    t0 = target[0]
+    target = resample(target - t0, TARGET_STEP_MM) + t0  # the same target polyline as the direct form
+    src = resample(source, SOURCE_STEP_MM) - source[0] + t0
+    q_source = np.concatenate([src, 2.0 * t0 - src])
+    q_target = _mirrored(target, t0)
+    tree = cKDTree(q_target)
+    best = None
+    rel = (src - t0)[None]
+    for r0 in _initial_rotations_batch(rel, np.full((1, len(src)), 1.0 / len(src)), target - t0, TARGET_STEP_MM):
+        r0 = r0[0]
+        rotation, translation = r0, t0 - r0 @ t0
+        previous = np.inf
+        for iteration in range(1, _MAX_ITERATIONS + 1):
+            moved = q_source @ rotation.T + translation
+            _, foot, dist = project_to_polyline(q_target, moved, tree)
+            rms = float(np.sqrt(np.mean(dist**2)))
+            rotation, translation = _kabsch_rigid(q_source, foot)
+            if previous - rms < _RMS_TOLERANCE_MM:
+                break
+            previous = rms
+        # Remove the mirrored copies and measure against the target alone.
+        d = _residuals(src @ rotation.T + translation, target)
+        rms = float(np.sqrt(np.mean(d**2)))
+        if best is None or rms < best[0] - 1e-12:
+            best = (rms, rotation, translation, iteration)
+    _, rotation, translation, iterations = best
+    # Combine the initial translation (source start onto target start) with the ICP motion.
+    return rotation, translation + rotation @ (t0 - source[0]), iterations
+
+
+def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Dissimilarity:
+    """D_rms between two rods' evaluation intervals (section 3.3, equation 3.1).
+
+    Parameters
+    ----------
+    a, b : (N, 3), (M, 3) mm, ordered centre points from the start (sacral) point.
+    method : "direct" (rotation about the common start point) or "mirrored" (the method's
+        reflected-copy ICP); both give the same D.
+
+    The curve with the longer chord is the target; the other (the source) is resampled at
+    1 mm and aligned with its start point on the target's. D_rms is the RMS of the distances
+    from the aligned source points to the target polyline. Symmetric: D(a, b) == D(b, a).
+    """
+    a, b = _prepare(a), _prepare(b)
+    source, target, target_index = _order_pair(a, b)
+    if method == "direct":
+        s, t = prepare_curve(source), prepare_curve(target)
+        rotations, rms, largest = align_prepared(t, [s])
+        translation = t.start - rotations[0] @ s.start
+        return Dissimilarity(float(rms[0]), float(largest[0]), target_index, rotations[0], translation, 0)
+    if method == "mirrored":
+        rotation, translation, iterations = align_mirrored(source, target)
+    else:
+        raise ValueError(f"method must be 'direct' or 'mirrored', got {method!r}")
+    tgt = resample(target - target[0], TARGET_STEP_MM) + target[0]
+    d = _residuals(resample(source, SOURCE_STEP_MM) @ rotation.T + translation, tgt)
+    return Dissimilarity(float(np.sqrt(np.mean(d**2))), float(d.max()), target_index,
+                         rotation, translation, iterations)
