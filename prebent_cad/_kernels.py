@@ -20,6 +20,7 @@ _jit = numba.njit(cache=True, nogil=True)
 #: stationary at the minimum, so its remaining error is of the order of the step squared.
 OMEGA_TOLERANCE = 1e-9
 _COARSE_ITERATIONS = 4
+_CHUNK = 32  # vertices per ball of the nearest-vertex search
 _FINE_ITERATIONS = 30
 
 
@@ -62,8 +63,10 @@ def _line_arrays(v):
 
     Returns tangents (M, 3) (unit; central differences, one-sided at the ends), segments
     (M-1, 3), their unit directions and squared lengths (M-1,), curvature vectors kappa n
-    (M, 3) 1/mm (zero at the ends), the mean step mm and the longest segment mm (with a margin
-    for rounding).
+    (M, 3) 1/mm (zero at the ends), the mean step mm, and what :func:`_nearest_vertex` needs:
+    the longest segment mm, the radius mm within which the squared distance to the vertices
+    is convex along the line (see there), and the centres (G, 3) and radii (G,) mm of balls
+    around runs of _CHUNK vertices.
     """
     m = v.shape[0]
     seg = np.empty((m - 1, 3))
@@ -99,7 +102,30 @@ def _line_arrays(v):
     for i in range(1, m - 1):
         for k in range(3):
             curvature[i, k] = (tangent[i + 1, k] - tangent[i - 1, k]) / (2.0 * step)
-    return tangent, seg, seg_dir, seg_len2, curvature, step, step_max * (1.0 + 1e-9) + 1e-12
+    # Second differences v[k+1] - 2 v[k] + v[k-1]: the squared distance from x to the vertices
+    # has second differences |s+|^2 + |s-|^2 - 2 (x - v[k]) . (v[k+1] - 2 v[k] + v[k-1]) (s+-:
+    # the segments beside v[k]), positive wherever |x - v[k]| < min |s|^2 / max |second diff|.
+    step_min = np.sqrt(seg_len2.min())
+    bend_max = 1e-300
+    for i in range(1, m - 1):
+        d0 = v[i + 1, 0] - 2.0 * v[i, 0] + v[i - 1, 0]
+        d1 = v[i + 1, 1] - 2.0 * v[i, 1] + v[i - 1, 1]
+        d2 = v[i + 1, 2] - 2.0 * v[i, 2] + v[i - 1, 2]
+        bend_max = max(bend_max, np.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
+    convex_mm = 0.999 * step_min * step_min / bend_max
+    chunks = (m + _CHUNK - 1) // _CHUNK
+    centres = np.empty((chunks, 3))
+    radii = np.empty(chunks)
+    for g in range(chunks):
+        first, end = g * _CHUNK, min((g + 1) * _CHUNK, m)
+        mid = (first + end - 1) // 2
+        centres[g] = v[mid]
+        r2 = 0.0
+        for k in range(first, end):
+            r2 = max(r2, _dist2(v, k, v[mid, 0], v[mid, 1], v[mid, 2]))
+        radii[g] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9
+    search = (step_max * (1.0 + 1e-9) + 1e-12, convex_mm, centres, radii)
+    return tangent, seg, seg_dir, seg_len2, curvature, step, search
 
 
 @_jit
@@ -168,23 +194,46 @@ def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newto
 
 
 @_jit
-def _nearest_vertex(v, lo, hi, x0, x1, x2, seed, step_max):
-    """The vertex lo..hi nearest the point (x0, x1, x2) (exact; the first of equals).
+def _nearest_vertex(v, search, lo, hi, x0, x1, x2, seed):
+    """The vertex lo..hi nearest the point (x0, x1, x2) (exact), from a seed vertex near it.
 
-    A scan along the polyline that skips what cannot be nearer: the vertex k steps on from one
-    at distance d is at least d - k * step_max away (no segment is longer than step_max), so
-    from there the scan jumps (d - d_best) / step_max vertices. The seed vertex's distance is
-    the first d_best: from a good seed (the closest vertex of the last iteration) the scan
-    jumps far wherever the polyline is far from the point.
+    A walk from the seed ends at a vertex j nearer than both its neighbours, at distance d.
+    Along the vertices within convex_mm - d of v[j] (arc length) the squared distance is convex
+    (see :func:`_line_arrays`), so none of them is nearer than v[j]. Of the rest, only the runs
+    of vertices whose ball comes nearer than the best so far are searched.
     """
-    best = min(max(seed, lo), hi)
-    d_best = np.sqrt(_dist2(v, best, x0, x1, x2))
-    k = lo
-    while k <= hi:
-        d = np.sqrt(_dist2(v, k, x0, x1, x2))
-        if d < d_best or (d == d_best and k < best):
-            best, d_best = k, d
-        k += max(1, int((d - d_best) / step_max))
+    step_max, convex_mm, centres, radii = search
+    j = min(max(seed, lo), hi)
+    d2_best = _dist2(v, j, x0, x1, x2)
+    while True:
+        moved = False
+        if j > lo:
+            d2 = _dist2(v, j - 1, x0, x1, x2)
+            if d2 < d2_best:
+                j, d2_best, moved = j - 1, d2, True
+        if not moved and j < hi:
+            d2 = _dist2(v, j + 1, x0, x1, x2)
+            if d2 < d2_best:
+                j, d2_best, moved = j + 1, d2, True
+        if not moved:
+            break
+    reach = int((convex_mm - np.sqrt(d2_best)) / step_max)
+    w_lo, w_hi = j - max(reach, 0), j + max(reach, 0)  # no vertex in w_lo..w_hi is nearer
+    best = j
+    for g in range(centres.shape[0]):
+        first, end = max(g * _CHUNK, lo), min((g + 1) * _CHUNK - 1, hi)
+        if first > end or (first >= w_lo and end <= w_hi):
+            continue
+        bound = np.sqrt(d2_best) + radii[g]
+        c0, c1, c2 = x0 - centres[g, 0], x1 - centres[g, 1], x2 - centres[g, 2]
+        if c0 * c0 + c1 * c1 + c2 * c2 >= bound * bound:
+            continue
+        for k in range(first, end + 1):
+            if w_lo <= k <= w_hi:
+                continue
+            d2 = _dist2(v, k, x0, x1, x2)
+            if d2 < d2_best or (d2 == d2_best and k < best):
+                best, d2_best = k, d2
     return best
 
 
@@ -224,7 +273,7 @@ def _pass(points, rotation, guess, lines, newton, exact, omega):
     sum w ((e x^T + x e^T) / 2 - (e . x) I). Points whose foot is an end of the line have
     t = 0: their distance is to a point. Writes the step into omega (3,) (not applied).
     """
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, step_max = lines
+    v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
     m = points.shape[0]
     last = v.shape[0] - 1
     foot = np.empty(7)
@@ -238,7 +287,7 @@ def _pass(points, rotation, guess, lines, newton, exact, omega):
         x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
         if exact:
-            guess[i] = _nearest_vertex(v, 0, last, x0, x1, x2, guess[i], step_max)
+            guess[i] = _nearest_vertex(v, search, 0, last, x0, x1, x2, guess[i])
         j, _ = _foot(v, tangent, seg, seg_dir, seg_len2, step, 0, last, x0, x1, x2, guess[i], newton, foot)
         guess[i] = j
         e0, e1, e2 = x0 - foot[0], x1 - foot[1], x2 - foot[2]
@@ -286,7 +335,7 @@ def _target_distances(points, rotation, guess, lines, origin):
     """Mean and largest squared distance of the rotated points (m, 3) to the target alone (the
     mirrored line from vertex ``origin`` on), with exact closest points; ``guess`` (m,) are
     vertices of the mirrored line near the points, used as seeds."""
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, step_max = lines
+    v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
     last = v.shape[0] - 1
     foot = np.empty(7)
     total = 0.0
@@ -296,7 +345,7 @@ def _target_distances(points, rotation, guess, lines, origin):
         x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
         x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
-        j = _nearest_vertex(v, origin, last, x0, x1, x2, max(guess[i], origin), step_max)
+        j = _nearest_vertex(v, search, origin, last, x0, x1, x2, max(guess[i], origin))
         _foot(v, tangent, seg, seg_dir, seg_len2, step, origin, last, x0, x1, x2, j, False, foot)
         total += foot[6]
         largest = max(largest, foot[6])

@@ -79,6 +79,9 @@ def run(
     tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Override study.tolerance_mm (mm)."),
     force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
     jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers (default -1: all cores)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", envvar="PREBENT_SCHEDULER",
+                                            help="Dask scheduler address (tcp://host:8786): the dissimilarity "
+                                                 "matrix runs on that cluster (needs the 'dask' extra)."),
 ) -> None:
     """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
 
@@ -88,7 +91,7 @@ def run(
 
     progress = _RichProgress(enabled=not _state["quiet"])
     result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
-                       jobs=jobs, progress=progress)
+                       jobs=jobs, progress=progress, scheduler=scheduler)
     s = result.summary
     for w in result.warnings:
         err.print(f"[yellow]warning[/]: {w}")

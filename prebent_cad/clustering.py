@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -10,56 +12,113 @@ from joblib import Parallel, delayed
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import squareform
 
-from .registration import PreparedCurve, align_prepared, prepare_curve
+from .registration import PreparedCurve, _prepare, align_prepared, prepare_curve
 
 
-#: Sources aligned at once against one target (bounds the memory of a batch to ~100 MB).
+#: Sources aligned at once against one target (bounds the memory of a batch).
 _BATCH = 256
+#: Pairs per block of the matrix sent to a worker (bounds a block's result to ~8 MB).
+_PAIRS_PER_BLOCK = 1_000_000
+#: Above this many rods the pipeline keeps the matrix as float32 on disk (memory-mapped .npy).
+ON_DISK_RODS = 3000
 
 
-def _target_rows(prepared: Sequence[PreparedCurve], order: np.ndarray, rows: Sequence[int]):
-    """D of every pair (target = order[p], sources = order[p+1:]) for the given positions p."""
+def _target_rows(points: np.ndarray, offsets: np.ndarray, order: np.ndarray, rows: Sequence[int]):
+    """D of every pair (target = order[p], sources = order[p+1:]) for the given positions p.
+
+    The curves come stacked, curve i = points[offsets[i]:offsets[i + 1]], so that a block sends
+    one array to its worker; each curve is prepared here (microseconds). Returns (p, D (n-1-p,))
+    for each position.
+    """
+    prepared: dict[int, PreparedCurve] = {}
+
+    def get(i: int) -> PreparedCurve:
+        if i not in prepared:
+            prepared[i] = prepare_curve(points[offsets[i]:offsets[i + 1]])
+        return prepared[i]
+
     out = []
     for p in rows:
-        target = prepared[order[p]]
         later = order[p + 1:]
+        rms = np.empty(len(later))
         for b in range(0, len(later), _BATCH):
             chunk = later[b: b + _BATCH]
-            _, rms, _ = align_prepared(target, [prepared[q] for q in chunk])
-            out.extend((int(order[p]), int(q), float(d)) for q, d in zip(chunk, rms))
+            rms[b: b + len(chunk)] = align_prepared(get(int(order[p])), [get(int(q)) for q in chunk])[1]
+        out.append((p, rms))
     return out
 
 
 def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
-                         progress: Callable[[int], None] | None = None) -> np.ndarray:
+                         progress: Callable[[int], None] | None = None, *,
+                         scheduler: str | None = None, out: str | Path | None = None) -> np.ndarray:
     """Symmetric (n, n) matrix of D_rms mm with a zero diagonal.
 
     Parameters
     ----------
     curves : n arrays (N_i, 3) mm of ordered centre points from the start point (I_e only).
-    jobs : joblib workers (None: 1; -1: all cores). Run inside
-        ``joblib.parallel_config(backend="dask")`` to spread it over a Dask cluster.
+    jobs : joblib workers (None: 1; -1: all cores, or all workers of the Dask cluster).
     progress : called with the number of pairs finished, block by block.
+    scheduler : address of a running Dask scheduler (``tcp://host:8786``): the blocks run on
+        its workers through joblib's Dask backend (needs the ``dask`` extra: ``distributed``).
+        Running inside ``joblib.parallel_config(backend="dask")`` does the same.
+    out : a ``.npy`` path: the matrix is written there as float32, memory-mapped, and the
+        memory-mapped array is returned (for thousands of rods: 10,000 rods take 400 MB).
 
-    Each rod is resampled once; each target (the longer chord of a pair) is then aligned with
-    all its sources in one batch (:func:`prebent_cad.registration.align_prepared`).
+    Each rod is resampled once per block; each target (the longer chord of a pair) is then
+    aligned with all its sources in batches (:func:`prebent_cad.registration.align_prepared`).
+    The values do not depend on the number of workers or the backend.
     """
     n = len(curves)
-    prepared = [prepare_curve(c) for c in curves]
+    arrays = [np.ascontiguousarray(_prepare(c)) for c in curves]
+    points = np.concatenate(arrays) if arrays else np.empty((0, 3))
+    offsets = np.concatenate([[0], np.cumsum([len(c) for c in arrays])]).astype(np.int64)
+    chords = [float(np.linalg.norm(c[-1] - c[0])) if len(c) else 0.0 for c in arrays]
     # Targets in order of descending chord (ties: input order): every later rod is a source.
-    order = np.array(sorted(range(n), key=lambda i: (-prepared[i].chord_mm, i)), dtype=int)
+    order = np.array(sorted(range(n), key=lambda i: (-chords[i], i)), dtype=int)
     workers = jobs if jobs and jobs > 0 else (1 if not jobs else -1)
-    blocks = max(1, min(n - 1, 8 * (2 if workers == -1 else workers)))
+    pairs = n * (n - 1) // 2
+    blocks = max(1, min(n - 1, max(8 * (2 if workers == -1 else workers), -(-pairs // _PAIRS_PER_BLOCK))))
     # Interleave target positions so that blocks hold similar numbers of pairs.
     rows = [list(range(b, n - 1, blocks)) for b in range(blocks)]
-    matrix = np.zeros((n, n))
-    parallel = Parallel(n_jobs=workers, return_as="generator")
-    for result in parallel(delayed(_target_rows)(prepared, order, r) for r in rows if r):
-        for i, j, d in result:
-            matrix[i, j] = matrix[j, i] = d
-        if progress:
-            progress(len(result))
+    if out is None:
+        matrix = np.zeros((n, n))
+    else:
+        matrix = np.lib.format.open_memmap(Path(out), mode="w+", dtype=np.float32, shape=(n, n))
+        matrix[np.arange(n), np.arange(n)] = 0.0
+    context = _dask_backend(scheduler) if scheduler else contextlib.nullcontext()
+    with context:
+        parallel = Parallel(n_jobs=workers, return_as="generator")
+        for result in parallel(delayed(_target_rows)(points, offsets, order, r) for r in rows if r):
+            done = 0
+            for p, rms in result:
+                i, later = order[p], order[p + 1:]
+                matrix[i, later] = rms
+                matrix[later, i] = rms
+                done += len(rms)
+            if progress:
+                progress(done)
+    if out is not None:
+        matrix.flush()
     return matrix
+
+
+@contextlib.contextmanager
+def _dask_backend(address: str):
+    """joblib's Dask backend on the cluster of the scheduler at ``address``."""
+    try:
+        from distributed import Client
+    except ImportError as exc:  # the optional extra is missing: say which one
+        raise ImportError("a Dask scheduler needs the 'dask' extra: pip install 'prebent-cad[dask]'") from exc
+    import joblib
+
+    from .errors import StudyError
+
+    try:
+        client = Client(address, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise StudyError(None, "scheduler", f"cannot reach the Dask scheduler at {address!r} ({exc})") from None
+    with client, joblib.parallel_config(backend="dask"):
+        yield client
 
 
 @dataclass(frozen=True)

@@ -294,12 +294,14 @@ def check_output_folder(out: Path, force: bool) -> None:
 
 def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
               tolerance_mm: float | None = None, jobs: int | None = None, progress: Progress | None = None,
-              cad: bool = True, report: bool = True) -> RunResult:
+              cad: bool = True, report: bool = True, scheduler: str | None = None) -> RunResult:
     """Run the whole method on a study and write OUT.
 
     Everything is written to a temporary folder beside OUT and moved into place at the end,
     so a failed run leaves no half-written results. Bad input raises StudyError before
     anything reaches OUT. The result's ``exit_code`` is 1 when a CAD check failed.
+    ``scheduler``: a Dask scheduler's address for the dissimilarity matrix (default: the
+    PREBENT_SCHEDULER environment variable; unset: local joblib workers).
     """
     progress = progress or Progress()
     if not isinstance(study, Study):
@@ -321,7 +323,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     lap("centre lines")
     n = len(rods)
     progress.start("dissimilarity", n * (n - 1) // 2)
-    matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance)
+    matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance,
+                                  scheduler=scheduler or os.environ.get("PREBENT_SCHEDULER") or None)
     progress.end()
     lap("dissimilarity")
     ids = [r.entry.id for r in rods]

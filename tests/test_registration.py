@@ -151,3 +151,35 @@ def test_matrix_equals_pairwise_and_exact_closest_points(demo_rods):
             exact = project_to_polyline(line, pair.apply(resample(source, SOURCE_STEP_MM)))[2]
             assert abs(np.sqrt(np.mean(exact**2)) - pair.rms_mm) < 1e-4
             assert abs(exact.max() - pair.max_mm) < 1e-3
+
+
+def test_matrix_equals_the_numpy_alignment_it_replaced(demo_rods):
+    """D of the compiled kernel equals that of the numpy implementation (commit 269f2cc) to
+    1e-6 mm on the 26 demo rods, and the clusters are the same."""
+    from pathlib import Path
+
+    from prebent_cad import cluster, dissimilarity_matrix
+
+    reference = np.loadtxt(Path(__file__).parent / "data" / "demo_dissimilarity_numpy.csv", delimiter=",")
+    d = dissimilarity_matrix(_demo_intervals(demo_rods), jobs=2)
+    assert np.abs(d - reference).max() < 1e-6
+    for tolerance_mm in (1.0, 2.0, 5.0):
+        assert np.array_equal(cluster(d, tolerance_mm).labels, cluster(reference, tolerance_mm).labels)
+
+
+def test_nearest_vertex_search_is_exact():
+    """The compiled search against a brute-force one, for points near and far from a noisy line."""
+    from prebent_cad import _kernels
+
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 300.0, 601)
+    line = np.stack([s, 30.0 * np.sin(s / 40.0), 10.0 * np.cos(s / 25.0)], axis=1) + rng.normal(0, 0.05, (601, 3))
+    search = _kernels._line_arrays(line)[-1]
+    points = line[rng.integers(0, 601, 400)] + rng.normal(0, 1, (400, 3)) * rng.choice([0.5, 5.0, 40.0], (400, 1))
+    for x, seed in zip(points, rng.integers(0, 601, 400)):
+        exact = int(np.argmin(np.sum((line - x) ** 2, axis=1)))
+        found = _kernels._nearest_vertex(line, search, 0, 600, x[0], x[1], x[2], int(seed))
+        assert found == exact
+        lo = 200
+        found = _kernels._nearest_vertex(line, search, lo, 600, x[0], x[1], x[2], int(seed))
+        assert found == lo + int(np.argmin(np.sum((line[lo:] - x) ** 2, axis=1)))

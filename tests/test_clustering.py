@@ -1,0 +1,53 @@
+import numpy as np
+import pytest
+
+from prebent_cad import cluster, dissimilarity_matrix
+from prebent_cad.curves import cut_interval, order_points
+from prebent_cad.errors import StudyError
+
+
+@pytest.fixture(scope="module")
+def intervals(demo_rods):
+    return [cut_interval(order_points(r.points, r.sacral_point), r.sacral_point, r.t10_point).points
+            for r in demo_rods[:12]]
+
+
+def test_matrix_on_a_local_dask_cluster_is_identical(intervals):
+    distributed = pytest.importorskip("distributed")  # the [dask] extra; the test extra installs it
+    local = dissimilarity_matrix(intervals, jobs=1)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster_:
+        done = []
+        remote = dissimilarity_matrix(intervals, jobs=-1, scheduler=cluster_.scheduler_address,
+                                      progress=done.append)
+    assert np.array_equal(remote, local)
+    assert sum(done) == len(intervals) * (len(intervals) - 1) // 2
+
+
+def test_unreachable_scheduler_is_a_study_error(intervals):
+    pytest.importorskip("distributed")
+    with pytest.raises(StudyError, match="scheduler"):
+        dissimilarity_matrix(intervals[:3], scheduler="tcp://127.0.0.1:9")
+
+
+def test_matrix_on_disk_is_float32_and_memory_mapped(intervals, tmp_path):
+    in_memory = dissimilarity_matrix(intervals, jobs=2)
+    on_disk = dissimilarity_matrix(intervals, jobs=2, out=tmp_path / "dissimilarity.npy")
+    assert isinstance(on_disk, np.memmap) and on_disk.dtype == np.float32
+    saved = np.load(tmp_path / "dissimilarity.npy", mmap_mode="r")
+    assert np.array_equal(saved, in_memory.astype(np.float32))
+    assert np.array_equal(saved, saved.T) and not saved.diagonal().any()
+
+
+def test_blocks_and_workers_do_not_change_the_matrix(intervals, monkeypatch):
+    from prebent_cad import clustering
+
+    reference = dissimilarity_matrix(intervals, jobs=1)
+    monkeypatch.setattr(clustering, "_BATCH", 3)  # several batches per target
+    assert np.array_equal(dissimilarity_matrix(intervals, jobs=2), reference)
+
+
+def test_cluster_cut_is_inclusive():
+    d = np.array([[0.0, 1.0, 3.0], [1.0, 0.0, 3.0], [3.0, 3.0, 0.0]])
+    assert cluster(d, 1.0).labels.tolist() == [1, 1, 2]
+    assert cluster(d, 0.999).count == 3
