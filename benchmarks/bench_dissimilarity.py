@@ -1,13 +1,17 @@
-"""Time D_rms per pair against trimesh's ICP used as a start-anchored, rotation-only ICP.
+"""Time D_rms per pair against the numpy implementation it replaced and trimesh's ICP.
 
-Prints the median time per pair of
-  * prebent_cad.dissimilarity(a, b) called once per pair,
-  * prebent_cad.dissimilarity_matrix (batched: one target against all its sources), per pair,
+Prints, beside their baselines, the median time per pair of
+  * prebent_cad.dissimilarity(a, b) called once per pair (the compiled kernel),
+  * the numpy implementation of commit 269f2cc (benchmarks/baseline_registration.py),
   * trimesh.registration.icp on the same pairs (start points moved to the origin, no
-    translation, no scaling; closest points to the target's samples), per pair,
-and the time and peak memory of dissimilarity_matrix for N rods on the given cores.
+    translation, no scaling; closest points to the target's samples),
+  * prebent_cad.dissimilarity_matrix on one core, per pair, against the numpy batch,
+the largest difference of D from the numpy implementation on all those pairs, the cold
+(compiling) and warm first call in a fresh process, the time and peak memory of the matrix
+for --rods rods on --jobs workers, and (--dask-rods) on a distributed.LocalCluster of 2
+worker processes writing the float32 memory-mapped matrix.
 
-Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 200] [--jobs 2]
+Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--jobs 2] [--dask-rods 0]
 """
 
 from __future__ import annotations
@@ -17,12 +21,19 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from prebent_cad import dissimilarity, dissimilarity_matrix, synthetic
-from prebent_cad.curves import cut_interval, order_points, resample
+sys.path.insert(0, str(Path(__file__).parent))
+import baseline_registration as numpy_baseline  # noqa: E402
+
+from prebent_cad import dissimilarity, dissimilarity_matrix, synthetic  # noqa: E402
+from prebent_cad.curves import cut_interval, order_points, resample  # noqa: E402
 
 
 def cohort_intervals(n_rods: int, seed: int) -> list[np.ndarray]:
@@ -42,46 +53,115 @@ def trimesh_pair(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(cost))
 
 
+def numpy_matrix(curves: list[np.ndarray]) -> np.ndarray:
+    """The numpy implementation's batched matrix on one core (as its dissimilarity_matrix did)."""
+    prepared = [numpy_baseline.prepare_curve(c) for c in curves]
+    n = len(curves)
+    order = sorted(range(n), key=lambda i: (-prepared[i].chord_mm, i))
+    matrix = np.zeros((n, n))
+    for p in range(n - 1):
+        later = order[p + 1:]
+        for b in range(0, len(later), 256):
+            chunk = later[b:b + 256]
+            _, rms, _ = numpy_baseline.align_prepared(prepared[order[p]], [prepared[q] for q in chunk])
+            matrix[order[p], chunk] = matrix[chunk, order[p]] = rms
+    return matrix
+
+
+def first_call_s(cache_dir: str) -> float:
+    """Wall time of the first dissimilarity call in a fresh process with this numba cache."""
+    code = ("import time, numpy as np; from prebent_cad import dissimilarity; "
+            "a = np.c_[np.linspace(0, 300, 300), np.zeros(300), np.zeros(300)]; b = a * [1, 1.01, 1]; "
+            "t = time.perf_counter(); dissimilarity(a, b); print(time.perf_counter() - t)")
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    return float(subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True,
+                                text=True).stdout.split()[-1])
+
+
+def peak_mb() -> tuple[float, float]:
+    """Peak resident memory MB of this process and of its largest finished child process."""
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=200)
-    ap.add_argument("--rods", type=int, default=200)
+    ap.add_argument("--rods", type=int, default=1000)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--dask-rods", type=int, default=0, help="rods for the LocalCluster run (0: skip)")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    with tempfile.TemporaryDirectory() as cache:
+        cold = first_call_s(cache)
+        warm = first_call_s(cache)
+    print(f"first dissimilarity call in a fresh process: cold (compiling, empty numba cache) {cold:.1f} s, "
+          f"warm (cache filled) {warm:.2f} s")
+
     curves = cohort_intervals(60, seed=1)
     rng = np.random.default_rng(0)
     pairs = [tuple(rng.choice(len(curves), 2, replace=False)) for _ in range(args.pairs)]
     print(f"points per curve: median {int(np.median([len(c) for c in curves]))}")
+    dissimilarity(curves[0], curves[1])  # load the compiled code
 
     def per_pair(fn):
-        times = []
+        times, values = [], []
         for i, j in pairs:
             t = time.perf_counter()
-            fn(curves[i], curves[j])
+            values.append(fn(curves[i], curves[j]))
             times.append(time.perf_counter() - t)
-        return statistics.median(times)
+        return statistics.median(times), np.array(values)
 
-    ours = per_pair(lambda a, b: dissimilarity(a, b))
-    theirs = per_pair(trimesh_pair)
+    ours, d_ours = per_pair(lambda a, b: dissimilarity(a, b).rms_mm)
+    old, d_old = per_pair(lambda a, b: numpy_baseline.dissimilarity(a, b).rms_mm)
+    theirs, _ = per_pair(trimesh_pair)
+    n_pairs = len(curves) * (len(curves) - 1) / 2
     t = time.perf_counter()
-    dissimilarity_matrix(curves, jobs=1)
-    batched = (time.perf_counter() - t) / (len(curves) * (len(curves) - 1) / 2)
-    print(f"{'method':<52}{'per pair':>12}")
-    print(f"{'prebent_cad.dissimilarity (one call per pair)':<52}{ours * 1e6:>9.0f} us")
-    print(f"{'prebent_cad.dissimilarity_matrix, 1 core, per pair':<52}{batched * 1e6:>9.0f} us")
-    print(f"{'trimesh.registration.icp, rotation only':<52}{theirs * 1e6:>9.0f} us")
-    print(f"ratio trimesh / dissimilarity: {theirs / ours:.2f}; trimesh / matrix per pair: {theirs / batched:.2f}")
+    m_ours = dissimilarity_matrix(curves, jobs=1)
+    batched = (time.perf_counter() - t) / n_pairs
+    t = time.perf_counter()
+    m_old = numpy_matrix(curves)
+    batched_old = (time.perf_counter() - t) / n_pairs
+    print(f"{'method':<58}{'per pair':>12}{'numpy (269f2cc)':>18}")
+    print(f"{'prebent_cad.dissimilarity (one call per pair)':<58}{ours * 1e6:>9.0f} us{old * 1e6:>15.0f} us")
+    print(f"{'prebent_cad.dissimilarity_matrix, 1 core, per pair':<58}{batched * 1e6:>9.0f} us"
+          f"{batched_old * 1e6:>15.0f} us")
+    print(f"{'trimesh.registration.icp, rotation only':<58}{theirs * 1e6:>9.0f} us")
+    print(f"ratio trimesh / dissimilarity: {theirs / ours:.2f} (target >= 20); matrix per pair: "
+          f"{batched * 1e6:.0f} us (target <= 50 us)")
+    print(f"largest |D - D_numpy|: {np.abs(d_ours - d_old).max():.1e} mm on {len(pairs)} pairs, "
+          f"{np.abs(m_ours - m_old).max():.1e} mm on the {int(n_pairs)} pairs of the matrix (target 1e-6 mm)")
 
     big = cohort_intervals(args.rods, seed=2)
     t = time.perf_counter()
     dissimilarity_matrix(big, jobs=args.jobs)
     elapsed = time.perf_counter() - t
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     n_pairs = args.rods * (args.rods - 1) // 2
+    main_mb, child_mb = peak_mb()
     print(f"dissimilarity_matrix: {args.rods} rods ({n_pairs} pairs) on {args.jobs} workers: {elapsed:.1f} s "
-          f"({elapsed / n_pairs * 1e6:.0f} us per pair); extrapolated to 1,000 rods: {elapsed / n_pairs * 499500:.0f} s; "
-          f"peak memory of this process {peak_mb:.0f} MB (workers not counted)")
+          f"({elapsed / n_pairs * 1e6:.0f} us per pair; target for 1,000 rods: 30 s); peak memory "
+          f"{main_mb:.0f} MB in this process, {child_mb:.0f} MB in the largest worker")
+
+    if args.dask_rods:
+        from distributed import LocalCluster
+
+        dask_curves = cohort_intervals(args.dask_rods, seed=3)
+        n_pairs = args.dask_rods * (args.dask_rods - 1) // 2
+        with tempfile.TemporaryDirectory() as tmp, \
+                LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+            t = time.perf_counter()
+            dissimilarity_matrix(dask_curves, jobs=-1, scheduler=cluster.scheduler_address,
+                                 out=Path(tmp) / "dissimilarity.npy")
+            elapsed = time.perf_counter() - t
+            workers_mb = [w["metrics"]["memory"] / 2**20 for w in
+                          cluster.scheduler_info["workers"].values()] if hasattr(cluster, "scheduler_info") else []
+        main_mb, _ = peak_mb()
+        scale = 10_000 * 9_999 / 2 / n_pairs
+        print(f"LocalCluster (2 worker processes): {args.dask_rods} rods ({n_pairs} pairs): {elapsed:.1f} s, "
+              f"peak memory {main_mb:.0f} MB in this process"
+              + (f", workers now {', '.join(f'{m:.0f}' for m in workers_mb)} MB" if workers_mb else "")
+              + f"; EXTRAPOLATED to 10,000 rods (x{scale:.0f} pairs): about {elapsed * scale / 60:.0f} min, "
+              f"matrix 400 MB float32 on disk")
 
 
 if __name__ == "__main__":

@@ -137,15 +137,14 @@ def _dist2(v, j, x0, x1, x2):
 
 
 @_jit
-def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newton, out):
+def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newton):
     """Closest point on the segments lo..hi-1 of a polyline to the point (x0, x1, x2) from the
     vertex guess j.
 
     ``newton`` first jumps along the tangent (offset / step, at most 6 times); then the walk
-    goes to the nearest vertex, and the segments on either side of it are searched. Writes the
-    foot point into out[0:3], the unit direction of its segment into out[3:6] (zero where the
-    foot is an end of the polyline, so the whole distance counts) and the squared distance
-    into out[6]. Returns the vertex nearest the foot and the foot's segment.
+    goes to the nearest vertex, and the segments on either side of it are searched. Returns
+    the vertex nearest the foot, the foot's segment k and its parameter u on it (the foot is
+    v[k] + u seg[k]), and the squared distance.
     """
     j = min(max(j, lo), hi)
     if newton:
@@ -185,12 +184,7 @@ def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newto
         d2 = (x0 - f0) ** 2 + (x1 - f1) ** 2 + (x2 - f2) ** 2
         if d2 < best:
             best, best_k, best_u = d2, k, u
-            out[0], out[1], out[2] = f0, f1, f2
-    at_end = (best_k == 0 and best_u <= 0.0) or (best_k == v.shape[0] - 2 and best_u >= 1.0)
-    for k in range(3):
-        out[3 + k] = 0.0 if at_end else seg_dir[best_k, k]
-    out[6] = best
-    return (best_k if best_u < 0.5 else best_k + 1), best_k
+    return (best_k if best_u < 0.5 else best_k + 1), best_k, best_u, best
 
 
 @_jit
@@ -220,11 +214,12 @@ def _nearest_vertex(v, search, lo, hi, x0, x1, x2, seed):
     reach = int((convex_mm - np.sqrt(d2_best)) / step_max)
     w_lo, w_hi = j - max(reach, 0), j + max(reach, 0)  # no vertex in w_lo..w_hi is nearer
     best = j
+    d_best = np.sqrt(d2_best)
     for g in range(centres.shape[0]):
         first, end = max(g * _CHUNK, lo), min((g + 1) * _CHUNK - 1, hi)
         if first > end or (first >= w_lo and end <= w_hi):
             continue
-        bound = np.sqrt(d2_best) + radii[g]
+        bound = d_best + radii[g]
         c0, c1, c2 = x0 - centres[g, 0], x1 - centres[g, 1], x2 - centres[g, 2]
         if c0 * c0 + c1 * c1 + c2 * c2 >= bound * bound:
             continue
@@ -234,6 +229,7 @@ def _nearest_vertex(v, search, lo, hi, x0, x1, x2, seed):
             d2 = _dist2(v, k, x0, x1, x2)
             if d2 < d2_best or (d2 == d2_best and k < best):
                 best, d2_best = k, d2
+                d_best = np.sqrt(d2)
     return best
 
 
@@ -276,11 +272,8 @@ def _pass(points, rotation, guess, lines, newton, exact, omega):
     v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
     m = points.shape[0]
     last = v.shape[0] - 1
-    foot = np.empty(7)
-    a = np.zeros((3, 3))
-    b = np.zeros(3)
-    xx = 0.0
-    ex_dot = 0.0
+    a00 = a11 = a22 = a01 = a02 = a12 = 0.0
+    b0 = b1 = b2 = 0.0
     for i in range(m):
         p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
         x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
@@ -288,32 +281,40 @@ def _pass(points, rotation, guess, lines, newton, exact, omega):
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
         if exact:
             guess[i] = _nearest_vertex(v, search, 0, last, x0, x1, x2, guess[i])
-        j, _ = _foot(v, tangent, seg, seg_dir, seg_len2, step, 0, last, x0, x1, x2, guess[i], newton, foot)
+        j, k, u, _ = _foot(v, tangent, seg, seg_dir, seg_len2, step, 0, last, x0, x1, x2, guess[i], newton)
         guess[i] = j
-        e0, e1, e2 = x0 - foot[0], x1 - foot[1], x2 - foot[2]
-        t0, t1, t2 = foot[3], foot[4], foot[5]
+        e0 = x0 - (v[k, 0] + u * seg[k, 0])
+        e1 = x1 - (v[k, 1] + u * seg[k, 1])
+        e2 = x2 - (v[k, 2] + u * seg[k, 2])
+        if (k == 0 and u <= 0.0) or (k == last - 1 and u >= 1.0):
+            t0 = t1 = t2 = 0.0  # the foot is an end of the line
+        else:
+            t0, t1, t2 = seg_dir[k, 0], seg_dir[k, 1], seg_dir[k, 2]
         c0, c1, c2 = x1 * t2 - x2 * t1, x2 * t0 - x0 * t2, x0 * t1 - x1 * t0
         bend = e0 * curvature[j, 0] + e1 * curvature[j, 1] + e2 * curvature[j, 2]
         mu = 1.0 / max(1.0 - bend, 0.2)
-        a[0, 0] += e0 * x0 - x0 * x0 - mu * c0 * c0
-        a[1, 1] += e1 * x1 - x1 * x1 - mu * c1 * c1
-        a[2, 2] += e2 * x2 - x2 * x2 - mu * c2 * c2
-        a[0, 1] += 0.5 * (e0 * x1 + x0 * e1) - x0 * x1 - mu * c0 * c1
-        a[0, 2] += 0.5 * (e0 * x2 + x0 * e2) - x0 * x2 - mu * c0 * c2
-        a[1, 2] += 0.5 * (e1 * x2 + x1 * e2) - x1 * x2 - mu * c1 * c2
-        xx += x0 * x0 + x1 * x1 + x2 * x2
-        ex_dot += e0 * x0 + e1 * x1 + e2 * x2
-        b[0] -= x1 * e2 - x2 * e1
-        b[1] -= x2 * e0 - x0 * e2
-        b[2] -= x0 * e1 - x1 * e0
-    a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
+        ex = e0 * x0 + e1 * x1 + e2 * x2
+        xx = x0 * x0 + x1 * x1 + x2 * x2
+        a00 += xx - ex + e0 * x0 - x0 * x0 - mu * c0 * c0
+        a11 += xx - ex + e1 * x1 - x1 * x1 - mu * c1 * c1
+        a22 += xx - ex + e2 * x2 - x2 * x2 - mu * c2 * c2
+        a01 += 0.5 * (e0 * x1 + x0 * e1) - x0 * x1 - mu * c0 * c1
+        a02 += 0.5 * (e0 * x2 + x0 * e2) - x0 * x2 - mu * c0 * c2
+        a12 += 0.5 * (e1 * x2 + x1 * e2) - x1 * x2 - mu * c1 * c2
+        b0 -= x1 * e2 - x2 * e1
+        b1 -= x2 * e0 - x0 * e2
+        b2 -= x0 * e1 - x1 * e0
     w = 1.0 / m
-    for r in range(3):
-        for s in range(3):
-            a[r, s] *= w
-        a[r, r] += w * (xx - ex_dot) + 1e-12
-        b[r] *= w
-    omega[:] = np.linalg.solve(a, b)
+    a00, a11, a22 = a00 * w + 1e-12, a11 * w + 1e-12, a22 * w + 1e-12
+    a01, a02, a12 = a01 * w, a02 * w, a12 * w
+    b0, b1, b2 = b0 * w, b1 * w, b2 * w
+    # the symmetric 3 x 3 system by its adjugate
+    m00, m01, m02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    m11, m12, m22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * m00 + a01 * m01 + a02 * m02
+    omega[0] = (m00 * b0 + m01 * b1 + m02 * b2) / det
+    omega[1] = (m01 * b0 + m11 * b1 + m12 * b2) / det
+    omega[2] = (m02 * b0 + m12 * b1 + m22 * b2) / det
 
 
 @_jit
@@ -337,7 +338,6 @@ def _target_distances(points, rotation, guess, lines, origin):
     vertices of the mirrored line near the points, used as seeds."""
     v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
     last = v.shape[0] - 1
-    foot = np.empty(7)
     total = 0.0
     largest = 0.0
     for i in range(points.shape[0]):
@@ -346,9 +346,9 @@ def _target_distances(points, rotation, guess, lines, origin):
         x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
         j = _nearest_vertex(v, search, origin, last, x0, x1, x2, max(guess[i], origin))
-        _foot(v, tangent, seg, seg_dir, seg_len2, step, origin, last, x0, x1, x2, j, False, foot)
-        total += foot[6]
-        largest = max(largest, foot[6])
+        d2 = _foot(v, tangent, seg, seg_dir, seg_len2, step, origin, last, x0, x1, x2, j, False)[3]
+        total += d2
+        largest = max(largest, d2)
     return total / points.shape[0], largest
 
 
