@@ -14,7 +14,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-_jit = numba.njit(cache=True, nogil=True)
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 #: Newton stops when every component of the rotation step is below this (rad): D is
 #: stationary at the minimum, so its remaining error is of the order of the step squared.

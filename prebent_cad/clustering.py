@@ -19,8 +19,6 @@ from .registration import PreparedCurve, _prepare, align_prepared, prepare_curve
 _BATCH = 256
 #: Pairs per block of the matrix sent to a worker (bounds a block's result to ~8 MB).
 _PAIRS_PER_BLOCK = 1_000_000
-#: Above this many rods the pipeline keeps the matrix as float32 on disk (memory-mapped .npy).
-ON_DISK_RODS = 3000
 
 
 def _target_rows(points: np.ndarray, offsets: np.ndarray, order: np.ndarray, rows: Sequence[int]):

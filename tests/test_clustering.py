@@ -51,3 +51,15 @@ def test_cluster_cut_is_inclusive():
     d = np.array([[0.0, 1.0, 3.0], [1.0, 0.0, 3.0], [3.0, 3.0, 0.0]])
     assert cluster(d, 1.0).labels.tolist() == [1, 1, 2]
     assert cluster(d, 0.999).count == 3
+
+
+def test_prebent_run_with_an_unreachable_scheduler_exits_2_with_one_line(study_dir, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    from prebent_cad.cli import main
+
+    monkeypatch.setenv("PREBENT_SCHEDULER", "tcp://127.0.0.1:9")
+    code = main(["run", str(study_dir), "-o", str(tmp_path / "out"), "--jobs", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert any("scheduler" in line and "127.0.0.1:9" in line for line in err)
+    assert not (tmp_path / "out").exists()
