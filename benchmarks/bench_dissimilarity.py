@@ -12,6 +12,7 @@ for --rods rods on --jobs workers, and (--dask-rods) on a distributed.LocalClust
 worker processes writing the float32 memory-mapped matrix.
 
 Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--jobs 2] [--dask-rods 0]
+       [--no-cold]   (0 pairs or rods: skip that part)
 """
 
 from __future__ import annotations
@@ -90,17 +91,28 @@ def main() -> None:
     ap.add_argument("--rods", type=int, default=1000)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--dask-rods", type=int, default=0, help="rods for the LocalCluster run (0: skip)")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold first call (it compiles for minutes)")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    with tempfile.TemporaryDirectory() as cache:
-        cold = first_call_s(cache)
-        warm = first_call_s(cache)
-    print(f"first dissimilarity call in a fresh process: cold (compiling, empty numba cache) {cold:.1f} s, "
-          f"warm (cache filled) {warm:.2f} s")
+    if not args.no_cold:
+        with tempfile.TemporaryDirectory() as cache:
+            cold = first_call_s(cache)
+            warm = first_call_s(cache)
+        print(f"first dissimilarity call in a fresh process: cold (compiling, empty numba cache) {cold:.1f} s, "
+              f"warm (cache filled) {warm:.2f} s")
 
+    if args.pairs:
+        pair_figures(args.pairs)
+    if args.rods:
+        matrix_figures(args.rods, args.jobs)
+    if args.dask_rods:
+        dask_figures(args.dask_rods)
+
+
+def pair_figures(n_pairs_asked: int) -> None:
     curves = cohort_intervals(60, seed=1)
     rng = np.random.default_rng(0)
-    pairs = [tuple(rng.choice(len(curves), 2, replace=False)) for _ in range(args.pairs)]
+    pairs = [tuple(rng.choice(len(curves), 2, replace=False)) for _ in range(n_pairs_asked)]
     print(f"points per curve: median {int(np.median([len(c) for c in curves]))}")
     dissimilarity(curves[0], curves[1])  # load the compiled code
 
@@ -132,36 +144,38 @@ def main() -> None:
     print(f"largest |D - D_numpy|: {np.abs(d_ours - d_old).max():.1e} mm on {len(pairs)} pairs, "
           f"{np.abs(m_ours - m_old).max():.1e} mm on the {int(n_pairs)} pairs of the matrix (target 1e-6 mm)")
 
-    big = cohort_intervals(args.rods, seed=2)
+
+def matrix_figures(rods: int, jobs: int) -> None:
+    big = cohort_intervals(rods, seed=2)
     t = time.perf_counter()
-    dissimilarity_matrix(big, jobs=args.jobs)
+    dissimilarity_matrix(big, jobs=jobs)
     elapsed = time.perf_counter() - t
-    n_pairs = args.rods * (args.rods - 1) // 2
+    n_pairs = rods * (rods - 1) // 2
     main_mb, child_mb = peak_mb()
-    print(f"dissimilarity_matrix: {args.rods} rods ({n_pairs} pairs) on {args.jobs} workers: {elapsed:.1f} s "
+    print(f"dissimilarity_matrix: {rods} rods ({n_pairs} pairs) on {jobs} workers: {elapsed:.1f} s "
           f"({elapsed / n_pairs * 1e6:.0f} us per pair; target for 1,000 rods: 30 s); peak memory "
           f"{main_mb:.0f} MB in this process, {child_mb:.0f} MB in the largest worker")
 
-    if args.dask_rods:
-        from distributed import LocalCluster
 
-        dask_curves = cohort_intervals(args.dask_rods, seed=3)
-        n_pairs = args.dask_rods * (args.dask_rods - 1) // 2
-        with tempfile.TemporaryDirectory() as tmp, \
-                LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-            t = time.perf_counter()
-            dissimilarity_matrix(dask_curves, jobs=-1, scheduler=cluster.scheduler_address,
-                                 out=Path(tmp) / "dissimilarity.npy")
-            elapsed = time.perf_counter() - t
-            workers_mb = [w["metrics"]["memory"] / 2**20 for w in
-                          cluster.scheduler_info["workers"].values()] if hasattr(cluster, "scheduler_info") else []
-        main_mb, _ = peak_mb()
-        scale = 10_000 * 9_999 / 2 / n_pairs
-        print(f"LocalCluster (2 worker processes): {args.dask_rods} rods ({n_pairs} pairs): {elapsed:.1f} s, "
-              f"peak memory {main_mb:.0f} MB in this process"
-              + (f", workers now {', '.join(f'{m:.0f}' for m in workers_mb)} MB" if workers_mb else "")
-              + f"; EXTRAPOLATED to 10,000 rods (x{scale:.0f} pairs): about {elapsed * scale / 60:.0f} min, "
-              f"matrix 400 MB float32 on disk")
+def dask_figures(rods: int) -> None:
+    from distributed import Client, LocalCluster
+
+    dask_curves = cohort_intervals(rods, seed=3)
+    n_pairs = rods * (rods - 1) // 2
+    with tempfile.TemporaryDirectory() as tmp, \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        t = time.perf_counter()
+        dissimilarity_matrix(dask_curves, jobs=-1, scheduler=cluster.scheduler_address,
+                             out=Path(tmp) / "dissimilarity.npy")
+        elapsed = time.perf_counter() - t
+        workers_mb = sorted(client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024).values())
+    main_mb, _ = peak_mb()
+    scale = 10_000 * 9_999 / 2 / n_pairs
+    print(f"LocalCluster (2 worker processes): {rods} rods ({n_pairs} pairs): {elapsed:.1f} s, "
+          f"peak memory {main_mb:.0f} MB in this process, {', '.join(f'{m:.0f}' for m in workers_mb)} MB "
+          f"in the workers; EXTRAPOLATED to 10,000 rods (x{scale:.0f} pairs): about "
+          f"{elapsed * scale / 3600:.1f} h, the matrix 400 MB float32 on disk")
 
 
 if __name__ == "__main__":

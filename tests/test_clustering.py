@@ -16,7 +16,7 @@ def test_matrix_on_a_local_dask_cluster_is_identical(intervals):
     distributed = pytest.importorskip("distributed")  # the [dask] extra; the test extra installs it
     local = dissimilarity_matrix(intervals, jobs=1)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cluster_:
+                                  dashboard_address=":0") as cluster_:
         done = []
         remote = dissimilarity_matrix(intervals, jobs=-1, scheduler=cluster_.scheduler_address,
                                       progress=done.append)
