@@ -5,8 +5,9 @@ origin. Nothing here validates its input: :mod:`prebent_cad.registration` does t
 
 The kernels are serial (no numba threads): the dissimilarity matrix is parallelised over
 blocks of targets by joblib processes, so each process runs one kernel at a time on one core.
-``cache=True`` writes the compiled code beside this file (``__pycache__``); the first call in a
-fresh environment compiles it (a few seconds), later processes load it.
+``cache=True`` writes the compiled code beside this file (``__pycache__``, or NUMBA_CACHE_DIR);
+the first call in a fresh environment compiles it (a long wait: benchmarks/bench_dissimilarity.py
+measures it), later processes load it (about 2 s).
 """
 
 from __future__ import annotations
