@@ -134,7 +134,10 @@ def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarra
     """Foot points of points (K, 3) mm on a curve: parameters (K,) and distances (K,) mm.
 
     Without ``t_init`` the start is the nearest of 2,000 samples; Newton's method on
-    f(t) = (S(t) - q) . S'(t) (equations 3.7-3.9) then refines it, clipped to the domain.
+    f(t) = (S(t) - q) . S'(t) (equations 3.7-3.9) then refines it, clipped to the domain,
+    for at most ``newton_steps`` steps; each point stops once its parameter moves by less than
+    1e-10 of the domain (Newton converges quadratically: from a near start in 2-3 steps).
+    The loop over the points is compiled (:func:`prebent_cad._fit_kernels.foot_points`).
     """
     from scipy.spatial import cKDTree
 
@@ -145,21 +148,12 @@ def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarra
         t = ts[idx]
     else:
         t = np.clip(np.asarray(t_init, dtype=float), t0, t1)
-    spline = BSpline(curve.knots, curve.control_points, curve.degree, extrapolate=True)
-    d1, d2 = spline.derivative(1), spline.derivative(2)
-    for _ in range(newton_steps):
-        e = spline(t) - points
-        s1, s2 = d1(t), d2(t)
-        f = np.einsum("ij,ij->i", e, s1)
-        fp = np.einsum("ij,ij->i", s1, s1) + np.einsum("ij,ij->i", e, s2)
-        step = np.where(fp > 1e-12, f / np.where(fp > 1e-12, fp, 1.0), 0.0)
-        t_new = np.clip(t - step, t0, t1)
-        if np.max(np.abs(t_new - t)) < 1e-14:
-            t = t_new
-            break
-        t = t_new
-    dist = np.linalg.norm(spline(t) - points, axis=1)
-    return t, dist
+    from ._fit_kernels import foot_points
+
+    return foot_points(np.ascontiguousarray(curve.knots, dtype=float),
+                       np.ascontiguousarray(curve.control_points, dtype=float), int(curve.degree),
+                       np.ascontiguousarray(points, dtype=float), t, float(t0), float(t1),
+                       int(newton_steps), 1e-10 * (t1 - t0))
 
 
 def initial_parameters(points: np.ndarray, domain: tuple[float, float],
@@ -188,21 +182,26 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
     the curve counts: this is the Gauss-Newton step of the joint problem over control points
     and parameters with the parameters eliminated (tangent-distance minimisation). Its
     sliding direction is nearly free, so it is damped (Levenberg-Marquardt) towards
-    ``previous`` with weight ``damping``.
+    ``previous`` with weight ``damping``. That system has only 3 n unknowns, so it is solved
+    through its 3n x 3n normal equations (a Cholesky factorisation, made positive definite
+    by the damping) instead of an SVD of the 3K x 3n matrix: the cost is linear in K with a
+    small constant.
     """
     basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
     if tangents is None:
         cp, *_ = np.linalg.lstsq(basis, points, rcond=None)
         return cp
+    from scipy.linalg import cho_factor, cho_solve
+
     k, n = basis.shape
-    m = np.eye(3)[None] - np.einsum("ki,kj->kij", tangents, tangents)  # (K, 3, 3) normal projector
-    # rows m_j (b_j kron I3) x, with x = cp.ravel() (row-major: index 3 i + c)
-    a = np.einsum("kn,kcd->kcnd", basis, m).reshape(3 * k, 3 * n)
-    rhs = np.einsum("kcd,kd->kc", m, points).reshape(3 * k)
-    root = np.sqrt(damping)
-    a = np.concatenate([a, root * np.eye(3 * n)])
-    rhs = np.concatenate([rhs, root * previous.ravel()])
-    x, *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    m = np.eye(3)[None] - tangents[:, :, None] * tangents[:, None, :]  # (K, 3, 3) normal projector
+    # A = rows m_k (b_k kron I3), x = cp.ravel() (row-major: index 3 i + c); m_k^T m_k = m_k, so
+    # A^T A [(i, c), (j, d)] = sum_k b_ki b_kj m_k[c, d] and A^T q [(i, c)] = sum_k b_ki (m_k q_k)_c
+    outer = (basis[:, :, None] * basis[:, None, :]).reshape(k, n * n)
+    normal = (outer.T @ m.reshape(k, 9)).reshape(n, n, 3, 3).transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+    rhs = (basis.T @ np.einsum("kcd,kd->kc", m, points)).reshape(3 * n)
+    normal[np.diag_indices(3 * n)] += damping
+    x = cho_solve(cho_factor(normal), rhs + damping * previous.ravel())
     return x.reshape(n, 3)
 
 
@@ -252,9 +251,10 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
             fixed_t[np.asarray(indices, dtype=int)] = value
 
     def project(curve: StandardCurve, t: np.ndarray):
-        t, _ = project_to_curve(curve, points, t)
-        t = np.where(fixed, fixed_t, t)
-        return t, np.linalg.norm(curve(t) - points, axis=1)
+        t, dist = project_to_curve(curve, points, t)
+        t[fixed] = fixed_t[fixed]
+        dist[fixed] = np.linalg.norm(curve(fixed_t[fixed]) - points[fixed], axis=1)
+        return t, dist
 
     t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
     cp = _least_squares_control_points(points, t, kv, degree)
@@ -266,8 +266,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
     damping = 1e-3 * len(points)
     while iteration < max_iterations:
         iteration += 1
-        spline = BSpline(kv, cp, degree, extrapolate=True)
-        tangents = spline.derivative(1)(t)
+        tangents = BSpline(kv, cp, degree, extrapolate=True)(t, 1)
         tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-300)
         at_end = (t <= domain[0] + 1e-12) | (t >= domain[1] - 1e-12) | fixed
         tangents[at_end] = 0.0  # a foot point at an end or anchored: the whole distance counts

@@ -7,13 +7,16 @@ from typing import Sequence
 
 import numpy as np
 
-from .bspline import KnotMode, StandardCurve, fit_bspline, knot_vector, project_to_curve
+from .bspline import CurveFit, KnotMode, StandardCurve, fit_bspline, knot_vector, project_to_curve
 from .curves import chord_length, resample, standard_frame
 from .registration import align_prepared, prepare_curve
 
 #: Arc-length step mm at which members are resampled for the fit, so that every member
 #: counts by its length, not by how densely it was sampled.
 FIT_STEP_MM = 1.0
+#: Arc-length step mm of the coarser copy of the members on which the start parameter is
+#: chosen (:func:`_choose_start_parameter`); the fit itself uses FIT_STEP_MM.
+SEARCH_STEP_MM = 4.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,8 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     member's start point (they coincide) is anchored at a start parameter chosen by least
     squares on a grid (:func:`_start_parameters`), the far end is free, and the domain is cut
     where the members' points end. The knots stay the method's; only ``domain`` moves inside
-    [t_n, t_(m-n)].
+    [t_n, t_(m-n)]. The grid is searched on the members resampled every 4 mm (a quarter of
+    the points, the same choice on every test cluster); one fit on the 1 mm samples follows.
     """
     if len(curves) < 1:
         raise ValueError("a cluster needs at least one curve")
@@ -69,14 +73,11 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     # x -> R (x - p1) + p1_reference: start points coincident, rotated about them
     aligned = [(c - c[0]) @ r.T + target.start for c, r in zip(curves, rotations)]
     aligned[reference] = curves[reference]
-    samples = [resample(c, FIT_STEP_MM) for c in aligned]
-    points = np.concatenate(samples)
-    starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
-    fits = [fit_bspline(points, degree=degree, control_points=control_points, knots=knots,
-                        start_points=starts, start_parameter=a, rel_tolerance=rel_tolerance,
-                        max_iterations=max_iterations)
-            for a in _start_parameters(degree, control_points, knots)]
-    fit = min(fits, key=lambda f: (not f.converged, f.rms_mm))
+    options = dict(degree=degree, control_points=control_points, knots=knots,
+                   rel_tolerance=rel_tolerance, max_iterations=max_iterations)
+    start_parameter = _choose_start_parameter(aligned, SEARCH_STEP_MM, **options)
+    points, starts = _stacked_samples(aligned, FIT_STEP_MM)
+    fit = fit_bspline(points, start_points=starts, start_parameter=start_parameter, **options)
     start_t = float(fit.parameters[starts[0]])
     curve = StandardCurve(fit.curve.degree, fit.curve.knots, fit.curve.control_points,
                           (start_t, min(fit.curve.domain[1], float(fit.parameters.max()))))
@@ -89,6 +90,28 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
         _, d = project_to_curve(curve, a)
         members.append(MemberFit(float(np.sqrt(np.mean(d**2))), float(d.max())))
     return StandardFit(curve, reference, aligned, members, fit.rms_mm, fit.iterations, fit.converged)
+
+
+def _stacked_samples(aligned: Sequence[np.ndarray], step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Members resampled every ``step_mm``, stacked: points (K, 3) mm and each member's first index."""
+    samples = [resample(c, step_mm) for c in aligned]
+    return np.concatenate(samples), np.cumsum([0] + [len(s) for s in samples[:-1]])
+
+
+def _start_fits(aligned: Sequence[np.ndarray], step_mm: float, **options) -> list[tuple[float, CurveFit]]:
+    """(start parameter, fit) for every candidate of :func:`_start_parameters`, on the members
+    (aligned, start points coincident) resampled every ``step_mm``."""
+    points, starts = _stacked_samples(aligned, step_mm)
+    return [(float(a), fit_bspline(points, start_points=starts, start_parameter=a, **options))
+            for a in _start_parameters(options["degree"], options["control_points"], options["knots"])]
+
+
+def _choose_start_parameter(aligned: Sequence[np.ndarray], step_mm: float, **options) -> float:
+    """The candidate start parameter of the least RMS among the fits that converged (if none
+    did, of the least RMS): the fits on every candidate that fail to converge within
+    ``max_iterations`` are those that crawl towards a tight bend, so they are left out."""
+    fits = _start_fits(aligned, step_mm, **options)
+    return min(fits, key=lambda af: (not af[1].converged, af[1].rms_mm))[0]
 
 
 def _start_parameters(degree: int, control_points: int, knots: KnotMode) -> np.ndarray:

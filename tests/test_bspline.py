@@ -114,3 +114,27 @@ def test_standard_fit_as_run_is_within_one_percent_of_the_joint_optimum(demo_rod
     joint = fit_bspline_joint(q, start_points=starts, start_parameter=a, max_evaluations=400)
     assert ours.converged
     assert ours.rms_mm <= joint.rms_mm * 1.01
+
+
+@pytest.mark.parametrize("degree, count, mode", [(3, 5, "uniform"), (3, 7, "clamped"), (2, 6, "uniform"), (4, 8, "clamped")])
+def test_compiled_evaluation_and_foot_points_match_scipy(degree, count, mode):
+    from prebent_cad._fit_kernels import evaluate
+
+    rng = np.random.default_rng(degree + count)
+    kv = knot_vector(degree, count, mode)
+    cp = rng.normal(size=(count, 3)) * 50.0
+    t = np.concatenate([rng.uniform(-0.2, 1.2, 300), kv[degree:count + 1]])
+    values = evaluate(kv, cp, degree, t)
+    spline = BSpline(kv, cp, degree, extrapolate=True)
+    for nu in range(3):
+        assert np.allclose(values[nu], spline(t, nu), rtol=0, atol=1e-9 * np.abs(spline(t, nu)).max())
+    # foot points: Newton from the nearest of 2,000 samples reaches the nearest of 200,000
+    curve = StandardCurve(degree, kv, cp, (0.0, 1.0))
+    points = curve(rng.uniform(0, 1, 200)) + rng.normal(size=(200, 3)) * 2.0
+    t_foot, dist = project_to_curve(curve, points)
+    dense = curve(np.linspace(0, 1, 200_001))
+    from scipy.spatial import cKDTree
+
+    best, _ = cKDTree(dense).query(points)
+    assert np.all(dist <= best + 1e-6)
+    assert np.allclose(np.linalg.norm(curve(t_foot) - points, axis=1), dist, atol=1e-9)
