@@ -5,7 +5,13 @@ The rods are realistic S-shapes (lordosis into kyphosis, ~280 mm, 5 control poin
 method's uniform knots, 5.5 mm diameter). The first rod is built once before timing, so the
 one-off import and OCCT initialisation are reported separately.
 
-    python benchmarks/bench_cad.py [--rods N]
+Then the CAD stage as ``prebent run`` does it, on the standard rods of the demo-csv study
+(fitted as the run fits them): ``export_standard_rod`` per rod (build, tessellation, every
+check, STEP + STL + GLB, the GLB being the report's review mesh) and ``export_assembly``
+(every rod rebuilt and written into standard_rods.step), with the study's options. Wall
+and CPU time of the process are printed (CPU is the steadier figure on a shared machine).
+
+    python benchmarks/bench_cad.py [--rods N] [--no-demo]
 """
 
 from __future__ import annotations
@@ -72,6 +78,7 @@ def one_rod(curve: StandardCurve, out_dir: Path) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rods", type=int, default=5)
+    parser.add_argument("--no-demo", action="store_true", help="skip the CAD stage on the demo's standard rods")
     args = parser.parse_args()
     curves = [s_rod(f"S{k + 1}", 260.0 + 10 * k, 10.0 + 1.5 * k) for k in range(args.rods)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,6 +107,53 @@ def main() -> None:
     print(f"  {'total of the steps':<52} {np.median(totals):8.3f} {totals.max():8.3f}")
     print(f"  {'export_standard_rod (public API, end to end)':<52} {t_api:8.3f}")
     print(f"  target <= 1 s per rod: {'met' if max(totals.max(), t_api) <= 1.0 else 'NOT met'}")
+    if not args.no_demo:
+        run_stage()
+
+
+def demo_standard_rods():
+    """The demo-csv study's standard curves as ``prebent run`` fits and names them, and the study."""
+    from bench_fit import ROOT, demo_clusters
+
+    from prebent_cad.standard import fit_standard_curve
+    from prebent_cad.study import load_study
+
+    study = load_study(ROOT / "fixtures" / "demo-csv" / "study.toml")
+    curves = []
+    for label, members in demo_clusters().items():
+        c = fit_standard_curve(members, study.fit.degree, study.fit.control_points, study.fit.knots,
+                               max_iterations=study.fit.max_iterations).curve
+        curves.append(StandardCurve(c.degree, c.knots, c.control_points, c.domain, label.split()[-1]))
+    return curves, study
+
+
+def run_stage() -> None:
+    """The run's CAD stage on the demo's standard rods (after the one-offs above)."""
+    from prebent_cad.cad import export_assembly, export_standard_rod
+
+    curves, study = demo_standard_rods()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        for c in curves:
+            w, p = time.perf_counter(), time.process_time()
+            report = export_standard_rod(c, out / "standard_rods", diameter_mm=study.rod_diameter_mm,
+                                         step_schema=study.step_schema, epoch=0,
+                                         proximal_extension_mm=study.proximal_extension_mm,
+                                         min_bend_radius_mm=study.min_bend_radius_mm)
+            rows.append((f"export_standard_rod {c.name} ({'passed' if report.passed else 'FAILED'})",
+                         time.perf_counter() - w, time.process_time() - p))
+        w, p = time.perf_counter(), time.process_time()
+        export_assembly(curves, out / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
+                        step_schema=study.step_schema, epoch=0)
+        rows.append((f"export_assembly ({len(curves)} rods)", time.perf_counter() - w, time.process_time() - p))
+    print(f"CAD stage as the run does it: demo-csv, {len(curves)} standard rods; seconds (wall, CPU)")
+    for label, wall, cpu in rows:
+        print(f"  {label:<52} {wall:8.3f} {cpu:8.3f}")
+    wall = sum(r[1] for r in rows) / len(curves)
+    cpu = sum(r[2] for r in rows) / len(curves)
+    print(f"  {'per standard rod (assembly included)':<52} {wall:8.3f} {cpu:8.3f}")
+    print(f"  target <= 1 s per rod: {'met' if wall <= 1.0 else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -41,6 +41,11 @@ def _figure(width_in: float, height_in: float) -> Figure:
 
 def _save(fig: Figure, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
+    # Lay the figure out once, then freeze it: with a layout engine set, savefig draws the
+    # figure twice (a layout pass without rendering, then the rendering pass, which lays it
+    # out again); the PNGs are byte-identical either way.
+    fig.get_layout_engine().execute(fig)
+    fig.set_layout_engine(None)
     fig.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
     return path
 
