@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from scipy.interpolate import BSpline
+from scipy.interpolate import BSpline, make_interp_spline
 
 from .errors import StudyError
 
@@ -73,18 +73,19 @@ class StandardCurve:
         return StandardCurve(self.degree, self.knots, cp, self.domain, self.name, self.meta)
 
     def to_json_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "degree": int(self.degree),
-            "knots": [float(k) for k in self.knots],
-            "control_points": [[float(v) for v in p] for p in self.control_points],
-            "domain": [float(self.domain[0]), float(self.domain[1])],
-            **self.meta,
-        }
+        """The JSON form: the clamped curve at the top level, this form under "method_form"."""
+        return {**self.meta, "name": self.name, **curve_json_fields(self)}
 
     @staticmethod
     def from_json_dict(data: dict[str, Any], file: str | Path | None = None) -> "StandardCurve":
-        """Validate and build a curve from a standard rod's JSON (``standard_rods/<name>.json``)."""
+        """Validate and build a curve from a standard rod's JSON (``standard_rods/<name>.json``).
+
+        The top-level ``degree``, ``knots``, ``control_points``, ``domain`` may be any B-spline in
+        scipy's convention. When a ``method_form`` entry is present (files written by the tool),
+        that form is returned, after checking that it is the same curve as the top level's.
+        """
+        if "method_form" in data:
+            return _from_json_with_method_form(data, file)
         try:
             degree = data["degree"]
             knots = np.asarray(data["knots"], dtype=float)
@@ -123,6 +124,71 @@ class StandardCurve:
         if not isinstance(data, dict):
             raise StudyError(path, None, "must hold a JSON object")
         return StandardCurve.from_json_dict(data, path)
+
+
+def clamped(curve: StandardCurve) -> StandardCurve:
+    """The same curve on its domain with clamped knots: the form the STEP file holds.
+
+    The clamped knot vector is the curve's domain ends repeated degree + 1 times around the
+    knots strictly inside the domain, so on the domain it spans the same splines as the
+    curve's own vector: the control points solve the collocation at the Greville abscissae
+    (scipy's ``make_interp_spline``), exact up to rounding. The poles of a clamped curve lie
+    near the curve (its convex hull), unlike the method's unclamped poles of a rod cut inside
+    its knot domain. Same parameters, same name and meta.
+    """
+    p = int(curve.degree)
+    t0, t1 = curve.domain
+    margin = 1e-12 * max(1.0, abs(t0), abs(t1))
+    inner = curve.knots[(curve.knots > t0 + margin) & (curve.knots < t1 - margin)]
+    knots = np.concatenate([np.full(p + 1, t0), inner, np.full(p + 1, t1)])
+    count = len(knots) - p - 1
+    greville = np.array([knots[i + 1:i + p + 1].mean() for i in range(count)])
+    poles = make_interp_spline(greville, curve(greville), k=p, t=knots).c
+    return StandardCurve(p, knots, poles, (float(t0), float(t1)), curve.name, curve.meta)
+
+
+def curve_json_fields(curve: StandardCurve, knot_mode: str | None = None) -> dict[str, Any]:
+    """A standard rod JSON's curve fields (rounded: knots to 1e-12, mm to 1e-9).
+
+    Top level: ``degree``, ``knots`` (full vector), ``control_points`` (n, 3) mm and ``domain``
+    of the clamped form (:func:`clamped`), so that ``scipy.interpolate.BSpline(knots,
+    control_points, degree)`` over ``domain`` is the curve, as in the STEP file.
+    ``method_form``: the same four fields of ``curve`` as the method fitted it (``knot_mode``
+    added when given).
+    """
+    method = _curve_fields(curve)
+    if knot_mode is not None:
+        method["knot_mode"] = knot_mode
+    return {**_curve_fields(clamped(curve)), "method_form": method}
+
+
+def _curve_fields(curve: StandardCurve) -> dict[str, Any]:
+    return {
+        "degree": int(curve.degree),
+        "knots": [round(float(k), 12) for k in curve.knots],
+        "control_points": [[round(float(v), 9) for v in p] for p in curve.control_points],
+        "domain": [round(float(curve.domain[0]), 12), round(float(curve.domain[1]), 12)],
+    }
+
+
+def _from_json_with_method_form(data: dict[str, Any], file: str | Path | None) -> StandardCurve:
+    """The ``method_form`` curve of a standard rod JSON, checked against its top-level curve."""
+    method_data = data["method_form"]
+    if not isinstance(method_data, dict):
+        raise StudyError(file, "method_form", "must be a JSON object with degree, knots, control_points, domain")
+    top = StandardCurve.from_json_dict({k: v for k, v in data.items() if k != "method_form"}, file)
+    try:
+        method = StandardCurve.from_json_dict(method_data, file)
+    except StudyError as exc:
+        raise StudyError(file, f"method_form.{exc.field}" if exc.field else "method_form", exc.reason) from None
+    if not np.allclose(method.domain, top.domain, rtol=0.0, atol=1e-9):
+        raise StudyError(file, "method_form.domain", f"{list(method.domain)} differs from domain {list(top.domain)}")
+    t = np.linspace(*top.domain, 201)
+    gap_mm = float(np.max(np.linalg.norm(method(t) - top(t), axis=1)))
+    if gap_mm > 1e-6:
+        raise StudyError(file, "method_form", f"not the curve of knots/control_points ({gap_mm:.3g} mm apart); "
+                         "edit one form and delete the other")
+    return StandardCurve(method.degree, method.knots, method.control_points, method.domain, top.name, top.meta)
 
 
 # --------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
 
-from . import __version__
+from . import __version__, resources
 from .errors import StudyError
 
 app = typer.Typer(
@@ -28,10 +28,9 @@ err = Console(stderr=True)
 out = Console()
 _state = {"quiet": False}
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEMO_STUDY = PROJECT_ROOT / "fixtures" / "demo" / "study.toml"  # CT-like meshes: runs extraction
-DEMO_CSV_STUDY = PROJECT_ROOT / "fixtures" / "demo-csv" / "study.toml"  # the same cohort as centre points
-TEMPLATE = PROJECT_ROOT / "templates" / "study.toml"
+# The demo study and the study template ship inside the package (prebent_cad.resources).
+# The CSV form of the demo is test data: it exists only in a source checkout.
+DEMO_CSV_STUDY = resources.SOURCE_TREE / "fixtures" / "demo-csv" / "study.toml"
 
 
 class _RichProgress:
@@ -87,7 +86,7 @@ def run(
     from .pipeline import run_study
 
     progress = _RichProgress(enabled=not _state["quiet"])
-    result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
+    result = run_study(study or resources.demo_study(), output, force=force, tolerance_mm=tolerance,
                        jobs=jobs, progress=progress)
     s = result.summary
     for w in result.warnings:
@@ -119,9 +118,10 @@ def init(
         raise StudyError(target, None, "already exists; use --force to overwrite it")
     if folder.exists() and not folder.is_dir():
         raise StudyError(folder, None, "exists and is not a folder")
+    template = resources.study_template().read_text(encoding="utf-8")  # before creating anything
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "rods").mkdir(exist_ok=True)
-    target.write_text(TEMPLATE.read_text(encoding="utf-8"), encoding="utf-8")
+    target.write_text(template, encoding="utf-8")
     out.print(f"wrote {target}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under {folder / 'rods'}")
 
 

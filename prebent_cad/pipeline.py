@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .bspline import curve_json_fields
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from .errors import StudyError
@@ -152,7 +153,7 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study) -> dict[str, Any]:
-    """The standard rod file: control points and knots in the rod frame (mm)."""
+    """The standard rod file: the clamped curve (as in the STEP) and the method's form, in the rod frame (mm)."""
     c = fit.curve
     flagged = [i for i, m in zip(ids, fit.members) if m.max_mm > study.tolerance_mm]
     return {
@@ -160,11 +161,7 @@ def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, 
         "cluster": number,
         "members": ids,
         "reference_member": ids[fit.reference],
-        "degree": int(c.degree),
-        "knots": [_f(k) for k in c.knots],
-        "knot_mode": study.fit.knots,
-        "control_points": [[_f(v) for v in p] for p in c.control_points],
-        "domain": [_f(c.domain[0]), _f(c.domain[1])],
+        **curve_json_fields(c, knot_mode=study.fit.knots),  # clamped (as in the STEP) + "method_form"
         "frame": "start point at the origin; chord from start to end along +z; +x towards the curve point farthest from the chord; mm",
         "units": "mm",
         "rod_diameter_mm": _f(study.rod_diameter_mm),

@@ -4,21 +4,21 @@ from __future__ import annotations
 
 import base64
 import json
-from pathlib import Path
 from typing import Any
 
 import jinja2
 import numpy as np
 from markupsafe import Markup
 
-TEMPLATES = Path(__file__).resolve().parent.parent.parent / "templates" / "report"
+from ..resources import report_templates
 
 
 def environment() -> jinja2.Environment:
     """Jinja2 environment over templates/report/ (HTML autoescaped; scripts and styles included raw)."""
-    if not (TEMPLATES / "report.html.j2").is_file():
-        raise FileNotFoundError(f"report templates not found in {TEMPLATES}")
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)),
+    templates = report_templates()
+    if not (templates / "report.html.j2").is_file():
+        raise FileNotFoundError(f"report templates not found in {templates}")
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates)),
                              autoescape=jinja2.select_autoescape(["html", "html.j2"]),
                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
                              trim_blocks=True, lstrip_blocks=True)
@@ -69,7 +69,8 @@ def render(context: dict[str, Any]) -> str:
 
 def _inline_text(name: str) -> str:
     """A style sheet or script to inline verbatim (it must not contain '</', which would end the element)."""
-    text = (TEMPLATES / name).read_text(encoding="utf-8")
+    path = report_templates() / name
+    text = path.read_text(encoding="utf-8")
     if "</" in text:
-        raise ValueError(f"{TEMPLATES / name} contains '</' and cannot be inlined")
+        raise ValueError(f"{path} contains '</' and cannot be inlined")
     return text

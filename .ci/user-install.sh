@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# Install and run prebent-cad as a user does: build the sdist and the wheel (the wheel from the
+# sdist), install the wheel into a fresh virtual environment in a temporary folder outside the
+# checkout, and from an empty temporary folder run the demo, `check` on a STEP file and on a
+# JSON file, `init` and `report`. Nothing of the checkout is on the path: the commands only
+# work if the wheel ships what they need.
+#   usage: bash .ci/user-install.sh       (PYTHON311 overrides python3.11; KEEP=1 keeps the temp folder)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+REPO="$PWD"
+PY="${PYTHON311:-python3.11}"
+unset PYTHONPATH  # a developer's PYTHONPATH=checkout would hide a wheel that lacks files
+
+WORK="$(mktemp -d "${TMPDIR:-/tmp}/prebent-user.XXXXXX")"
+if [ "${KEEP:-0}" = 1 ]; then
+  echo "user-install: keeping $WORK"
+else
+  trap 'rm -rf "$WORK"' EXIT
+fi
+PIP=(--quiet --disable-pip-version-check)  # pip's cache (~/.cache/pip) is reused between runs
+
+step() { echo "user-install: $*"; }
+
+step "build the sdist and the wheel"
+"$PY" -m venv "$WORK/build-venv"
+"$WORK/build-venv/bin/python" -m pip install "${PIP[@]}" "build>=1,<2"
+# The build's own output goes to a log; any setuptools warning about the project fails CI.
+"$WORK/build-venv/bin/python" -m build --outdir "$WORK/dist" "$REPO" >"$WORK/build.log" 2>&1 \
+  || { cat "$WORK/build.log"; exit 1; }
+if grep -Ei "deprecat|SetuptoolsWarning|_Warning" "$WORK/build.log"; then
+  echo "user-install: the build printed warnings (above)" >&2
+  exit 1
+fi
+WHEEL=("$WORK"/dist/prebent_cad-*.whl)
+
+step "install ${WHEEL[0]##*/} into a fresh venv"
+"$PY" -m venv "$WORK/venv"
+BIN="$WORK/venv/bin"
+"$BIN/python" -m pip install "${PIP[@]}" "${WHEEL[0]}"
+
+mkdir "$WORK/empty"
+cd "$WORK/empty"
+"$BIN/python" - <<'EOF'
+import pathlib, prebent_cad, build123d
+where = pathlib.Path(prebent_cad.__file__).resolve()
+assert "site-packages" in where.parts, where
+print("user-install: prebent_cad from", where.parent, "with build123d", build123d.__version__)
+EOF
+
+step "prebent run (the bundled demo)"
+"$BIN/prebent" run -o demo-out --jobs 2
+test -f demo-out/report.html
+test -f demo-out/standard_rods.step
+
+step "prebent check on a STEP file and on a JSON file"
+"$BIN/prebent" check demo-out/standard_rods/S1.step --diameter 5.5
+"$BIN/prebent" check demo-out/standard_rods/S1.json --json >check.json
+"$BIN/python" -c 'import json; r = json.load(open("check.json")); assert r["passed"], r'
+
+step "prebent report (rebuild the page)"
+rm demo-out/report.html
+"$BIN/prebent" report demo-out
+test -s demo-out/report.html
+
+step "prebent init"
+"$BIN/prebent" init new-study
+test -s new-study/study.toml
+test -d new-study/rods
+
+step "all passed"

@@ -1,0 +1,49 @@
+"""The files the tool ships: the study template, the report templates and the bundled demo study.
+
+In the repository they live in ``templates/`` and ``fixtures/demo/``; the build maps them into
+the package (``prebent_cad/templates``, ``prebent_cad/demo``: see ``[tool.setuptools]`` in
+pyproject.toml), so an installed wheel finds them through ``importlib.resources``. A source
+checkout that is imported without being installed (``PYTHONPATH=.``, or an editable install,
+which maps only Python modules) has no such folders inside the package: there the repository's
+own folders are used.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+# package folder (as built into the wheel) -> the repository folder it is built from
+_SOURCE = {"templates": Path("templates"), "demo": Path("fixtures") / "demo"}
+SOURCE_TREE = Path(__file__).resolve().parent.parent  # the checkout, when run from one
+
+
+def resource_dir(name: str) -> Path:
+    """The folder of the shipped resource ``name`` ("templates" or "demo") as a file-system path.
+
+    Raises ``FileNotFoundError`` naming both places looked at when neither holds it (a broken
+    install).
+    """
+    packaged = resources.files("prebent_cad") / name
+    if packaged.is_dir():
+        return Path(str(packaged))
+    source = SOURCE_TREE / _SOURCE[name]
+    if source.is_dir():
+        return source
+    raise FileNotFoundError(f"prebent-cad's {name} folder is missing from the installed package "
+                            f"({packaged}) and from a source checkout ({source}): reinstall prebent-cad")
+
+
+def study_template() -> Path:
+    """The commented study.toml that ``prebent init`` writes."""
+    return resource_dir("templates") / "study.toml"
+
+
+def report_templates() -> Path:
+    """The folder of the report's Jinja2 template, style sheet and viewer script."""
+    return resource_dir("templates") / "report"
+
+
+def demo_study() -> Path:
+    """The bundled demo study's study.toml (26 rods of 13 CT-like scans)."""
+    return resource_dir("demo") / "study.toml"
