@@ -4,12 +4,12 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: demo test test-fast bench cadquery-test clean
+.PHONY: demo test test-fast bench cadquery-env cadquery-test user-install clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[cad,test]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $@
 
 demo: $(BIN)/.installed  ## run the bundled demo study into ./prebent-out
@@ -27,8 +27,14 @@ bench: $(BIN)/.installed  ## the benchmarks whose figures are in the README
 	$(BIN)/python benchmarks/bench_centreline.py
 	$(BIN)/python benchmarks/bench_cad.py
 
-cadquery-test:  ## the CadQuery plugin, in its own environment (.venv-cq)
+cadquery-env:  ## an environment for CadQuery users (.venv-cq): CadQuery 2.8 and this project, no build123d
+	bash .ci/cadquery.sh --no-test
+
+cadquery-test:  ## the CadQuery plugin's tests, in that environment
 	bash .ci/cadquery.sh
+
+user-install:  ## build the wheel, install it in a fresh venv in /tmp, run the commands from an empty folder
+	bash .ci/user-install.sh
 
 clean:
 	rm -rf $(VENV) .venv-cq prebent-out .pytest_cache

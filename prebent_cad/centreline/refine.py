@@ -255,7 +255,41 @@ def _end_face(cutter: SectionCutter, origin: np.ndarray, direction: np.ndarray, 
         t = float(np.mean(hits))
     else:
         t = hits[0]
-    return origin + t * direction
+    return _disc_centre(cutter, origin + t * direction, direction, radius_mm)
+
+
+def _disc_centre(cutter: SectionCutter, near: np.ndarray, direction: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Centre (3,) mm of the flat end disc whose surface passes near ``near`` (3,) mm.
+
+    The disc's faces are those within ``radius_mm`` of the face plane's neighbourhood whose
+    outward normals are within 40° of the unit ``direction`` (the axis, outward): the rounded
+    rim is left out where it bends away, and what is left is symmetric about the axis. Their
+    plane is fitted (weighted principal axes), and the centre is the centroid of their area
+    projected onto that plane, which lies on the axis of a cylinder cut by any plane. Falls
+    back to ``near`` when fewer than 8 faces qualify (a face too small or too rough to fit).
+    """
+    idx = np.asarray(cutter._face_tree.query_ball_point(near, 1.5 * radius_mm), dtype=int)
+    if len(idx) == 0:
+        return near
+    centres, normals = cutter.centres[idx], cutter.face_normals[idx]
+    tri = cutter.triangles[idx]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    axial = (centres - near) @ direction
+    disc = (normals @ direction > np.cos(np.deg2rad(40.0))) & (np.abs(axial) < 0.5 * radius_mm)
+    if np.count_nonzero(disc) < 8:
+        return near
+    for _ in range(2):  # plane from the faces, then the faces by the plane's normal
+        weight = area[disc] * (normals[disc] @ direction)  # area projected onto the disc
+        centroid = weight @ centres[disc] / weight.sum()
+        rel = (centres[disc] - centroid) * np.sqrt(weight)[:, None]
+        normal = np.linalg.svd(rel, full_matrices=False)[2][-1]
+        direction = normal if normal @ direction > 0 else -normal
+        disc = (normals @ direction > np.cos(np.deg2rad(40.0))) & (np.abs((centres - centroid) @ direction) < 0.5 * radius_mm)
+        if np.count_nonzero(disc) < 8:
+            return near
+    weight = area[disc] * (normals[disc] @ direction)
+    centroid = weight @ centres[disc] / weight.sum()
+    return centroid
 
 
 @dataclass(frozen=True)
