@@ -2,11 +2,15 @@
 
 Generates CT-like rod meshes (flat-ended tube voxelised at 0.68 × 0.68 × 1.0 mm with
 partial volume, 0.4 mm Gaussian blur, 20 HU noise, marching cubes at 1500 HU; about 30k
-faces each), extracts the centre line with ``prebent_cad.centreline.centreline_from_mesh``
-and, when installed, with skeletor (``pip install skeletor``; the ``bench`` extra), and
-prints mean/max distance to the true axis, end error, diameter error and time per rod.
+faces each): six scans of one rod, and scans of a patient's two rods in one oblique grid
+with metal specks (the rods' surfaces taken as the scan's two largest components, as
+``prebent run`` does). Extracts the centre line with
+``prebent_cad.centreline.centreline_from_mesh`` and, when installed, with skeletor (``pip
+install skeletor``; the ``bench`` extra), and prints mean/max distance to the true axis, end
+error (distance to the true end point), end offset (the end points' distance from the true
+axis, across it), diameter error and time per rod.
 
-Run: ``python benchmarks/bench_centreline.py [--rods N] [--no-skeletor]``
+Run: ``python benchmarks/bench_centreline.py [--rods N] [--pairs N] [--no-skeletor]``
 """
 
 from __future__ import annotations
@@ -20,11 +24,13 @@ import time
 import networkx as nx
 import numpy as np
 import SimpleITK as sitk
+from scipy.spatial import cKDTree
 
 from prebent_cad import phantoms as ph
-from prebent_cad.phantoms import axis_errors
+from prebent_cad.phantoms import axis_errors, end_axis_distances
 from prebent_cad.centreline import centreline_from_mesh
-from prebent_cad.centreline.mesh import remesh_isotropic
+from prebent_cad.centreline.mesh import remesh_isotropic, split_components
+from prebent_cad.synthetic import make_cohort
 
 
 def _oblique(degrees: float) -> np.ndarray:
@@ -40,6 +46,25 @@ CASES = [
     ("arc R200 L330 d5.5", ph.planar_arc(330.0, 200.0), 5.5, None),
     ("S-curve L300 d5.5", ph.s_curve(300.0, amplitude_x_mm=10.0, amplitude_y_mm=25.0), 5.5, _oblique(10.0)),
 ]
+
+
+#: (seed of the synthetic cohort, patient number): both rods of a patient in one scan, 2 specks
+PAIR_CASES = [(3, 0), (3, 1), (5, 2)]
+
+
+def pair_rods(seed: int, patient: int) -> list[tuple[str, object, np.ndarray, float]]:
+    """(name, mesh, true axis, diameter) of the two rods in one CT-like scan of a synthetic patient."""
+    rods = make_cohort(seed=seed, lateral_mm=40.0)
+    name = list(dict.fromkeys(r.patient for r in rods))[patient]
+    curves = [r.true_curve for r in rods if r.patient == name]
+    image = ph.rod_volume(curves, diameter_mm=5.5, direction=ph._pair_frame(curves), specks=2, seed=seed + patient)
+    components = split_components(ph.volume_surface(image, 1500.0))[:2]  # the rods; specks are far smaller
+    out = []
+    for number, component in enumerate(components):
+        surface = component.mesh.vertices[::50]
+        truth = min(curves, key=lambda c: cKDTree(c).query(surface)[0].mean())  # the axis inside this surface
+        out.append((f"{name} rod {number + 1} (cohort {seed})", component.mesh, truth, 5.5))
+    return out
 
 
 def skeletor_centreline(mesh) -> tuple[np.ndarray, float]:
@@ -62,7 +87,8 @@ def skeletor_centreline(mesh) -> tuple[np.ndarray, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rods", type=int, default=len(CASES))
+    parser.add_argument("--rods", type=int, default=len(CASES), help="how many of the one-rod scans")
+    parser.add_argument("--pairs", type=int, default=len(PAIR_CASES), help="how many of the two-rod scans")
     parser.add_argument("--no-skeletor", action="store_true")
     args = parser.parse_args()
     methods = [("prebent-cad", centreline_from_mesh)]
@@ -73,29 +99,34 @@ def main() -> None:
             methods.append(("skeletor", skeletor_centreline))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}")
+    rods = [(name, ph.rod_mesh(curve, diameter_mm=diameter, direction=direction, seed=seed), curve, diameter)
+            for seed, (name, curve, diameter, direction) in enumerate(CASES[: args.rods])]
+    for cohort_seed, patient in PAIR_CASES[: args.pairs]:
+        rods += pair_rods(cohort_seed, patient)
     rows = []
-    for name, curve, diameter, direction in CASES[: args.rods]:
-        mesh = ph.rod_mesh(curve, diameter_mm=diameter, direction=direction, seed=len(rows))
+    for name, mesh, curve, diameter in rods:
         for method, run in methods:
             start, cpu = time.perf_counter(), time.process_time()
             points, measured = run(mesh)
             seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
             mean, largest, end = axis_errors(points, curve)
-            rows.append((method, name, len(mesh.faces), mean, largest, end, measured - diameter, seconds, cpu))
+            offset = max(end_axis_distances(points, curve))
+            rows.append((method, name, len(mesh.faces), mean, largest, end, offset, measured - diameter, seconds, cpu))
     header = (f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} "
-              f"{'diam err':>8} {'wall s':>7} {'cpu s':>6}")
+              f"{'end off':>7} {'diam err':>8} {'wall s':>7} {'cpu s':>6}")
     print(header)
     print("-" * len(header))
-    for method, name, faces, mean, largest, end, derr, seconds, cpu in rows:
-        print(f"{method:<12} {name:<28} {faces:>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} {derr:>+8.3f} "
-              f"{seconds:>7.2f} {cpu:>6.2f}")
+    for method, name, faces, mean, largest, end, offset, derr, seconds, cpu in rows:
+        print(f"{method:<12} {name:<28} {faces:>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} {offset:>7.3f} "
+              f"{derr:>+8.3f} {seconds:>7.2f} {cpu:>6.2f}")
     print()
     for method, _ in methods:
         sel = [r for r in rows if r[0] == method]
         print(f"{method:<12} worst: mean {max(r[3] for r in sel):.4f} mm, max {max(r[4] for r in sel):.4f} mm, "
-              f"end {max(r[5] for r in sel):.3f} mm, |diam err| {max(abs(r[6]) for r in sel):.3f} mm, "
-              f"wall {np.mean([r[7] for r in sel]):.2f} s/rod (max {max(r[7] for r in sel):.2f}), "
-              f"cpu {np.mean([r[8] for r in sel]):.2f} s/rod")
+              f"end {max(r[5] for r in sel):.3f} mm, end offset from the axis {max(r[6] for r in sel):.3f} mm "
+              f"(target <= 0.10), |diam err| {max(abs(r[7]) for r in sel):.3f} mm, "
+              f"wall {np.mean([r[8] for r in sel]):.2f} s/rod (max {max(r[8] for r in sel):.2f}), "
+              f"cpu {np.mean([r[9] for r in sel]):.2f} s/rod")
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes slow the wall times)")
 
 

@@ -29,8 +29,7 @@ out = Console()
 _state = {"quiet": False}
 
 # The demo study and the study template ship inside the package (prebent_cad.resources).
-# The CSV form of the demo is test data: it exists only in a source checkout.
-DEMO_CSV_STUDY = resources.SOURCE_TREE / "fixtures" / "demo-csv" / "study.toml"
+DEMO_CSV_STUDY = resources.DEMO_CSV_STUDY  # test data, in a source checkout only
 
 
 class _RichProgress:

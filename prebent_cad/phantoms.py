@@ -385,3 +385,28 @@ def write_scan_study(folder: str | Path, rods: Sequence, *, source: str = "mesh"
     path = folder / "study.toml"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+def end_axis_distances(points_mm: np.ndarray, truth_mm: np.ndarray) -> tuple[float, float]:
+    """How far the two end points of an extracted centre line are from the true axis.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) mm, extracted centre points in either order.
+    truth_mm : (M, 3) mm, the true centre polyline the phantom was made from.
+
+    Returns
+    -------
+    The distances (mm) of the end points at ``truth_mm[0]`` and at ``truth_mm[-1]`` from the
+    true axis line at that end (through the end point, along the end segment): the end
+    point's offset across the axis, whatever its position along it (which the end error of
+    :func:`axis_errors` includes).
+    """
+    if np.linalg.norm(points_mm[0] - truth_mm[0]) > np.linalg.norm(points_mm[0] - truth_mm[-1]):
+        points_mm = points_mm[::-1]
+    out = []
+    for point, end, before in ((points_mm[0], truth_mm[0], truth_mm[1]), (points_mm[-1], truth_mm[-1], truth_mm[-2])):
+        along = (end - before) / np.linalg.norm(end - before)
+        rel = point - end
+        out.append(float(np.linalg.norm(rel - (rel @ along) * along)))
+    return out[0], out[1]

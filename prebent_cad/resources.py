@@ -16,6 +16,8 @@ from pathlib import Path
 # package folder (as built into the wheel) -> the repository folder it is built from
 _SOURCE = {"templates": Path("templates"), "demo": Path("fixtures") / "demo"}
 SOURCE_TREE = Path(__file__).resolve().parent.parent  # the checkout, when run from one
+#: the demo cohort as centre-point CSVs: test data, not shipped (exists in a source checkout only)
+DEMO_CSV_STUDY = SOURCE_TREE / "fixtures" / "demo-csv" / "study.toml"
 
 
 def resource_dir(name: str) -> Path:

@@ -237,8 +237,9 @@ def _centroid_iteration(cutter: SectionCutter, stations: np.ndarray, max_iterati
 def _end_face(cutter: SectionCutter, origin: np.ndarray, direction: np.ndarray, radius_mm: float) -> np.ndarray:
     """Centre (3,) mm of the flat end face ahead of ``origin`` along the unit ``direction``.
 
-    Seven rays parallel to the axis (the axis and six at 0.4 radius around it) meet the
-    face; their mean distance cancels a slight tilt and averages the surface noise.
+    Along the axis: seven rays parallel to it (the axis and six at 0.4 radius around it)
+    meet the face; their mean distance cancels a slight tilt and averages the surface noise.
+    Across it: the centre of the end disc (:func:`_disc_centre`), not the extrapolated axis.
     """
     helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(direction, helper)
@@ -258,38 +259,34 @@ def _end_face(cutter: SectionCutter, origin: np.ndarray, direction: np.ndarray, 
     return _disc_centre(cutter, origin + t * direction, direction, radius_mm)
 
 
-def _disc_centre(cutter: SectionCutter, near: np.ndarray, direction: np.ndarray, radius_mm: float) -> np.ndarray:
-    """Centre (3,) mm of the flat end disc whose surface passes near ``near`` (3,) mm.
+def _disc_centre(cutter: SectionCutter, near: np.ndarray, direction: np.ndarray, radius_mm: float,
+                 *, cap_depth_mm: float = 1.5) -> np.ndarray:
+    """Centre (3,) mm of the flat end disc whose surface the axis meets at ``near`` (3,) mm.
 
-    The disc's faces are those within ``radius_mm`` of the face plane's neighbourhood whose
-    outward normals are within 40° of the unit ``direction`` (the axis, outward): the rounded
-    rim is left out where it bends away, and what is left is symmetric about the axis. Their
-    plane is fitted (weighted principal axes), and the centre is the centroid of their area
-    projected onto that plane, which lies on the axis of a cylinder cut by any plane. Falls
-    back to ``near`` when fewer than 8 faces qualify (a face too small or too rough to fit).
+    The end cap is the surface within ``cap_depth_mm`` of the face along the unit outward
+    ``direction``: the disc, its rounded rim and the last of the side. Seen along the axis it
+    covers the rod's cross-section disc once, so the centroid of its faces' areas projected
+    onto the plane normal to ``direction`` (faces weighted by area × n·direction, the side's
+    faces weighing about nothing) is the disc's centre, however the marching-cubes surface
+    terraces the face on an oblique voxel grid; a mean of the points near the face, or of the
+    faces selected by their normals, is pulled sideways by the terraces. The position along
+    the axis stays that of ``near`` (the face plane, from the rays). Falls back to ``near``
+    when the projected area is under half the disc's (no closed cap there).
     """
-    idx = np.asarray(cutter._face_tree.query_ball_point(near, 1.5 * radius_mm), dtype=int)
+    idx = np.asarray(cutter._face_tree.query_ball_point(near, 1.5 * radius_mm + cap_depth_mm), dtype=int)
     if len(idx) == 0:
         return near
-    centres, normals = cutter.centres[idx], cutter.face_normals[idx]
+    rel = cutter.centres[idx] - near
+    along = rel @ direction
+    across = rel - along[:, None] * direction
     tri = cutter.triangles[idx]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    axial = (centres - near) @ direction
-    disc = (normals @ direction > np.cos(np.deg2rad(40.0))) & (np.abs(axial) < 0.5 * radius_mm)
-    if np.count_nonzero(disc) < 8:
+    projected = area * (cutter.face_normals[idx] @ direction)
+    cap = (along > -cap_depth_mm) & (np.linalg.norm(across, axis=1) < 1.5 * radius_mm) & (projected > 0.0)
+    total = float(projected[cap].sum())
+    if total < 0.5 * np.pi * radius_mm**2:
         return near
-    for _ in range(2):  # plane from the faces, then the faces by the plane's normal
-        weight = area[disc] * (normals[disc] @ direction)  # area projected onto the disc
-        centroid = weight @ centres[disc] / weight.sum()
-        rel = (centres[disc] - centroid) * np.sqrt(weight)[:, None]
-        normal = np.linalg.svd(rel, full_matrices=False)[2][-1]
-        direction = normal if normal @ direction > 0 else -normal
-        disc = (normals @ direction > np.cos(np.deg2rad(40.0))) & (np.abs((centres - centroid) @ direction) < 0.5 * radius_mm)
-        if np.count_nonzero(disc) < 8:
-            return near
-    weight = area[disc] * (normals[disc] @ direction)
-    centroid = weight @ centres[disc] / weight.sum()
-    return centroid
+    return near + projected[cap] @ across[cap] / total
 
 
 @dataclass(frozen=True)

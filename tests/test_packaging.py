@@ -1,0 +1,55 @@
+"""What the wheel ships: every template and demo file is mapped into the package, and found there."""
+
+from __future__ import annotations
+
+import fnmatch
+import tomllib
+from pathlib import Path
+
+from prebent_cad import resources
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _setuptools() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
+
+
+def _package_of(path: Path, package_dir: dict[str, str]) -> str | None:
+    """The package a repository file is built into (by the package-dir mapping), or None."""
+    for package, folder in package_dir.items():
+        rel = path.relative_to(ROOT)
+        if rel.is_relative_to(folder):
+            parts = rel.relative_to(folder).parts[:-1]
+            return ".".join([package, *parts])
+    return None
+
+
+def test_every_template_and_demo_file_is_built_into_the_package():
+    config = _setuptools()
+    package_dir, package_data = config["package-dir"], config["package-data"]
+    files = [p for folder in ("templates", "fixtures/demo") for p in (ROOT / folder).rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts]
+    assert len(files) >= 4 + 14
+    for path in files:
+        package = _package_of(path, package_dir)
+        assert package in config["packages"], f"{path}: its folder is not a package of the wheel"
+        assert any(fnmatch.fnmatch(path.name, g) for g in package_data.get(package, [])), \
+            f"{path}: not matched by package-data of {package}"
+
+
+def test_resources_are_found():
+    assert resources.study_template().is_file()
+    assert (resources.report_templates() / "report.html.j2").is_file()
+    demo = resources.demo_study()
+    assert demo.is_file() and "[[rods]]" in demo.read_text(encoding="utf-8")
+
+
+def test_no_lookup_through_the_repository_root():
+    """Only resources.py knows the repository layout (its fallback for an uninstalled checkout)."""
+    for path in (ROOT / "prebent_cad").rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        if path.name == "resources.py":
+            continue
+        for needle in ('"templates"', '"fixtures"', "parent.parent.parent"):
+            assert needle not in text, f"{path.relative_to(ROOT)} looks up {needle} itself"
