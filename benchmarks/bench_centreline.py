@@ -48,22 +48,25 @@ CASES = [
 ]
 
 
-#: (seed of the synthetic cohort, patient number): both rods of a patient in one scan, 2 specks
-PAIR_CASES = [(3, 0), (3, 1), (5, 2)]
+#: (seed of the synthetic cohort, patient number, grid tilt from the rods' principal axes in
+#: degrees): both rods of a patient in one scan with 2 specks, the slices across the rods
+#: (tilt 0, as prebent_cad.phantoms.write_scan_study) or tilted against them
+PAIR_CASES = [(3, 0, 0.0), (3, 1, 35.0), (5, 2, 20.0)]
 
 
-def pair_rods(seed: int, patient: int) -> list[tuple[str, object, np.ndarray, float]]:
+def pair_rods(seed: int, patient: int, tilt_deg: float) -> list[tuple[str, object, np.ndarray, float]]:
     """(name, mesh, true axis, diameter) of the two rods in one CT-like scan of a synthetic patient."""
     rods = make_cohort(seed=seed, lateral_mm=40.0)
     name = list(dict.fromkeys(r.patient for r in rods))[patient]
     curves = [r.true_curve for r in rods if r.patient == name]
-    image = ph.rod_volume(curves, diameter_mm=5.5, direction=ph._pair_frame(curves), specks=2, seed=seed + patient)
+    direction = ph._pair_frame(curves) @ _oblique(tilt_deg)
+    image = ph.rod_volume(curves, diameter_mm=5.5, direction=direction, specks=2, seed=seed + patient)
     components = split_components(ph.volume_surface(image, 1500.0))[:2]  # the rods; specks are far smaller
     out = []
     for number, component in enumerate(components):
         surface = component.mesh.vertices[::50]
         truth = min(curves, key=lambda c: cKDTree(c).query(surface)[0].mean())  # the axis inside this surface
-        out.append((f"{name} rod {number + 1} (cohort {seed})", component.mesh, truth, 5.5))
+        out.append((f"pair {name}/{number + 1} c{seed} tilt {tilt_deg:g}", component.mesh, truth, 5.5))
     return out
 
 
@@ -101,8 +104,8 @@ def main() -> None:
           f"python {platform.python_version()}")
     rods = [(name, ph.rod_mesh(curve, diameter_mm=diameter, direction=direction, seed=seed), curve, diameter)
             for seed, (name, curve, diameter, direction) in enumerate(CASES[: args.rods])]
-    for cohort_seed, patient in PAIR_CASES[: args.pairs]:
-        rods += pair_rods(cohort_seed, patient)
+    for cohort_seed, patient, tilt_deg in PAIR_CASES[: args.pairs]:
+        rods += pair_rods(cohort_seed, patient, tilt_deg)
     rows = []
     for name, mesh, curve, diameter in rods:
         for method, run in methods:

@@ -73,8 +73,8 @@ class StandardCurve:
         return StandardCurve(self.degree, self.knots, cp, self.domain, self.name, self.meta)
 
     def to_json_dict(self) -> dict[str, Any]:
-        """The JSON form: the clamped curve at the top level, this form under "method_form"."""
-        return {**self.meta, "name": self.name, **curve_json_fields(self)}
+        """The JSON form (floats exact): the clamped curve at the top level, this form under "method_form"."""
+        return {**self.meta, "name": self.name, **curve_json_fields(self, rounded=False)}
 
     @staticmethod
     def from_json_dict(data: dict[str, Any], file: str | Path | None = None) -> "StandardCurve":
@@ -147,8 +147,9 @@ def clamped(curve: StandardCurve) -> StandardCurve:
     return StandardCurve(p, knots, poles, (float(t0), float(t1)), curve.name, curve.meta)
 
 
-def curve_json_fields(curve: StandardCurve, knot_mode: str | None = None) -> dict[str, Any]:
-    """A standard rod JSON's curve fields (rounded: knots to 1e-12, mm to 1e-9).
+def curve_json_fields(curve: StandardCurve, knot_mode: str | None = None, *, rounded: bool = True) -> dict[str, Any]:
+    """A standard rod JSON's curve fields (``rounded``: knots to 1e-12, mm to 1e-9, for
+    byte-identical reruns; else the floats as they are).
 
     Top level: ``degree``, ``knots`` (full vector), ``control_points`` (n, 3) mm and ``domain``
     of the clamped form (:func:`clamped`), so that ``scipy.interpolate.BSpline(knots,
@@ -156,18 +157,20 @@ def curve_json_fields(curve: StandardCurve, knot_mode: str | None = None) -> dic
     ``method_form``: the same four fields of ``curve`` as the method fitted it (``knot_mode``
     added when given).
     """
-    method = _curve_fields(curve)
+    method = _curve_fields(curve, rounded)
     if knot_mode is not None:
         method["knot_mode"] = knot_mode
-    return {**_curve_fields(clamped(curve)), "method_form": method}
+    return {**_curve_fields(clamped(curve), rounded), "method_form": method}
 
 
-def _curve_fields(curve: StandardCurve) -> dict[str, Any]:
+def _curve_fields(curve: StandardCurve, rounded: bool) -> dict[str, Any]:
+    knot = (lambda v: round(float(v), 12)) if rounded else float
+    mm = (lambda v: round(float(v), 9)) if rounded else float
     return {
         "degree": int(curve.degree),
-        "knots": [round(float(k), 12) for k in curve.knots],
-        "control_points": [[round(float(v), 9) for v in p] for p in curve.control_points],
-        "domain": [round(float(curve.domain[0]), 12), round(float(curve.domain[1]), 12)],
+        "knots": [knot(k) for k in curve.knots],
+        "control_points": [[mm(v) for v in p] for p in curve.control_points],
+        "domain": [knot(curve.domain[0]), knot(curve.domain[1])],
     }
 
 

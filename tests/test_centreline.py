@@ -125,6 +125,14 @@ def test_mesh_source_orders_from_the_sacral_end(from_mesh):
         assert abs(from_mesh[rod_id].diameter_mm - DIAMETER_MM) < 0.1
 
 
+def test_end_points_are_the_end_discs_centres(from_mesh):
+    """Both rods in one oblique scan with specks, flat cut ends: each end point lies on the true
+    axis (0.005–0.011 mm off it here; 0.026 mm when the end came from the extrapolated axis)."""
+    for rod_id, truth in (("P01-L", LEFT), ("P01-R", RIGHT)):
+        offsets = ph.end_axis_distances(from_mesh[rod_id].points, truth)
+        assert max(offsets) <= 0.02, f"{rod_id}: end points {offsets[0]:.4f}, {offsets[1]:.4f} mm off the axis"
+
+
 def test_explicit_component_and_reversed_landmarks(scan):
     from prebent_cad.centreline.mesh import split_components
 
