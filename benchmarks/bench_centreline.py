@@ -106,6 +106,10 @@ def main() -> None:
             for seed, (name, curve, diameter, direction) in enumerate(CASES[: args.rods])]
     for cohort_seed, patient, tilt_deg in PAIR_CASES[: args.pairs]:
         rods += pair_rods(cohort_seed, patient, tilt_deg)
+    header = (f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} "
+              f"{'end off':>7} {'diam err':>8} {'wall s':>7} {'cpu s':>6}")
+    print(header)
+    print("-" * len(header), flush=True)
     rows = []
     for name, mesh, curve, diameter in rods:
         for method, run in methods:
@@ -115,13 +119,8 @@ def main() -> None:
             mean, largest, end = axis_errors(points, curve)
             offset = max(end_axis_distances(points, curve))
             rows.append((method, name, len(mesh.faces), mean, largest, end, offset, measured - diameter, seconds, cpu))
-    header = (f"{'method':<12} {'rod':<28} {'faces':>6} {'mean mm':>8} {'max mm':>7} {'end mm':>7} "
-              f"{'end off':>7} {'diam err':>8} {'wall s':>7} {'cpu s':>6}")
-    print(header)
-    print("-" * len(header))
-    for method, name, faces, mean, largest, end, offset, derr, seconds, cpu in rows:
-        print(f"{method:<12} {name:<28} {faces:>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} {offset:>7.3f} "
-              f"{derr:>+8.3f} {seconds:>7.2f} {cpu:>6.2f}")
+            print(f"{method:<12} {name:<28} {len(mesh.faces):>6d} {mean:>8.4f} {largest:>7.4f} {end:>7.3f} "
+                  f"{offset:>7.3f} {measured - diameter:>+8.3f} {seconds:>7.2f} {cpu:>6.2f}", flush=True)
     print()
     for method, _ in methods:
         sel = [r for r in rows if r[0] == method]
