@@ -256,6 +256,25 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     return summary
 
 
+def _add_die_summary(summary: dict, study: Study, die_checks: dict[str, dict]) -> None:
+    """summary.json keys of the die stage: ``die`` (material, press direction, per standard rod
+    ``checks_passed`` and failed check names), ``standard_rods.<name>.die_checks_passed``; a failed
+    die check makes ``checks_passed`` false (exit 1)."""
+    m = study.die.material
+    summary["die"] = {
+        "material": {"name": m.name, "youngs_modulus_gpa": m.youngs_modulus_gpa, "yield_strength_mpa": m.yield_strength_mpa,
+                     "hardening_modulus_gpa": m.hardening_modulus_gpa, "source": m.source},
+        "press_direction": study.die.press_direction if study.die.press_direction == "auto" else list(study.die.press_direction),
+        "min_draft_deg": study.die.min_draft_deg,
+        "standard_rods": {name: {"checks_passed": bool(rep["passed"]),
+                                 "failed": [c["name"] for c in rep["checks"] if c["passed"] is False]}
+                          for name, rep in die_checks.items()},
+    }
+    for name, rep in die_checks.items():
+        summary["standard_rods"][name]["die_checks_passed"] = bool(rep["passed"])
+    summary["checks_passed"] = bool(summary["checks_passed"]) and all(r["passed"] for r in die_checks.values())
+
+
 def _file_list(folder: Path) -> list[str]:
     return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
 
@@ -365,7 +384,18 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                             step_schema=study.step_schema, epoch=epoch)
             progress.end()
             lap("CAD")
+        die_checks: dict[str, dict] = {}
+        if study.die is not None and cad and fits:
+            from .die.stage import run_die_stage
+
+            progress.start("dies", len(curves))
+            die_checks = run_die_stage(curves, study.die, diameter_mm=study.rod_diameter_mm, out_dir=tmp,
+                                       step_schema=study.step_schema, epoch=epoch, progress=progress.advance)
+            progress.end()
+            lap("dies")
         summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
+        if study.die is not None:
+            _add_die_summary(summary, study, die_checks)
         if report:
             from .report import write_report
 

@@ -78,6 +78,7 @@ class Study:
     source_date_epoch: int | None
     fit: FitSettings
     rods: tuple[RodEntry, ...] = field(default_factory=tuple)
+    die: "DieConfig | None" = None  #: the [die] table; None: no die stage
 
     @property
     def folder(self) -> Path:
@@ -170,7 +171,7 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, None, "not a UTF-8 text file") from None
     file = file.resolve()
 
-    _unknown(data, {"study", "fit", "rods"}, file, "")
+    _unknown(data, {"study", "fit", "rods", "die"}, file, "")
     if "study" not in data or not isinstance(data["study"], dict):
         raise StudyError(file, "study", "missing [study] table")
     st = data["study"]
@@ -282,4 +283,63 @@ def load_study(path: str | Path) -> Study:
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
         source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods),
+        die=_load_die(data["die"], file) if "die" in data else None,
     )
+
+
+_DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa",
+             "press_direction", "min_draft_deg"}
+
+
+@dataclass(frozen=True)
+class DieConfig:
+    """The [die] table: the rod material (a preset or explicit figures), the press direction
+    ("auto": normal of the die curve's best-fit plane, or a vector in the rod frame) and the
+    smallest draft angle between the die curve's tangent and the press direction (degrees)."""
+
+    material: Any  #: prebent_cad.die.springback.Material
+    press_direction: Literal["auto"] | tuple[float, float, float] = "auto"
+    min_draft_deg: float = 5.0
+
+
+def _load_die(table: Any, file: Path) -> DieConfig:
+    from .die.springback import PRESETS, Material
+
+    if not isinstance(table, dict):
+        raise StudyError(file, "die", "must be a table")
+    _unknown(table, _DIE_KEYS, file, "die")
+    explicit = {k: table[k] for k in ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa") if k in table}
+    for key, value in explicit.items():
+        if key == "hardening_modulus_gpa":
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
+                raise StudyError(file, f"die.{key}", f"must be zero or a positive number, got {value!r}")
+        else:
+            _check_positive(file, f"die.{key}", value)
+    name = _get(table, "material", str, None, file, "die.material")
+    if name is not None:
+        if name not in PRESETS:
+            raise StudyError(file, "die.material", f"must be one of {', '.join(PRESETS)}, got {name!r}")
+        base = PRESETS[name]
+        figures = {"youngs_modulus_gpa": base.youngs_modulus_gpa, "yield_strength_mpa": base.yield_strength_mpa,
+                   "hardening_modulus_gpa": base.hardening_modulus_gpa, **explicit}
+        source = base.source if not explicit else base.source + "; overridden in study.toml: " + ", ".join(sorted(explicit))
+    else:
+        for key in ("youngs_modulus_gpa", "yield_strength_mpa"):
+            if key not in explicit:
+                raise StudyError(file, f"die.{key}", "missing: give die.material or both youngs_modulus_gpa and yield_strength_mpa")
+        figures = {"hardening_modulus_gpa": 0.0, **explicit}
+        name, source = "custom", "study.toml"
+    if not figures["hardening_modulus_gpa"] < figures["youngs_modulus_gpa"]:
+        raise StudyError(file, "die.hardening_modulus_gpa", "must be below youngs_modulus_gpa")
+    material = Material(name, float(figures["youngs_modulus_gpa"]), float(figures["yield_strength_mpa"]),
+                        float(figures["hardening_modulus_gpa"]), source)
+    press = table.get("press_direction", "auto")
+    if press != "auto":
+        if not (isinstance(press, list) and len(press) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in press)
+                and all(math.isfinite(v) for v in press) and math.hypot(*press) > 0):
+            raise StudyError(file, "die.press_direction", f'must be "auto" or a non-zero vector [x, y, z], got {press!r}')
+        press = tuple(float(v) for v in press)
+    draft = _get(table, "min_draft_deg", (int, float), 5.0, file, "die.min_draft_deg")
+    if not (math.isfinite(draft) and 0 <= draft < 90):
+        raise StudyError(file, "die.min_draft_deg", f"must be at least 0 and below 90 degrees, got {draft!r}")
+    return DieConfig(material, press, float(draft))

@@ -507,3 +507,51 @@ def cap_diameter_mm(shape: Any) -> float | None:
     if len(areas) != 2:
         return None
     return 2.0 * math.sqrt(float(np.mean(areas)) / math.pi)
+
+
+# --------------------------------------------------------------------------------------------
+# Die curve checks (prebent_cad.die): the same Check / CheckReport form as the rod's
+# --------------------------------------------------------------------------------------------
+
+DIE_RELEASE_TOLERANCE_MM = 0.05  # released die curve vs the standard curve, largest distance
+DIE_FIT_TOLERANCE_MM = 0.01  # fitted die B-spline vs the integrated die curve
+DEFAULT_MIN_DRAFT_DEG = 5.0  # smallest angle between the die curve's tangent and the press direction
+
+
+def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
+                    margin_mm: float = DEFAULT_MARGIN_MM) -> CheckReport:
+    """Checks of a compensated die curve (``prebent_cad.die.curve.DieCurve``), in report order:
+
+    ``die_release``    the fitted die, released by the springback model, lies within
+                       ``DIE_RELEASE_TOLERANCE_MM`` of the standard curve (same arc length)
+    ``die_fit``        the B-spline holds the integrated die curve within ``DIE_FIT_TOLERANCE_MM``
+    ``die_curvature``  the die curve's smallest radius of curvature > rod radius + margin
+    ``die_draft``      its tangent stays more than ``min_draft_deg`` from the press direction (3,),
+                       so that a groove along it opens along the press direction
+    ``die_straight``   informative: where the die stays straight (the standard curve bends at
+                       more than ``STRAIGHT_RADIUS_MM``; the rod comes out straight there)
+    """
+    from ..die.curve import STRAIGHT_RADIUS_MM, angle_to_direction_deg
+
+    checks = [
+        Check("die_release", die.release_max_mm <= DIE_RELEASE_TOLERANCE_MM,
+              f"released die vs standard curve: largest distance {die.release_max_mm:.4f} mm (limit {DIE_RELEASE_TOLERANCE_MM:g} mm)",
+              die.release_max_mm),
+        Check("die_fit", die.fit_max_mm <= DIE_FIT_TOLERANCE_MM,
+              f"B-spline with {len(die.curve.control_points)} control points within {die.fit_max_mm:.4f} mm of the integrated die curve (limit {DIE_FIT_TOLERANCE_MM:g} mm)",
+              die.fit_max_mm),
+    ]
+    bend_r, bend_pos = curvature_radius(die.curve)
+    limit = die.radius_mm + margin_mm
+    checks.append(Check("die_curvature", bend_r > limit,
+                        f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r))
+    angles = angle_to_direction_deg(die.die.frames[:, 0], press_direction)
+    k = int(np.argmin(angles))
+    checks.append(Check("die_draft", float(angles[k]) > min_draft_deg,
+                        f"smallest angle between tangent and press direction {angles[k]:.2f} deg at {die.die.s[k]:.1f} mm (needs > {min_draft_deg:g} deg)",
+                        float(angles[k])))
+    runs = die.straight_intervals_mm
+    text = ("none" if not runs else ", ".join(f"{a:.1f}-{b:.1f} mm" for a, b in runs))
+    checks.append(Check("die_straight", True, f"stretches where the standard curve bends at more than {STRAIGHT_RADIUS_MM:g} mm and the die stays straight: {text}",
+                        float(sum(b - a for a, b in runs))))
+    return CheckReport(name, tuple(checks), bend_r, bend_pos, None)

@@ -34,7 +34,7 @@ from .checks import (
     run_checks,
     sweep_failure_report,
 )
-from .rod import CurveLike, RodGeometry, as_curve, build_rod, rod_diameter
+from .rod import CurveLike, RodGeometry, as_curve, build_rod, kernel_curves, rod_diameter
 
 StepSchemaName = Literal["AP242", "AP214"]
 AUTHOR = "prebent-cad"
@@ -268,3 +268,16 @@ def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = N
 
         Console().print(report.rich_table())
     return 0 if report.passed else 1
+
+
+def write_curve_step(curve: StandardCurve, path: str | Path, product_name: str, *, description: str,
+                     step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
+    """A STEP file with one product: the exact B-spline ``curve`` as a wire (mm, the curve's frame).
+
+    Used for the die curves (``dies/<name>-die.step``); deterministic like the rod files.
+    """
+    _check_schema(step_schema)
+    _, clamped = kernel_curves(curve)
+    wire = kernel.wire_from_edges([kernel.edge_from_curve(clamped)])
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(path, [kernel.StepPart(product_name, wire)], _header(product_name, epoch, description), schema=step_schema)

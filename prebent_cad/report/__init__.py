@@ -15,6 +15,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import figures, html
 from .inputs import ReportInputs, curvature_profile, load_inputs, read_mesh, read_summary
 
@@ -120,7 +122,9 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         if rod.mesh_path is not None:
             vertices, triangles = read_mesh(rod.mesh_path)
             mesh = html.mesh_payload(name, vertices, triangles, curve_pts, rod.aligned, beyond)
+        die = _die_entry(out_dir, name, fig_dir)
         standard.append({
+            "die": die,
             "name": name,
             "cluster": entry.get("cluster"),
             "colour": figures.cluster_colour(int(entry.get("cluster") or 1)),
@@ -148,6 +152,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     assembly = "standard_rods.step" if (out_dir / "standard_rods.step").is_file() else None
     written = [_rel(out_dir, p) for p in figs.values()]
     written += [r[k] for r in standard for k in ("views", "curvature")]
+    written += [r["die"]["curvature"] for r in standard if r["die"]]
     return {
         "written": sorted(written),
         "title": f"prebent-cad design review: {s['study'].get('name') or s['study'].get('file', '')}",
@@ -174,6 +179,28 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     }
 
 
+def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None:
+    """The die section of one standard rod (from standard_rods/<name>-die.json), or None without one."""
+    path = out_dir / "standard_rods" / f"{name}-die.json"
+    if not path.is_file():
+        return None
+    from ..errors import StudyError
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        profile = data["curvature_profile"]
+        arrays = [np.asarray(profile[k], dtype=float) for k in ("s_mm", "standard_per_mm", "die_per_mm", "released_per_mm")]
+        springback, checks, material = data["springback"], data["checks"], data["material"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise StudyError(path, None, f"not a die curve file: {exc}") from None
+    curv = figures.die_curvature(name, *arrays, fig_dir / f"{name}_die_curvature.png")
+    downloads = [{"label": label, "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024}
+                 for label, rel in (("die curve STEP", f"dies/{name}-die.step"), ("die curve JSON", f"standard_rods/{name}-die.json"))
+                 if (out_dir / rel).is_file()]
+    return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
+            "press_direction": data.get("press_direction"), "downloads": downloads}
+
+
 def _flatten(params: dict, prefix: str = "") -> list[tuple[str, Any]]:
     out: list[tuple[str, Any]] = []
     for key in sorted(params):
@@ -195,6 +222,8 @@ def _verdict(s: dict, standard: list[dict], clusters: list[dict]) -> dict[str, A
         elif not rod["checks"].get("passed"):
             names = [c.get("name", "?") for c in rod["checks"].get("checks", []) if c.get("passed") is False]
             failed.append({"name": rod["name"], "checks": names})
+        if rod.get("die") and not rod["die"]["checks"].get("passed"):
+            failed.append({"name": f"{rod['name']} die", "checks": [c.get("name", "?") for c in rod["die"]["checks"].get("checks", []) if c.get("passed") is False]})
     notes = []
     for rod in standard:
         if rod["beyond"]:

@@ -236,3 +236,22 @@ def curvature(name: str, s_mm: np.ndarray, kappa: np.ndarray, path: Path, *, min
     ax.set_title(f"{name}: curvature along the arc length")
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def die_curvature(name: str, s_mm: np.ndarray, standard: np.ndarray, die: np.ndarray, released: np.ndarray,
+                  path: Path) -> Path:
+    """Curvature (1/mm) along the arc length (mm) of the standard curve, the die curve and the rod
+    the die releases (springback model); all (k,) arrays on the same s_mm (k,)."""
+    fig = _figure(6.4, 3.4)
+    ax = fig.add_subplot()
+    ax.plot(s_mm, die, color=BEYOND, linewidth=1.4, label="die curve")
+    ax.plot(s_mm, standard, color=CURVE, linewidth=2.4, alpha=0.5, label="standard curve")
+    ax.plot(s_mm, released, color="black", linewidth=0.9, linestyle="--", label="released rod (model)")
+    ax.set_ylim(0, max(float(np.max(die)), float(np.max(standard))) * 1.15 or 1.0)
+    ax.set_xlim(s_mm[0], s_mm[-1])
+    ax.set_xlabel("arc length s from the sacral end (mm)")
+    ax.set_ylabel("curvature κ (1/mm)")
+    ax.set_title(f"{name}: springback-compensated die curve")
+    ax.legend(loc="upper right", fontsize="small")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
