@@ -1,0 +1,96 @@
+"""The die stage: [die] validation, die curve files (deterministic), die checks and their failures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad.errors import StudyError
+from prebent_cad.study import load_study
+
+from test_die_springback import s_curve
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "demo-csv"
+
+
+def study_with(tmp_path: Path, die_table: str) -> Path:
+    text = (FIXTURE / "study.toml").read_text(encoding="utf-8")
+    text = text.replace('centreline = "rods/', f'centreline = "{(FIXTURE / "rods").as_posix()}/')
+    path = tmp_path / "study.toml"
+    path.write_text(text + "\n" + die_table, encoding="utf-8")
+    return path
+
+
+def test_without_die_table_nothing_runs(tmp_path):
+    assert load_study(study_with(tmp_path, "")).die is None
+
+
+def test_die_presets_and_explicit_figures(tmp_path):
+    die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\n')).die
+    assert die.material.name == "CoCr" and die.material.youngs_modulus_gpa == 230.0
+    assert "ASTM F1537" in die.material.source and die.press_direction == "auto"
+    die = load_study(study_with(tmp_path, '[die]\nyoungs_modulus_gpa = 105\nyield_strength_mpa = 900\nhardening_modulus_gpa = 1.5\npress_direction = [0, 1, 0]\n')).die
+    assert (die.material.youngs_modulus_gpa, die.material.yield_strength_mpa, die.material.hardening_modulus_gpa) == (105.0, 900.0, 1.5)
+    assert die.press_direction == (0.0, 1.0, 0.0)
+    die = load_study(study_with(tmp_path, '[die]\nmaterial = "Ti-6Al-4V"\nyield_strength_mpa = 880\n')).die
+    assert die.material.yield_strength_mpa == 880.0 and "overridden" in die.material.source
+
+
+@pytest.mark.parametrize("table, field", [
+    ('[die]\nmaterial = "Steel"\n', "die.material"),
+    ('[die]\nyoungs_modulus_gpa = 110\n', "die.yield_strength_mpa"),
+    ('[die]\nmaterial = "316L"\nyield_strength_mpa = -3\n', "die.yield_strength_mpa"),
+    ('[die]\nmaterial = "316L"\nhardening_modulus_gpa = 500\n', "die.hardening_modulus_gpa"),
+    ('[die]\nmaterial = "316L"\npress_direction = [0, 0, 0]\n', "die.press_direction"),
+    ('[die]\nmaterial = "316L"\npress_direction = "up"\n', "die.press_direction"),
+    ('[die]\nmaterial = "316L"\nmin_draft_deg = 95\n', "die.min_draft_deg"),
+    ('[die]\nmaterial = "316L"\nclearance = 0.1\n', "die.clearance"),
+    ('[[die]]\nmaterial = "CoCr"\n', "die"),
+])
+def test_bad_die_table_names_file_and_field(tmp_path, table, field):
+    with pytest.raises(StudyError) as err:
+        load_study(study_with(tmp_path, table))
+    assert err.value.field == field and err.value.file.endswith("study.toml")
+
+
+def _config(press="auto"):
+    from prebent_cad.die.springback import PRESETS
+    from prebent_cad.study import DieConfig
+
+    return DieConfig(PRESETS["Ti-6Al-4V"], press, 5.0)
+
+
+def test_die_stage_writes_deterministic_files(tmp_path):
+    from prebent_cad.cad import kernel
+    from prebent_cad.die.stage import run_die_stage
+
+    curve = s_curve()
+    first = run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "a", epoch=0)
+    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "b", epoch=0)
+    assert first["S1"]["passed"]
+    for rel in ("dies/S1-die.step", "standard_rods/S1-die.json"):
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
+    data = json.loads((tmp_path / "a" / "standard_rods" / "S1-die.json").read_text())
+    assert data["material"]["yield_strength_mpa"] == 795.0 and data["standard_rod"] == "S1"
+    assert data["springback"]["release_max_mm"] < 0.05
+    # the die curve STEP holds the exact curve: one B-spline edge, product named after it
+    contents = kernel.read_step(tmp_path / "a" / "dies" / "S1-die.step")
+    assert contents.names == ["S1-die_curve"]
+    edges = kernel.subshapes(contents.shapes[0], "edge")
+    spline = kernel.edge_bspline(edges[0])
+    pts = kernel.edge_points_mm(edges[0], 50)
+    from prebent_cad.bspline import StandardCurve
+
+    die = StandardCurve.load(tmp_path / "a" / "standard_rods" / "S1-die.json")
+    assert spline is not None and np.abs(pts - die(np.linspace(*die.domain, 50))).max() < 1e-6
+
+
+def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):
+    from prebent_cad.die.stage import run_die_stage
+
+    res = run_die_stage([s_curve()], _config((0.0, 0.0, 1.0)), diameter_mm=5.5, out_dir=tmp_path, epoch=0)["S1"]
+    failed = [c["name"] for c in res["checks"] if c["passed"] is False]
+    assert failed == ["die_draft"] and not res["passed"]
