@@ -94,3 +94,25 @@ def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):
     res = run_die_stage([s_curve()], _config((0.0, 0.0, 1.0)), diameter_mm=5.5, out_dir=tmp_path, epoch=0)["S1"]
     failed = [c["name"] for c in res["checks"] if c["passed"] is False]
     assert failed == ["die_draft"] and not res["passed"]
+
+
+def test_prebent_check_takes_a_die_file(tmp_path):
+    from prebent_cad.cad import check_path
+    from prebent_cad.die.stage import run_die_stage
+
+    curve = s_curve()
+    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path, epoch=0)
+    (tmp_path / "standard_rods" / "S1.json").write_text(json.dumps(curve.to_json_dict()), encoding="utf-8")
+    die_json = tmp_path / "standard_rods" / "S1-die.json"
+    for path in (die_json, tmp_path / "dies" / "S1-die.step"):
+        report = check_path(path)
+        assert report.passed and [c.name for c in report.checks][:2] == ["die_release", "die_fit"]
+    # an uncompensated die (the standard curve's own shape) fails the release check
+    data = json.loads(die_json.read_text())
+    plain = curve.to_json_dict()
+    data.update({k: plain[k] for k in ("knots", "control_points", "domain")})
+    die_json.write_text(json.dumps(data), encoding="utf-8")
+    failed = [c.name for c in check_path(die_json).failures]
+    assert "die_release" in failed and "die_fit" in failed
+    with pytest.raises(StudyError):
+        check_path(tmp_path / "dies" / "S1-die.step")  # no longer matches its JSON

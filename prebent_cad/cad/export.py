@@ -222,6 +222,10 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     path = Path(path)
     if not path.exists():
         raise StudyError(path, None, "file not found")
+    if path.stem.endswith("-die"):  # a die curve (standard_rods/<name>-die.json, dies/<name>-die.step)
+        from ..die.stage import check_die_file
+
+        return check_die_file(path)
     suffix = path.suffix.lower()
     if suffix == ".json":
         rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))

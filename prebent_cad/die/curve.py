@@ -239,29 +239,50 @@ def compensate(curve: StandardCurve, material: Material, radius_mm: float, *, na
     0.1 um; ``release_max_mm`` says how close it got). Returns a :class:`DieCurve` whose ``curve`` has the same
     degree, is parametrised by arc length and starts at the same point with the same tangent.
     """
+    std, die, straight_runs = _target(curve, material, radius_mm, count)
+    breaks = np.array([b for run in straight_runs for b in run])
+    tolerance = fit_tolerance_mm
+    while True:
+        fitted, fit_max = fit_curve(std.s, die.points, curve.degree, tolerance_mm=tolerance, breaks_mm=breaks,
+                                    name=curve.name if name is None else name)
+        released, release_max = _released_at(fitted, std, material, radius_mm, count)
+        if release_max <= release_tolerance_mm or tolerance < 1e-4:
+            break
+        tolerance /= 2  # the fit's tangent errors grow into position errors along the released rod
+    return DieCurve(fitted, material, float(radius_mm), std, die, released, straight_runs, fit_max, release_max)
+
+
+def verify(die_curve: StandardCurve, curve: StandardCurve, material: Material, radius_mm: float, count: int = SAMPLES) -> DieCurve:
+    """A given die curve (from a file) against the standard ``curve`` it should release to: the
+    integrated die curve is recomputed, ``fit_max_mm`` measures the given curve against it at the
+    same arc length and ``release_max_mm`` its release against ``curve``."""
+    std, die, straight_runs = _target(curve, material, radius_mm, count)
+    s = np.clip(std.s, *die_curve.domain)
+    fit_max = float(np.linalg.norm(die_curve(s) - die.points, axis=1).max())
+    released, release_max = _released_at(die_curve, std, material, radius_mm, count)
+    return DieCurve(die_curve, material, float(radius_mm), std, die, released, straight_runs, fit_max, release_max)
+
+
+def _target(curve: StandardCurve, material: Material, radius_mm: float, count: int):
+    """(standard profile, integrated die profile, straight stretches) of a standard curve."""
     std = rmf_profile(curve, count)
     kappa = std.kappa
     straight = kappa < 1.0 / STRAIGHT_RADIUS_MM
     magnitude = np.where(straight, 0.0, die_curvature(np.where(straight, 0.0, kappa), material, radius_mm))
     k1, k2 = _scaled(std.k1, std.k2, magnitude)
     die = integrate_frame(std.s, k1, k2, std.points[0], std.frames[0])
-    straight_runs = _intervals(straight, std.s)
-    breaks = np.array([b for run in straight_runs for b in run])
-    tolerance = fit_tolerance_mm
-    while True:
-        fitted, fit_max = fit_curve(std.s, die.points, curve.degree, tolerance_mm=tolerance, breaks_mm=breaks,
-                                    name=curve.name if name is None else name)
-        released = release(fitted, material, radius_mm, std.frames[0], count)
-        # compare at the same arc length: resample the released rod at the standard's s
-        at_s = np.stack([np.interp(std.s, released.s, released.points[:, j]) for j in range(3)], axis=1)
-        release_max = float(np.linalg.norm(at_s - std.points, axis=1).max())
-        if release_max <= release_tolerance_mm or tolerance < 1e-4:
-            break
-        tolerance /= 2  # the fit's tangent errors grow into position errors along the released rod
-    released = Profile(std.s, at_s, released.frames, np.interp(std.s, released.s, released.k1),
-                       np.interp(std.s, released.s, released.k2))
-    return DieCurve(fitted, material, float(radius_mm), std, die, released, straight_runs,
-                    fit_max, release_max)
+    return std, die, _intervals(straight, std.s)
+
+
+def _released_at(die_curve: StandardCurve, std: Profile, material: Material, radius_mm: float, count: int) -> tuple[Profile, float]:
+    """The rod the die releases, resampled at the standard's arc lengths, and its largest distance
+    from the standard curve there, mm."""
+    released = release(die_curve, material, radius_mm, std.frames[0], count)
+    at_s = np.stack([np.interp(std.s, released.s, released.points[:, j]) for j in range(3)], axis=1)
+    release_max = float(np.linalg.norm(at_s - std.points, axis=1).max())
+    profile = Profile(std.s, at_s, released.frames, np.interp(std.s, released.s, released.k1),
+                      np.interp(std.s, released.s, released.k2))
+    return profile, release_max
 
 
 def best_fit_normal(points: np.ndarray) -> np.ndarray:
@@ -278,5 +299,5 @@ def angle_to_direction_deg(tangents: np.ndarray, direction: np.ndarray) -> np.nd
     return np.degrees(np.arccos(np.clip(np.abs(tangents @ d), 0.0, 1.0)))
 
 
-__all__ = ["DieCurve", "Profile", "compensate", "release", "rmf_profile", "integrate_frame", "fit_curve",
+__all__ = ["DieCurve", "Profile", "compensate", "verify", "release", "rmf_profile", "integrate_frame", "fit_curve",
            "best_fit_normal", "angle_to_direction_deg", "STRAIGHT_RADIUS_MM", "FIT_TOLERANCE_MM"]
