@@ -69,6 +69,10 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
 
     results: dict[str, dict] = {}
     for curve in curves:
+        # the die follows the standard curve as published in standard_rods/<name>.json (6 decimals)
+        curve = StandardCurve(curve.degree, np.array([_f(k) for k in curve.knots]),
+                              np.array([[_f(v) for v in p] for p in curve.control_points]),
+                              (_f(curve.domain[0]), _f(curve.domain[1])), curve.name)
         die = compensate(curve, config.material, 0.5 * diameter_mm, name=curve.name + DIE_SUFFIX)
         press = best_fit_normal(die.die.points) if config.press_direction == "auto" else np.asarray(config.press_direction, float)
         press = press / np.linalg.norm(press)
