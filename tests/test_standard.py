@@ -1,6 +1,5 @@
 """The standard-curve fit's choice of start parameter against the exhaustive search."""
 
-import numpy as np
 import pytest
 
 from prebent_cad import fit_standard_curve
