@@ -1,10 +1,15 @@
 """The `prebent` command line: parsing, progress, exit codes. No geometry here.
 
-Exit status: 0 success; 1 a CAD check failed (everything else was written); 2 bad input.
+Exit status: 0 success; 1 a CAD check failed (everything else was written); 2 bad input
+(or an output folder that cannot be written); 3 a stage after the dissimilarity matrix failed
+(the results computed before it are in OUT, summary.json's failed_stage says which and why);
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM): nothing is written to OUT.
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -15,7 +20,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
 
 from . import __version__
-from .errors import StudyError
+from .errors import StageFailed, StudyError
 
 app = typer.Typer(
     add_completion=False,
@@ -45,6 +50,7 @@ class _RichProgress:
     def start(self, stage: str, total: int) -> None:
         if not self.enabled or total <= 0:
             return
+        _active.append(self)
         self.bar = RichProgress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
                                 TimeElapsedColumn(), console=err, transient=False)
         self.bar.start()
@@ -58,6 +64,32 @@ class _RichProgress:
         if self.bar is not None:
             self.bar.stop()
             self.bar = None
+        if self in _active:
+            _active.remove(self)
+
+
+_active: list[_RichProgress] = []  # bars to stop before an error line is printed
+
+
+def _stop_bars() -> None:
+    """Stop and erase the running bar, so that the error line printed next is seen."""
+    for progress in list(_active):
+        if progress.bar is not None:
+            progress.bar.live.transient = True
+        progress.end()
+
+
+def _cap_jobs(jobs: int) -> int:
+    """--jobs: -1 (all cores) or 1..the cores this process may use; more are capped, with a note."""
+    if jobs == -1:
+        return jobs
+    if jobs < 1:
+        raise StudyError(None, "--jobs", f"must be -1 (all cores) or a positive number of workers, got {jobs}")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if jobs > cores:
+        err.print(f"note: --jobs {jobs} capped at the {cores} cores available", markup=False)
+        return cores
+    return jobs
 
 
 @app.callback()
@@ -87,6 +119,7 @@ def run(
     from .pipeline import run_study
 
     progress = _RichProgress(enabled=not _state["quiet"])
+    jobs = _cap_jobs(jobs)
     result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
                        jobs=jobs, progress=progress)
     s = result.summary
@@ -159,9 +192,32 @@ def report(
 _GLOBAL_FLAGS = ("--quiet", "-q", "--verbose", "-v")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the temporary folder and the workers are cleaned up."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one clear line and exit 2 for bad input; --verbose adds the traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv in (["--version"], ["-V"]):
+        out.print(f"prebent-cad {__version__}", markup=False, highlight=False)
+        return 0
+    import threading
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    try:
+        return _main(argv)
+    finally:
+        if main_thread and previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str]) -> int:
     # The global flags may stand anywhere on the line: move them before the subcommand.
     flags = [a for a in argv if a in _GLOBAL_FLAGS]
     argv = flags + [a for a in argv if a not in _GLOBAL_FLAGS]
@@ -169,14 +225,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = app(args=argv, standalone_mode=False)
         return int(code or 0)
-    except StudyError as exc:
+    except (StudyError, StageFailed) as exc:
+        _stop_bars()
         if verbose:
             traceback.print_exc()
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
-        return 2
+        return 2 if isinstance(exc, StudyError) else 3
     except typer.Exit as exc:
         return exc.exit_code
+    except Terminated:
+        _stop_bars()
+        err.print("terminated (SIGTERM)", markup=False)
+        return 143
     except (typer.Abort, KeyboardInterrupt):
+        _stop_bars()
         err.print("aborted", markup=False)
         return 130
     except typer.TyperException as exc:  # usage errors: print typer's own message

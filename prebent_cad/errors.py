@@ -21,3 +21,24 @@ class StudyError(Exception):
     def __str__(self) -> str:
         parts = [p for p in (self.file, self.field) if p]
         return ": ".join(parts + [self.reason])
+
+
+class StageFailed(Exception):
+    """A stage after the dissimilarity matrix failed for a reason that is not bad input.
+
+    The results computed before it were written to OUT, and summary.json's ``failed_stage``
+    records the stage and the error. The command line prints one line and exits with status 3.
+    """
+
+    def __init__(self, out: str | Path, stage: str, error: str):
+        self.out = str(out)
+        self.stage = stage
+        self.error = error
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        text = (f"the {self.stage} stage failed ({self.error}); the results computed before it are in "
+                f"{self.out} (summary.json: failed_stage)")
+        if self.stage == "report":
+            text += f"; once the cause is fixed, `prebent report {self.out}` rebuilds the page"
+        return text

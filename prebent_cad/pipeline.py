@@ -5,8 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-import shutil
-import tempfile
+import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,9 +16,10 @@ import numpy as np
 from . import __version__
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
-from .errors import StudyError
+from .errors import StageFailed, StudyError
+from .outfolder import TMP_MARK, OutputFolder, file_sha256_map, resolve_out
 from .standard import StandardFit, fit_standard_curve
-from .study import RodEntry, Study, file_sha256, load_study
+from .study import MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
 
 
 class Progress:
@@ -63,10 +63,20 @@ class RunResult:
         return 0 if self.checks_passed else 1
 
 
+#: Largest centre-line CSV read (a rod's centre line at 0.01 mm steps is a few MB).
+MAX_CSV_BYTES = 256 * 2**20
+
+
 def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -> np.ndarray:
-    """Centre points (N, 3) mm from a CSV with header x,y,z (any order of rows)."""
+    """Centre points (N, 3) mm from a CSV with header x,y,z (any order of rows; UTF-8, with or
+    without a byte-order mark). Only a regular file of at most MAX_CSV_BYTES is read."""
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        info = os.stat(path)
+        if not stat.S_ISREG(info.st_mode):
+            raise StudyError(path, field_name, "not a regular file (a FIFO, socket or device)")
+        if info.st_size > MAX_CSV_BYTES:
+            raise StudyError(path, field_name, f"{info.st_size} bytes: larger than a centre line can be ({MAX_CSV_BYTES} bytes)")
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError) as exc:
         raise StudyError(path, field_name, f"cannot read: {exc}") from None
@@ -260,36 +270,112 @@ def _file_list(folder: Path) -> list[str]:
     return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
 
 
-def _move_into_place(tmp: Path, out: Path) -> None:
-    """Move the finished run into OUT. A new OUT is one rename; an existing one (--force) gets
-    the new files, and loses only files its previous run wrote (listed in its summary.json)."""
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    previous: list[str] = []
-    old_summary = out / "summary.json"
-    if old_summary.is_file():
-        try:
-            previous = json.loads(old_summary.read_text(encoding="utf-8")).get("files", [])
-        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-            previous = []
-    new = set(_file_list(tmp))
-    for rel in sorted(new):
-        target = out / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp / rel, target)
-    for rel in previous:
-        stale = out / rel
-        if isinstance(rel, str) and rel not in new and stale.is_file() and out in stale.resolve().parents:
-            stale.unlink()
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
 def check_output_folder(out: Path, force: bool) -> None:
+    """Refuse an OUT that is a file, or an existing non-empty folder without ``force`` (StudyError)."""
+    out = resolve_out(out)
     if out.exists() and not out.is_dir():
         raise StudyError(out, None, "output path exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise StudyError(out, None, "output folder exists; use --force to write into it (files the tool did not write are kept)")
+
+
+def source_date_epoch(study: Study) -> int:
+    """The STEP header time: study.source_date_epoch, else $SOURCE_DATE_EPOCH, else 0 (validated)."""
+    if study.source_date_epoch is not None:
+        return study.source_date_epoch
+    env = os.environ.get("SOURCE_DATE_EPOCH", "0").strip() or "0"
+    try:
+        epoch = int(env)
+    except ValueError:
+        raise StudyError("SOURCE_DATE_EPOCH", None, f"must be an integer Unix time, got {env!r}") from None
+    if not 0 <= epoch <= MAX_SOURCE_DATE_EPOCH:
+        raise StudyError("SOURCE_DATE_EPOCH", None, f"must be between 0 and {MAX_SOURCE_DATE_EPOCH} (year 9999), got {epoch}")
+    return epoch
+
+
+def _check_fit_samples(study: Study, rods: list[RodData]) -> None:
+    """The fit needs more interval points than control points in every rod (checked before the matrix)."""
+    for r in rods:
+        if len(r.interval) <= study.fit.control_points:
+            raise StudyError(study.path, "fit.control_points",
+                             f"{study.fit.control_points} control points need more than that many centre points "
+                             f"inside every rod's evaluation interval; {r.entry.id} has {len(r.interval)}")
+
+
+def _error_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _remove_new_files(tmp: Path, before: set[str]) -> None:
+    """Remove what a failed stage wrote into ``tmp`` (files not in ``before``), then empty folders."""
+    for rel in set(_file_list(tmp)) - before:
+        (tmp / rel).unlink()
+    for d in sorted((p for p in tmp.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        if not any(d.iterdir()):
+            d.rmdir()
+
+
+def _write_cad(tmp: Path, study: Study, fits: dict[int, tuple[str, StandardFit]], epoch: int,
+               progress: Progress) -> dict[str, dict]:
+    from .cad import export_assembly, export_standard_rod
+
+    checks: dict[str, dict] = {}
+    progress.start("CAD", len(fits))
+    curves = []
+    for k, (name, fit) in fits.items():
+        curve = fit.curve
+        curve = type(curve)(curve.degree, curve.knots, curve.control_points, curve.domain, name)
+        curves.append(curve)
+        rep = export_standard_rod(curve, tmp / "standard_rods", diameter_mm=study.rod_diameter_mm,
+                                  step_schema=study.step_schema, epoch=epoch,
+                                  proximal_extension_mm=study.proximal_extension_mm,
+                                  min_bend_radius_mm=study.min_bend_radius_mm)
+        checks[name] = rep.to_dict()
+        progress.advance(1)
+    export_assembly(curves, tmp / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
+                    step_schema=study.step_schema, epoch=epoch)
+    progress.end()
+    return checks
+
+
+def _write_matrix_only(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray) -> dict:
+    """What is complete when the clustering itself failed: centre lines, I_e, the matrix."""
+    ids = [r.entry.id for r in rods]
+    for r in rods:
+        _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
+        _write_points_csv(tmp / "intervals" / f"{r.entry.id}.csv", r.interval)
+    with open(tmp / "dissimilarity.csv", "w", encoding="utf-8") as fh:
+        fh.write("rod_id," + ",".join(ids) + "\n")
+        for i, rid in enumerate(ids):
+            fh.write(rid + "," + ",".join(f"{v:.6f}" for v in matrix[i]) + "\n")
+    return {"tool": "prebent-cad", "version": __version__,
+            "study": {"name": study.name, "file": study.path.name, "sha256": file_sha256(study.path)},
+            "checks_passed": False}
+
+
+def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering | None,
+                   fits: dict[int, tuple[str, StandardFit]], summary: dict | None, failure: dict[str, str],
+                   epoch: int, before: set[str], *, cad: bool) -> dict:
+    """After a stage failed: drop what it half wrote, write what is complete, record the failure."""
+    stage = failure["stage"]
+    try:
+        if stage in ("CAD", "report"):
+            _remove_new_files(tmp, before)
+        elif stage in ("clusters", "outputs"):
+            _remove_new_files(tmp, {TMP_MARK})
+        if stage == "standard curves":
+            fits = {}
+        if clusters is None:
+            summary = _write_matrix_only(tmp, study, rods, matrix)
+        elif summary is None:
+            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, {}, epoch)
+            if stage != "report" and (cad or stage == "standard curves"):
+                summary["checks_passed"] = False  # the checks did not run: nothing is released
+    except OSError as exc:
+        raise StudyError(tmp.parent, None, f"cannot write the output: {exc.strerror or exc}") from None
+    summary["failed_stage"] = failure
+    return summary
 
 
 def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
@@ -297,17 +383,24 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
               cad: bool = True, report: bool = True) -> RunResult:
     """Run the whole method on a study and write OUT.
 
-    Everything is written to a temporary folder beside OUT and moved into place at the end,
-    so a failed run leaves no half-written results. Bad input raises StudyError before
-    anything reaches OUT. The result's ``exit_code`` is 1 when a CAD check failed.
+    Everything is written to a temporary folder beside OUT and moved into place at the end
+    (see :mod:`prebent_cad.outfolder`), so a failed run leaves no half-written results. Bad
+    input raises StudyError before the heavy work and before anything reaches OUT. The
+    result's ``exit_code`` is 1 when a CAD check failed.
+
+    A stage after the dissimilarity matrix (clusters, standard curves, CAD, outputs, report)
+    that fails for another reason keeps the work: OUT gets what was complete, summary.json
+    gets ``failed_stage`` = {"stage", "error"}, and :class:`~prebent_cad.errors.StageFailed`
+    is raised (the command line's exit status 3).
     """
     progress = progress or Progress()
     if not isinstance(study, Study):
         study = load_study(study)
     if tolerance_mm is not None:
         study = study.with_tolerance(tolerance_mm)
-    out = Path(out).absolute()
-    check_output_folder(out, force)
+    epoch = source_date_epoch(study)
+    folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods])
+    tmp = folder.tmp
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -317,65 +410,66 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         timings[name] = now - clock
         clock = now
 
-    rods = load_rods(study, progress, jobs)
-    lap("centre lines")
-    n = len(rods)
-    progress.start("dissimilarity", n * (n - 1) // 2)
-    matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance)
-    progress.end()
-    lap("dissimilarity")
-    ids = [r.entry.id for r in rods]
-    clusters = cluster(matrix, study.tolerance_mm, ids)
-    fits: dict[int, tuple[str, StandardFit]] = {}
-    numbers = [k for k in range(1, clusters.count + 1) if len(clusters.members(k)) >= study.min_cluster_size]
-    progress.start("standard curves", len(numbers))
-    for k in numbers:
-        members = clusters.members(k)
-        fit = fit_standard_curve([rods[i].interval for i in members], study.fit.degree,
-                                 study.fit.control_points, study.fit.knots,
-                                 max_iterations=study.fit.max_iterations)
-        fits[k] = (f"S{k}", fit)
-        progress.advance(1)
-    progress.end()
-    lap("standard curves")
-
-    epoch = study.source_date_epoch
-    if epoch is None:
-        epoch = int(os.environ.get("SOURCE_DATE_EPOCH", "0") or 0)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    failure: dict[str, str] | None = None
     try:
-        checks: dict[str, dict] = {}
-        if cad and fits:
-            from .cad import export_assembly, export_standard_rod
-
-            progress.start("CAD", len(fits))
-            curves = []
-            for k, (name, fit) in fits.items():
-                curve = fit.curve
-                curve = type(curve)(curve.degree, curve.knots, curve.control_points, curve.domain, name)
-                curves.append(curve)
-                rep = export_standard_rod(curve, tmp / "standard_rods", diameter_mm=study.rod_diameter_mm,
-                                          step_schema=study.step_schema, epoch=epoch,
-                                          proximal_extension_mm=study.proximal_extension_mm,
-                                          min_bend_radius_mm=study.min_bend_radius_mm)
-                checks[name] = rep.to_dict()
+        rods = load_rods(study, progress, jobs)
+        _check_fit_samples(study, rods)
+        lap("centre lines")
+        n = len(rods)
+        progress.start("dissimilarity", n * (n - 1) // 2)
+        matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance)
+        progress.end()
+        lap("dissimilarity")
+        ids = [r.entry.id for r in rods]
+        stage, clusters, checks, summary, before = "clusters", None, {}, None, set()
+        fits: dict[int, tuple[str, StandardFit]] = {}
+        try:
+            clusters = cluster(matrix, study.tolerance_mm, ids)
+            stage = "standard curves"
+            numbers = [k for k in range(1, clusters.count + 1) if len(clusters.members(k)) >= study.min_cluster_size]
+            progress.start("standard curves", len(numbers))
+            for k in numbers:
+                members = clusters.members(k)
+                fit = fit_standard_curve([rods[i].interval for i in members], study.fit.degree,
+                                         study.fit.control_points, study.fit.knots,
+                                         max_iterations=study.fit.max_iterations)
+                fits[k] = (f"S{k}", fit)
                 progress.advance(1)
-            export_assembly(curves, tmp / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
-                            step_schema=study.step_schema, epoch=epoch)
             progress.end()
-            lap("CAD")
-        summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
-        if report:
-            from .report import write_report
+            lap("standard curves")
+            stage = "CAD"
+            before = set(_file_list(tmp))
+            if cad and fits:
+                checks = _write_cad(tmp, study, fits, epoch, progress)
+                lap("CAD")
+            stage = "outputs"
+            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
+            stage = "report"
+            before = set(_file_list(tmp))
+            if report:
+                from .report import write_report
 
-            write_report(tmp, summary)
-            lap("report")
-        summary["files"] = sorted(set(_file_list(tmp)) | {"summary.json"})
-        _write_json(tmp / "summary.json", summary)
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                write_report(tmp, summary)
+                lap("report")
+        except StudyError:
+            raise
+        except Exception as exc:
+            progress.end()
+            failure = {"stage": stage, "error": _error_line(exc)}
+            summary = _keep_complete(tmp, study, rods, matrix, clusters, fits, summary, failure, epoch,
+                                     before, cad=cad)
+        try:
+            hashes = file_sha256_map(tmp)
+            hashes.pop(TMP_MARK, None)
+            summary["files"] = sorted(set(hashes) | {"summary.json"})
+            summary["file_sha256"] = hashes
+            _write_json(tmp / "summary.json", summary)
+        except OSError as exc:
+            raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
+        folder.commit()
+    finally:
+        folder.close()
+    if failure is not None:
+        raise StageFailed(folder.given, failure["stage"], failure["error"])
     warnings = [f"{r.entry.id}: {w}" for r in rods for w in r.warnings]
-    return RunResult(out, summary, bool(summary["checks_passed"]), timings, warnings)
+    return RunResult(folder.given, summary, bool(summary["checks_passed"]), timings, warnings)

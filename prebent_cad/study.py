@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
+import re
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +20,16 @@ __all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "file
 
 #: Scale from a study's ``units`` to millimetres.
 UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
+
+#: Rod ids: they name files, CSV columns and figure labels. A letter, digit or underscore,
+#: then up to 63 more of those or ``.``, ``+``, ``-`` (no spaces, commas, ``$``, path separators).
+SAFE_ID = re.compile(r"\w[\w.+-]{0,63}")
+
+#: Most control points of a standard curve (the method uses 5).
+MAX_CONTROL_POINTS = 50
+
+#: Latest STEP header time accepted: 9999-12-31T23:59:59 UTC.
+MAX_SOURCE_DATE_EPOCH = 253402300799
 
 #: Highest threshold that makes sense: metal is clipped at 3071 HU in 12-bit CT.
 MAX_CT_THRESHOLD_HU = 3071.0
@@ -142,6 +155,24 @@ def _unknown(table: dict, allowed: set[str], file: Path, where: str) -> None:
                          f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
+def _source_path(file: Path, name: str, rel: str, kind: str) -> Path:
+    """The absolute path of a rod's file: a regular file (a folder for a DICOM series), not a
+    FIFO or device, which would block or never end."""
+    try:
+        source = (file.parent / rel).resolve(strict=True)
+        mode = os.stat(source).st_mode
+    except FileNotFoundError:
+        raise StudyError(file, name, f"file not found: {file.parent / rel}") from None
+    except (OSError, RuntimeError) as exc:  # a symbolic link loop, a permission
+        raise StudyError(file, name, f"cannot open {file.parent / rel}: {getattr(exc, 'strerror', None) or exc}") from None
+    if stat.S_ISDIR(mode) and kind == "ct":
+        return source
+    if not stat.S_ISREG(mode):
+        what = "a folder" if stat.S_ISDIR(mode) else "not a regular file (a FIFO, socket or device)"
+        raise StudyError(file, name, f"{source} is {what}")
+    return source
+
+
 def load_study(path: str | Path) -> Study:
     """Read and validate a study.
 
@@ -163,7 +194,7 @@ def load_study(path: str | Path) -> Study:
     if not file.is_file():
         raise StudyError(file, None, "study file not found")
     try:
-        data = tomllib.loads(file.read_text(encoding="utf-8"))
+        data = tomllib.loads(file.read_text(encoding="utf-8-sig"))  # a byte-order mark is fine
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(file, None, f"TOML syntax error: {exc}") from None
     except UnicodeDecodeError:
@@ -209,8 +240,9 @@ def load_study(path: str | Path) -> Study:
     if step_schema not in ("AP242", "AP214"):
         raise StudyError(file, "study.step_schema", f"must be 'AP242' or 'AP214', got {step_schema!r}")
     source_date_epoch = _get(st, "source_date_epoch", int, None, file, "study.source_date_epoch")
-    if source_date_epoch is not None and source_date_epoch < 0:
-        raise StudyError(file, "study.source_date_epoch", "must be a non-negative Unix time")
+    if source_date_epoch is not None and not 0 <= source_date_epoch <= MAX_SOURCE_DATE_EPOCH:
+        raise StudyError(file, "study.source_date_epoch",
+                         f"must be a Unix time between 0 and {MAX_SOURCE_DATE_EPOCH} (year 9999), got {source_date_epoch}")
 
     fit_table = data.get("fit", {})
     if not isinstance(fit_table, dict):
@@ -220,8 +252,9 @@ def load_study(path: str | Path) -> Study:
     if not 1 <= degree <= 5:
         raise StudyError(file, "fit.degree", f"must be between 1 and 5, got {degree}")
     control_points = _get(fit_table, "control_points", int, 5, file, "fit.control_points")
-    if control_points <= degree:
-        raise StudyError(file, "fit.control_points", f"must exceed the degree ({degree}), got {control_points}")
+    if not degree < control_points <= MAX_CONTROL_POINTS:
+        raise StudyError(file, "fit.control_points",
+                         f"must exceed the degree ({degree}) and be at most {MAX_CONTROL_POINTS}, got {control_points}")
     knots = _get(fit_table, "knots", str, "uniform", file, "fit.knots")
     if knots not in ("uniform", "clamped"):
         raise StudyError(file, "fit.knots", f"must be 'uniform' or 'clamped', got {knots!r}")
@@ -242,8 +275,9 @@ def load_study(path: str | Path) -> Study:
         rod_id = rod.get("id")
         if not isinstance(rod_id, str) or not rod_id.strip():
             raise StudyError(file, f"{where}.id", "missing or empty")
-        if any(c in rod_id for c in '/\\:*?"<>|') or rod_id.startswith("."):
-            raise StudyError(file, f"{where}.id", f"{rod_id!r} cannot be used as a file name")
+        if not SAFE_ID.fullmatch(rod_id):
+            raise StudyError(file, f"{where}.id", f"{rod_id!r}: an id is 1 to 64 letters, digits, '_', '.', '+' or '-', "
+                             "starting with a letter, digit or '_'")
         where = f"rods[id={rod_id}]"
         if rod_id in seen:
             raise StudyError(file, f"{where}.id", f"duplicate id (also rods[{seen[rod_id]}])")
@@ -256,9 +290,7 @@ def load_study(path: str | Path) -> Study:
             raise StudyError(file, where, f"needs exactly one of {', '.join(_SOURCE_KEYS)}, got {len(given) or 'none'}")
         kind = given[0]
         rel = _get(rod, kind, str, None, file, f"{where}.{kind}")
-        source = (file.parent / rel).resolve()
-        if not source.exists():
-            raise StudyError(file, f"{where}.{kind}", f"file not found: {source}")
+        source = _source_path(file, f"{where}.{kind}", rel, kind)
         component = _get(rod, "component", int, None, file, f"{where}.component")
         if component is not None:
             if kind == "centreline":

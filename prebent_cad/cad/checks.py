@@ -13,7 +13,8 @@ A rod is released only when every check passes. The checks, in report order:
 ``mesh_manifold``      manifold3d: the merged tessellation is a manifold of genus 0
 ``mesh_overlap``       manifold3d: segments' volumes sum to their union's (no overlap)
 
-Checks that need the centre curve are reported as skipped (``passed=None``) when it is unknown.
+Checks that need the centre curve are reported as skipped (``passed=None``) when it is unknown;
+a skipped check fails the report (a validity gate passes only what it checked).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class Check:
 
 @dataclass(frozen=True)
 class CheckReport:
-    """The checks of one rod, in a fixed order. ``passed``: no check failed (skipped ones do not fail).
+    """The checks of one rod, in a fixed order. ``passed``: every check ran and passed (a
+    check that could not run, ``passed=None``, fails the report: it checked nothing).
 
     ``min_bend_radius_mm`` / ``min_bend_position_mm``: smallest radius of curvature of the centre
     curve and its arc-length position from the sacral end (None without a curve).
@@ -72,11 +74,12 @@ class CheckReport:
 
     @property
     def passed(self) -> bool:
-        return all(c.passed is not False for c in self.checks)
+        return all(c.passed is True for c in self.checks)
 
     @property
     def failures(self) -> list[Check]:
-        return [c for c in self.checks if c.passed is False]
+        """Checks that failed or could not run."""
+        return [c for c in self.checks if c.passed is not True]
 
     def summary(self) -> str:
         """One line: ``S1: pass`` or ``S1: FAIL curvature, self_intersection``."""

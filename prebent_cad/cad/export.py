@@ -214,16 +214,61 @@ def _centre_from_step(shapes: list, names: list[str], file: Path, diameter_mm: f
     return Centre(curve, extension, diameter_mm)
 
 
+#: Highest B-spline degree accepted in a standard rod's JSON.
+MAX_JSON_DEGREE = 10
+
+
+def _positive_option(name: str, value: float | None) -> None:
+    if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise StudyError(None, name, f"must be a positive number of millimetres, got {value!r}")
+
+
+def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
+    """The fields of a standard rod JSON that `prebent check` uses, each named with the file."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StudyError(path, None, f"not a readable JSON file: {exc}") from None
+    if not isinstance(data, dict):
+        raise StudyError(path, None, "must hold a JSON object")
+
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    degree = data.get("degree")
+    if not (isinstance(degree, int) and not isinstance(degree, bool) and 1 <= degree <= MAX_JSON_DEGREE):
+        raise StudyError(path, "degree", f"must be an integer from 1 to {MAX_JSON_DEGREE}, got {degree!r}")
+    for key in ("knots", "control_points"):
+        if not isinstance(data.get(key), list):
+            raise StudyError(path, key, "missing or not a list")
+    if "domain" in data and not (isinstance(data["domain"], list) and len(data["domain"]) == 2
+                                 and all(number(v) for v in data["domain"])):
+        raise StudyError(path, "domain", f"must be two numbers [t0, t1], got {data['domain']!r}")
+    if diameter_mm is None and not (number(data.get("rod_diameter_mm")) and data["rod_diameter_mm"] > 0):
+        raise StudyError(path, "rod_diameter_mm", f"must be a positive number (or give --diameter), got {data.get('rod_diameter_mm')!r}")
+    if not isinstance(data.get("name", ""), str):
+        raise StudyError(path, "name", "must be a string")
+
+
 def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
-    standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``."""
+    standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
+
+    A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
+    may save it) is reported as skipped, and a skipped check fails the report.
+    """
     from .checks import cap_diameter_mm
 
+    _positive_option("--diameter", diameter_mm)
+    _positive_option("--min-bend-radius", min_bend_radius_mm)
     path = Path(path)
     if not path.exists():
         raise StudyError(path, None, "file not found")
+    if not path.is_file():
+        raise StudyError(path, None, "not a regular file")
     suffix = path.suffix.lower()
     if suffix == ".json":
+        _check_rod_json(path, diameter_mm)
         rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))
         return check_rod(rod, min_bend_radius_mm=min_bend_radius_mm)
     if suffix not in (".step", ".stp"):
@@ -244,6 +289,24 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     return run_checks(name, shape, centre, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
 
 
+class _stdout_to_stderr:
+    """Send file descriptor 1 to stderr for a while: the kernel prints its messages (such as
+    ``**** ERR StepFile``) on stdout, where they would corrupt ``--json`` output."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self.saved = os.dup(1)
+        os.dup2(2, 1)
+
+    def __exit__(self, *exc):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)  # the C library's buffered stdout goes to stderr too
+        os.dup2(self.saved, 1)
+        os.close(self.saved)
+        return False
+
+
 def _json_extension(path: Path) -> float:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -258,9 +321,11 @@ def _json_extension(path: Path) -> float:
 def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> int:
     """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout.
 
-    Returns 0 when every check passes, 1 when one fails. ``StudyError`` propagates (exit 2).
+    Returns 0 when every check passes, 1 when one fails or could not run. ``StudyError``
+    propagates (exit 2). The kernel's own messages go to stderr, never into the report.
     """
-    report = check_path(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
+    with _stdout_to_stderr():
+        report = check_path(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
     if as_json:
         sys.stdout.write(report.to_json() + "\n")
     else:

@@ -458,6 +458,9 @@ def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, 
         status = writer.Write(tmp)
         if status != IFSelect_ReturnStatus.IFSelect_RetDone:
             raise RuntimeError(f"STEP write failed: {status}")
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes it 0600
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

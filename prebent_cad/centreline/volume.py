@@ -79,6 +79,48 @@ def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     return [files[i] for i in order]
 
 
+def _check_nifti_size(path: Path, field: str | None) -> None:
+    """Refuse a NIfTI file (``.nii``, ``.nii.gz``) that holds fewer voxel bytes than its header
+    announces: SimpleITK would fill the missing voxels with zeros, silently."""
+    name = path.name.lower()
+    if not (name.endswith(".nii") or name.endswith(".nii.gz")):
+        return
+    import gzip
+    import zlib
+
+    opener = gzip.open if name.endswith(".gz") else open
+    try:
+        with opener(path, "rb") as fh:
+            header = fh.read(540)
+            size = len(header)
+            if len(header) < 348:
+                raise StudyError(path, field, f"truncated NIfTI file: {len(header)} bytes, shorter than its header")
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                size += len(block)
+    except (EOFError, OSError, zlib.error) as exc:
+        raise StudyError(path, field, f"truncated or corrupt NIfTI file: {exc}") from None
+    for order in "<>":
+        if np.frombuffer(header, f"{order}i4", 1, 0)[0] == 348:  # NIfTI-1
+            dims = np.frombuffer(header, f"{order}i2", 8, 40).astype(np.int64)
+            bitpix = int(np.frombuffer(header, f"{order}i2", 1, 72)[0])
+            offset = int(np.frombuffer(header, f"{order}f4", 1, 108)[0])
+            break
+        if np.frombuffer(header, f"{order}i4", 1, 0)[0] == 540:  # NIfTI-2
+            dims = np.frombuffer(header, f"{order}i8", 8, 16)
+            bitpix = int(np.frombuffer(header, f"{order}i2", 1, 14)[0])
+            offset = int(np.frombuffer(header, f"{order}i8", 1, 168)[0])
+            break
+    else:
+        return  # not a NIfTI header: SimpleITK reports it
+    ndim = int(dims[0])
+    if not 1 <= ndim <= 7 or np.any(dims[1:ndim + 1] < 1) or bitpix <= 0:
+        raise StudyError(path, field, "NIfTI header with an invalid image size")
+    expected = max(offset, 348) + int(np.prod(dims[1:ndim + 1])) * bitpix // 8
+    if size < expected:
+        raise StudyError(path, field, f"truncated NIfTI file: {size} bytes, its header needs {expected} "
+                         f"({100 * size / expected:.0f} %)")
+
+
 def read_volume(path: str | Path, *, field: str | None = None) -> sitk.Image:
     """Read a CT volume in Hounsfield units.
 
@@ -107,10 +149,14 @@ def read_volume(path: str | Path, *, field: str | None = None) -> sitk.Image:
             reader.SetOutputPixelType(sitk.sitkFloat32)
             image = reader.Execute()
         else:
+            if not path.is_file():
+                raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+            _check_nifti_size(path, field)
             image = sitk.ReadImage(str(path), sitk.sitkFloat32)
     except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"
-        raise StudyError(path, field, f"cannot read CT volume: {first}") from None
+        lines = [l.strip() for l in str(exc).strip().splitlines() if l.strip()] or ["unknown error"]
+        telling = [l for l in lines if any(w in l for w in ("expected", "completely", "ideal", "actual"))]
+        raise StudyError(path, field, f"cannot read CT volume (truncated or corrupt?): {' '.join(telling) or lines[-1]}") from None
     finally:
         sitk.ProcessObject.SetGlobalWarningDisplay(warn)
     if image.GetDimension() != 3:

@@ -11,11 +11,13 @@ are PNG files under figures/ referenced relatively. Same OUT in, byte-identical 
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 from . import figures, html
+from ..errors import StudyError
 from .inputs import ReportInputs, curvature_profile, load_inputs, read_mesh, read_summary
 
 __all__ = ["write_report", "rebuild_report"]
@@ -55,22 +57,44 @@ def rebuild_report(out_dir: Path) -> Path:
     """
     out_dir = Path(out_dir)
     summary = read_summary(out_dir)
+    _refuse_links(out_dir, summary)
     files = summary.get("files")
     listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
     before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
     page, written = _write(out_dir, summary)
     after = set(written)
+    hashes = summary.get("file_sha256")
+    hashes = {k: v for k, v in hashes.items() if isinstance(k, str)} if isinstance(hashes, dict) else None
     for rel in sorted(before - after):
         stale = out_dir / rel
-        if stale.is_file() and out_dir.resolve() in stale.resolve().parents:
+        if (stale.is_file() and not stale.is_symlink() and out_dir.resolve() in stale.resolve().parents
+                and hashes is not None and hashes.get(rel) == _sha256(stale)):
             stale.unlink()
+    new = dict(summary)
     if isinstance(files, list):
-        new = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
-        if new != files:
-            summary["files"] = new
-            (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n",
-                                                  encoding="utf-8")
+        new["files"] = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
+    if hashes is not None:
+        kept = {k: v for k, v in hashes.items() if not k.startswith(FIGURES + "/") and k != REPORT}
+        new["file_sha256"] = {**kept, **{rel: _sha256(out_dir / rel) for rel in sorted(after | {REPORT})}}
+    if isinstance(new.get("failed_stage"), dict) and new["failed_stage"].get("stage") == "report":
+        del new["failed_stage"]  # the page now exists
+    if new != summary:
+        (out_dir / "summary.json").write_text(json.dumps(new, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return page
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _refuse_links(out_dir: Path, summary: dict) -> None:
+    """Every file the rebuild writes stays inside OUT: no symbolic link on the way to one."""
+    names = [REPORT, "summary.json", FIGURES]
+    names += [f"{FIGURES}/{n}" for n in ("planarity.png", "dendrogram.png", "dissimilarity.png", "rods_vs_tolerance.png")]
+    names += [f"{FIGURES}/{name}_{kind}.png" for name in summary["standard_rods"] for kind in ("views", "curvature")]
+    for rel in names:
+        if (out_dir / rel).is_symlink():
+            raise StudyError(out_dir / rel, None, "is a symbolic link; the report writes only inside OUT")
 
 
 def _rel(out_dir: Path, path: Path) -> str:

@@ -13,6 +13,7 @@ import numpy as np
 from ..bspline import StandardCurve
 from ..curves import planarity
 from ..errors import StudyError
+from ..study import SAFE_ID
 
 
 def read_summary(out_dir: Path) -> dict[str, Any]:
@@ -44,11 +45,61 @@ def check_summary(summary: Any, path: Path) -> None:
     if not isinstance(summary["parameters"].get("tolerance_mm"), (int, float)):
         raise StudyError(path, "parameters.tolerance_mm", "missing or not a number")
     for i, c in enumerate(summary["clusters"]):
-        if not (isinstance(c, dict) and isinstance(c.get("members"), list) and isinstance(c.get("cluster"), int)):
+        if not (isinstance(c, dict) and isinstance(c.get("members"), list) and _is_int(c.get("cluster"))):
             raise StudyError(path, f"clusters[{i}]", "needs an integer 'cluster' and a 'members' list")
+        if not all(isinstance(m, str) for m in c["members"]) or not isinstance(c.get("standard_rod"), (str, type(None))):
+            raise StudyError(path, f"clusters[{i}]", "'members' must be rod ids and 'standard_rod' a name or null")
+    params = summary["parameters"]
+    for key in ("tolerance_mm", "rod_diameter_mm", "min_bend_radius_mm", "min_cluster_size"):
+        if key in params and not (params[key] is None or _is_number(params[key])):
+            raise StudyError(path, f"parameters.{key}", "must be a number")
+    for key in ("name", "file"):
+        if not isinstance(summary["study"].get(key, ""), str):
+            raise StudyError(path, f"study.{key}", "must be a string")
+    for rid, rod in summary["rods"].items():
+        where = f"rods.{rid}"
+        if not SAFE_ID.fullmatch(rid):
+            raise StudyError(path, "rods", f"{rid!r} is not a rod id the tool writes")
+        if not isinstance(rod, dict) or not _is_int(rod.get("cluster")):
+            raise StudyError(path, f"{where}.cluster", "missing or not an integer")
+        for key in ("patient", "side"):
+            if not isinstance(rod.get(key, ""), str):
+                raise StudyError(path, f"{where}.{key}", "must be a string")
+        for key in ("interval_length_mm", "chord_mm", "interval_points"):
+            if not (rod.get(key) is None or _is_number(rod.get(key))):
+                raise StudyError(path, f"{where}.{key}", "must be a number")
+        if not isinstance(rod.get("warnings", []), list):
+            raise StudyError(path, f"{where}.warnings", "must be a list")
+        flat = rod.get("planarity_mm", {})
+        if not isinstance(flat, dict) or not all(v is None or _is_number(v) for v in flat.values()):
+            raise StudyError(path, f"{where}.planarity_mm", "must be an object of numbers")
+    for i, row in enumerate(summary["rods_vs_tolerance"]):
+        if not (isinstance(row, dict) and all(_is_number(row.get(k)) for k in ("tolerance_mm", "clusters", "standard_rods"))):
+            raise StudyError(path, f"rods_vs_tolerance[{i}]", "needs numbers tolerance_mm, clusters, standard_rods")
     for name, rod in summary["standard_rods"].items():
+        if not SAFE_ID.fullmatch(name):
+            raise StudyError(path, "standard_rods", f"{name!r} is not a standard rod name the tool writes")
+        where = f"standard_rods.{name}"
         if not isinstance(rod, dict) or not isinstance(rod.get("members_fit"), dict):
-            raise StudyError(path, f"standard_rods.{name}.members_fit", "missing or not an object")
+            raise StudyError(path, f"{where}.members_fit", "missing or not an object")
+        if not isinstance(rod.get("members", []), list) or not all(isinstance(m, str) and SAFE_ID.fullmatch(m) for m in rod.get("members", [])):
+            raise StudyError(path, f"{where}.members", "must be a list of rod ids")
+        if not _is_int(rod.get("cluster", 1)):
+            raise StudyError(path, f"{where}.cluster", "must be an integer")
+        for key in ("length_mm", "fit_rms_mm", "fit_iterations"):
+            if not (rod.get(key) is None or _is_number(rod.get(key))):
+                raise StudyError(path, f"{where}.{key}", "must be a number")
+        for rid, m in rod["members_fit"].items():
+            if not (isinstance(m, dict) and all(m.get(k) is None or _is_number(m.get(k)) for k in ("rms_mm", "max_mm"))):
+                raise StudyError(path, f"{where}.members_fit.{rid}", "needs numbers rms_mm and max_mm")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def read_points(path: Path) -> np.ndarray:
