@@ -197,6 +197,7 @@ class Terminated(KeyboardInterrupt):
 
 
 def _terminate(signum, frame) -> None:
+    _state["terminated"] = True  # a library may re-raise the interrupt as another type
     raise Terminated()
 
 
@@ -233,14 +234,8 @@ def _main(argv: list[str]) -> int:
         return 2 if isinstance(exc, StudyError) else 3
     except typer.Exit as exc:
         return exc.exit_code
-    except Terminated:
-        _stop_bars()
-        err.print("terminated (SIGTERM)", markup=False)
-        return 143
     except (typer.Abort, KeyboardInterrupt):
-        _stop_bars()
-        err.print("aborted", markup=False)
-        return 130
+        return _interrupted()
     except typer.TyperException as exc:  # usage errors: print typer's own message
         show = getattr(exc, "show", None)
         if show:
@@ -248,6 +243,19 @@ def _main(argv: list[str]) -> int:
         else:
             err.print(f"error: {exc}", markup=False)
         return int(getattr(exc, "exit_code", 2) or 2)
+    except Exception as exc:
+        interrupt = exc.__context__
+        if not isinstance(interrupt, KeyboardInterrupt):
+            raise
+        return _interrupted()  # Ctrl-C or SIGTERM while a library was starting its workers
+
+
+def _interrupted() -> int:
+    """Ctrl-C (exit 130) or SIGTERM (exit 143): the bar stopped, one line."""
+    _stop_bars()
+    terminated = _state.pop("terminated", False)
+    err.print("terminated (SIGTERM)" if terminated else "aborted", markup=False)
+    return 143 if terminated else 130
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -74,7 +73,6 @@ def failed_report_run(tmp_path_factory):
     mask = os.umask(0o022)
     try:
         import io
-        from contextlib import redirect_stderr
 
         from prebent_cad import cli
 
@@ -149,6 +147,8 @@ def test_sigterm_removes_the_temporary_folder_and_the_workers(tmp_path):
     while time.time() < deadline and proc.poll() is None:
         children = psutil.Process(proc.pid).children(recursive=True)
         if list(tmp_path.glob(".out.prebent-tmp-*")) and len(children) >= 2:
+            time.sleep(3)  # the workers are running the dissimilarity matrix
+            children = psutil.Process(proc.pid).children(recursive=True)
             break
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be terminated"

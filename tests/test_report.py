@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shutil
@@ -114,6 +115,7 @@ def test_rebuild_removes_only_its_stale_figures(demo, tmp_path):
     shutil.copytree(demo.out, out)
     summary = json.loads((out / "summary.json").read_text())
     summary["files"].append("figures/S9_views.png")
+    summary["file_sha256"]["figures/S9_views.png"] = hashlib.sha256(b"old").hexdigest()  # as the tool records it
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     (out / "figures" / "S9_views.png").write_bytes(b"old")
     (out / "figures" / "mine.png").write_bytes(b"user's")
