@@ -225,6 +225,8 @@ def _main(argv: list[str]) -> int:
     verbose = "--verbose" in argv or "-v" in argv
     try:
         code = app(args=argv, standalone_mode=False)
+        if code == 130:  # typer turns Ctrl-C (and our SIGTERM) into a returned 130
+            return _interrupted()
         return int(code or 0)
     except (StudyError, StageFailed) as exc:
         _stop_bars()
