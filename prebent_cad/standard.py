@@ -37,7 +37,7 @@ class StandardFit:
 
 def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_points: int = 5,
                        knots: KnotMode = "uniform", *, max_iterations: int = 200,
-                       rel_tolerance: float = 1e-6) -> StandardFit:
+                       rel_tolerance: float = 1e-6, weights: Sequence[float] | None = None) -> StandardFit:
     """Standard curve of a cluster of rods.
 
     Parameters
@@ -59,6 +59,9 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     squares on a grid (:func:`_start_parameters`), the far end is free, and the domain is cut
     where the members' points end. The knots stay the method's; only ``domain`` moves inside
     [t_n, t_(m-n)].
+
+    ``weights`` (one positive number per member, default 1) weight the members in the fit:
+    a member is resampled every 1 mm / weight, so it counts by its length times its weight.
     """
     if len(curves) < 1:
         raise ValueError("a cluster needs at least one curve")
@@ -69,7 +72,8 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     # x -> R (x - p1) + p1_reference: start points coincident, rotated about them
     aligned = [(c - c[0]) @ r.T + target.start for c, r in zip(curves, rotations)]
     aligned[reference] = curves[reference]
-    samples = [resample(c, FIT_STEP_MM) for c in aligned]
+    weights = np.ones(len(curves)) if weights is None else np.asarray(weights, dtype=float)
+    samples = [resample(c, FIT_STEP_MM / w) for c, w in zip(aligned, weights)]
     points = np.concatenate(samples)
     starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
     fits = [fit_bspline(points, degree=degree, control_points=control_points, knots=knots,

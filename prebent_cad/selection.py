@@ -1,0 +1,514 @@
+"""The two selections (linkage, cover): which rods get which standard rod, and how sure we are.
+
+Everything here works on the dissimilarity matrix (n, n) of D_rms mm and on fitted standard
+curves, with rods named by their index 0..n-1 in the study. A rod is *within* a standard
+curve when its start-anchored D_rms to it (the rod's I_e re-aligned onto the curve, as in
+``dissimilarity.csv``) is at most the tolerance, and, when ``max_deviation_mm`` is given,
+its largest point distance after that alignment is at most ``max_deviation_mm``.
+
+* ``linkage``: the method's complete linkage cut at the tolerance (every pair of a cluster
+  within it); one standard curve per cluster of at least ``min_group_size`` rods.
+* ``cover``: the fewest standard curves that hold every rod within the tolerance of its own
+  curve: an exact minimum set cover with the rods as candidate centres (:func:`set_cover`,
+  ``scipy.optimize.milp``), one curve fitted per group, members beyond it pulled in by a
+  weighted refit (:meth:`CurveFitter.fit`, Lawson-like), moved to another curve, or kept apart
+  from their centre when the cover is solved again; then curves are dropped where the others
+  can take their members (:func:`select_cover`).
+
+Fitting is the slow part (seconds per group), so fits go through a :class:`CurveFitter` that
+caches them by (members, weights): a leave-one-out rerun refits only the groups that change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.sparse import coo_array
+from scipy.stats import binomtest
+
+from .clustering import cluster
+from .registration import PreparedCurve, align_prepared, prepare_curve
+from .standard import StandardFit, fit_standard_curve
+
+Method = Literal["linkage", "cover"]
+METHODS: tuple[str, ...] = ("linkage", "cover")
+
+#: Points sampled on a standard curve to make it a target polyline (resampled every 0.5 mm).
+CURVE_SAMPLES = 2001
+#: Rounds of the weighted refit of one group; weights are capped at ``_MAX_WEIGHT``.
+LAWSON_ROUNDS = 3
+_MAX_WEIGHT = 8.0
+#: Rounds of "solve the cover, fit, repair" before the members still beyond are left uncovered.
+_COVER_ROUNDS = 6
+
+
+# ---------------------------------------------------------------------------------------
+# D to a standard curve
+
+
+def curve_target(curve_points: np.ndarray) -> PreparedCurve:
+    """A standard curve sampled densely, (M, 3) mm from its start point, as an alignment target."""
+    return prepare_curve(np.asarray(curve_points, dtype=float))
+
+
+def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start-anchored D of rods to one standard curve.
+
+    Parameters
+    ----------
+    curve_points : (M, 3) mm, the standard curve sampled from its start point (any frame).
+    rods : prepared I_e of the rods (:func:`prebent_cad.registration.prepare_curve`), the
+        sources: each is moved so its start point lies on the curve's and rotated about it.
+
+    Returns
+    -------
+    rms_mm : (J,) D_rms of each rod.
+    max_mm : (J,) the largest point distance after the alignment.
+    rotations : (J, 3, 3); x -> R (x - rod start) + curve start places the rod on the curve.
+    """
+    if not len(rods):
+        return np.zeros(0), np.zeros(0), np.zeros((0, 3, 3))
+    rotations, rms, largest = align_prepared(curve_target(curve_points), list(rods))
+    return rms, largest, rotations
+
+
+# ---------------------------------------------------------------------------------------
+# Fitting with a cache
+
+
+@dataclass(frozen=True)
+class FittedGroup:
+    """A group's standard curve and every rod's D to it."""
+
+    members: tuple[int, ...]
+    weights: tuple[float, ...]  #: fit weight of each member (1 = counted by its length)
+    fit: StandardFit
+    d_rms_mm: np.ndarray  #: (n,) D_rms of every rod of the study to this curve
+    d_max_mm: np.ndarray  #: (n,) largest point distance of every rod after that alignment
+
+
+@dataclass
+class CurveFitter:
+    """Fits standard curves of groups of a study's rods and measures D to them, with a cache.
+
+    ``intervals`` are the rods' I_e (N_i, 3) mm; ``fit_options`` go to
+    :func:`prebent_cad.standard.fit_standard_curve`. ``fits`` counts the fits actually run.
+    """
+
+    intervals: Sequence[np.ndarray]
+    tolerance_mm: float
+    max_deviation_mm: float | None = None
+    fit_options: dict = field(default_factory=dict)
+    fits: int = 0
+    _prepared: list[PreparedCurve] = field(default_factory=list, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self._prepared = [prepare_curve(c) for c in self.intervals]
+
+    @property
+    def prepared(self) -> list[PreparedCurve]:
+        return self._prepared
+
+    def within(self, group: FittedGroup, rods: Sequence[int]) -> np.ndarray:
+        """(len(rods),) bool: each rod within the tolerance (and max deviation) of the group's curve."""
+        rods = np.asarray(rods, dtype=int)
+        ok = group.d_rms_mm[rods] <= self.tolerance_mm
+        if self.max_deviation_mm is not None:
+            ok &= group.d_max_mm[rods] <= self.max_deviation_mm
+        return ok
+
+    def fit_once(self, members: Sequence[int], weights: Sequence[float] | None = None) -> FittedGroup:
+        """One least-squares fit of the members (weights default to 1), cached."""
+        members = tuple(int(i) for i in members)
+        weights = tuple(1.0 for _ in members) if weights is None else tuple(float(w) for w in weights)
+        key = (members, weights)
+        if key not in self._cache:
+            fit = fit_standard_curve([self.intervals[i] for i in members], weights=weights, **self.fit_options)
+            rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared)
+            self._cache[key] = FittedGroup(members, weights, fit, rms, largest)
+            self.fits += 1
+        return self._cache[key]
+
+    def fit(self, members: Sequence[int], *, weighted: bool = True) -> FittedGroup:
+        """The group's curve; members beyond the tolerance pulled in by a weighted refit.
+
+        As in Lawson's iteration towards a minimax fit, the weight of each member beyond the
+        tolerance is multiplied by 2 D / tolerance (capped at 8) and the curve refitted, for
+        at most ``LAWSON_ROUNDS`` rounds; the fit with the fewest members beyond (then the
+        smallest worst D) is kept. ``weighted=False``: the plain fit only (linkage).
+        """
+        members = tuple(sorted(int(i) for i in members))
+        best = group = self.fit_once(members)
+        if not weighted:
+            return group
+        weights = np.ones(len(members))
+        for _ in range(LAWSON_ROUNDS):
+            beyond = ~self.within(group, members)
+            if not beyond.any():
+                break
+            d = group.d_rms_mm[list(members)]
+            weights[beyond] *= np.maximum(2.0 * d[beyond] / self.tolerance_mm, 1.5)
+            weights = np.minimum(weights, _MAX_WEIGHT)
+            group = self.fit_once(members, np.round(weights, 3))
+            if _badness(self, group) < _badness(self, best):
+                best = group
+        return best
+
+
+def _badness(fitter: CurveFitter, group: FittedGroup) -> tuple[int, float]:
+    m = list(group.members)
+    return int(np.sum(~fitter.within(group, m))), float(np.max(group.d_rms_mm[m]))
+
+
+# ---------------------------------------------------------------------------------------
+# Set cover and lower bound
+
+
+@dataclass(frozen=True)
+class Cover:
+    """An exact minimum set cover with rods as centres."""
+
+    centres: tuple[int, ...]  #: chosen centre rods, ascending
+    assignment: dict[int, int]  #: rod -> its centre (centres map to themselves)
+    unassigned: tuple[int, ...]  #: rods in no group of at least ``min_group_size`` within the tolerance
+    total_d_mm: float  #: sum of the members' D to their centres (the tie-break)
+
+
+def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 1,
+              rods: Sequence[int] | None = None, forbidden: set[tuple[int, int]] | frozenset = frozenset(),
+              tie_break: bool = True) -> Cover:
+    """Exact minimum set cover of rods by rods, on the dissimilarity matrix.
+
+    Parameters
+    ----------
+    matrix : (n, n) D_rms mm, symmetric.
+    tolerance_mm : a rod may belong to a centre's group when their D is at most this.
+    min_group_size : a group (its centre included) holds at least this many rods; rods that
+        can be in no such group stay unassigned and cost nothing.
+    rods : the rods to cover (default all); the others are ignored.
+    forbidden : (rod, centre) pairs that may not be assigned.
+    tie_break : among the covers with the fewest centres, take the one with the smallest sum
+        of the members' D to their centres (each rod then belongs to its nearest chosen centre
+        unless a group's minimum size needs it elsewhere).
+
+    Solved with ``scipy.optimize.milp`` (HiGHS) in two stages: first the most rods covered,
+    then the fewest centres (one objective, weighted lexicographically), then the smallest
+    sum of D at that optimum.
+    """
+    rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
+    r = len(rods)
+    if r == 0:
+        return Cover((), {}, (), 0.0)
+    sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
+    pairs = [(a, b) for a in range(r) for b in range(r)
+             if a != b and sub[a, b] <= tolerance_mm and (rods[a], rods[b]) not in forbidden]
+    # variables: x_b (centre) r, u_a (unassigned) r, y_ab (a in b's group) len(pairs)
+    nv = 2 * r + len(pairs)
+    rows, cols, vals, lo, hi = [], [], [], [], []
+
+    def constraint(entries: list[tuple[int, float]], low: float, high: float) -> None:
+        k = len(lo)
+        for col, val in entries:
+            rows.append(k), cols.append(col), vals.append(val)
+        lo.append(low), hi.append(high)
+
+    member_of: dict[int, list[tuple[int, float]]] = {a: [(a, 1.0), (r + a, 1.0)] for a in range(r)}
+    group_of: dict[int, list[tuple[int, float]]] = {b: [(b, -(min_group_size - 1.0))] for b in range(r)}
+    for p, (a, b) in enumerate(pairs):
+        member_of[a].append((2 * r + p, 1.0))
+        group_of[b].append((2 * r + p, 1.0))
+        constraint([(2 * r + p, 1.0), (b, -1.0)], -np.inf, 0.0)  # y_ab <= x_b
+    for a in range(r):
+        constraint(member_of[a], 1.0, 1.0)  # a is a centre, a member, or unassigned
+        if min_group_size > 1:
+            constraint(group_of[a], 0.0, np.inf)  # sum_a y_ab >= (m - 1) x_b
+    a_matrix = coo_array((vals, (rows, cols)), shape=(len(lo), nv)).tocsr()
+    base = LinearConstraint(a_matrix, lo, hi)
+    primary = np.zeros(nv)
+    primary[:r] = 1.0
+    primary[r:2 * r] = r + 1.0
+    integrality = np.ones(nv)
+    bounds = Bounds(np.zeros(nv), np.ones(nv))
+    res = milp(primary, constraints=[base], integrality=integrality, bounds=bounds)
+    if not res.success:
+        raise RuntimeError(f"set cover: {res.message}")
+    x = res.x
+    if tie_break and pairs:
+        best = float(np.rint(primary @ x))
+        secondary = np.zeros(nv)
+        secondary[2 * r:] = [sub[a, b] for a, b in pairs]
+        res2 = milp(secondary, constraints=[base, LinearConstraint(primary[None, :], -np.inf, best + 0.5)],
+                    integrality=integrality, bounds=bounds)
+        if res2.success:
+            x = res2.x
+    on = x > 0.5
+    centres = tuple(rods[b] for b in range(r) if on[b])
+    assignment = {rods[b]: rods[b] for b in range(r) if on[b]}
+    total = 0.0
+    for p, (a, b) in enumerate(pairs):
+        if on[2 * r + p]:
+            assignment[rods[a]] = rods[b]
+            total += sub[a, b]
+    unassigned = tuple(rods[a] for a in range(r) if on[r + a])
+    return Cover(centres, assignment, unassigned, float(total))
+
+
+def lower_bound(matrix: np.ndarray, tolerance_mm: float, rods: Sequence[int] | None = None) -> int:
+    """The most rods that are pairwise more than 2 x tolerance apart (exact, ``milp``).
+
+    If D were a metric, no standard curve could be within the tolerance of two such rods
+    (triangle inequality), so covering them needs at least this many standard curves. D is
+    start-anchored ICP and is only nearly a metric, so this is a bound in practice, not a proof.
+    """
+    rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
+    r = len(rods)
+    if r == 0:
+        return 0
+    sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
+    a_idx, b_idx = np.nonzero(np.triu(sub <= 2.0 * tolerance_mm, k=1))
+    constraints = []
+    if len(a_idx):
+        k = np.arange(len(a_idx))
+        a_matrix = coo_array((np.ones(2 * len(k)), (np.concatenate([k, k]), np.concatenate([a_idx, b_idx]))),
+                             shape=(len(k), r)).tocsr()
+        constraints.append(LinearConstraint(a_matrix, -np.inf, 1.0))
+    res = milp(-np.ones(r), constraints=constraints, integrality=np.ones(r), bounds=Bounds(0, 1))
+    if not res.success:
+        raise RuntimeError(f"lower bound: {res.message}")
+    return int(np.rint(-res.fun))
+
+
+def cover_vs_tolerance(matrix: np.ndarray, tolerances_mm: Sequence[float], min_group_size: int = 1
+                       ) -> list[tuple[float, int, int]]:
+    """(tolerance_mm, cover count with rods as centres, lower bound) per tolerance.
+
+    The count uses the member rods as centres, so it is an upper bound on what fitted curves
+    need (they sit nearer their members than any member does); the lower bound is over the
+    rods the cover assigns.
+    """
+    out = []
+    for tol in tolerances_mm:
+        c = set_cover(matrix, float(tol), min_group_size=min_group_size, tie_break=False)
+        covered = sorted(c.assignment)
+        out.append((float(tol), len(c.centres), lower_bound(matrix, float(tol), covered)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# The selections
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which rods get which standard curve."""
+
+    method: str
+    groups: tuple[FittedGroup, ...]  #: the standard curves, by descending size, ties by first member
+    outliers: tuple[int, ...]  #: rods in groups below the minimum size: no standard curve of their own
+    rods: tuple[int, ...]  #: the rods selected on (all of the study, or all but one)
+
+    def nearest(self, rod: int) -> tuple[int | None, float]:
+        """Index of the standard curve nearest to a rod by D_rms, and that D (None, inf if none)."""
+        if not self.groups:
+            return None, float("inf")
+        d = [g.d_rms_mm[rod] for g in self.groups]
+        k = int(np.argmin(d))
+        return k, float(d[k])
+
+    def uncovered(self, tolerance_mm: float) -> tuple[int, ...]:
+        """Rods of the selection with no standard curve within the tolerance (by D_rms)."""
+        return tuple(i for i in self.rods if self.nearest(i)[1] > tolerance_mm)
+
+
+def _ordered(groups: Sequence[FittedGroup], ids: Sequence[str]) -> tuple[FittedGroup, ...]:
+    return tuple(sorted(groups, key=lambda g: (-len(g.members), min(ids[i] for i in g.members))))
+
+
+def select_linkage(matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *, min_group_size: int = 2,
+                   rods: Sequence[int] | None = None) -> Selection:
+    """Complete linkage on the rods given (default all), one plain fit per cluster of at least
+    ``min_group_size`` rods; smaller clusters are outliers."""
+    rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
+    sub = np.asarray(matrix)[np.ix_(rods, rods)]
+    c = cluster(sub, fitter.tolerance_mm, [ids[i] for i in rods])
+    groups, outliers = [], []
+    for k in range(1, c.count + 1):
+        members = [rods[i] for i in c.members(k)]
+        if len(members) >= min_group_size:
+            groups.append(fitter.fit(members, weighted=False))
+        else:
+            outliers.extend(members)
+    return Selection("linkage", _ordered(groups, ids), tuple(sorted(outliers)), tuple(rods))
+
+
+def select_cover(matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *, min_group_size: int = 2,
+                 rods: Sequence[int] | None = None, progress: Callable[[], None] | None = None) -> Selection:
+    """The fewest standard curves holding every rod within the tolerance of its own curve.
+
+    1. :func:`set_cover` with the rods as centres; rods that fit in no group of
+       ``min_group_size`` are outliers.
+    2. One curve fitted per group (:meth:`CurveFitter.fit`: members beyond the tolerance are
+       pulled in by a weighted refit). A member still beyond is moved to another curve within
+       the tolerance (both groups refitted, kept only if all their members stay within); one
+       that cannot move is kept apart from its centre and the cover solved again.
+    3. Each curve in turn (smallest group first) is dropped if the other curves take all its
+       members within the tolerance after refitting.
+
+    Members that no round placed within the tolerance are left in their group and show up as
+    uncovered (:meth:`Selection.uncovered`).
+    """
+    rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
+    forbidden: set[tuple[int, int]] = set()
+    groups: list[FittedGroup] = []
+    outliers: tuple[int, ...] = ()
+    for _ in range(_COVER_ROUNDS):
+        cover = set_cover(matrix, fitter.tolerance_mm, min_group_size=min_group_size, rods=rods,
+                          forbidden=forbidden)
+        outliers = cover.unassigned
+        groups = [fitter.fit([i for i, c in cover.assignment.items() if c == centre]) for centre in cover.centres]
+        groups, stuck = _repair(groups, fitter, min_group_size)
+        if progress:
+            progress()
+        if not stuck:
+            break
+        forbidden |= {(i, cover.assignment[i]) for i in stuck if cover.assignment[i] != i}
+        if all(cover.assignment[i] == i for i in stuck):
+            break  # a centre beyond its own group's curve: nothing left to keep apart
+    groups = _drop_curves(groups, fitter, min_group_size)
+    return Selection("cover", _ordered(groups, ids), tuple(sorted(outliers)), tuple(rods))
+
+
+def _beyond(fitter: CurveFitter, group: FittedGroup) -> list[int]:
+    m = list(group.members)
+    return [i for i, ok in zip(m, fitter.within(group, m)) if not ok]
+
+
+def _regroup(groups: list[FittedGroup], fitter: CurveFitter, changes: dict[int, list[int]],
+             min_group_size: int) -> list[FittedGroup] | None:
+    """Groups with new member lists (index -> members; empty: dropped), refitted; None unless
+    every member of every changed group is within the tolerance."""
+    out = []
+    for k, g in enumerate(groups):
+        if k not in changes:
+            out.append(g)
+            continue
+        members = changes[k]
+        if not members:
+            continue
+        if len(members) < min_group_size:
+            return None
+        new = fitter.fit(members)
+        if _beyond(fitter, new):
+            return None
+        out.append(new)
+    return out
+
+
+def _repair(groups: list[FittedGroup], fitter: CurveFitter, min_group_size: int
+            ) -> tuple[list[FittedGroup], list[int]]:
+    """Move members beyond their curve to another curve within the tolerance; the rods that
+    could not be moved."""
+    stuck = []
+    for k in range(len(groups)):
+        for rod in _beyond(fitter, groups[k]):
+            if rod not in groups[k].members:
+                continue
+            d = [(g.d_rms_mm[rod], j) for j, g in enumerate(groups) if j != k and fitter.within(g, [rod])[0]]
+            moved = None
+            for _, j in sorted(d):
+                moved = _regroup(groups, fitter, {k: [i for i in groups[k].members if i != rod],
+                                                  j: sorted(groups[j].members + (rod,))}, min_group_size)
+                if moved is not None:
+                    break
+            if moved is None:
+                stuck.append(rod)
+            else:
+                groups = moved
+    stuck = [rod for rod in stuck if any(rod in g.members and rod in _beyond(fitter, g) for g in groups)]
+    return groups, stuck
+
+
+def _drop_curves(groups: list[FittedGroup], fitter: CurveFitter, min_group_size: int) -> list[FittedGroup]:
+    """Try to do with fewer: drop a curve, its members to the nearest other curve within the
+    tolerance, refit; keep the change only if every member is still within it."""
+    k = 0
+    order = sorted(range(len(groups)), key=lambda j: (len(groups[j].members), groups[j].members))
+    groups = [groups[j] for j in order]
+    while k < len(groups) and len(groups) > 1:
+        if _beyond(fitter, groups[k]):
+            k += 1
+            continue
+        changes: dict[int, list[int]] = {k: []}
+        for rod in groups[k].members:
+            near = [(g.d_rms_mm[rod], j) for j, g in enumerate(groups) if j != k and fitter.within(g, [rod])[0]]
+            if not near:
+                changes = {}
+                break
+            j = min(near)[1]
+            changes.setdefault(j, list(groups[j].members)).append(rod)
+        new = _regroup(groups, fitter, {j: sorted(m) for j, m in changes.items()}, min_group_size) if changes else None
+        if new is None:
+            k += 1
+        else:
+            groups = new  # the dropped group's place is taken by the next one
+    return groups
+
+
+def select(method: str, matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *,
+           min_group_size: int = 2, rods: Sequence[int] | None = None) -> Selection:
+    """``select_linkage`` or ``select_cover`` by name."""
+    if method == "linkage":
+        return select_linkage(matrix, fitter, ids, min_group_size=min_group_size, rods=rods)
+    if method == "cover":
+        return select_cover(matrix, fitter, ids, min_group_size=min_group_size, rods=rods)
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+
+
+# ---------------------------------------------------------------------------------------
+# Leave-one-out
+
+
+@dataclass(frozen=True)
+class LeaveOneOut:
+    """For each rod: select and fit on the others, D from the rod to the nearest standard curve."""
+
+    method: str
+    d_rms_mm: np.ndarray  #: (n,) D to the nearest standard curve of the selection without the rod
+    standard_rod: tuple[int | None, ...]  #: index (in that selection's order) of that curve
+    covered: np.ndarray  #: (n,) bool, D <= tolerance
+
+    @property
+    def fraction_covered(self) -> float:
+        return float(np.mean(self.covered)) if len(self.covered) else 0.0
+
+    def wilson_interval(self, confidence: float = 0.95) -> tuple[float, float]:
+        """The Wilson score interval of the fraction covered (``scipy.stats.binomtest``)."""
+        ci = binomtest(int(np.sum(self.covered)), len(self.covered)).proportion_ci(confidence, method="wilson")
+        return float(ci.low), float(ci.high)
+
+
+def leave_one_out(method: str, matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *,
+                  min_group_size: int = 2, progress: Callable[[int], None] | None = None) -> LeaveOneOut:
+    """Leave-one-out coverage of a selection method.
+
+    For every rod i the selection runs on the other n - 1 rods (the dissimilarity matrix
+    without row and column i; fits of unchanged groups come from the fitter's cache, which is
+    exact: the same members and weights give the same curve), and D from rod i to each
+    resulting standard curve is measured; i is covered when the nearest is within the tolerance.
+    """
+    n = len(matrix)
+    d = np.full(n, np.inf)
+    chosen: list[int | None] = []
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        sel = select(method, matrix, fitter, ids, min_group_size=min_group_size, rods=others)
+        k, d[i] = sel.nearest(i)
+        chosen.append(k)
+        if progress:
+            progress(1)
+    return LeaveOneOut(method, d, tuple(chosen), d <= fitter.tolerance_mm)
