@@ -79,6 +79,8 @@ def run(
     tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Override study.tolerance_mm (mm)."),
     force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
     jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers (default -1: all cores)."),
+    method: Optional[str] = typer.Option(None, "--method", help="linkage or cover: override select.method."),
+    no_loo: bool = typer.Option(False, "--no-leave-one-out", help="Skip the leave-one-out coverage (select.leave_one_out = false)."),
 ) -> None:
     """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
 
@@ -88,7 +90,7 @@ def run(
 
     progress = _RichProgress(enabled=not _state["quiet"])
     result = run_study(study or DEMO_STUDY, output, force=force, tolerance_mm=tolerance,
-                       jobs=jobs, progress=progress)
+                       jobs=jobs, progress=progress, method=method, leave_one_out=False if no_loo else None)
     s = result.summary
     for w in result.warnings:
         err.print(f"[yellow]warning[/]: {w}")
@@ -99,8 +101,12 @@ def run(
         timing = ", ".join(f"{name} {secs:.1f} s" for name, secs in result.timings_s.items())
         err.print(f"timings: {timing}")
         verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
+        sel = s["selection"]
         out.print(f"{rods} rods -> {k} clusters at {s['parameters']['tolerance_mm']:g} mm -> "
                   f"{n_std} standard rods; {verdict}")
+        out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
+                  f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
+                  f"{len(sel['uncovered'])} rod(s) uncovered")
     out.print(f"results: {result.out}")
     raise typer.Exit(result.exit_code)
 

@@ -18,7 +18,8 @@ from . import __version__
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from .errors import StudyError
-from .standard import StandardFit, fit_standard_curve
+from . import selection as sel
+from .standard import StandardFit
 from .study import RodEntry, Study, file_sha256, load_study
 
 
@@ -151,9 +152,14 @@ def _write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
-def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study) -> dict[str, Any]:
-    """The standard rod file: control points and knots in the rod frame (mm)."""
+def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study,
+                      d_rms_mm: dict[str, float] | None = None) -> dict[str, Any]:
+    """The standard rod file: control points and knots in the rod frame (mm).
+
+    ``d_rms_mm``: each member's start-anchored D_rms to the curve (written as ``members_fit[id].d_rms_mm``).
+    """
     c = fit.curve
+    d_rms_mm = d_rms_mm or {}
     flagged = [i for i, m in zip(ids, fit.members) if m.max_mm > study.tolerance_mm]
     return {
         "name": name,
@@ -174,14 +180,17 @@ def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, 
         "fit_iterations": int(fit.iterations),
         "fit_converged": bool(fit.converged),
         "members_fit": {i: {"rms_mm": _f(m.rms_mm), "max_mm": _f(m.max_mm),
-                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm)}
+                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm),
+                            **({"d_rms_mm": _f(d_rms_mm[i])} if i in d_rms_mm else {})}
                         for i, m in zip(ids, fit.members)},
         "members_beyond_tolerance": flagged,
     }
 
 
 def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering,
-                   fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int) -> dict:
+                   fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int,
+                   z: np.ndarray | None = None, d_rms_mm: dict[str, dict[str, float]] | None = None,
+                   extra: dict[str, Any] | None = None) -> dict:
     ids = [r.entry.id for r in rods]
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
@@ -196,13 +205,13 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
             fh.write(f"{rid},{lab}\n")
     with open(tmp / "linkage.csv", "w", encoding="utf-8") as fh:
         fh.write("cluster_a,cluster_b,height_mm,size\n")
-        for a, b, h, s in clusters.linkage:
+        for a, b, h, s in (clusters.linkage if z is None else z):
             fh.write(f"{int(a)},{int(b)},{h:.6f},{int(s)}\n")
 
     standard = {}
     for number, (name, fit) in fits.items():
         members = [ids[i] for i in clusters.members(number)]
-        data = standard_rod_json(name, number, members, fit, study)
+        data = standard_rod_json(name, number, members, fit, study, (d_rms_mm or {}).get(name))
         data["checks"] = checks.get(name)
         _write_json(tmp / "standard_rods" / f"{name}.json", data)
         for rid, pts in zip(members, fit.aligned):
@@ -248,10 +257,11 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
         ],
         "rods_vs_tolerance": [
             {"tolerance_mm": _f(h), "clusters": c, "standard_rods": s}
-            for h, c, s in rods_vs_tolerance(clusters.linkage, len(ids), study.min_cluster_size)
+            for h, c, s in rods_vs_tolerance(clusters.linkage if z is None else z, len(ids), study.min_cluster_size)
         ],
         "standard_rods": standard,
         "checks_passed": all(v["passed"] for v in checks.values()) if checks else True,
+        **(extra or {}),
     }
     return summary
 
@@ -294,18 +304,21 @@ def check_output_folder(out: Path, force: bool) -> None:
 
 def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
               tolerance_mm: float | None = None, jobs: int | None = None, progress: Progress | None = None,
-              cad: bool = True, report: bool = True) -> RunResult:
+              cad: bool = True, report: bool = True, method: str | None = None,
+              leave_one_out: bool | None = None) -> RunResult:
     """Run the whole method on a study and write OUT.
 
     Everything is written to a temporary folder beside OUT and moved into place at the end,
     so a failed run leaves no half-written results. Bad input raises StudyError before
     anything reaches OUT. The result's ``exit_code`` is 1 when a CAD check failed.
+    ``method`` ("linkage" or "cover") and ``leave_one_out`` override the study's [select].
     """
     progress = progress or Progress()
     if not isinstance(study, Study):
         study = load_study(study)
     if tolerance_mm is not None:
         study = study.with_tolerance(tolerance_mm)
+    study = sel.with_select(study, method, leave_one_out)
     out = Path(out).absolute()
     check_output_folder(out, force)
     timings: dict[str, float] = {}
@@ -325,19 +338,13 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     progress.end()
     lap("dissimilarity")
     ids = [r.entry.id for r in rods]
-    clusters = cluster(matrix, study.tolerance_mm, ids)
-    fits: dict[int, tuple[str, StandardFit]] = {}
-    numbers = [k for k in range(1, clusters.count + 1) if len(clusters.members(k)) >= study.min_cluster_size]
-    progress.start("standard curves", len(numbers))
-    for k in numbers:
-        members = clusters.members(k)
-        fit = fit_standard_curve([rods[i].interval for i in members], study.fit.degree,
-                                 study.fit.control_points, study.fit.knots,
-                                 max_iterations=study.fit.max_iterations)
-        fits[k] = (f"S{k}", fit)
-        progress.advance(1)
-    progress.end()
+    linkage_clusters = cluster(matrix, study.tolerance_mm, ids)
+    run = sel.run_selection(study, matrix, [r.interval for r in rods], ids, progress)
+    clusters, fits, d_rms = run.clusters, run.fits, run.d_rms_mm
     lap("standard curves")
+    if study.select.leave_one_out:
+        run.leave_one_out(progress)
+        lap("leave-one-out")
 
     epoch = study.source_date_epoch
     if epoch is None:
@@ -365,7 +372,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                             step_schema=study.step_schema, epoch=epoch)
             progress.end()
             lap("CAD")
-        summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
+        summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch,
+                                 linkage_clusters.linkage, d_rms, run.summary())
         if report:
             from .report import write_report
 

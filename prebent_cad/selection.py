@@ -42,7 +42,7 @@ CURVE_SAMPLES = 2001
 LAWSON_ROUNDS = 3
 _MAX_WEIGHT = 8.0
 #: Rounds of "solve the cover, fit, repair" before the members still beyond are left uncovered.
-_COVER_ROUNDS = 6
+_COVER_ROUNDS = 10
 
 
 # ---------------------------------------------------------------------------------------
@@ -95,14 +95,18 @@ class FittedGroup:
 class CurveFitter:
     """Fits standard curves of groups of a study's rods and measures D to them, with a cache.
 
-    ``intervals`` are the rods' I_e (N_i, 3) mm; ``fit_options`` go to
-    :func:`prebent_cad.standard.fit_standard_curve`. ``fits`` counts the fits actually run.
+    ``intervals`` are the rods' I_e (N_i, 3) mm; ``fit_options`` go to ``fit_function``
+    (default :func:`prebent_cad.standard.fit_standard_curve`, called as
+    ``fit_function(curves, weights=..., **fit_options)``; any function returning an object
+    whose ``curve.sample(count)`` gives (count, 3) mm points from the start will do).
+    ``fits`` counts the fits actually run.
     """
 
     intervals: Sequence[np.ndarray]
     tolerance_mm: float
     max_deviation_mm: float | None = None
     fit_options: dict = field(default_factory=dict)
+    fit_function: Callable[..., StandardFit] = fit_standard_curve
     fits: int = 0
     _prepared: list[PreparedCurve] = field(default_factory=list, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
@@ -128,7 +132,7 @@ class CurveFitter:
         weights = tuple(1.0 for _ in members) if weights is None else tuple(float(w) for w in weights)
         key = (members, weights)
         if key not in self._cache:
-            fit = fit_standard_curve([self.intervals[i] for i in members], weights=weights, **self.fit_options)
+            fit = self.fit_function([self.intervals[i] for i in members], weights=weights, **self.fit_options)
             rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared)
             self._cache[key] = FittedGroup(members, weights, fit, rms, largest)
             self.fits += 1
@@ -355,12 +359,14 @@ def select_cover(matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *,
     2. One curve fitted per group (:meth:`CurveFitter.fit`: members beyond the tolerance are
        pulled in by a weighted refit). A member still beyond is moved to another curve within
        the tolerance (both groups refitted, kept only if all their members stay within); one
-       that cannot move is kept apart from its centre and the cover solved again.
+       that cannot move is kept apart: in the next cover it may only be a centre itself (and
+       when it was one already, it may hold no other rod), and the cover is solved again.
     3. Each curve in turn (smallest group first) is dropped if the other curves take all its
        members within the tolerance after refitting.
 
-    Members that no round placed within the tolerance are left in their group and show up as
-    uncovered (:meth:`Selection.uncovered`).
+    Members that no round placed within the tolerance are taken out of their group (which is
+    refitted without them) and become outliers; :meth:`Selection.uncovered` then says whether
+    another curve happens to be within the tolerance of them.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
     forbidden: set[tuple[int, int]] = set()
@@ -376,11 +382,33 @@ def select_cover(matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *,
             progress()
         if not stuck:
             break
-        forbidden |= {(i, cover.assignment[i]) for i in stuck if cover.assignment[i] != i}
-        if all(cover.assignment[i] == i for i in stuck):
-            break  # a centre beyond its own group's curve: nothing left to keep apart
+        for i in stuck:
+            forbidden |= {(i, c) for c in rods if c != i}
+            if cover.assignment[i] == i:
+                forbidden |= {(c, i) for c in rods if c != i}
+    groups, dropped = _strip(groups, fitter, min_group_size)
     groups = _drop_curves(groups, fitter, min_group_size)
-    return Selection("cover", _ordered(groups, ids), tuple(sorted(outliers)), tuple(rods))
+    return Selection("cover", _ordered(groups, ids), tuple(sorted(set(outliers) | set(dropped))), tuple(rods))
+
+
+def _strip(groups: list[FittedGroup], fitter: CurveFitter, min_group_size: int
+           ) -> tuple[list[FittedGroup], list[int]]:
+    """Take members beyond their curve out of their group and refit it, until none is beyond;
+    the rods taken out (a group left below the minimum size is taken out whole)."""
+    out, dropped = [], []
+    for g in groups:
+        while True:
+            beyond = _beyond(fitter, g)
+            if not beyond:
+                out.append(g)
+                break
+            rest = [i for i in g.members if i not in beyond]
+            dropped += beyond
+            if len(rest) < max(min_group_size, 1):
+                dropped += rest
+                break
+            g = fitter.fit(rest)
+    return out, dropped
 
 
 def _beyond(fitter: CurveFitter, group: FittedGroup) -> list[int]:
@@ -512,3 +540,156 @@ def leave_one_out(method: str, matrix: np.ndarray, fitter: CurveFitter, ids: Seq
         if progress:
             progress(1)
     return LeaveOneOut(method, d, tuple(chosen), d <= fitter.tolerance_mm)
+
+
+# ---------------------------------------------------------------------------------------
+# The stage as the pipeline runs it
+
+
+def with_select(study, method: str | None = None, leave_one_out: bool | None = None):
+    """The study with its [select] method and leave-one-out overridden (``--method``)."""
+    from dataclasses import replace
+
+    from .errors import StudyError
+
+    if method is not None and method not in METHODS:
+        raise StudyError(study.path, "--method", f"must be 'linkage' or 'cover', got {method!r}")
+    settings = study.select
+    if method is not None:
+        settings = replace(settings, method=method)
+    if leave_one_out is not None:
+        settings = replace(settings, leave_one_out=bool(leave_one_out))
+    return replace(study, select=settings)
+
+
+def tolerance_grid(tolerance_mm: float) -> np.ndarray:
+    """Tolerances at which the cover count and lower bound are given: 0.5 mm steps to 2 x tolerance."""
+    return np.arange(1, int(np.floor(4.0 * tolerance_mm)) + 1) * 0.5
+
+
+@dataclass
+class SelectionRun:
+    """Both selections of a study, the exported one, and their leave-one-out coverage."""
+
+    study: object
+    matrix: np.ndarray
+    ids: list[str]
+    fitter: CurveFitter
+    selections: dict[str, Selection]
+    loo: dict[str, LeaveOneOut] = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return self.study.select.method
+
+    @property
+    def exported(self) -> Selection:
+        return self.selections[self.method]
+
+    @property
+    def clusters(self):
+        """The exported grouping as a Clustering: groups 1..k, then each other rod on its own
+        (linkage: its clusters as the dendrogram cuts them)."""
+        from .clustering import Clustering
+
+        c = cluster(self.matrix, self.study.tolerance_mm, self.ids)
+        if self.method == "linkage":
+            return c
+        labels = np.zeros(len(self.ids), dtype=int)
+        for k, g in enumerate(self.exported.groups, start=1):
+            labels[list(g.members)] = k
+        rest = sorted((i for i in range(len(self.ids)) if labels[i] == 0), key=lambda i: self.ids[i])
+        for k, i in enumerate(rest, start=len(self.exported.groups) + 1):
+            labels[i] = k
+        return Clustering(labels, c.linkage, c.tolerance_mm)
+
+    @property
+    def fits(self) -> dict[int, tuple[str, StandardFit]]:
+        return {k: (f"S{k}", g.fit) for k, g in enumerate(self.exported.groups, start=1)}
+
+    @property
+    def d_rms_mm(self) -> dict[str, dict[str, float]]:
+        """Per exported standard rod, each member's D_rms to it."""
+        return {f"S{k}": {self.ids[i]: float(g.d_rms_mm[i]) for i in g.members}
+                for k, g in enumerate(self.exported.groups, start=1)}
+
+    def leave_one_out(self, progress=None) -> None:
+        """Leave-one-out for both methods (progress: the pipeline's Progress)."""
+        n = len(self.ids)
+        if progress:
+            progress.start("leave-one-out", len(METHODS) * n)
+        for method in METHODS:
+            self.loo[method] = leave_one_out(method, self.matrix, self.fitter, self.ids,
+                                             min_group_size=self.study.min_cluster_size,
+                                             progress=progress.advance if progress else None)
+        if progress:
+            progress.end()
+
+    def summary(self) -> dict:
+        """summary.json's ``selection``, ``cover_vs_tolerance`` and ``leave_one_out``."""
+        tol = self.study.tolerance_mm
+        r = lambda v: float(f"{v:.6f}")  # noqa: E731
+        ex = self.exported
+        covered = [i for i in ex.rods if i not in ex.uncovered(tol)]
+        out = {
+            "selection": {
+                "method": self.method,
+                "tolerance_mm": r(tol),
+                "max_deviation_mm": self.fitter.max_deviation_mm,
+                "standard_rods": len(ex.groups),
+                "lower_bound": lower_bound(self.matrix, tol, covered),
+                "lower_bound_note": "rods pairwise more than 2 x tolerance apart, among the rods covered; "
+                                    "D is nearly, not exactly, a metric",
+                "linkage_standard_rods": len(self.selections["linkage"].groups),
+                "cover_standard_rods": len(self.selections["cover"].groups),
+                "outliers": [self.ids[i] for i in ex.outliers],
+                "uncovered": [self.ids[i] for i in ex.uncovered(tol)],
+                "methods": {
+                    m: {"standard_rods": len(s.groups), "outliers": [self.ids[i] for i in s.outliers],
+                        "uncovered": [self.ids[i] for i in s.uncovered(tol)],
+                        "groups": [[self.ids[i] for i in g.members] for g in s.groups],
+                        "weights": [[r(w) for w in g.weights] for g in s.groups],
+                        "members_d_rms_mm": {self.ids[i]: r(g.d_rms_mm[i]) for g in s.groups for i in g.members}}
+                    for m, s in self.selections.items()
+                },
+            },
+            "cover_vs_tolerance": [
+                {"tolerance_mm": r(t), "cover_standard_rods": c, "lower_bound": lb}
+                for t, c, lb in cover_vs_tolerance(self.matrix, tolerance_grid(tol), self.study.min_cluster_size)
+            ],
+        }
+        if self.loo:
+            out["leave_one_out"] = {}
+            for m, loo in self.loo.items():
+                low, high = loo.wilson_interval()
+                out["leave_one_out"][m] = {
+                    "fraction_covered": r(loo.fraction_covered),
+                    "covered": int(np.sum(loo.covered)),
+                    "rods_left_out": len(self.ids),
+                    "wilson_95": [r(low), r(high)],
+                    "rods": {self.ids[i]: {"covered": bool(loo.covered[i]),
+                                           "d_rms_mm": r(loo.d_rms_mm[i]) if np.isfinite(loo.d_rms_mm[i]) else None,
+                                           "standard_rod": None if loo.standard_rod[i] is None
+                                           else f"S{loo.standard_rod[i] + 1}"}
+                             for i in range(len(self.ids))},
+                }
+        return out
+
+
+def run_selection(study, matrix: np.ndarray, intervals: Sequence[np.ndarray], ids: Sequence[str],
+                  progress=None) -> SelectionRun:
+    """Both selections of a study (the pipeline's stage): fits shared through one cache."""
+    fitter = CurveFitter(intervals, study.tolerance_mm, study.select.max_deviation_mm,
+                         {"degree": study.fit.degree, "control_points": study.fit.control_points,
+                          "knots": study.fit.knots, "max_iterations": study.fit.max_iterations})
+    ids = list(ids)
+    if progress:
+        progress.start("standard curves", len(METHODS))
+    selections = {}
+    for method in METHODS:
+        selections[method] = select(method, matrix, fitter, ids, min_group_size=study.min_cluster_size)
+        if progress:
+            progress.advance(1)
+    if progress:
+        progress.end()
+    return SelectionRun(study, np.asarray(matrix), ids, fitter, selections)

@@ -13,7 +13,7 @@ import numpy as np
 
 from .errors import StudyError
 
-__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "file_sha256", "UNITS_TO_MM"]
+__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "SelectSettings", "load_study", "file_sha256", "UNITS_TO_MM"]
 
 #: Scale from a study's ``units`` to millimetres.
 UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -28,6 +28,7 @@ _STUDY_KEYS = {
     "step_schema", "source_date_epoch",
 }
 _FIT_KEYS = {"degree", "control_points", "knots", "max_iterations"}
+_SELECT_KEYS = {"method", "max_deviation_mm", "leave_one_out"}
 _ROD_KEYS = {"id", "patient", "side", "centreline", "mesh", "ct", "component",
              "sacral_point", "t10_point"}
 _SOURCE_KEYS = ("centreline", "mesh", "ct")
@@ -41,6 +42,15 @@ class FitSettings:
     control_points: int = 5
     knots: Literal["uniform", "clamped"] = "uniform"
     max_iterations: int = 200
+
+
+@dataclass(frozen=True)
+class SelectSettings:
+    """Which rods get which standard rod: complete linkage (the method's) or the exact cover."""
+
+    method: Literal["linkage", "cover"] = "linkage"
+    max_deviation_mm: float | None = None  #: also bound every member's largest point deviation
+    leave_one_out: bool = True  #: measure coverage of rods left out of the selection
 
 
 @dataclass(frozen=True)
@@ -78,6 +88,7 @@ class Study:
     source_date_epoch: int | None
     fit: FitSettings
     rods: tuple[RodEntry, ...] = field(default_factory=tuple)
+    select: SelectSettings = field(default_factory=SelectSettings)
 
     @property
     def folder(self) -> Path:
@@ -170,7 +181,7 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, None, "not a UTF-8 text file") from None
     file = file.resolve()
 
-    _unknown(data, {"study", "fit", "rods"}, file, "")
+    _unknown(data, {"study", "fit", "rods", "select"}, file, "")
     if "study" not in data or not isinstance(data["study"], dict):
         raise StudyError(file, "study", "missing [study] table")
     st = data["study"]
@@ -230,6 +241,8 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, "fit.max_iterations", "must be at least 1")
     fit = FitSettings(degree, control_points, knots, max_iterations)
 
+    select = _select_settings(data.get("select", {}), file)
+
     rods_table = data.get("rods")
     if not isinstance(rods_table, list) or not all(isinstance(r, dict) for r in rods_table):
         raise StudyError(file, "rods", "missing [[rods]] entries")
@@ -281,5 +294,20 @@ def load_study(path: str | Path) -> Study:
         min_interval_points=min_interval_points,
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
-        source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods),
+        source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods), select=select,
     )
+
+
+def _select_settings(table: Any, file: Path) -> SelectSettings:
+    """The optional [select] table."""
+    if not isinstance(table, dict):
+        raise StudyError(file, "select", "must be a table")
+    _unknown(table, _SELECT_KEYS, file, "select")
+    method = _get(table, "method", str, "linkage", file, "select.method")
+    if method not in ("linkage", "cover"):
+        raise StudyError(file, "select.method", f"must be 'linkage' or 'cover', got {method!r}")
+    max_dev = _get(table, "max_deviation_mm", (int, float), None, file, "select.max_deviation_mm")
+    if max_dev is not None:
+        max_dev = _check_positive(file, "select.max_deviation_mm", max_dev)
+    loo = _get(table, "leave_one_out", bool, True, file, "select.leave_one_out")
+    return SelectSettings(method, max_dev, loo)

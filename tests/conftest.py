@@ -37,7 +37,7 @@ def small_study(folder: Path, patients=None, seed: int = 3, **kwargs) -> Path:
 
 @pytest.fixture()
 def study_dir(tmp_path):
-    small_study(tmp_path / "study")
+    small_study(tmp_path / "study", extra="[select]\nleave_one_out = false")
     return tmp_path / "study"
 
 

@@ -44,7 +44,7 @@ def _clusters(summary: dict) -> list[list[str]]:
 
 
 def test_mesh_and_ct_studies_give_the_csv_clusters(studies, tmp_path):
-    results = {kind: run_study(path, tmp_path / kind, cad=False, report=False) for kind, path in studies.items()}
+    results = {kind: run_study(path, tmp_path / kind, cad=False, report=False, leave_one_out=False) for kind, path in studies.items()}
     expected = _clusters(results["csv"].summary)
     assert expected == [["P01-L", "P01-R"], ["P02-L", "P02-R"]]
     for kind in ("mesh", "ct"):

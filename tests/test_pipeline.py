@@ -23,7 +23,7 @@ def _hashes(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
-    result = run_study(DEMO_CSV_STUDY, out, report=False)
+    result = run_study(DEMO_CSV_STUDY, out, report=False, leave_one_out=False)
     return out, result
 
 
@@ -71,7 +71,7 @@ def test_outputs_and_formats(demo_out):
 def test_runs_are_byte_identical(demo_out, tmp_path):
     out, _ = demo_out
     again = tmp_path / "again"
-    run_study(DEMO_CSV_STUDY, again, report=False)
+    run_study(DEMO_CSV_STUDY, again, report=False, leave_one_out=False)
     assert _hashes(again) == _hashes(out)
 
 
@@ -115,7 +115,7 @@ def test_prebent_run_without_argument_runs_the_mesh_demo_to_the_same_rods(demo_o
     """The default demo lists CT-like meshes: extraction gives the clusters and standard rods
     of the same cohort given as centre-point CSVs."""
     monkeypatch.chdir(tmp_path)
-    assert main(["run", "--quiet", "--jobs", "2"]) == 0
+    assert main(["run", "--quiet", "--jobs", "2", "--no-leave-one-out"]) == 0
     assert "results:" in capsys.readouterr().out
     mesh_out, (csv_out, _) = tmp_path / "prebent-out", demo_out
     mesh, csv_ = (json.loads((o / "summary.json").read_text()) for o in (mesh_out, csv_out))
@@ -132,7 +132,7 @@ def test_failed_cad_check_exits_1_after_writing_everything(tmp_path, capsys):
     """A minimum bend radius no rod can meet: every standard rod fails that check."""
     study = small_study(tmp_path / "study", extra="min_bend_radius_mm = 5000.0")
     out = tmp_path / "out"
-    assert main(["run", str(study), "-o", str(out)]) == 1
+    assert main(["run", str(study), "-o", str(out), "--no-leave-one-out"]) == 1
     assert "CHECKS FAILED" in capsys.readouterr().out
     s = json.loads((out / "summary.json").read_text())
     assert s["checks_passed"] is False

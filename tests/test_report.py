@@ -25,7 +25,7 @@ STUDY_FIGURES = ["figures/dendrogram.png", "figures/dissimilarity.png", "figures
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("report") / "out"
-    result = prebent_cad.run_study(DEMO, out, report=True)
+    result = prebent_cad.run_study(DEMO, out, report=True, leave_one_out=False)
     return result
 
 
@@ -156,7 +156,7 @@ def test_failed_checks_verdict(demo, tmp_path):
 
 
 def test_zero_standard_rods(tmp_path):
-    result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True)
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True, leave_one_out=False)
     assert result.summary["standard_rods"] == {}
     page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
     assert "No standard rods" in page and "<canvas" not in page
@@ -164,7 +164,7 @@ def test_zero_standard_rods(tmp_path):
 
 
 def test_without_cad(tmp_path):
-    result = prebent_cad.run_study(DEMO, tmp_path / "out", cad=False, report=True)
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", cad=False, report=True, leave_one_out=False)
     page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
     assert result.summary["standard_rods"]
     assert "CAD checks not run" in page and "<canvas" not in page
