@@ -162,6 +162,32 @@ def report(
     out.print(f"report: {path}")
 
 
+@app.command()
+def match(
+    new_study: Path = typer.Argument(..., help="Study folder (or study.toml) of the new patients' rods."),
+    against: Path = typer.Option(..., "--against", help="Output folder of a finished `prebent run`."),
+    output: Path = typer.Option(Path("prebent-match"), "--output", "-o", help="Output folder."),
+    tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Tolerance mm (default: the run's)."),
+    force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
+    jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers for centre-line extraction."),
+) -> None:
+    """Pick the nearest standard rod of a finished run for each rod of a new study.
+
+    Exit 0 when every rod is within the tolerance, 1 when some are not, 2 on bad input.
+    Example: prebent match new-patients/ --against prebent-out -o match-out
+    """
+    from .match import run_match
+
+    result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
+                       progress=_RichProgress(enabled=not _state["quiet"]))
+    if not _state["quiet"]:
+        for m, ok in zip(result.matches, result.within):
+            out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "
+                      f"({'within' if ok else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
+    out.print(f"{sum(result.within)} of {len(result.matches)} rods within the tolerance; results: {result.out}")
+    raise typer.Exit(result.exit_code)
+
+
 _GLOBAL_FLAGS = ("--quiet", "-q", "--verbose", "-v")
 
 

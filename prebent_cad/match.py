@@ -1,0 +1,155 @@
+"""New patients' rods against the standard rods of a finished run (`prebent match`)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .bspline import StandardCurve
+from .errors import StudyError
+from .pipeline import Progress, _f, _move_into_place, _write_json, check_output_folder, load_rods
+from .registration import prepare_curve
+from .selection import CURVE_SAMPLES, distances_to_curve
+from .study import Study, load_study
+
+
+@dataclass(frozen=True)
+class RodMatch:
+    """One new rod against every standard rod of a run."""
+
+    rod_id: str
+    d_rms_mm: dict[str, float]  #: D_rms of the rod to each standard rod
+    max_mm: dict[str, float]  #: largest point distance after that alignment
+    standard_rod: str  #: the nearest by D_rms
+    rotation: np.ndarray  #: (3, 3) x_rod = R x_standard + t places the chosen standard rod on the rod
+    translation: np.ndarray  #: (3,) mm, in the frame of the rod's file
+    placed: np.ndarray  #: (K, 3) mm the rod's I_e moved onto the chosen standard curve (its frame)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    out: Path
+    tolerance_mm: float
+    matches: list[RodMatch]
+
+    @property
+    def within(self) -> list[bool]:
+        return [m.d_rms_mm[m.standard_rod] <= self.tolerance_mm for m in self.matches]
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if all(self.within) else 1
+
+
+def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float]:
+    """The standard curves of a finished run (its summary.json's ``standard_rods``) and its tolerance mm."""
+    run_out = Path(run_out)
+    summary_path = run_out / "summary.json"
+    if not run_out.is_dir():
+        raise StudyError(run_out, None, "output folder of `prebent run` not found")
+    if not summary_path.is_file():
+        raise StudyError(summary_path, None, "not found: not an output folder of `prebent run`")
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        tolerance = float(summary["parameters"]["tolerance_mm"])
+        names = sorted(summary["standard_rods"])
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise StudyError(summary_path, None, f"not valid JSON: {exc}") from None
+    except (KeyError, TypeError, ValueError, AttributeError):
+        raise StudyError(summary_path, "parameters.tolerance_mm/standard_rods", "missing or malformed") from None
+    if not names:
+        raise StudyError(summary_path, "standard_rods", "the run has no standard rods to match against")
+    curves = {name: StandardCurve.load(run_out / "standard_rods" / f"{name}.json") for name in names}
+    return curves, tolerance
+
+
+def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve]) -> list[RodMatch]:
+    """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run)."""
+    ids = list(intervals)
+    prepared = [prepare_curve(intervals[i]) for i in ids]
+    names = list(curves)
+    samples = {n: curves[n].sample(CURVE_SAMPLES) for n in names}
+    results = {n: distances_to_curve(samples[n], prepared) for n in names}
+    out = []
+    for j, rod_id in enumerate(ids):
+        d = {n: float(results[n][0][j]) for n in names}
+        best = min(names, key=lambda n: (d[n], n))
+        r = results[best][2][j]  # rod -> curve: x -> R (x - p_rod) + c_start
+        start = intervals[rod_id][0]
+        c0 = samples[best][0]
+        placed = (intervals[rod_id] - start) @ r.T + c0
+        rotation = r.T  # curve -> rod: y -> R^T (y - c_start) + p_rod
+        out.append(RodMatch(rod_id, d, {n: float(results[n][1][j]) for n in names}, best,
+                            rotation, start - rotation @ c0, placed))
+    return out
+
+
+def run_match(new_study: Study | str | Path, against: str | Path, out: str | Path = "prebent-match", *,
+              tolerance_mm: float | None = None, force: bool = False, jobs: int | None = None,
+              progress: Progress | None = None) -> MatchResult:
+    """Match the rods of a new study against the standard rods of a finished run; write OUT.
+
+    Writes ``matches.csv`` (``rod_id,standard_rod,d_rms_mm,max_mm,within_tolerance``),
+    ``matches.json`` (each rod's D to every standard rod and the rotation and translation
+    placing the chosen standard rod on the rod) and ``figures/<rod_id>.png`` (three views of the
+    rod over its standard rod), atomically. The tolerance is the run's unless given.
+    """
+    curves, run_tolerance = load_standard_rods(Path(against))
+    tolerance = run_tolerance if tolerance_mm is None else float(tolerance_mm)
+    if not isinstance(new_study, Study):
+        new_study = load_study(new_study)
+    if tolerance_mm is not None:
+        new_study.with_tolerance(tolerance_mm)  # validates the number (one line, exit 2)
+    out = Path(out).absolute()
+    check_output_folder(out, force)
+    rods = load_rods(new_study, progress, jobs)
+    matches = match_rods({r.entry.id: r.interval for r in rods}, curves)
+    result = MatchResult(out, tolerance, matches)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        _write_match(tmp, result, curves, Path(against))
+        _move_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return result
+
+
+def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve], against: Path) -> None:
+    from .report.figures import cluster_views
+
+    with open(tmp / "matches.csv", "w", encoding="utf-8", newline="") as fh:
+        fh.write("rod_id,standard_rod,d_rms_mm,max_mm,within_tolerance\n")
+        for m, ok in zip(result.matches, result.within):
+            fh.write(f"{m.rod_id},{m.standard_rod},{m.d_rms_mm[m.standard_rod]:.6f},"
+                     f"{m.max_mm[m.standard_rod]:.6f},{'true' if ok else 'false'}\n")
+    data: dict[str, Any] = {
+        "against": against.absolute().as_posix(),
+        "tolerance_mm": _f(result.tolerance_mm),
+        "placement": "x_rod = rotation @ x_standard + translation: the chosen standard rod (its frame, "
+                     "standard_rods/<name>.json) placed on the rod (the frame of the rod's file), mm",
+        "rods": {
+            m.rod_id: {"standard_rod": m.standard_rod, "d_rms_mm": _f(m.d_rms_mm[m.standard_rod]),
+                       "max_mm": _f(m.max_mm[m.standard_rod]), "within_tolerance": bool(ok),
+                       "d_rms_mm_to": {n: _f(v) for n, v in m.d_rms_mm.items()},
+                       "rotation": [[_f(v) for v in row] for row in m.rotation],
+                       "translation": [_f(v) for v in m.translation]}
+            for m, ok in zip(result.matches, result.within)
+        },
+    }
+    figures = tmp / "figures"
+    figures.mkdir()
+    for m in result.matches:
+        cluster_views(m.standard_rod, {m.rod_id: m.placed},
+                      curves[m.standard_rod].sample(400), [] if m.d_rms_mm[m.standard_rod] <= result.tolerance_mm
+                      else [m.rod_id], figures / f"{m.rod_id}.png")
+    data["files"] = sorted(["matches.csv", "matches.json"] + [f"figures/{m.rod_id}.png" for m in result.matches])
+    _write_json(tmp / "matches.json", data)

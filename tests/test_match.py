@@ -1,0 +1,81 @@
+"""prebent match: new rods against a finished run's standard rods."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from prebent_cad import dissimilarity, run_study
+from prebent_cad.bspline import StandardCurve
+from prebent_cad.cli import main
+from prebent_cad.pipeline import load_rods
+from prebent_cad.study import load_study
+
+from conftest import small_study
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A run with two standard rods (two families, 2 patients each; short fits)."""
+    root = tmp_path_factory.mktemp("match")
+    patients = (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1), ("P04", 1, 1))
+    study = small_study(root / "study", patients=patients, seed=5,
+                        extra="[fit]\nmax_iterations = 8\n[select]\nleave_one_out = false")
+    run_study(study, root / "out", cad=False, report=False)
+    new = small_study(root / "new", patients=(("N01", 0, 0), ("N02", 1, 4)), seed=11)
+    return root, root / "out", new
+
+
+def test_match_equals_dissimilarity_to_every_standard_curve(finished, capsys):
+    root, out, new = finished
+    code = main(["match", str(new), "--against", str(out), "-o", str(root / "m")])
+    with open(root / "m" / "matches.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["rod_id", "standard_rod", "d_rms_mm", "max_mm", "within_tolerance"]
+    data = json.loads((root / "m" / "matches.json").read_text())
+    curves = {n: StandardCurve.load(out / "standard_rods" / f"{n}.json") for n in ("S1", "S2")}
+    rods = {r.entry.id: r for r in load_rods(load_study(new))}
+    for row in rows:
+        iv = rods[row["rod_id"]].interval
+        d = {n: dissimilarity(iv, c.sample(2001)).rms_mm for n, c in curves.items()}
+        best = min(d, key=d.get)
+        assert row["standard_rod"] == best
+        assert float(row["d_rms_mm"]) == pytest.approx(d[best], abs=0.01)
+        entry = data["rods"][row["rod_id"]]
+        assert set(entry["d_rms_mm_to"]) == {"S1", "S2"}
+        # the rotation and translation place the standard curve on the rod: its start on the rod's
+        r, t = np.array(entry["rotation"]), np.array(entry["translation"])
+        placed = curves[best].sample(2001) @ r.T + t
+        assert np.linalg.norm(placed[0] - iv[0]) < 1e-4
+        assert dissimilarity(iv, placed).rms_mm == pytest.approx(d[best], abs=0.01)
+        assert (root / "m" / "figures" / f"{row['rod_id']}.png").is_file()
+    within = [r["within_tolerance"] for r in rows]
+    assert set(within) <= {"true", "false"}
+    assert code == (0 if all(w == "true" for w in within) else 1)
+    assert "N02-R" in {r["rod_id"] for r in rows if r["within_tolerance"] == "false"}  # family 5: no standard rod
+    assert code == 1
+
+
+def test_match_tolerance_option(finished):
+    root, out, new = finished
+    assert main(["match", str(new), "--against", str(out), "-o", str(root / "m2"), "--tolerance", "500"]) == 0
+    assert main(["match", str(new), "--against", str(out), "-o", str(root / "m2")]) == 2  # exists, no --force
+
+
+def test_match_bad_inputs_exit_2_with_one_line(finished, tmp_path, capsys):
+    root, out, new = finished
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(tmp_path / "missing"), "-o", str(tmp_path / "a")]) == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "summary.json").write_text(json.dumps({"parameters": {"tolerance_mm": 6.0}, "standard_rods": {}}))
+    assert main(["match", str(new), "--against", str(empty), "-o", str(tmp_path / "b")]) == 2
+    assert main(["match", str(tmp_path / "nostudy"), "--against", str(out), "-o", str(tmp_path / "c")]) == 2
+    assert main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "d"), "--tolerance", "-1"]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 4 and all(line.startswith("error: ") for line in lines)
+    assert "no standard rods" in lines[1] and "summary.json" in lines[1]
+    assert not any((tmp_path / x).exists() for x in "abcd")
