@@ -26,6 +26,7 @@ bench: $(BIN)/.installed  ## the benchmarks whose figures are in the README
 	$(BIN)/python benchmarks/bench_dissimilarity.py
 	$(BIN)/python benchmarks/bench_centreline.py
 	$(BIN)/python benchmarks/bench_cad.py
+	$(BIN)/python benchmarks/bench_coverage.py
 
 cadquery-test:  ## the CadQuery plugin, in its own environment (.venv-cq)
 	bash .ci/cadquery.sh

@@ -158,3 +158,40 @@ def test_demo_step_files_read_back_by_an_independent_reader(demo_out):
         assert len(volumes) == 1 and name in names[0]
         expected = np.pi * (rod["rod_diameter_mm"] / 2) ** 2 * rod["length_mm"]
         assert abs(volumes[0] - expected) / expected < 1e-4
+
+
+def test_demo_selection_summary(demo_out):
+    """Both methods' counts, whichever exports; every member's D to its standard curve recorded."""
+    out, result = demo_out
+    s = json.loads((out / "summary.json").read_text())
+    sel = s["selection"]
+    assert sel["method"] == "linkage" and sel["tolerance_mm"] == 6.0
+    assert sel["standard_rods"] == sel["linkage_standard_rods"] == 4
+    assert 1 <= sel["lower_bound"] <= sel["cover_standard_rods"] <= sel["linkage_standard_rods"] + len(sel["uncovered"])
+    assert sel["outliers"] == ["P13-R"] and sel["uncovered"] == ["P13-R"]  # the family of one rod
+    assert "leave_one_out" not in s
+    rows = s["cover_vs_tolerance"]
+    assert [r["tolerance_mm"] for r in rows][:2] == [0.5, 1.0] and rows[-1]["tolerance_mm"] == 12.0
+    assert all(r["lower_bound"] <= r["cover_standard_rods"] for r in rows)
+    for name in s["standard_rods"]:
+        rod = json.loads((out / "standard_rods" / f"{name}.json").read_text())
+        for rid, m in rod["members_fit"].items():
+            assert {"rms_mm", "max_mm", "d_rms_mm"} <= set(m)
+            assert 0 < m["d_rms_mm"] <= 6.0
+            assert m["d_rms_mm"] == sel["methods"]["linkage"]["members_d_rms_mm"][rid]
+
+
+def test_select_table_and_method_option(tmp_path):
+    from prebent_cad.errors import StudyError
+    from prebent_cad.study import load_study
+
+    study = small_study(tmp_path / "s", extra='[select]\nmethod = "cover"\nmax_deviation_mm = 9.5\nleave_one_out = false')
+    st = load_study(study)
+    assert (st.select.method, st.select.max_deviation_mm, st.select.leave_one_out) == ("cover", 9.5, False)
+    for bad, field in (('method = "kmeans"', "select.method"), ("max_deviation_mm = -1", "select.max_deviation_mm"),
+                       ('leave_one_out = "no"', "select.leave_one_out"), ("colour = 1", "select.colour")):
+        path = small_study(tmp_path / field.replace(".", "_"), extra=f"[select]\n{bad}")
+        with pytest.raises(StudyError, match=field.replace(".", r"\.")):
+            load_study(path)
+    assert main(["run", str(study), "-o", str(tmp_path / "o"), "--method", "nearest"]) == 2
+    assert not (tmp_path / "o").exists()

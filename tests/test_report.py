@@ -19,7 +19,8 @@ from prebent_cad.report import rebuild_report, write_report
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "fixtures" / "demo-csv" / "study.toml"
 STUDY_FIGURES = ["figures/dendrogram.png", "figures/dissimilarity.png", "figures/planarity.png",
-                 "figures/rods_vs_tolerance.png"]
+                 "figures/rods_vs_tolerance.png", "figures/coverage_vs_tolerance.png",
+                 "figures/member_distances.png"]
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +67,18 @@ def test_report_written_by_run_study(demo):
         assert f'id="viewer-{n}"' in page and f'id="mesh-{n}"' in page
         assert f'href="standard_rods/{n}.step"' in page and f'href="standard_rods/{n}.stl"' in page
         assert f'href="standard_rods/{n}.glb"' in page
+
+
+def test_coverage_section(demo):
+    page = (demo.out / "report.html").read_text(encoding="utf-8")
+    assert "coverage" in _refs(page).ids and "coverage-table" in _refs(page).ids
+    sel = demo.summary["selection"]
+    section = page[page.index('<section id="coverage">'):]
+    section = section[:section.index("</section>")]
+    for method in ("linkage", "cover"):
+        assert f"<td>{method}" in section
+        assert f"{26 - len(sel['methods'][method]['uncovered'])} of 26" in section
+    assert "not run" in section  # leave-one-out off in this run
 
 
 def test_html_is_offline(demo):

@@ -144,3 +144,23 @@ def test_verdict_visible(page):
     path = _artifacts() / "report.png"
     path.write_bytes(base64.b64decode(shot["data"]))
     assert path.stat().st_size > 10_000
+
+
+def test_coverage_section_shown(page):
+    """Both selection methods side by side, with leave-one-out coverage and the two figures."""
+    page.evaluate("document.getElementById('coverage').scrollIntoView({block: 'start'})")
+    c = page.evaluate("""(() => { const e = document.getElementById('coverage'); const r = e.getBoundingClientRect();
+      const s = getComputedStyle(e);
+      const rows = Array.from(e.querySelectorAll('#coverage-table tbody tr')).map(
+        tr => Array.from(tr.cells).map(td => td.innerText));
+      const imgs = Array.from(e.querySelectorAll('img')).map(i => [i.getAttribute('src'), i.naturalWidth]);
+      return {display: s.display, visibility: s.visibility, height: r.height, top: r.top, rows, imgs}; })()""")
+    assert c["display"] != "none" and c["visibility"] == "visible" and c["height"] > 200 and 0 <= c["top"] < 900
+    assert [r[0].split()[0] for r in c["rows"]] == ["linkage", "cover"]
+    for row in c["rows"]:
+        assert "of 26" in row[5] and "%" in row[5], row  # leave-one-out ran, with its interval
+    assert sorted(src for src, _ in c["imgs"]) == ["figures/coverage_vs_tolerance.png", "figures/member_distances.png"]
+    assert all(width > 0 for _, width in c["imgs"])
+    shot = page.call("Page.captureScreenshot", format="png")
+    (_artifacts() / "report-coverage.png").write_bytes(base64.b64decode(shot["data"]))
+    page.evaluate("window.scrollTo(0, 0)")

@@ -93,6 +93,13 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     figs["heatmap"] = figures.heatmap(inp.matrix, inp.ids, order, inp.labels, fig_dir / "dissimilarity.png")
     figs["rods_vs_tolerance"] = figures.rods_vs_tolerance(s["rods_vs_tolerance"], tol,
                                                           fig_dir / "rods_vs_tolerance.png")
+    coverage = _coverage(s)
+    if coverage:
+        figs["coverage_vs_tolerance"] = figures.coverage_vs_tolerance(
+            s["rods_vs_tolerance"], s.get("cover_vs_tolerance", []), tol, fig_dir / "coverage_vs_tolerance.png")
+        figs["member_distances"] = figures.member_distances(
+            {m: v["members_d_rms_mm"] for m, v in s["selection"]["methods"].items()}, tol,
+            fig_dir / "member_distances.png")
 
     standard = []
     for name, rod in inp.standard.items():
@@ -171,7 +178,34 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "unstandardised": [c for c in clusters if not c["standard_rod"]],
         "assembly": assembly,
         "min_cluster_size": params.get("min_cluster_size"),
+        "coverage": coverage,
     }
+
+
+def _coverage(s: dict) -> dict[str, Any] | None:
+    """Both selection methods side by side (summary.json's ``selection`` and ``leave_one_out``)."""
+    sel = s.get("selection")
+    if not isinstance(sel, dict) or "methods" not in sel:
+        return None
+    n = len(s["rods"])
+    loo = s.get("leave_one_out") or {}
+    rows = []
+    for method, m in sel["methods"].items():
+        entry = loo.get(method)
+        rows.append({
+            "method": method,
+            "exported": method == sel.get("method"),
+            "standard_rods": m["standard_rods"],
+            "covered": n - len(m["uncovered"]),
+            "uncovered": m["uncovered"],
+            "outliers": m["outliers"],
+            "worst_member_mm": max(m["members_d_rms_mm"].values(), default=None),
+            "loo": None if entry is None else {"fraction": entry["fraction_covered"], "covered": entry["covered"],
+                                               "n": entry["rods_left_out"], "low": entry["wilson_95"][0],
+                                               "high": entry["wilson_95"][1]},
+        })
+    return {"rows": rows, "n_rods": n, "lower_bound": sel.get("lower_bound"), "method": sel.get("method"),
+            "max_deviation_mm": sel.get("max_deviation_mm")}
 
 
 def _flatten(params: dict, prefix: str = "") -> list[tuple[str, Any]]:

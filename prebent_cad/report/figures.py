@@ -236,3 +236,59 @@ def curvature(name: str, s_mm: np.ndarray, kappa: np.ndarray, path: Path, *, min
     ax.set_title(f"{name}: curvature along the arc length")
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def coverage_vs_tolerance(linkage_rows: Sequence[dict], cover_rows: Sequence[dict], tolerance_mm: float,
+                          path: Path) -> Path:
+    """Standard rods needed against the tolerance by both methods, with the lower bound.
+
+    ``linkage_rows``: summary.json's ``rods_vs_tolerance``; ``cover_rows``: its
+    ``cover_vs_tolerance`` (tolerance_mm, cover_standard_rods, lower_bound).
+    """
+    fig = _figure(6.4, 3.6)
+    ax = fig.add_subplot()
+    right = tolerance_mm * 2.0 + 0.5
+    if linkage_rows:
+        tol = np.array([r["tolerance_mm"] for r in linkage_rows], dtype=float)
+        rods = np.array([r["standard_rods"] for r in linkage_rows])
+        right = max(right, min(tol.max(), 4 * tolerance_mm) * 1.05)
+        ax.step(np.append(tol, right), np.append(rods, rods[-1]), where="post", color=GREY, label="linkage")
+    if cover_rows:
+        tol = np.array([r["tolerance_mm"] for r in cover_rows], dtype=float)
+        ax.step(tol, [r["cover_standard_rods"] for r in cover_rows], where="post", color=CURVE,
+                label="cover (rods as centres: an upper bound)")
+        ax.step(tol, [r["lower_bound"] for r in cover_rows], where="post", color=CURVE, linestyle=":",
+                label="lower bound (rods > 2 × tolerance apart)")
+    ax.axvline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
+    ax.set_xlim(0, right)
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="upper right", frameon=False, fontsize="small")
+    ax.set_xlabel("tolerance (mm)")
+    ax.set_ylabel("standard rods")
+    ax.set_title("Standard rods needed vs tolerance: linkage and cover")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def member_distances(methods: dict[str, dict[str, float]], tolerance_mm: float, path: Path) -> Path:
+    """Each member's D_rms to its standard curve, per method, against the tolerance line.
+
+    ``methods``: method name -> {rod id: D_rms mm to its own standard curve}.
+    """
+    fig = _figure(6.4, 3.6)
+    ax = fig.add_subplot()
+    names = list(methods)
+    for k, name in enumerate(names):
+        d = np.array(sorted(methods[name].values()), dtype=float)
+        x = k + np.linspace(-0.3, 0.3, len(d)) if len(d) > 1 else np.full(len(d), float(k))
+        colours = [BEYOND if v > tolerance_mm else (CURVE if name == "cover" else GREY) for v in d]
+        ax.scatter(x, d, s=12, c=colours)
+    ax.axhline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2, label=f"tolerance {tolerance_mm:g} mm")
+    ax.set_xticks(range(len(names)), [f"{n} ({len(methods[n])} members)" for n in names])
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylim(bottom=0)
+    ax.set_ylabel("D$_{rms}$ to its standard curve (mm)")
+    ax.set_title("Members' distance to their standard curve")
+    ax.legend(loc="upper right", frameon=False)
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
