@@ -339,10 +339,13 @@ def select_linkage(matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], 
     ``min_group_size`` rods; smaller clusters are outliers."""
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
     sub = np.asarray(matrix)[np.ix_(rods, rods)]
-    c = cluster(sub, fitter.tolerance_mm, [ids[i] for i in rods])
+    if len(rods) >= 2:
+        c = cluster(sub, fitter.tolerance_mm, [ids[i] for i in rods])
+        clusters = [[rods[i] for i in c.members(k)] for k in range(1, c.count + 1)]
+    else:  # linkage needs two rods (a leave-one-out of a two-rod study)
+        clusters = [rods] if rods else []
     groups, outliers = [], []
-    for k in range(1, c.count + 1):
-        members = [rods[i] for i in c.members(k)]
+    for members in clusters:
         if len(members) >= min_group_size:
             groups.append(fitter.fit(members, weighted=False))
         else:
