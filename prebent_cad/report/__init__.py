@@ -98,7 +98,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         figs["coverage_vs_tolerance"] = figures.coverage_vs_tolerance(
             s["rods_vs_tolerance"], s.get("cover_vs_tolerance", []), tol, fig_dir / "coverage_vs_tolerance.png")
         figs["member_distances"] = figures.member_distances(
-            {m: v["members_d_rms_mm"] for m, v in s["selection"]["methods"].items()}, tol,
+            {m: s["selection"]["methods"][m]["members_d_rms_mm"] for m in _methods(s["selection"])}, tol,
             fig_dir / "member_distances.png")
 
     standard = []
@@ -182,6 +182,11 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     }
 
 
+def _methods(sel: dict) -> list[str]:
+    """The selection methods in a fixed order (summary.json's keys come back sorted)."""
+    return [m for m in ("linkage", "cover") if m in sel["methods"]]
+
+
 def _coverage(s: dict) -> dict[str, Any] | None:
     """Both selection methods side by side (summary.json's ``selection`` and ``leave_one_out``)."""
     sel = s.get("selection")
@@ -190,7 +195,8 @@ def _coverage(s: dict) -> dict[str, Any] | None:
     n = len(s["rods"])
     loo = s.get("leave_one_out") or {}
     rows = []
-    for method, m in sel["methods"].items():
+    for method in _methods(sel):
+        m = sel["methods"][method]
         entry = loo.get(method)
         rows.append({
             "method": method,
