@@ -27,6 +27,7 @@ bench: $(BIN)/.installed  ## the benchmarks whose figures are in the README
 	$(BIN)/python benchmarks/bench_centreline.py
 	$(BIN)/python benchmarks/bench_cad.py
 	$(BIN)/python benchmarks/bench_fit.py
+	$(BIN)/python benchmarks/bench_coverage.py
 
 cadquery-env:  ## an environment for CadQuery users (.venv-cq): CadQuery 2.8 and this project, no build123d
 	bash .ci/cadquery.sh --no-test

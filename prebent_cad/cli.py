@@ -112,6 +112,8 @@ def run(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", envvar="PREBENT_SCHEDULER",
                                             help="Dask scheduler address (tcp://host:8786): the dissimilarity "
                                                  "matrix runs on that cluster (needs the 'dask' extra)."),
+    method: Optional[str] = typer.Option(None, "--method", help="linkage or cover: override select.method."),
+    no_loo: bool = typer.Option(False, "--no-leave-one-out", help="Skip the leave-one-out coverage (select.leave_one_out = false)."),
 ) -> None:
     """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
 
@@ -122,7 +124,8 @@ def run(
     progress = _RichProgress(enabled=not _state["quiet"])
     jobs = _cap_jobs(jobs)
     result = run_study(study or resources.demo_study(), output, force=force, tolerance_mm=tolerance,
-                       jobs=jobs, progress=progress, scheduler=scheduler)
+                       jobs=jobs, progress=progress, scheduler=scheduler, method=method,
+                       leave_one_out=False if no_loo else None)
     s = result.summary
     for w in result.warnings:
         err.print(f"[yellow]warning[/]: {w}")
@@ -133,8 +136,12 @@ def run(
         timing = ", ".join(f"{name} {secs:.1f} s" for name, secs in result.timings_s.items())
         err.print(f"timings: {timing}")
         verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
+        sel = s["selection"]
         out.print(f"{rods} rods -> {k} clusters at {s['parameters']['tolerance_mm']:g} mm -> "
                   f"{n_std} standard rods; {verdict}")
+        out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
+                  f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
+                  f"{len(sel['uncovered'])} rod(s) uncovered")
     out.print(f"results: {result.out}")
     raise typer.Exit(result.exit_code)
 
@@ -189,6 +196,32 @@ def report(
 
     path = rebuild_report(output)
     out.print(f"report: {path}")
+
+
+@app.command()
+def match(
+    new_study: Path = typer.Argument(..., help="Study folder (or study.toml) of the new patients' rods."),
+    against: Path = typer.Option(..., "--against", help="Output folder of a finished `prebent run`."),
+    output: Path = typer.Option(Path("prebent-match"), "--output", "-o", help="Output folder."),
+    tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Tolerance mm (default: the run's)."),
+    force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
+    jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers for centre-line extraction."),
+) -> None:
+    """Pick the nearest standard rod of a finished run for each rod of a new study.
+
+    Exit 0 when every rod is within the tolerance, 1 when some are not, 2 on bad input.
+    Example: prebent match new-patients/ --against prebent-out -o match-out
+    """
+    from .match import run_match
+
+    result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
+                       progress=_RichProgress(enabled=not _state["quiet"]))
+    if not _state["quiet"]:
+        for m, ok in zip(result.matches, result.within):
+            out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "
+                      f"({'within' if ok else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
+    out.print(f"{sum(result.within)} of {len(result.matches)} rods within the tolerance; results: {result.out}")
+    raise typer.Exit(result.exit_code)
 
 
 _GLOBAL_FLAGS = ("--quiet", "-q", "--verbose", "-v")

@@ -100,8 +100,9 @@ class OutputFolder:
     ``force``, would hold an input, is being written by another run, or cannot be written.
     """
 
-    def __init__(self, out: str | Path, *, force: bool, inputs: list[Path] = ()):
+    def __init__(self, out: str | Path, *, force: bool, inputs: list[Path] = (), manifest: str = "summary.json"):
         self.given = Path(out).absolute()
+        self.manifest = manifest  #: the JSON file whose ``file_sha256`` lists what a run wrote
         self.out = resolve_out(out)
         self.tmp: Path | None = None
         self._lock_fd: int | None = None
@@ -225,7 +226,7 @@ class OutputFolder:
 
     def _previous_files(self) -> dict[str, str]:
         """The previous run's ``file_sha256`` (its files and their content), or {}."""
-        path = self.out / "summary.json"
+        path = self.out / self.manifest
         if path.is_symlink() or not path.is_file():
             return {}
         try:

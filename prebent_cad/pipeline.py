@@ -17,9 +17,10 @@ from . import __version__
 from .bspline import curve_json_fields
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
+from . import selection as sel
 from .errors import StageFailed, StudyError
 from .outfolder import TMP_MARK, OutputFolder, file_sha256_map, resolve_out
-from .standard import StandardFit, fit_standard_curve
+from .standard import StandardFit
 from .study import MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
 
 
@@ -162,9 +163,14 @@ def _write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
-def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study) -> dict[str, Any]:
-    """The standard rod file: the clamped curve (as in the STEP) and the method's form, in the rod frame (mm)."""
+def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study,
+                      d_rms_mm: dict[str, float] | None = None) -> dict[str, Any]:
+    """The standard rod file: the clamped curve (as in the STEP) and the method's form, in the rod frame (mm).
+
+    ``d_rms_mm``: each member's start-anchored D_rms to the curve (written as ``members_fit[id].d_rms_mm``).
+    """
     c = fit.curve
+    d_rms_mm = d_rms_mm or {}
     flagged = [i for i, m in zip(ids, fit.members) if m.max_mm > study.tolerance_mm]
     return {
         "name": name,
@@ -181,14 +187,17 @@ def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, 
         "fit_iterations": int(fit.iterations),
         "fit_converged": bool(fit.converged),
         "members_fit": {i: {"rms_mm": _f(m.rms_mm), "max_mm": _f(m.max_mm),
-                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm)}
+                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm),
+                            **({"d_rms_mm": _f(d_rms_mm[i])} if i in d_rms_mm else {})}
                         for i, m in zip(ids, fit.members)},
         "members_beyond_tolerance": flagged,
     }
 
 
 def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering,
-                   fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int) -> dict:
+                   fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int,
+                   z: np.ndarray | None = None, d_rms_mm: dict[str, dict[str, float]] | None = None,
+                   extra: dict[str, Any] | None = None) -> dict:
     ids = [r.entry.id for r in rods]
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
@@ -203,13 +212,13 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
             fh.write(f"{rid},{lab}\n")
     with open(tmp / "linkage.csv", "w", encoding="utf-8") as fh:
         fh.write("cluster_a,cluster_b,height_mm,size\n")
-        for a, b, h, s in clusters.linkage:
+        for a, b, h, s in (clusters.linkage if z is None else z):
             fh.write(f"{int(a)},{int(b)},{h:.6f},{int(s)}\n")
 
     standard = {}
     for number, (name, fit) in fits.items():
         members = [ids[i] for i in clusters.members(number)]
-        data = standard_rod_json(name, number, members, fit, study)
+        data = standard_rod_json(name, number, members, fit, study, (d_rms_mm or {}).get(name))
         data["checks"] = checks.get(name)
         _write_json(tmp / "standard_rods" / f"{name}.json", data)
         for rid, pts in zip(members, fit.aligned):
@@ -255,10 +264,11 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
         ],
         "rods_vs_tolerance": [
             {"tolerance_mm": _f(h), "clusters": c, "standard_rods": s}
-            for h, c, s in rods_vs_tolerance(clusters.linkage, len(ids), study.min_cluster_size)
+            for h, c, s in rods_vs_tolerance(clusters.linkage if z is None else z, len(ids), study.min_cluster_size)
         ],
         "standard_rods": standard,
         "checks_passed": all(v["passed"] for v in checks.values()) if checks else True,
+        **(extra or {}),
     }
     return summary
 
@@ -376,21 +386,21 @@ def _write_matrix_only(tmp: Path, study: Study, rods: list[RodData], matrix: np.
 
 def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering | None,
                    fits: dict[int, tuple[str, StandardFit]], summary: dict | None, failure: dict[str, str],
-                   epoch: int, before: set[str], *, cad: bool) -> dict:
+                   epoch: int, before: set[str], *, cad: bool, extra: tuple = (None, None, None)) -> dict:
     """After a stage failed: drop what it half wrote, write what is complete, record the failure."""
     stage = failure["stage"]
     try:
         if stage in ("CAD", "dies", "report"):
             _remove_new_files(tmp, before)
-        elif stage in ("clusters", "outputs"):
+        elif stage in ("selection", "leave-one-out", "outputs"):
             _remove_new_files(tmp, {TMP_MARK})
-        if stage == "standard curves":
+        if stage == "selection":
             fits = {}
         if clusters is None:
             summary = _write_matrix_only(tmp, study, rods, matrix)
         elif summary is None:
-            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, {}, epoch)
-            if stage != "report" and (cad or stage == "standard curves"):
+            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, {}, epoch, *extra)
+            if stage != "report" and (cad or stage == "selection"):
                 summary["checks_passed"] = False  # the checks did not run: nothing is released
     except OSError as exc:
         raise StudyError(tmp.parent, None, f"cannot write the output: {exc.strerror or exc}") from None
@@ -400,7 +410,8 @@ def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
 
 def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
               tolerance_mm: float | None = None, jobs: int | None = None, progress: Progress | None = None,
-              cad: bool = True, report: bool = True, scheduler: str | None = None) -> RunResult:
+              cad: bool = True, report: bool = True, scheduler: str | None = None,
+              method: str | None = None, leave_one_out: bool | None = None) -> RunResult:
     """Run the whole method on a study and write OUT.
 
     Everything is written to a temporary folder beside OUT and moved into place at the end
@@ -408,19 +419,21 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     input raises StudyError before the heavy work and before anything reaches OUT. The
     result's ``exit_code`` is 1 when a CAD check failed.
 
-    A stage after the dissimilarity matrix (clusters, standard curves, CAD, outputs, report)
-    that fails for another reason keeps the work: OUT gets what was complete, summary.json
-    gets ``failed_stage`` = {"stage", "error"}, and :class:`~prebent_cad.errors.StageFailed`
-    is raised (the command line's exit status 3).
+    A stage after the dissimilarity matrix (selection, standard curves, leave-one-out, CAD,
+    dies, outputs, report) that fails for another reason keeps the work: OUT gets what was
+    complete, summary.json gets ``failed_stage`` = {"stage", "error"}, and
+    :class:`~prebent_cad.errors.StageFailed` is raised (the command line's exit status 3).
 
     ``scheduler``: a Dask scheduler's address for the dissimilarity matrix (default: the
-    PREBENT_SCHEDULER environment variable; unset: local joblib workers).
+    PREBENT_SCHEDULER environment variable; unset: local joblib workers). ``method``
+    ("linkage" or "cover") and ``leave_one_out`` override the study's [select].
     """
     progress = progress or Progress()
     if not isinstance(study, Study):
         study = load_study(study)
     if tolerance_mm is not None:
         study = study.with_tolerance(tolerance_mm)
+    study = sel.with_select(study, method, leave_one_out)
     epoch = source_date_epoch(study)
     folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods])
     tmp = folder.tmp
@@ -445,22 +458,19 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         progress.end()
         lap("dissimilarity")
         ids = [r.entry.id for r in rods]
-        stage, clusters, checks, summary, before = "clusters", None, {}, None, set()
+        stage, clusters, checks, summary, before = "selection", None, {}, None, set()
         fits: dict[int, tuple[str, StandardFit]] = {}
+        linkage, d_rms, selection = None, None, None
         try:
-            clusters = cluster(matrix, study.tolerance_mm, ids)
-            stage = "standard curves"
-            numbers = [k for k in range(1, clusters.count + 1) if len(clusters.members(k)) >= study.min_cluster_size]
-            progress.start("standard curves", len(numbers))
-            for k in numbers:
-                members = clusters.members(k)
-                fit = fit_standard_curve([rods[i].interval for i in members], study.fit.degree,
-                                         study.fit.control_points, study.fit.knots,
-                                         max_iterations=study.fit.max_iterations)
-                fits[k] = (f"S{k}", fit)
-                progress.advance(1)
-            progress.end()
+            linkage = cluster(matrix, study.tolerance_mm, ids).linkage
+            selected = sel.run_selection(study, matrix, [r.interval for r in rods], ids, progress)
+            clusters, fits, d_rms = selected.clusters, selected.fits, selected.d_rms_mm
             lap("standard curves")
+            if study.select.leave_one_out:
+                stage = "leave-one-out"
+                selected.leave_one_out(progress)
+                lap("leave-one-out")
+            selection = selected.summary()
             stage = "CAD"
             before = set(_file_list(tmp))
             if cad and fits:
@@ -479,7 +489,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                 progress.end()
                 lap("dies")
             stage = "outputs"
-            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch)
+            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch, linkage, d_rms, selection)
             if study.die is not None:
                 _add_die_summary(summary, study, die_checks)
             stage = "report"
@@ -495,7 +505,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             progress.end()
             failure = {"stage": stage, "error": _error_line(exc)}
             summary = _keep_complete(tmp, study, rods, matrix, clusters, fits, summary, failure, epoch,
-                                     before, cad=cad)
+                                     before, cad=cad, extra=(linkage, d_rms, selection))
         try:
             hashes = file_sha256_map(tmp)
             hashes.pop(TMP_MARK, None)

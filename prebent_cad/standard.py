@@ -40,7 +40,7 @@ class StandardFit:
 
 def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_points: int = 5,
                        knots: KnotMode = "uniform", *, max_iterations: int = 200,
-                       rel_tolerance: float = 1e-6) -> StandardFit:
+                       rel_tolerance: float = 1e-6, weights: Sequence[float] | None = None) -> StandardFit:
     """Standard curve of a cluster of rods.
 
     Parameters
@@ -63,6 +63,10 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     where the members' points end. The knots stay the method's; only ``domain`` moves inside
     [t_n, t_(m-n)]. The grid is searched on the members resampled every 4 mm (a quarter of
     the points, the same choice on every test cluster); one fit on the 1 mm samples follows.
+
+    ``weights`` (one positive number per member, default 1) weight the members in the fit:
+    a member is resampled every 1 mm / weight (4 mm / weight in the search), so it counts by
+    its length times its weight.
     """
     if len(curves) < 1:
         raise ValueError("a cluster needs at least one curve")
@@ -75,8 +79,9 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     aligned[reference] = curves[reference]
     options = dict(degree=degree, control_points=control_points, knots=knots,
                    rel_tolerance=rel_tolerance, max_iterations=max_iterations)
-    start_parameter = _choose_start_parameter(aligned, SEARCH_STEP_MM, **options)
-    points, starts = _stacked_samples(aligned, FIT_STEP_MM)
+    weights = np.ones(len(curves)) if weights is None else np.asarray(weights, dtype=float)
+    start_parameter = _choose_start_parameter(aligned, SEARCH_STEP_MM, weights, **options)
+    points, starts = _stacked_samples(aligned, FIT_STEP_MM, weights)
     fit = fit_bspline(points, start_points=starts, start_parameter=start_parameter, **options)
     start_t = float(fit.parameters[starts[0]])
     curve = StandardCurve(fit.curve.degree, fit.curve.knots, fit.curve.control_points,
@@ -92,25 +97,30 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     return StandardFit(curve, reference, aligned, members, fit.rms_mm, fit.iterations, fit.converged)
 
 
-def _stacked_samples(aligned: Sequence[np.ndarray], step_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Members resampled every ``step_mm``, stacked: points (K, 3) mm and each member's first index."""
-    samples = [resample(c, step_mm) for c in aligned]
+def _stacked_samples(aligned: Sequence[np.ndarray], step_mm: float,
+                     weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Members resampled every ``step_mm / weight`` (weights default 1), stacked: points (K, 3) mm
+    and each member's first index."""
+    weights = np.ones(len(aligned)) if weights is None else weights
+    samples = [resample(c, step_mm / w) for c, w in zip(aligned, weights)]
     return np.concatenate(samples), np.cumsum([0] + [len(s) for s in samples[:-1]])
 
 
-def _start_fits(aligned: Sequence[np.ndarray], step_mm: float, **options) -> list[tuple[float, CurveFit]]:
+def _start_fits(aligned: Sequence[np.ndarray], step_mm: float, weights: np.ndarray | None = None,
+                **options) -> list[tuple[float, CurveFit]]:
     """(start parameter, fit) for every candidate of :func:`_start_parameters`, on the members
     (aligned, start points coincident) resampled every ``step_mm``."""
-    points, starts = _stacked_samples(aligned, step_mm)
+    points, starts = _stacked_samples(aligned, step_mm, weights)
     return [(float(a), fit_bspline(points, start_points=starts, start_parameter=a, **options))
             for a in _start_parameters(options["degree"], options["control_points"], options["knots"])]
 
 
-def _choose_start_parameter(aligned: Sequence[np.ndarray], step_mm: float, **options) -> float:
+def _choose_start_parameter(aligned: Sequence[np.ndarray], step_mm: float, weights: np.ndarray | None = None,
+                            **options) -> float:
     """The candidate start parameter of the least RMS among the fits that converged (if none
     did, of the least RMS): the fits on every candidate that fail to converge within
     ``max_iterations`` are those that crawl towards a tight bend, so they are left out."""
-    fits = _start_fits(aligned, step_mm, **options)
+    fits = _start_fits(aligned, step_mm, weights, **options)
     return min(fits, key=lambda af: (not af[1].converged, af[1].rms_mm))[0]
 
 

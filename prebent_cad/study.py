@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import StudyError
 
-__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "load_study", "file_sha256", "UNITS_TO_MM"]
+__all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "SelectSettings", "load_study", "file_sha256", "UNITS_TO_MM"]
 
 #: Scale from a study's ``units`` to millimetres.
 UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -41,6 +41,7 @@ _STUDY_KEYS = {
     "step_schema", "source_date_epoch",
 }
 _FIT_KEYS = {"degree", "control_points", "knots", "max_iterations"}
+_SELECT_KEYS = {"method", "max_deviation_mm", "leave_one_out"}
 _ROD_KEYS = {"id", "patient", "side", "centreline", "mesh", "ct", "component",
              "sacral_point", "t10_point"}
 _SOURCE_KEYS = ("centreline", "mesh", "ct")
@@ -54,6 +55,15 @@ class FitSettings:
     control_points: int = 5
     knots: Literal["uniform", "clamped"] = "uniform"
     max_iterations: int = 200
+
+
+@dataclass(frozen=True)
+class SelectSettings:
+    """Which rods get which standard rod: complete linkage (the method's) or the exact cover."""
+
+    method: Literal["linkage", "cover"] = "linkage"
+    max_deviation_mm: float | None = None  #: also bound every member's largest point deviation
+    leave_one_out: bool = True  #: measure coverage of rods left out of the selection
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,7 @@ class Study:
     fit: FitSettings
     rods: tuple[RodEntry, ...] = field(default_factory=tuple)
     die: "DieConfig | None" = None  #: the [die] table; None: no die stage
+    select: SelectSettings = field(default_factory=SelectSettings)
 
     @property
     def folder(self) -> Path:
@@ -202,7 +213,7 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, None, "not a UTF-8 text file") from None
     file = file.resolve()
 
-    _unknown(data, {"study", "fit", "rods", "die"}, file, "")
+    _unknown(data, {"study", "fit", "rods", "die", "select"}, file, "")
     if "study" not in data or not isinstance(data["study"], dict):
         raise StudyError(file, "study", "missing [study] table")
     st = data["study"]
@@ -264,6 +275,8 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, "fit.max_iterations", "must be at least 1")
     fit = FitSettings(degree, control_points, knots, max_iterations)
 
+    select = _select_settings(data.get("select", {}), file)
+
     rods_table = data.get("rods")
     if not isinstance(rods_table, list) or not all(isinstance(r, dict) for r in rods_table):
         raise StudyError(file, "rods", "missing [[rods]] entries")
@@ -314,7 +327,7 @@ def load_study(path: str | Path) -> Study:
         min_interval_points=min_interval_points,
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
-        source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods),
+        source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods), select=select,
         die=_load_die(data["die"], file) if "die" in data else None,
     )
 
@@ -375,3 +388,18 @@ def _load_die(table: Any, file: Path) -> DieConfig:
     if not (math.isfinite(draft) and 0 <= draft < 90):
         raise StudyError(file, "die.min_draft_deg", f"must be at least 0 and below 90 degrees, got {draft!r}")
     return DieConfig(material, press, float(draft))
+
+
+def _select_settings(table: Any, file: Path) -> SelectSettings:
+    """The optional [select] table."""
+    if not isinstance(table, dict):
+        raise StudyError(file, "select", "must be a table")
+    _unknown(table, _SELECT_KEYS, file, "select")
+    method = _get(table, "method", str, "linkage", file, "select.method")
+    if method not in ("linkage", "cover"):
+        raise StudyError(file, "select.method", f"must be 'linkage' or 'cover', got {method!r}")
+    max_dev = _get(table, "max_deviation_mm", (int, float), None, file, "select.max_deviation_mm")
+    if max_dev is not None:
+        max_dev = _check_positive(file, "select.max_deviation_mm", max_dev)
+    loo = _get(table, "leave_one_out", bool, True, file, "select.leave_one_out")
+    return SelectSettings(method, max_dev, loo)

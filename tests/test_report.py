@@ -20,13 +20,14 @@ from prebent_cad.report import rebuild_report, write_report
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "fixtures" / "demo-csv" / "study.toml"
 STUDY_FIGURES = ["figures/dendrogram.png", "figures/dissimilarity.png", "figures/planarity.png",
-                 "figures/rods_vs_tolerance.png"]
+                 "figures/rods_vs_tolerance.png", "figures/coverage_vs_tolerance.png",
+                 "figures/member_distances.png"]
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("report") / "out"
-    result = prebent_cad.run_study(DEMO, out, report=True)
+    result = prebent_cad.run_study(DEMO, out, report=True, leave_one_out=False)
     return result
 
 
@@ -67,6 +68,18 @@ def test_report_written_by_run_study(demo):
         assert f'id="viewer-{n}"' in page and f'id="mesh-{n}"' in page
         assert f'href="standard_rods/{n}.step"' in page and f'href="standard_rods/{n}.stl"' in page
         assert f'href="standard_rods/{n}.glb"' in page
+
+
+def test_coverage_section(demo):
+    page = (demo.out / "report.html").read_text(encoding="utf-8")
+    assert "coverage" in _refs(page).ids and "coverage-table" in _refs(page).ids
+    sel = demo.summary["selection"]
+    section = page[page.index('<section id="coverage">'):]
+    section = section[:section.index("</section>")]
+    for method in ("linkage", "cover"):
+        assert f"<td>{method}" in section
+        assert f"{26 - len(sel['methods'][method]['uncovered'])} of 26" in section
+    assert "not run" in section  # leave-one-out off in this run
 
 
 def test_html_is_offline(demo):
@@ -158,7 +171,7 @@ def test_failed_checks_verdict(demo, tmp_path):
 
 
 def test_zero_standard_rods(tmp_path):
-    result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True)
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", tolerance_mm=0.01, report=True, leave_one_out=False)
     assert result.summary["standard_rods"] == {}
     page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
     assert "No standard rods" in page and "<canvas" not in page
@@ -166,7 +179,7 @@ def test_zero_standard_rods(tmp_path):
 
 
 def test_without_cad(tmp_path):
-    result = prebent_cad.run_study(DEMO, tmp_path / "out", cad=False, report=True)
+    result = prebent_cad.run_study(DEMO, tmp_path / "out", cad=False, report=True, leave_one_out=False)
     page = (tmp_path / "out" / "report.html").read_text(encoding="utf-8")
     assert result.summary["standard_rods"]
     assert "CAD checks not run" in page and "<canvas" not in page
