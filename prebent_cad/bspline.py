@@ -142,7 +142,8 @@ def clamped(curve: StandardCurve) -> StandardCurve:
     inner = curve.knots[(curve.knots > t0 + margin) & (curve.knots < t1 - margin)]
     knots = np.concatenate([np.full(p + 1, t0), inner, np.full(p + 1, t1)])
     count = len(knots) - p - 1
-    greville = np.array([knots[i + 1:i + p + 1].mean() for i in range(count)])
+    # Greville abscissae; the clip undoes the rounding of a mean of p equal end knots
+    greville = np.clip([knots[i + 1:i + p + 1].mean() for i in range(count)], t0, t1)
     poles = make_interp_spline(greville, curve(greville), k=p, t=knots).c
     return StandardCurve(p, knots, poles, (float(t0), float(t1)), curve.name, curve.meta)
 

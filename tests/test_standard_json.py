@@ -76,6 +76,17 @@ def test_json_with_two_different_curves_is_refused(tmp_path):
         StandardCurve.from_json_dict(data, "S1.json")
 
 
+def test_clamped_at_a_domain_end_whose_mean_rounds_up():
+    """The mean of three equal end knots exceeds the end in floating point for some domains
+    (a pipeline run hit it): the Greville abscissae must stay inside the domain."""
+    t1 = 0.33465
+    assert np.mean([t1, t1, t1]) > t1
+    curve = StandardCurve(3, knot_vector(3, 5, "uniform"), np.arange(15.0).reshape(5, 3) ** 1.5, (0.0, t1))
+    c = clamped(curve)
+    t = np.linspace(0.0, t1, 101)
+    assert np.max(np.linalg.norm(c(t) - curve(t), axis=1)) < 1e-9
+
+
 def test_clamped_keeps_a_clamped_curve():
     knots = np.r_[[0.0] * 4, 0.5, [1.0] * 4]
     cp = np.array([[0, 0, 0], [1, 2, 30], [3, 1, 60], [2, -1, 90], [0, 0, 120.0]])
