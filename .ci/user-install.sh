@@ -62,6 +62,13 @@ rm demo-out/report.html
 "$BIN/prebent" report demo-out
 test -s demo-out/report.html
 
+step "prebent match (the demo's own rods against its standard rods)"
+DEMO_STUDY="$("$BIN/python" -c 'from prebent_cad import resources; print(resources.demo_study())')"
+rc=0
+"$BIN/prebent" match "$DEMO_STUDY" --against demo-out -o match-out || rc=$?
+[ "$rc" -le 1 ] || { echo "user-install: prebent match exited $rc" >&2; exit 1; }  # 1: a rod beyond the tolerance
+test -s match-out/matches.csv
+
 step "prebent init"
 "$BIN/prebent" init new-study
 test -s new-study/study.toml

@@ -212,14 +212,14 @@ def test_min_bend_radius_option():
     assert by_name(too_tight)["min_bend_radius"].passed is False and not too_tight.passed
 
 
-def test_check_solid_without_curve_skips_curve_checks():
+def test_check_solid_without_curve_fails_the_curve_checks_it_could_not_run():
     import build123d
 
     bare = build123d.Solid(rod_solid(s_rod(), DIAMETER_MM).wrapped)  # forgets its rod
     report = check_solid(bare)
     checks = by_name(report)
     assert checks["curvature"].passed is None and checks["self_intersection"].passed is True
-    assert report.passed
+    assert not report.passed and "curvature" in {c.name for c in report.failures}  # skipped is not passed
     with_curve = check_solid(bare, curve=s_rod())
     assert all(c.passed is True for c in with_curve.checks)
 

@@ -141,7 +141,7 @@ def test_sigterm_removes_the_temporary_folder_and_the_workers(tmp_path):
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", str(Path(__file__).parent.parent)))
     proc = subprocess.Popen([sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out), "-j", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True, encoding="utf-8", errors="replace")
     children: list = []
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
