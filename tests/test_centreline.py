@@ -111,7 +111,7 @@ def test_volume_sources_give_the_mesh_centre_line(scan, from_mesh, source):
         got, ref = result[rod_id], from_mesh[rod_id]
         assert got.points.shape == ref.points.shape
         assert np.abs(got.points - ref.points).max() < 1e-3
-        assert got.diameter_mm == pytest.approx(ref.diameter_mm, abs=1e-6)
+        assert got.diameter_mm == pytest.approx(ref.diameter_mm, abs=1e-4)  # the STL holds float32 vertices
         assert got.warnings == ()
         assert len(got.source_sha256) == 64
         mean, largest, end = axis_errors(got.points, truth)
