@@ -398,7 +398,7 @@ def test_fit_control_points_2000_refused_up_front(study, tmp_path, capsys):
     assert "fit.control_points" in _one_line(capsys.readouterr().err)
 
 
-@pytest.mark.parametrize("rod_id", ["$\\\\frac{a}$", "x" * 300, "a,b", "a\\nb", "a b", "..", "-x"])
+@pytest.mark.parametrize("rod_id", ["$x^2$", "x" * 300, "a,b", "a\\nb", "a b", "..", "-x"])
 def test_rod_ids_the_pipeline_cannot_use_are_refused(study, tmp_path, capsys, rod_id):
     _edit(study, 'id = "P01-L"', f'id = "{rod_id}"')
     assert main(["run", str(study), "-o", str(tmp_path / "out"), "--quiet"]) == 2
