@@ -75,7 +75,7 @@ def main() -> None:
         base_s, base = run(DEMO, tmp / "linkage", "--method", "linkage", "--no-leave-one-out", "--jobs", args.jobs)
         cover_s, cover = run(DEMO, tmp / "cover", "--method", "cover", "--jobs", args.jobs)
         print(f"26-rod CSV demo, {os.cpu_count()} cores, --jobs {args.jobs}")
-        print(f"| run | wall time | counts |\n|---|---|---|")
+        print("| run | wall time | counts |\n|---|---|---|")
         print(f"| baseline: `prebent run --method linkage`, no leave-one-out | {base_s:.1f} s | {counts(base)} |")
         print(f"| `prebent run --method cover`, leave-one-out on | {cover_s:.1f} s | {counts(cover)} |")
         print(f"ratio: {cover_s / base_s:.1f}x")

@@ -19,7 +19,7 @@ from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_toler
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from . import selection as sel
 from .errors import StageFailed, StudyError
-from .outfolder import TMP_MARK, OutputFolder, file_sha256_map, resolve_out
+from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
 from .standard import StandardFit
 from .study import MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
 
@@ -294,15 +294,6 @@ def _add_die_summary(summary: dict, study: Study, die_checks: dict[str, dict]) -
 
 def _file_list(folder: Path) -> list[str]:
     return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
-
-
-def check_output_folder(out: Path, force: bool) -> None:
-    """Refuse an OUT that is a file, or an existing non-empty folder without ``force`` (StudyError)."""
-    out = resolve_out(out)
-    if out.exists() and not out.is_dir():
-        raise StudyError(out, None, "output path exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise StudyError(out, None, "output folder exists; use --force to write into it (files the tool did not write are kept)")
 
 
 def source_date_epoch(study: Study) -> int:
