@@ -49,10 +49,12 @@ def _derivative_points(knots, cp, degree):
 
 
 @numba.njit(cache=True)
-def _evaluate_at(knots, cp, q, r, degree, t, out, ndu, left, right):
-    """S(t), S'(t), S''(t) into out (3, 3). ndu (p+1, p+1), left and right (p+1,) are scratch."""
+def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
+    """The Cox-de Boor triangle of t's span into ndu (p+1, p+1) (left and right (p+1,) are
+    scratch); returns the span. Column m of its upper triangle, ndu[j, m] for j = 0..m, holds
+    the degree-m basis functions N_(span-m+j, m)(t)."""
     p = degree
-    span = _span(knots, p, cp.shape[0], t)
+    span = _span(knots, p, n_ctrl, t)
     ndu[0, 0] = 1.0
     for j in range(1, p + 1):
         left[j] = t - knots[span + 1 - j]
@@ -64,7 +66,14 @@ def _evaluate_at(knots, cp, q, r, degree, t, out, ndu, left, right):
             ndu[k, j] = saved + right[k + 1] * temp
             saved = left[j - k] * temp
         ndu[j, j] = saved
-    # column m of the upper triangle: the degree-m basis functions N_(span-m+j, m), j = 0..m
+    return span
+
+
+@numba.njit(cache=True)
+def _evaluate_at(knots, cp, q, r, degree, t, out, ndu, left, right):
+    """S(t), S'(t), S''(t) into out (3, 3). ndu (p+1, p+1), left and right (p+1,) are scratch."""
+    p = degree
+    span = _basis_triangle(knots, p, cp.shape[0], t, ndu, left, right)
     for c in range(3):
         s0 = 0.0
         for j in range(p + 1):
@@ -131,3 +140,43 @@ def foot_points(knots, cp, degree, points, t, t_lo, t_hi, max_steps, tolerance):
         out_t[i] = ti
         dist[i] = np.sqrt(d2)
     return out_t, dist
+
+
+@numba.njit(cache=True)
+def normal_equations(knots, degree, n_ctrl, t, tangents, points):
+    """Normal equations of the tangent-distance least squares over the control points.
+
+    Each point q_k (K, 3) mm at parameter t_k (K,) contributes its residual S(t_k) - q_k
+    projected normal to the unit tangent t_k (``tangents`` (K, 3); a zero row counts the whole
+    residual): with b_k the k-th row of the design matrix and m_k = I - t t^T, the system
+    (b_k kron I3)^T m_k (b_k kron I3) x = (b_k kron I3)^T m_k q_k over x = cp.ravel()
+    (row-major, index 3 i + c). Only the p + 1 basis functions of t_k's span are nonzero, so
+    the cost is (p + 1)^2 9 per point. Returns A^T A (3n, 3n) and A^T q (3n,).
+    """
+    p = degree
+    normal = np.zeros((3 * n_ctrl, 3 * n_ctrl))
+    rhs = np.zeros(3 * n_ctrl)
+    ndu = np.empty((p + 1, p + 1))
+    left = np.empty(p + 1)
+    right = np.empty(p + 1)
+    m = np.empty((3, 3))
+    mq = np.empty(3)
+    for k in range(t.shape[0]):
+        span = _basis_triangle(knots, p, n_ctrl, t[k], ndu, left, right)
+        for c in range(3):
+            for d in range(3):
+                m[c, d] = (1.0 if c == d else 0.0) - tangents[k, c] * tangents[k, d]
+        for c in range(3):
+            mq[c] = m[c, 0] * points[k, 0] + m[c, 1] * points[k, 1] + m[c, 2] * points[k, 2]
+        for a in range(p + 1):
+            i = span - p + a
+            ba = ndu[a, p]
+            for c in range(3):
+                rhs[3 * i + c] += ba * mq[c]
+            for b in range(p + 1):
+                j = span - p + b
+                bab = ba * ndu[b, p]
+                for c in range(3):
+                    for d in range(3):
+                        normal[3 * i + c, 3 * j + d] += bab * m[c, d]
+    return normal, rhs

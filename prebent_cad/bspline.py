@@ -254,22 +254,23 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
     sliding direction is nearly free, so it is damped (Levenberg-Marquardt) towards
     ``previous`` with weight ``damping``. That system has only 3 n unknowns, so it is solved
     through its 3n x 3n normal equations (a Cholesky factorisation, made positive definite
-    by the damping) instead of an SVD of the 3K x 3n matrix: the cost is linear in K with a
-    small constant.
+    by the damping) instead of an SVD of the 3K x 3n matrix, and assembled point by point from
+    the p + 1 nonzero basis functions of each point (:func:`prebent_cad._fit_kernels.normal_equations`):
+    the cost is linear in K with a small constant.
     """
-    basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
     if tangents is None:
+        basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
         cp, *_ = np.linalg.lstsq(basis, points, rcond=None)
         return cp
     from scipy.linalg import cho_factor, cho_solve
 
-    k, n = basis.shape
-    m = np.eye(3)[None] - tangents[:, :, None] * tangents[:, None, :]  # (K, 3, 3) normal projector
-    # A = rows m_k (b_k kron I3), x = cp.ravel() (row-major: index 3 i + c); m_k^T m_k = m_k, so
-    # A^T A [(i, c), (j, d)] = sum_k b_ki b_kj m_k[c, d] and A^T q [(i, c)] = sum_k b_ki (m_k q_k)_c
-    outer = (basis[:, :, None] * basis[:, None, :]).reshape(k, n * n)
-    normal = (outer.T @ m.reshape(k, 9)).reshape(n, n, 3, 3).transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
-    rhs = (basis.T @ np.einsum("kcd,kd->kc", m, points)).reshape(3 * n)
+    from ._fit_kernels import normal_equations
+
+    n = len(knots) - degree - 1
+    normal, rhs = normal_equations(np.ascontiguousarray(knots, dtype=float), int(degree), n,
+                                   np.ascontiguousarray(t, dtype=float),
+                                   np.ascontiguousarray(tangents, dtype=float),
+                                   np.ascontiguousarray(points, dtype=float))
     normal[np.diag_indices(3 * n)] += damping
     x = cho_solve(cho_factor(normal), rhs + damping * previous.ravel())
     return x.reshape(n, 3)
@@ -290,7 +291,8 @@ class CurveFit:
 def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
                 knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
                 end_points: np.ndarray | None = None, start_parameter: float | None = None,
-                rel_tolerance: float = 1e-6, max_iterations: int = 200) -> CurveFit:
+                rel_tolerance: float = 1e-6, max_iterations: int = 200,
+                initial: StandardCurve | None = None) -> CurveFit:
     """Fit one B-spline to points (K, 3) mm (section 3.5).
 
     Steps: principal-axis line for the initial parameters; least squares for the control
@@ -300,6 +302,11 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
     the point-to-curve distances (tangent-distance minimisation), which reaches the same
     fixed point as the method's plain alternation (both stop where the gradient of the
     squared distances vanishes) in far fewer rounds.
+
+    ``initial`` (a curve on the same knot vector, e.g. the fit of a coarser sample of the same
+    members) replaces the principal-axis line and the plain least-squares step as the start:
+    the parameters are its foot points. From near the optimum the damped Gauss-Newton steps
+    reach it in a few rounds.
 
     Distances alone do not say where a curve ends: a curve running on beyond the points
     fits them as well, and that free sliding is what makes the plain alternation crawl.
@@ -326,8 +333,14 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         dist[fixed] = np.linalg.norm(curve(fixed_t[fixed]) - points[fixed], axis=1)
         return t, dist
 
-    t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
-    cp = _least_squares_control_points(points, t, kv, degree)
+    if initial is None:
+        t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
+        cp = _least_squares_control_points(points, t, kv, degree)
+    else:
+        if initial.degree != degree or not np.array_equal(initial.knots, kv):
+            raise ValueError("initial must be a curve of the same degree and knot vector")
+        cp = np.array(initial.control_points, dtype=float)
+        t = None
     curve = StandardCurve(degree, kv, cp, domain)
     t, dist = project(curve, t)
     rms = float(np.sqrt(np.mean(dist**2)))

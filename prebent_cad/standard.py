@@ -80,9 +80,10 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     options = dict(degree=degree, control_points=control_points, knots=knots,
                    rel_tolerance=rel_tolerance, max_iterations=max_iterations)
     weights = np.ones(len(curves)) if weights is None else np.asarray(weights, dtype=float)
-    start_parameter = _choose_start_parameter(aligned, SEARCH_STEP_MM, weights, **options)
+    start_parameter, search_fit = _choose_start_parameter(aligned, SEARCH_STEP_MM, weights, **options)
     points, starts = _stacked_samples(aligned, FIT_STEP_MM, weights)
-    fit = fit_bspline(points, start_points=starts, start_parameter=start_parameter, **options)
+    fit = fit_bspline(points, start_points=starts, start_parameter=start_parameter,
+                      initial=search_fit.curve, **options)
     start_t = float(fit.parameters[starts[0]])
     curve = StandardCurve(fit.curve.degree, fit.curve.knots, fit.curve.control_points,
                           (start_t, min(fit.curve.domain[1], float(fit.parameters.max()))))
@@ -116,12 +117,12 @@ def _start_fits(aligned: Sequence[np.ndarray], step_mm: float, weights: np.ndarr
 
 
 def _choose_start_parameter(aligned: Sequence[np.ndarray], step_mm: float, weights: np.ndarray | None = None,
-                            **options) -> float:
+                            **options) -> tuple[float, CurveFit]:
     """The candidate start parameter of the least RMS among the fits that converged (if none
-    did, of the least RMS): the fits on every candidate that fail to converge within
-    ``max_iterations`` are those that crawl towards a tight bend, so they are left out."""
+    did, of the least RMS), and its fit: the fits on every candidate that fail to converge
+    within ``max_iterations`` are those that crawl towards a tight bend, so they are left out."""
     fits = _start_fits(aligned, step_mm, weights, **options)
-    return min(fits, key=lambda af: (not af[1].converged, af[1].rms_mm))[0]
+    return min(fits, key=lambda af: (not af[1].converged, af[1].rms_mm))
 
 
 def _start_parameters(degree: int, control_points: int, knots: KnotMode) -> np.ndarray:
