@@ -1,12 +1,12 @@
-"""Compiled hot loop of the standard-curve fit (numba): foot points of points on a B-spline.
+"""Compiled hot loops of the standard-curve fit (numba): foot points of points on a B-spline,
+and the normal equations of the control-point step.
 
-Behind :func:`prebent_cad.bspline.project_to_curve`. The B-spline is evaluated here, point by
-point, with its first two derivatives, so that Newton's method on each point runs without a
-Python-level loop: the basis functions of degrees p, p - 1 and p - 2 of the point's span by
-the Cox-de Boor recursion (Piegl & Tiller, *The NURBS Book*, algorithm A2.2, whose triangle
-holds all three), against the control points and those of the first two derivative curves
-(their differences, equation 3.8 there). A test checks the evaluation against scipy's
-``BSpline``.
+Behind :func:`prebent_cad.bspline.project_to_curve` and the fit's Gauss-Newton step. A curve
+is turned once per call into its polynomial pieces in the power basis, one per knot span
+(:func:`span_polynomials`), so that S, S' and S'' at a parameter cost a few multiply-adds
+(Horner's rule, :func:`_piece`), and Newton's method on each point runs without a
+Python-level loop. The basis functions come from the Cox-de Boor triangle (Piegl & Tiller,
+*The NURBS Book*, algorithm A2.2). A test checks the evaluation against scipy's ``BSpline``.
 """
 
 from __future__ import annotations
@@ -34,27 +34,19 @@ def _span(knots, degree, n_ctrl, t):
 
 
 @numba.njit(cache=True)
-def _derivative_points(knots, cp, degree):
-    """Control points (n - 1, 3) and (n - 2, 3) of S' and S'' on the same knot vector:
-    Q_i = p (P_(i+1) - P_i) / (u_(i+p+1) - u_(i+1)), R_i likewise from Q with p - 1."""
-    n, p = cp.shape[0], degree
-    q = np.zeros((max(n - 1, 1), 3))
-    r = np.zeros((max(n - 2, 1), 3))
-    for i in range(n - 1):
-        q[i] = p * (cp[i + 1] - cp[i]) / (knots[i + p + 1] - knots[i + 1])
-    if p >= 2:
-        for i in range(n - 2):
-            r[i] = (p - 1) * (q[i + 1] - q[i]) / (knots[i + p + 1] - knots[i + 2])
-    return q, r
-
-
-@numba.njit(cache=True)
 def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
     """The Cox-de Boor triangle of t's span into ndu (p+1, p+1) (left and right (p+1,) are
     scratch); returns the span. Column m of its upper triangle, ndu[j, m] for j = 0..m, holds
     the degree-m basis functions N_(span-m+j, m)(t)."""
+    span = _span(knots, degree, n_ctrl, t)
+    _basis_at_span(knots, degree, span, t, ndu, left, right)
+    return span
+
+
+@numba.njit(cache=True)
+def _basis_at_span(knots, degree, span, t, ndu, left, right):
+    """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu."""
     p = degree
-    span = _span(knots, p, n_ctrl, t)
     ndu[0, 0] = 1.0
     for j in range(1, p + 1):
         left[j] = t - knots[span + 1 - j]
@@ -66,42 +58,82 @@ def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
             ndu[k, j] = saved + right[k + 1] * temp
             saved = left[j - k] * temp
         ndu[j, j] = saved
-    return span
 
 
 @numba.njit(cache=True)
-def _evaluate_at(knots, cp, q, r, degree, t, out, ndu, left, right):
-    """S(t), S'(t), S''(t) into out (3, 3). ndu (p+1, p+1), left and right (p+1,) are scratch."""
-    p = degree
-    span = _basis_triangle(knots, p, cp.shape[0], t, ndu, left, right)
-    for c in range(3):
-        s0 = 0.0
+def span_polynomials(knots, cp, degree):
+    """The curve's polynomial piece on every span of its domain knots[p]..knots[n], in the
+    power basis: coefficients (n - p, p + 1, 3) with S(t) = sum_k c[s, k] (t - knots[p + s])^k
+    on span s (mm per unit^k). Each piece interpolates p + 1 equally spaced points of its span,
+    evaluated by the Cox-de Boor triangle, in Newton's divided-difference form, expanded to
+    powers; exact up to rounding. Zero-width spans get zeros (no parameter falls in them)."""
+    p, n = degree, cp.shape[0]
+    coef = np.zeros((n - p, p + 1, 3))
+    ndu = np.empty((p + 1, p + 1))
+    left = np.empty(p + 1)
+    right = np.empty(p + 1)
+    x = np.empty(p + 1)
+    d = np.empty((p + 1, 3))
+    for s in range(n - p):
+        a, b = knots[p + s], knots[p + s + 1]
+        if not b > a:
+            continue
         for j in range(p + 1):
-            s0 += ndu[j, p] * cp[span - p + j, c]
-        s1 = 0.0
-        for j in range(p):
-            s1 += ndu[j, p - 1] * q[span - p + j, c]
-        s2 = 0.0
-        if p >= 2:
-            for j in range(p - 1):
-                s2 += ndu[j, p - 2] * r[span - p + j, c]
-        out[0, c] = s0
-        out[1, c] = s1
-        out[2, c] = s2
+            x[j] = (b - a) * j / max(p, 1)
+            _basis_at_span(knots, p, p + s, a + x[j], ndu, left, right)
+            for c in range(3):
+                v = 0.0
+                for i in range(p + 1):
+                    v += ndu[i, p] * cp[s + i, c]
+                d[j, c] = v
+        for level in range(1, p + 1):  # divided differences, in place
+            for j in range(p, level - 1, -1):
+                for c in range(3):
+                    d[j, c] = (d[j, c] - d[j - 1, c]) / (x[j] - x[j - level])
+        for c in range(3):  # Newton form to powers: P = d_p, then P = P (u - x_j) + d_j
+            poly = np.zeros(p + 1)
+            poly[0] = d[p, c]
+            for j in range(p - 1, -1, -1):
+                for k in range(p, 0, -1):
+                    poly[k] = poly[k - 1] - x[j] * poly[k]
+                poly[0] = d[j, c] - x[j] * poly[0]
+            coef[s, :, c] = poly
+    return coef
+
+
+@numba.njit(cache=True)
+def _piece(coef, s, u):
+    """S, S' and S'' (nine floats: x, y, z of each) of span s's piece (:func:`span_polynomials`)
+    at u = t - the span's first knot, by Horner's rule for a polynomial and its derivatives."""
+    e0 = e1 = e2 = 0.0
+    d0 = d1 = d2 = 0.0
+    h0 = h1 = h2 = 0.0
+    for k in range(coef.shape[1] - 1, -1, -1):
+        h0 = h0 * u + 2.0 * d0
+        h1 = h1 * u + 2.0 * d1
+        h2 = h2 * u + 2.0 * d2
+        d0 = d0 * u + e0
+        d1 = d1 * u + e1
+        d2 = d2 * u + e2
+        e0 = e0 * u + coef[s, k, 0]
+        e1 = e1 * u + coef[s, k, 1]
+        e2 = e2 * u + coef[s, k, 2]
+    return e0, e1, e2, d0, d1, d2, h0, h1, h2
 
 
 @numba.njit(cache=True)
 def evaluate(knots, cp, degree, t):
-    """S, S', S'' at parameters t (K,): (3, K, 3) mm, mm per unit, mm per unit squared."""
-    q, r = _derivative_points(knots, cp, degree)
+    """S, S', S'' at parameters t (K,): (3, K, 3) mm, mm per unit, mm per unit squared (the
+    pieces extrapolate outside the domain, as scipy's ``BSpline(extrapolate=True)``)."""
+    coef = span_polynomials(knots, cp, degree)
     out = np.empty((3, len(t), 3))
-    work = np.empty((3, 3))
-    ndu = np.empty((degree + 1, degree + 1))
-    left = np.empty(degree + 1)
-    right = np.empty(degree + 1)
     for i in range(len(t)):
-        _evaluate_at(knots, cp, q, r, degree, t[i], work, ndu, left, right)
-        out[:, i, :] = work
+        span = _span(knots, degree, cp.shape[0], t[i])
+        v = _piece(coef, span - degree, t[i] - knots[span])
+        for c in range(3):
+            out[0, i, c] = v[c]
+            out[1, i, c] = v[3 + c]
+            out[2, i, c] = v[6 + c]
     return out
 
 
@@ -109,37 +141,44 @@ def evaluate(knots, cp, degree, t):
 def foot_points(knots, cp, degree, points, t, t_lo, t_hi, max_steps, tolerance):
     """Newton's method on f(t) = (S(t) - q) . S'(t) for every point q (K, 3) mm, from t (K,),
     clipped to [t_lo, t_hi]; each point stops once its step is below ``tolerance`` or after
-    ``max_steps``. Returns the parameters (K,) and the distances |S(t) - q| (K,) mm."""
-    q, r = _derivative_points(knots, cp, degree)
+    ``max_steps``. Returns the parameters (K,), the distances |S(t) - q| (K,) mm and the unit
+    tangents S'/|S'| (K, 3) there.
+
+    S, S' and S'' come from the span's power-basis piece (:func:`span_polynomials`) by Horner's
+    rule: a few multiply-adds per coordinate and derivative."""
+    p = degree
+    n = cp.shape[0]
+    coef = span_polynomials(knots, cp, degree)
     out_t = np.empty(len(t))
     dist = np.empty(len(t))
-    work = np.empty((3, 3))
-    ndu = np.empty((degree + 1, degree + 1))
-    left = np.empty(degree + 1)
-    right = np.empty(degree + 1)
+    tangent = np.empty((len(t), 3))
     for i in range(len(t)):
+        q0, q1, q2 = points[i, 0], points[i, 1], points[i, 2]
         ti = min(max(t[i], t_lo), t_hi)
-        for _ in range(max_steps):
-            _evaluate_at(knots, cp, q, r, degree, ti, work, ndu, left, right)
-            f = 0.0
-            fp = 0.0
-            for c in range(3):
-                e = work[0, c] - points[i, c]
-                f += e * work[1, c]
-                fp += work[1, c] * work[1, c] + e * work[2, c]
+        last = max_steps  # the pass that only evaluates S at the final t
+        for step_count in range(max_steps + 1):
+            span = _span(knots, p, n, ti)
+            e0, e1, e2, d0, d1, d2, h0, h1, h2 = _piece(coef, span - p, ti - knots[span])
+            e0 -= q0
+            e1 -= q1
+            e2 -= q2
+            if step_count == last:
+                break
+            f = e0 * d0 + e1 * d1 + e2 * d2
+            fp = d0 * d0 + d1 * d1 + d2 * d2 + e0 * h0 + e1 * h1 + e2 * h2
             step = f / fp if fp > 1e-12 else 0.0
             t_new = min(max(ti - step, t_lo), t_hi)
             moved = abs(t_new - ti)
             ti = t_new
             if moved < tolerance:
-                break
-        _evaluate_at(knots, cp, q, r, degree, ti, work, ndu, left, right)
-        d2 = 0.0
-        for c in range(3):
-            d2 += (work[0, c] - points[i, c]) ** 2
+                last = step_count + 1
         out_t[i] = ti
-        dist[i] = np.sqrt(d2)
-    return out_t, dist
+        dist[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        speed = max(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-300)
+        tangent[i, 0] = d0 / speed
+        tangent[i, 1] = d1 / speed
+        tangent[i, 2] = d2 / speed
+    return out_t, dist, tangent
 
 
 @numba.njit(cache=True)
@@ -168,15 +207,27 @@ def normal_equations(knots, degree, n_ctrl, t, tangents, points):
                 m[c, d] = (1.0 if c == d else 0.0) - tangents[k, c] * tangents[k, d]
         for c in range(3):
             mq[c] = m[c, 0] * points[k, 0] + m[c, 1] * points[k, 1] + m[c, 2] * points[k, 2]
+        # the (a, b) blocks with a <= b and their (c, d) entries with c <= d; mirrored below
         for a in range(p + 1):
             i = span - p + a
             ba = ndu[a, p]
             for c in range(3):
                 rhs[3 * i + c] += ba * mq[c]
-            for b in range(p + 1):
+            for b in range(a, p + 1):
                 j = span - p + b
                 bab = ba * ndu[b, p]
                 for c in range(3):
-                    for d in range(3):
+                    for d in range(c, 3):
                         normal[3 * i + c, 3 * j + d] += bab * m[c, d]
+    for i in range(n_ctrl):  # fill the lower triangle of every diagonal block, then the blocks below
+        for c in range(3):
+            for d in range(c):
+                normal[3 * i + c, 3 * i + d] = normal[3 * i + d, 3 * i + c]
+        for j in range(i + 1, n_ctrl):
+            for c in range(3):
+                for d in range(c):
+                    normal[3 * i + c, 3 * j + d] = normal[3 * i + d, 3 * j + c]
+    for r in range(3 * n_ctrl):
+        for col in range(r):
+            normal[r, col] = normal[col, r]
     return normal, rhs

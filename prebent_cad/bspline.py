@@ -218,8 +218,14 @@ def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarra
         t = ts[idx]
     else:
         t = np.clip(np.asarray(t_init, dtype=float), t0, t1)
+    return _foot_points(curve, points, t, newton_steps)[:2]
+
+
+def _foot_points(curve: StandardCurve, points: np.ndarray, t: np.ndarray, newton_steps: int):
+    """:func:`project_to_curve` from start parameters t, with the unit tangents (K, 3) at the feet."""
     from ._fit_kernels import foot_points
 
+    t0, t1 = curve.domain
     return foot_points(np.ascontiguousarray(curve.knots, dtype=float),
                        np.ascontiguousarray(curve.control_points, dtype=float), int(curve.degree),
                        np.ascontiguousarray(points, dtype=float), t, float(t0), float(t1),
@@ -327,11 +333,13 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
             fixed[np.asarray(indices, dtype=int)] = True
             fixed_t[np.asarray(indices, dtype=int)] = value
 
-    def project(curve: StandardCurve, t: np.ndarray):
-        t, dist = project_to_curve(curve, points, t)
+    def project(curve: StandardCurve, t: np.ndarray | None):
+        if t is None:
+            t, _ = project_to_curve(curve, points)
+        t, dist, tangents = _foot_points(curve, points, t, 8)
         t[fixed] = fixed_t[fixed]
         dist[fixed] = np.linalg.norm(curve(fixed_t[fixed]) - points[fixed], axis=1)
-        return t, dist
+        return t, dist, tangents
 
     if initial is None:
         t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
@@ -342,20 +350,18 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         cp = np.array(initial.control_points, dtype=float)
         t = None
     curve = StandardCurve(degree, kv, cp, domain)
-    t, dist = project(curve, t)
+    t, dist, tangents = project(curve, t)
     rms = float(np.sqrt(np.mean(dist**2)))
     converged = False
     iteration = 1
     damping = 1e-3 * len(points)
     while iteration < max_iterations:
         iteration += 1
-        tangents = BSpline(kv, cp, degree, extrapolate=True)(t, 1)
-        tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-300)
         at_end = (t <= domain[0] + 1e-12) | (t >= domain[1] - 1e-12) | fixed
         tangents[at_end] = 0.0  # a foot point at an end or anchored: the whole distance counts
         cp_new = _least_squares_control_points(points, t, kv, degree, tangents, damping, cp)
         curve_new = StandardCurve(degree, kv, cp_new, domain)
-        t_new, dist_new = project(curve_new, t)
+        t_new, dist_new, tangents_new = project(curve_new, t)
         rms_new = float(np.sqrt(np.mean(dist_new**2)))
         if rms_new >= rms:
             damping *= 4.0  # rejected: a shorter step next time
@@ -365,7 +371,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
             continue
         damping = max(damping / 3.0, 1e-9 * len(points))
         change = (rms - rms_new) / max(rms, 1e-12)
-        cp, curve, t, dist, rms = cp_new, curve_new, t_new, dist_new, rms_new
+        cp, curve, t, dist, tangents, rms = cp_new, curve_new, t_new, dist_new, tangents_new, rms_new
         if change < rel_tolerance:
             converged = True
             break

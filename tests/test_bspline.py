@@ -138,3 +138,25 @@ def test_compiled_evaluation_and_foot_points_match_scipy(degree, count, mode):
     best, _ = cKDTree(dense).query(points)
     assert np.all(dist <= best + 1e-6)
     assert np.allclose(np.linalg.norm(curve(t_foot) - points, axis=1), dist, atol=1e-9)
+
+
+@pytest.mark.parametrize("degree, count, mode", [(3, 5, "uniform"), (3, 7, "clamped"), (2, 6, "uniform")])
+def test_compiled_normal_equations_match_the_dense_product(degree, count, mode):
+    """A^T A and A^T q of the tangent-distance step, assembled from each point's p + 1 basis
+    functions, equal the dense product of the design matrix and the normal projectors."""
+    from prebent_cad._fit_kernels import normal_equations
+
+    rng = np.random.default_rng(count)
+    kv = knot_vector(degree, count, mode)
+    t = np.concatenate([rng.uniform(kv[degree], kv[count], 400), kv[[degree, count]]])
+    tangents = rng.normal(size=(len(t), 3))
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    tangents[:5] = 0.0  # feet at an end: the whole residual counts
+    points = rng.normal(size=(len(t), 3)) * 30.0
+    basis = BSpline.design_matrix(t, kv, degree).toarray()
+    projector = np.eye(3)[None] - tangents[:, :, None] * tangents[:, None, :]
+    # A[(k, c), (i, d)] = b_ki m_k[c, d]: rows point by point, columns control point by coordinate
+    a = np.einsum("ki,kcd->kcid", basis, projector).reshape(3 * len(t), 3 * count)
+    normal, rhs = normal_equations(kv, degree, count, t, tangents, points)
+    assert np.allclose(normal, a.T @ a, rtol=0, atol=1e-12 * np.abs(a.T @ a).max())
+    assert np.allclose(rhs, a.T @ points.ravel(), rtol=0, atol=1e-12 * np.abs(a.T @ points.ravel()).max())

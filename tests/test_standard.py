@@ -29,11 +29,15 @@ def test_fit_is_within_half_a_percent_of_the_exhaustive_start_search(demo_rods, 
 
 
 def test_fit_rms_is_that_of_its_start_parameter(demo_rods):
-    """The reported RMS is the full fit's at the chosen start parameter (not the search's)."""
+    """The reported RMS is the full fit's at the chosen start parameter (not the search's).
+
+    The run's full fit starts from the search's curve, this one from the principal axis: both
+    stop where the RMS changes by less than rel_tolerance (1e-6) per round."""
     curves = _family(demo_rods, 1)
     fit = fit_standard_curve(curves)
     from prebent_cad.standard import _stacked_samples
 
     points, starts = _stacked_samples(fit.aligned, FIT_STEP_MM)
     again = fit_bspline(points, start_points=starts, start_parameter=fit.curve.domain[0])
-    assert fit.rms_mm == pytest.approx(again.rms_mm, rel=1e-9)
+    assert fit.rms_mm == pytest.approx(again.rms_mm, rel=1e-6)
+    assert fit.rms_mm != pytest.approx(fit_standard_curve(curves[:-1]).rms_mm, rel=1e-4)  # the check can fail
