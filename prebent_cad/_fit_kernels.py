@@ -138,10 +138,10 @@ def evaluate(knots, cp, degree, t):
 
 
 @numba.njit(cache=True)
-def foot_points(knots, cp, degree, points, t, t_lo, t_hi, max_steps, tolerance):
+def foot_points(knots, cp, degree, points, t, fixed, t_lo, t_hi, max_steps, tolerance):
     """Newton's method on f(t) = (S(t) - q) . S'(t) for every point q (K, 3) mm, from t (K,),
     clipped to [t_lo, t_hi]; each point stops once its step is below ``tolerance`` or after
-    ``max_steps``. Returns the parameters (K,), the distances |S(t) - q| (K,) mm and the unit
+    ``max_steps``; points where ``fixed`` (K,) bool is set keep their t (anchored). Returns the parameters (K,), the distances |S(t) - q| (K,) mm and the unit
     tangents S'/|S'| (K, 3) there.
 
     S, S' and S'' come from the span's power-basis piece (:func:`span_polynomials`) by Horner's
@@ -154,8 +154,8 @@ def foot_points(knots, cp, degree, points, t, t_lo, t_hi, max_steps, tolerance):
     tangent = np.empty((len(t), 3))
     for i in range(len(t)):
         q0, q1, q2 = points[i, 0], points[i, 1], points[i, 2]
-        ti = min(max(t[i], t_lo), t_hi)
-        last = max_steps  # the pass that only evaluates S at the final t
+        ti = t[i] if fixed[i] else min(max(t[i], t_lo), t_hi)
+        last = 0 if fixed[i] else max_steps  # the pass that only evaluates S at the final t
         for step_count in range(max_steps + 1):
             span = _span(knots, p, n, ti)
             e0, e1, e2, d0, d1, d2, h0, h1, h2 = _piece(coef, span - p, ti - knots[span])

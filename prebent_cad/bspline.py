@@ -221,15 +221,18 @@ def project_to_curve(curve: StandardCurve, points: np.ndarray, t_init: np.ndarra
     return _foot_points(curve, points, t, newton_steps)[:2]
 
 
-def _foot_points(curve: StandardCurve, points: np.ndarray, t: np.ndarray, newton_steps: int):
-    """:func:`project_to_curve` from start parameters t, with the unit tangents (K, 3) at the feet."""
+def _foot_points(curve: StandardCurve, points: np.ndarray, t: np.ndarray, newton_steps: int,
+                 fixed: np.ndarray | None = None):
+    """:func:`project_to_curve` from start parameters t, with the unit tangents (K, 3) at the
+    feet; points where ``fixed`` (K,) is set keep their parameter."""
     from ._fit_kernels import foot_points
 
     t0, t1 = curve.domain
+    fixed = np.zeros(len(points), dtype=bool) if fixed is None else fixed
     return foot_points(np.ascontiguousarray(curve.knots, dtype=float),
                        np.ascontiguousarray(curve.control_points, dtype=float), int(curve.degree),
-                       np.ascontiguousarray(points, dtype=float), t, float(t0), float(t1),
-                       int(newton_steps), 1e-10 * (t1 - t0))
+                       np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(t, dtype=float),
+                       fixed, float(t0), float(t1), int(newton_steps), 1e-10 * (t1 - t0))
 
 
 def initial_parameters(points: np.ndarray, domain: tuple[float, float],
@@ -259,8 +262,8 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
     and parameters with the parameters eliminated (tangent-distance minimisation). Its
     sliding direction is nearly free, so it is damped (Levenberg-Marquardt) towards
     ``previous`` with weight ``damping``. That system has only 3 n unknowns, so it is solved
-    through its 3n x 3n normal equations (a Cholesky factorisation, made positive definite
-    by the damping) instead of an SVD of the 3K x 3n matrix, and assembled point by point from
+    through its 3n x 3n normal equations (positive definite by the damping; numpy's LU solve,
+    whose call costs less than scipy's Cholesky pair at this size) instead of an SVD of the 3K x 3n matrix, and assembled point by point from
     the p + 1 nonzero basis functions of each point (:func:`prebent_cad._fit_kernels.normal_equations`):
     the cost is linear in K with a small constant.
     """
@@ -268,8 +271,6 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
         basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
         cp, *_ = np.linalg.lstsq(basis, points, rcond=None)
         return cp
-    from scipy.linalg import cho_factor, cho_solve
-
     from ._fit_kernels import normal_equations
 
     n = len(knots) - degree - 1
@@ -278,7 +279,7 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
                                    np.ascontiguousarray(tangents, dtype=float),
                                    np.ascontiguousarray(points, dtype=float))
     normal[np.diag_indices(3 * n)] += damping
-    x = cho_solve(cho_factor(normal), rhs + damping * previous.ravel())
+    x = np.linalg.solve(normal, rhs + damping * previous.ravel())
     return x.reshape(n, 3)
 
 
@@ -336,10 +337,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
     def project(curve: StandardCurve, t: np.ndarray | None):
         if t is None:
             t, _ = project_to_curve(curve, points)
-        t, dist, tangents = _foot_points(curve, points, t, 8)
-        t[fixed] = fixed_t[fixed]
-        dist[fixed] = np.linalg.norm(curve(fixed_t[fixed]) - points[fixed], axis=1)
-        return t, dist, tangents
+        return _foot_points(curve, points, np.where(fixed, fixed_t, t), 8, fixed)
 
     if initial is None:
         t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))

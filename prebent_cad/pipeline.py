@@ -459,9 +459,10 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             lap("standard curves")
             if study.select.leave_one_out:
                 stage = "leave-one-out"
-                selected.leave_one_out(progress)
+                selected.leave_one_out(progress, jobs)
                 lap("leave-one-out")
             selection = selected.summary()
+            lap("cover vs tolerance")
             stage = "CAD"
             before = set(_file_list(tmp))
             if cad and fits:

@@ -21,6 +21,7 @@ caches them by (members, weights): a leave-one-out rerun refits only the groups 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Sequence
 
@@ -138,6 +139,28 @@ class CurveFitter:
             self.fits += 1
         return self._cache[key]
 
+    def copy(self) -> "CurveFitter":
+        """A copy with its own cache (the fits in it are shared: they are not changed)."""
+        import copy
+
+        other = copy.copy(self)
+        other._cache = dict(self._cache)
+        return other
+
+    def cached_keys(self) -> list:
+        return list(self._cache)
+
+    def fits_since(self, known: set) -> dict:
+        """The cache entries whose keys are not in ``known`` (fits made since)."""
+        return {k: v for k, v in self._cache.items() if k not in known}
+
+    def add_fits(self, fits: dict) -> None:
+        """Cache entries made elsewhere (another process's copy of this fitter), counted as fits."""
+        for key, group in fits.items():
+            if key not in self._cache:
+                self._cache[key] = group
+                self.fits += 1
+
     def fit(self, members: Sequence[int], *, weighted: bool = True) -> FittedGroup:
         """The group's curve; members beyond the tolerance pulled in by a weighted refit.
 
@@ -202,13 +225,22 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
 
     Solved with ``scipy.optimize.milp`` (HiGHS) in two stages: first the most rods covered,
     then the fewest centres (one objective, weighted lexicographically), then the smallest
-    sum of D at that optimum.
+    sum of D at that optimum. Without the tie-break, the plain covering problem is tried
+    first (:func:`_plain_cover`): it has one variable per rod instead of one per pair within
+    the tolerance (tens of thousands on a few hundred rods), and when its cover can be
+    assigned into groups of the minimum size it is also optimal here.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
     r = len(rods)
     if r == 0:
         return Cover((), {}, (), 0.0)
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
+    if not tie_break and not forbidden:
+        plain = _plain_cover(sub, tolerance_mm, min_group_size)
+        if plain is not None:
+            centres, assignment, unassigned, total = plain
+            return Cover(tuple(rods[b] for b in centres), {rods[a]: rods[b] for a, b in assignment.items()},
+                         tuple(rods[a] for a in unassigned), total)
     pairs = [(a, b) for a in range(r) for b in range(r)
              if a != b and sub[a, b] <= tolerance_mm and (rods[a], rods[b]) not in forbidden]
     # variables: x_b (centre) r, u_a (unassigned) r, y_ab (a in b's group) len(pairs)
@@ -260,6 +292,49 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
             total += sub[a, b]
     unassigned = tuple(rods[a] for a in range(r) if on[r + a])
     return Cover(centres, assignment, unassigned, float(total))
+
+
+def _plain_cover(sub: np.ndarray, tolerance_mm: float, min_group_size: int):
+    """The set cover of :func:`set_cover` without its assignment variables, or None.
+
+    Rod a may join centre b when D(a, b) <= tolerance; a centre whose ball holds fewer than
+    ``min_group_size`` rods can never head a group, and rods in no other ball stay
+    unassigned. The fewest centres covering all the other rods (``milp``, one variable per
+    rod) are a lower bound for :func:`set_cover`, which must cover those rods too. Each rod
+    then joins its nearest chosen centre; if every group reaches the minimum size this is a
+    cover of set_cover's problem with that many centres, hence optimal there: returned as
+    (centres, assignment, unassigned, total D), indices into ``sub``. Else None.
+    """
+    r = len(sub)
+    within = sub <= tolerance_mm
+    np.fill_diagonal(within, True)
+    heads = within.sum(axis=0) >= min_group_size  # within[a, b]: a in b's ball
+    coverable = within[:, heads].any(axis=1)
+    cols = np.flatnonzero(heads)
+    if len(cols) == 0:
+        return (), {}, tuple(range(r)), 0.0
+    rows = np.flatnonzero(coverable)
+    a_matrix = coo_array(within[np.ix_(rows, cols)].astype(float)).tocsr()
+    res = milp(np.ones(len(cols)), constraints=[LinearConstraint(a_matrix, 1.0, np.inf)],
+               integrality=np.ones(len(cols)), bounds=Bounds(0, 1))
+    if not res.success:
+        return None
+    centres = [int(cols[k]) for k in range(len(cols)) if res.x[k] > 0.5]
+    assignment = {b: b for b in centres}
+    total = 0.0
+    for a in rows:
+        if a in assignment:
+            continue
+        options = [b for b in centres if within[a, b]]
+        b = min(options, key=lambda c: (sub[a, c], c))
+        assignment[int(a)] = b
+        total += float(sub[a, b])
+    sizes = {b: 0 for b in centres}
+    for b in assignment.values():
+        sizes[b] += 1
+    if min(sizes.values()) < min_group_size:
+        return None
+    return tuple(centres), assignment, tuple(int(a) for a in np.flatnonzero(~coverable)), total
 
 
 def lower_bound(matrix: np.ndarray, tolerance_mm: float, rods: Sequence[int] | None = None) -> int:
@@ -524,25 +599,60 @@ class LeaveOneOut:
 
 
 def leave_one_out(method: str, matrix: np.ndarray, fitter: CurveFitter, ids: Sequence[str], *,
-                  min_group_size: int = 2, progress: Callable[[int], None] | None = None) -> LeaveOneOut:
+                  min_group_size: int = 2, progress: Callable[[int], None] | None = None,
+                  jobs: int | None = None) -> LeaveOneOut:
     """Leave-one-out coverage of a selection method.
 
     For every rod i the selection runs on the other n - 1 rods (the dissimilarity matrix
     without row and column i; fits of unchanged groups come from the fitter's cache, which is
     exact: the same members and weights give the same curve), and D from rod i to each
     resulting standard curve is measured; i is covered when the nearest is within the tolerance.
+
+    ``jobs`` (joblib processes, None or 1: this process; -1: all cores) share the rods out in
+    contiguous runs; each process starts from a copy of the fitter's cache, and the results
+    do not depend on the number of processes.
     """
     n = len(matrix)
     d = np.full(n, np.inf)
-    chosen: list[int | None] = []
-    for i in range(n):
-        others = [j for j in range(n) if j != i]
-        sel = select(method, matrix, fitter, ids, min_group_size=min_group_size, rods=others)
-        k, d[i] = sel.nearest(i)
-        chosen.append(k)
+    chosen: list[int | None] = [None] * n
+    for rods, results, fits in _left_out_runs(method, matrix, fitter, ids, min_group_size, jobs):
+        fitter.add_fits(fits)
+        for i, (k, d_i) in zip(rods, results):
+            chosen[i], d[i] = k, d_i
         if progress:
-            progress(1)
+            progress(len(rods))
     return LeaveOneOut(method, d, tuple(chosen), d <= fitter.tolerance_mm)
+
+
+def _left_out_runs(method, matrix, fitter, ids, min_group_size, jobs):
+    """(rods, [(nearest curve, D) per rod], the fits made) for runs of rods, in order, run by
+    ``jobs`` processes."""
+    n = len(matrix)
+    workers = 1 if not jobs or jobs == 1 or n < 4 else min(jobs if jobs > 0 else (os.cpu_count() or 1), n)
+    if workers == 1:
+        for i in range(n):
+            yield ([i], *_left_out(method, matrix, fitter, ids, min_group_size, [i]))
+        return
+    from joblib import Parallel, delayed
+
+    runs = [list(r) for r in np.array_split(np.arange(n), 2 * workers) if len(r)]
+    snapshot = fitter.copy()  # what the processes get: the caller's cache grows meanwhile
+    parallel = Parallel(n_jobs=workers, return_as="generator")
+    for run, (results, fits) in zip(runs, parallel(delayed(_left_out)(method, matrix, snapshot, ids, min_group_size, r)
+                                                  for r in runs)):
+        yield run, results, fits
+
+
+def _left_out(method, matrix, fitter, ids, min_group_size, rods):
+    """For each rod i of ``rods``: the selection on the others, and its nearest curve and D to i;
+    and the fits this made (the cache entries that were not there before)."""
+    n = len(matrix)
+    known = set(fitter.cached_keys())
+    out = []
+    for i in rods:
+        others = [j for j in range(n) if j != i]
+        out.append(select(method, matrix, fitter, ids, min_group_size=min_group_size, rods=others).nearest(i))
+    return out, fitter.fits_since(known)
 
 
 # ---------------------------------------------------------------------------------------
@@ -616,15 +726,15 @@ class SelectionRun:
         return {f"S{k}": {self.ids[i]: float(g.d_rms_mm[i]) for i in g.members}
                 for k, g in enumerate(self.exported.groups, start=1)}
 
-    def leave_one_out(self, progress=None) -> None:
-        """Leave-one-out for both methods (progress: the pipeline's Progress)."""
+    def leave_one_out(self, progress=None, jobs: int | None = None) -> None:
+        """Leave-one-out for both methods (progress: the pipeline's Progress; jobs: processes)."""
         n = len(self.ids)
         if progress:
             progress.start("leave-one-out", len(METHODS) * n)
         for method in METHODS:
             self.loo[method] = leave_one_out(method, self.matrix, self.fitter, self.ids,
                                              min_group_size=self.study.min_cluster_size,
-                                             progress=progress.advance if progress else None)
+                                             progress=progress.advance if progress else None, jobs=jobs)
         if progress:
             progress.end()
 

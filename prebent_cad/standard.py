@@ -62,7 +62,8 @@ def fit_standard_curve(curves: Sequence[np.ndarray], degree: int = 3, control_po
     squares on a grid (:func:`_start_parameters`), the far end is free, and the domain is cut
     where the members' points end. The knots stay the method's; only ``domain`` moves inside
     [t_n, t_(m-n)]. The grid is searched on the members resampled every 4 mm (a quarter of
-    the points, the same choice on every test cluster); one fit on the 1 mm samples follows.
+    the points, the same choice on every test cluster); one fit on the 1 mm samples follows,
+    started from the chosen search fit's curve.
 
     ``weights`` (one positive number per member, default 1) weight the members in the fit:
     a member is resampled every 1 mm / weight (4 mm / weight in the search), so it counts by

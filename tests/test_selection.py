@@ -133,6 +133,19 @@ def test_set_cover_equals_brute_force_min_size_2(seed):
     assert min(sizes, default=2) >= 2
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_set_cover_without_tie_break_equals_brute_force(seed):
+    """The plain-cover shortcut (tie_break=False) gives the exact counts, or falls back."""
+    rng = np.random.default_rng(200 + seed)
+    m = _metric_matrix(rng, 8)
+    for tol, size in ((4.0, 2), (6.0, 2), (6.0, 3), (9.0, 3)):
+        c = selection.set_cover(m, tol, min_group_size=size, tie_break=False)
+        un, k, _ = brute_force_cover(m, tol, size)
+        assert (len(c.unassigned), len(c.centres)) == (un, k), (tol, size)
+        assert all(m[a, b] <= tol for a, b in c.assignment.items())
+        assert min((list(c.assignment.values()).count(b) for b in c.centres), default=size) >= size
+
+
 def test_set_cover_equals_brute_force_on_rods(small):
     ids, _, m = small
     for tol in (2.0, 6.0, 9.0):
@@ -243,6 +256,14 @@ def test_leave_one_out_equals_real_reruns(small, method):
         assert loo.d_rms_mm[left_out] == pytest.approx(min(d), abs=1e-6)
         assert loo.standard_rod[left_out] == int(np.argmin(d))
         assert loo.covered[left_out] == (min(d) <= 6.0)
+
+
+def test_leave_one_out_does_not_depend_on_the_processes(small):
+    ids, intervals, m = small
+    runs = [selection.leave_one_out("cover", m, selection.CurveFitter(intervals, 6.0, fit_function=mean_fit), ids,
+                                    min_group_size=2, jobs=jobs) for jobs in (1, 2)]
+    assert np.array_equal(runs[0].d_rms_mm, runs[1].d_rms_mm)
+    assert runs[0].standard_rod == runs[1].standard_rod
 
 
 def test_wilson_interval():

@@ -1,0 +1,95 @@
+"""Whole-run benchmark: `prebent run` end to end through the CLI, as a user runs it.
+
+Studies: the 26-rod CSV demo (fixtures/demo-csv) and a generated CSV study of 200 rods of the
+demo's 5 shape families (100 patients, both rods of a patient from one family, 40 rods per
+family). Each run is a subprocess with the default settings (linkage selection, leave-one-out
+for both methods, CAD, checks and report), ``--jobs 2``, into a temporary folder. Printed: wall
+time, the run's stage timings (its "timings:" line), the counts, and the peak memory: the
+largest resident set of any one process of the run (the run itself or a worker it waited for;
+getrusage of a wrapper's children), not the sum over processes.
+
+Before the timed runs, one untimed run of the demo warms numba's cache (the targets are for a
+warm cache; the cold first run is bench_dissimilarity.py's figure).
+
+Targets (issue 9): demo <= 15 s, 200 rods <= 60 s, on 2 cores.
+
+    python benchmarks/bench_run.py [--rods 200] [--skip-large]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "fixtures" / "demo-csv"
+
+
+def run(study: Path, out: Path, jobs: str) -> tuple[float, float, dict, str]:
+    """(wall s, peak resident MB of the run's processes, summary.json, the run's timings line)
+    of one `prebent run`."""
+    code = ("import resource, subprocess, sys; p = subprocess.run(sys.argv[1:]); "
+            "s = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
+            "c = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss; "
+            "print(s, c, file=sys.stderr); sys.exit(p.returncode)")
+    cmd = [sys.executable, "-c", code, sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out),
+           "--jobs", jobs]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "500"})
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0, 1):
+        raise SystemExit(f"prebent run {study} failed ({proc.returncode}):\n{proc.stderr}")
+    # the wrapper's children are the run and its workers: the largest resident set of any of them
+    peak_kb = int(proc.stderr.strip().splitlines()[-1].split()[1])
+    timings = next((t for t in proc.stderr.splitlines() if t.startswith("timings:")), "timings: -")
+    return wall, peak_kb / 1024.0, json.loads((out / "summary.json").read_text()), timings
+
+
+def large_study(folder: Path, n_rods: int, seed: int) -> Path:
+    """A CSV study of n_rods rods of the demo's 5 families, both rods of a patient alike."""
+    from prebent_cad import synthetic
+
+    families = len(synthetic.DEMO_FAMILIES)
+    patients = [(f"P{p:03d}", p % families, p % families) for p in range(n_rods // 2)]
+    rods = synthetic.make_cohort(patients, synthetic.DEMO_FAMILIES, seed=seed, patient_sigma_deg=1.5)
+    return synthetic.write_study(folder, rods, name=f"generated-{n_rods}-rods")
+
+
+def line(name: str, wall: float, peak_mb: float, summary: dict, timings: str, target_s: float) -> str:
+    sel = summary["selection"]
+    loo = summary.get("leave_one_out", {}).get(sel["method"], {})
+    return (f"{name}: {wall:.1f} s wall (target {target_s:.0f} s: {'met' if wall <= target_s else 'NOT met'}), "
+            f"peak resident {peak_mb:.0f} MB; {sel['standard_rods']} standard rods ({sel['method']}), "
+            f"leave-one-out {loo.get('covered', '-')}/{loo.get('rods_left_out', '-')}\n    {timings}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rods", type=int, default=200, help="size of the generated study")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--jobs", default="2")
+    ap.add_argument("--skip-large", action="store_true", help="only the demo")
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"load average {os.getloadavg()[0]:.1f}, --jobs {args.jobs}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        run(DEMO, tmp / "warm", args.jobs)  # numba's cache, imports on disk
+        print(line("26-rod CSV demo", *run(DEMO, tmp / "demo", args.jobs), 15.0), flush=True)
+        if not args.skip_large:
+            study = large_study(tmp / "large", args.rods, args.seed)
+            print(line(f"{args.rods}-rod generated CSV study, 5 families", *run(study, tmp / "large-out", args.jobs),
+                       60.0))
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
