@@ -266,6 +266,35 @@ def test_leave_one_out_does_not_depend_on_the_processes(small):
     assert runs[0].standard_rod == runs[1].standard_rod
 
 
+def test_holdout_folds_keep_patients_together():
+    ids = [f"P{p:03d}-{side}" for p in range(40) for side in "LR"]
+    patients = [i[:4] for i in ids]
+    assert selection.holdout_folds(ids[:60], patients[:60]) == [[i] for i in range(60)]
+    folds = selection.holdout_folds(ids, patients)
+    assert len(folds) == selection.CROSS_VALIDATION_FOLDS
+    assert sorted(i for f in folds for i in f) == list(range(80))
+    for f in folds:
+        assert {patients[i] for i in f} == {p for p in patients if patients.index(p) in f}
+        assert len(f) == 8  # 4 patients of 2 rods each
+
+
+def test_held_out_folds_equal_real_reruns(small):
+    ids, intervals, m = small
+    folds = [[0, 1], [2, 3, 4]] + [[i] for i in range(5, len(ids))]
+    fitter = selection.CurveFitter(intervals, 6.0, fit_function=mean_fit)
+    held = selection.leave_one_out("linkage", m, fitter, ids, min_group_size=2, folds=folds)
+    assert held.folds == len(folds) and held.scheme == f"{len(folds)}-fold by patient"
+    keep = list(range(2, len(ids)))
+    sub_intervals = [intervals[i] for i in keep]
+    fresh = selection.CurveFitter(sub_intervals, 6.0, fit_function=mean_fit)
+    sel = selection.select("linkage", dissimilarity_matrix(sub_intervals), fresh, [ids[i] for i in keep],
+                           min_group_size=2)
+    curves = [g.fit.curve.sample(selection.CURVE_SAMPLES) for g in sel.groups]
+    for left_out in (0, 1):
+        d = [selection.distances_to_curve(c, [prepare_curve(intervals[left_out])])[0][0] for c in curves]
+        assert held.d_rms_mm[left_out] == pytest.approx(min(d), abs=1e-6)
+
+
 def test_wilson_interval():
     loo = selection.LeaveOneOut("cover", np.zeros(26), (0,) * 26, np.array([True] * 25 + [False]))
     low, high = loo.wilson_interval()

@@ -259,7 +259,8 @@ def _coverage(s: dict) -> dict[str, Any] | None:
             "worst_member_mm": max(m["members_d_rms_mm"].values(), default=None),
             "loo": None if entry is None else {"fraction": entry["fraction_covered"], "covered": entry["covered"],
                                                "n": entry["rods_left_out"], "low": entry["wilson_95"][0],
-                                               "high": entry["wilson_95"][1]},
+                                               "high": entry["wilson_95"][1],
+                                               "scheme": entry.get("scheme", "leave-one-out")},
         })
     return {"rows": rows, "n_rods": n, "lower_bound": sel.get("lower_bound"), "method": sel.get("method"),
             "max_deviation_mm": sel.get("max_deviation_mm")}
