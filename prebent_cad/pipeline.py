@@ -460,7 +460,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             if study.select.leave_one_out:
                 stage = "leave-one-out"
                 selected.leave_one_out(progress, jobs)
-                lap("leave-one-out")
+                lap("held-out coverage")
             selection = selected.summary()
             lap("cover vs tolerance")
             stage = "CAD"
