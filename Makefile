@@ -28,6 +28,8 @@ bench: $(BIN)/.installed  ## the benchmarks whose figures are in the README
 	$(BIN)/python benchmarks/bench_cad.py
 	$(BIN)/python benchmarks/bench_fit.py
 	$(BIN)/python benchmarks/bench_coverage.py
+	$(BIN)/python benchmarks/bench_die.py
+	$(BIN)/python benchmarks/bench_run.py
 
 cadquery-env:  ## an environment for CadQuery users (.venv-cq): CadQuery 2.8 and this project, no build123d
 	bash .ci/cadquery.sh --no-test
