@@ -112,18 +112,28 @@ def dendrogram(z: np.ndarray, ids: Sequence[str], labels: dict[str, int], tolera
     return [int(i) for i in d["leaves"]]
 
 
+#: above this many rods the heatmap names no rods and keeps a fixed size
+HEATMAP_LABELLED_RODS = 80
+
+
 def heatmap(matrix: np.ndarray, ids: Sequence[str], order: Sequence[int], labels: dict[str, int], path: Path) -> Path:
-    """The (n, n) mm dissimilarity matrix in dendrogram order, clusters framed."""
+    """The (n, n) mm dissimilarity matrix in dendrogram order, clusters framed. Up to
+    HEATMAP_LABELLED_RODS rods every rod is named on the axes; a larger matrix keeps a
+    bounded size (the clusters' frames stay, the names would not be legible)."""
     order = list(order)
     m = matrix[np.ix_(order, order)]
     names = [ids[i] for i in order]
-    size = max(5.0, 0.24 * len(ids) + 2.0)
+    labelled = len(names) <= HEATMAP_LABELLED_RODS
+    size = max(5.0, 0.24 * len(ids) + 2.0) if labelled else 12.0
     fig = _figure(size + 1.0, size)
     ax = fig.add_subplot()
     im = ax.imshow(m, cmap="viridis", interpolation="nearest")
     fig.colorbar(im, ax=ax, label="$D_{rms}$ (mm)", shrink=0.85)
-    ax.set_xticks(range(len(names)), names, rotation=90)
-    ax.set_yticks(range(len(names)), names)
+    if labelled:
+        ax.set_xticks(range(len(names)), names, rotation=90)
+        ax.set_yticks(range(len(names)), names)
+    else:
+        ax.set_xlabel(f"{len(names)} rods in dendrogram order")
     start = 0
     for i in range(1, len(names) + 1):
         if i == len(names) or labels[names[i]] != labels[names[start]]:
