@@ -6,8 +6,21 @@ origin. Nothing here validates its input: :mod:`prebent_cad.registration` does t
 The kernels are serial (no numba threads): the dissimilarity matrix is parallelised over
 blocks of targets by joblib processes, so each process runs one kernel at a time on one core.
 ``cache=True`` writes the compiled code beside this file (``__pycache__``, or NUMBA_CACHE_DIR);
-the first call in a fresh environment compiles it (a long wait: benchmarks/bench_dissimilarity.py
-measures it), later processes load it (about 2 s).
+the first call in a fresh environment compiles it (benchmarks/bench_dissimilarity.py measures
+it), later processes load it. To keep that compile short, everything is plain loops over
+float arrays: no LAPACK (the starts' rotations come from Horn's quaternion by Jacobi
+rotations), no ``np.interp``, no nested tuples.
+
+Closest points. D is defined with the exact nearest vertex of the target polyline (then the
+segments on either side of it). :func:`_nearest` finds it from a seed: a walk to a local
+minimum, then runs of _CHUNK vertices (balls) and of _LEAF vertices (capsules: the chord of the
+run and the largest distance of its vertices from it) are searched only where their bound
+comes nearer than the best so far, the runs taken in order of their distance from the run of
+the walk's vertex. It also returns a bound ``gap`` below which no vertex farther than _WINDOW
+from the nearest one comes. A point that has since moved by delta then needs only those
+2 _WINDOW + 1 vertices: if the nearest of them is nearer than gap - delta, it is the nearest
+vertex of the whole line (triangle inequality). Between Newton steps points move by
+micrometres, so almost every closest point after the first costs a few distances.
 """
 
 from __future__ import annotations
@@ -17,12 +30,19 @@ import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
-#: Newton stops when every component of the rotation step is below this (rad): D is
-#: stationary at the minimum, so its remaining error is of the order of the step squared.
+#: Newton stops when every component of the rotation step is below this (rad), or when the
+#: decrease of the mean squared distance the step promises is below _DECREASE_MM2 (+ that
+#: relative to it): D is stationary at the minimum, so what remains of its error is that
+#: decrease over 2 D, far below a micrometre.
 OMEGA_TOLERANCE = 1e-9
+_DECREASE_MM2 = 1e-15
+_DECREASE_RELATIVE = 1e-11
 _COARSE_ITERATIONS = 4
-_CHUNK = 32  # vertices per ball of the nearest-vertex search
 _FINE_ITERATIONS = 30
+_LEAF = 8  # vertices per capsule of the nearest-vertex search
+_CHUNK = 32  # vertices per ball (a multiple of _LEAF)
+_WINDOW = 3  # vertices either side of a nearest vertex rechecked when its point has moved
+_MARGIN_MM = 0.3  # the search scans this much beyond the best distance, to bound the gap
 
 
 @_jit
@@ -41,10 +61,23 @@ def arc_lengths(points):
 
 @_jit
 def _at_arc_lengths(polyline, s_vertex, s):
-    """Points (K, 3) at arc lengths s (K,) along a polyline with vertex arc lengths s_vertex."""
+    """Points (K, 3) at ascending arc lengths s (K,) along a polyline with vertex arc lengths
+    s_vertex (linear interpolation, as np.interp: values beyond the ends are the end points)."""
+    n = polyline.shape[0]
     out = np.empty((s.shape[0], 3))
-    for k in range(3):
-        out[:, k] = np.interp(s, s_vertex, np.ascontiguousarray(polyline[:, k]))
+    k = 0
+    for i in range(s.shape[0]):
+        si = s[i]
+        if si <= s_vertex[0] or si >= s_vertex[n - 1]:
+            end = 0 if si <= s_vertex[0] else n - 1
+            for c in range(3):
+                out[i, c] = polyline[end, c]
+            continue
+        while s_vertex[k + 1] <= si:
+            k += 1
+        w = (si - s_vertex[k]) / (s_vertex[k + 1] - s_vertex[k])
+        for c in range(3):
+            out[i, c] = polyline[k, c] + w * (polyline[k + 1, c] - polyline[k, c])
     return out
 
 
@@ -54,27 +87,52 @@ def resample(polyline, step_mm):
     s_vertex = arc_lengths(polyline)
     total = s_vertex[-1]
     count = max(int(np.ceil(total / step_mm - 1e-9)), 1) + 1
-    s = np.linspace(0.0, total, count)
+    s = np.empty(count)
+    delta = total / (count - 1)
+    for i in range(count):
+        s[i] = i * delta
+    s[count - 1] = total
     return _at_arc_lengths(polyline, s_vertex, s)
 
 
 @_jit
-def _line_arrays(v):
-    """Per-vertex and per-segment arrays of a polyline of (nearly) equal steps.
+def _dist2(v, j, x0, x1, x2):
+    d0 = x0 - v[j, 0]
+    d1 = x1 - v[j, 1]
+    d2 = x2 - v[j, 2]
+    return d0 * d0 + d1 * d1 + d2 * d2
 
-    Returns tangents (M, 3) (unit; central differences, one-sided at the ends), segments
-    (M-1, 3), their unit directions and squared lengths (M-1,), curvature vectors kappa n
-    (M, 3) 1/mm (zero at the ends), the mean step mm, and what :func:`_nearest_vertex` needs:
-    the longest segment mm, the radius mm within which the squared distance to the vertices
-    is convex along the line (see there), and the centres (G, 3) and radii (G,) mm of balls
-    around runs of _CHUNK vertices.
+
+@_jit
+def _capsule_dist2(leaves, i, x0, x1, x2):
+    """Squared distance from (x0, x1, x2) to the chord of capsule i (see :func:`line_arrays`)."""
+    p0, p1, p2 = x0 - leaves[i, 0], x1 - leaves[i, 1], x2 - leaves[i, 2]
+    u = (p0 * leaves[i, 3] + p1 * leaves[i, 4] + p2 * leaves[i, 5]) / leaves[i, 6]
+    u = min(max(u, 0.0), 1.0)
+    p0 -= u * leaves[i, 3]
+    p1 -= u * leaves[i, 4]
+    p2 -= u * leaves[i, 5]
+    return p0 * p0 + p1 * p1 + p2 * p2
+
+
+@_jit
+def line_arrays(v):
+    """What the alignment needs of a target polyline v (M, 3) mm of (nearly) equal steps.
+
+    Returns a flat tuple: v; tangents (M, 3) (unit; central differences, one-sided at the
+    ends); segments (M-1, 3), their unit directions and squared lengths (M-1,); curvature
+    vectors kappa n (M, 3) 1/mm (zero at the ends); the mean step mm; and for
+    :func:`_nearest`: the capsules of runs of _LEAF vertices (P, 8): start vertex, chord, squared
+    chord length and radius mm (the largest distance of a vertex of the run from the chord);
+    the balls around runs of _CHUNK vertices (G, 4): centre and radius mm; and for each ball g
+    the balls in order of the gap between the two, ``order[g]`` (G,), with those gaps
+    ``gaps[g]`` (G,) mm.
     """
     m = v.shape[0]
     seg = np.empty((m - 1, 3))
     seg_dir = np.empty((m - 1, 3))
     seg_len2 = np.empty(m - 1)
     total = 0.0
-    step_max = 0.0
     for i in range(m - 1):
         d2 = 0.0
         for k in range(3):
@@ -82,7 +140,6 @@ def _line_arrays(v):
             d2 += seg[i, k] * seg[i, k]
         norm = np.sqrt(d2)
         total += norm
-        step_max = max(step_max, norm)
         for k in range(3):
             seg_dir[i, k] = seg[i, k] / max(norm, 1e-300)
         seg_len2[i] = max(d2, 1e-300)
@@ -103,73 +160,131 @@ def _line_arrays(v):
     for i in range(1, m - 1):
         for k in range(3):
             curvature[i, k] = (tangent[i + 1, k] - tangent[i - 1, k]) / (2.0 * step)
-    # Second differences v[k+1] - 2 v[k] + v[k-1]: the squared distance from x to the vertices
-    # has second differences |s+|^2 + |s-|^2 - 2 (x - v[k]) . (v[k+1] - 2 v[k] + v[k-1]) (s+-:
-    # the segments beside v[k]), positive wherever |x - v[k]| < min |s|^2 / max |second diff|.
-    step_min = np.sqrt(seg_len2.min())
-    bend_max = 1e-300
-    for i in range(1, m - 1):
-        d0 = v[i + 1, 0] - 2.0 * v[i, 0] + v[i - 1, 0]
-        d1 = v[i + 1, 1] - 2.0 * v[i, 1] + v[i - 1, 1]
-        d2 = v[i + 1, 2] - 2.0 * v[i, 2] + v[i - 1, 2]
-        bend_max = max(bend_max, np.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
-    convex_mm = 0.999 * step_min * step_min / bend_max
+    # capsules of _LEAF vertices
+    n_leaves = (m + _LEAF - 1) // _LEAF
+    leaves = np.empty((n_leaves, 8))
+    for p in range(n_leaves):
+        first, last = p * _LEAF, min((p + 1) * _LEAF, m) - 1
+        for k in range(3):
+            leaves[p, k] = v[first, k]
+            leaves[p, 3 + k] = v[last, k] - v[first, k]
+        leaves[p, 6] = max(leaves[p, 3] ** 2 + leaves[p, 4] ** 2 + leaves[p, 5] ** 2, 1e-300)
+        r2 = 0.0
+        for k in range(first, last + 1):
+            r2 = max(r2, _capsule_dist2(leaves, p, v[k, 0], v[k, 1], v[k, 2]))
+        leaves[p, 7] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9
+    # balls of _CHUNK vertices, and for each the others by the gap between them
     chunks = (m + _CHUNK - 1) // _CHUNK
-    centres = np.empty((chunks, 3))
-    radii = np.empty(chunks)
+    balls = np.empty((chunks, 4))
     for g in range(chunks):
         first, end = g * _CHUNK, min((g + 1) * _CHUNK, m)
         mid = (first + end - 1) // 2
-        centres[g] = v[mid]
+        for k in range(3):
+            balls[g, k] = v[mid, k]
         r2 = 0.0
         for k in range(first, end):
             r2 = max(r2, _dist2(v, k, v[mid, 0], v[mid, 1], v[mid, 2]))
-        radii[g] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9
-    search = (step_max * (1.0 + 1e-9) + 1e-12, convex_mm, centres, radii)
-    return tangent, seg, seg_dir, seg_len2, curvature, step, search
+        balls[g, 3] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9
+    order = np.empty((chunks, chunks), dtype=np.int64)
+    gaps = np.empty((chunks, chunks))
+    for g in range(chunks):
+        for h in range(chunks):  # insertion sort by gap (a few dozen balls)
+            gap = np.sqrt(_dist2(balls, h, balls[g, 0], balls[g, 1], balls[g, 2])) - balls[g, 3] - balls[h, 3]
+            gap = (gap - 1e-9) * (1.0 - 1e-12)
+            i = h
+            while i > 0 and gaps[g, i - 1] > gap:
+                gaps[g, i] = gaps[g, i - 1]
+                order[g, i] = order[g, i - 1]
+                i -= 1
+            gaps[g, i] = gap
+            order[g, i] = h
+    return (v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps)
 
 
 @_jit
-def _dist2(v, j, x0, x1, x2):
-    d0 = x0 - v[j, 0]
-    d1 = x1 - v[j, 1]
-    d2 = x2 - v[j, 2]
-    return d0 * d0 + d1 * d1 + d2 * d2
+def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
+    """The vertex lo..hi of the line nearest the point (x0, x1, x2) (exact), from a seed vertex.
 
-
-@_jit
-def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newton):
-    """Closest point on the segments lo..hi-1 of a polyline to the point (x0, x1, x2) from the
-    vertex guess j.
-
-    ``newton`` first jumps along the tangent (offset / step, at most 6 times); then the walk
-    goes to the nearest vertex, and the segments on either side of it are searched. Returns
-    the vertex nearest the foot, the foot's segment k and its parameter u on it (the foot is
-    v[k] + u seg[k]), and the squared distance.
+    Writes into out (2,) the squared distance to it and ``gap`` mm: no vertex lo..hi farther
+    than _WINDOW (in index) from the nearest one is nearer the point than gap (at least the
+    distance to the nearest one). See the module docstring.
     """
-    j = min(max(j, lo), hi)
-    if newton:
-        for _ in range(6):
-            offset = ((x0 - v[j, 0]) * tangent[j, 0] + (x1 - v[j, 1]) * tangent[j, 1]
-                      + (x2 - v[j, 2]) * tangent[j, 2])
-            j_new = min(max(j + int(np.rint(offset / step)), lo), hi)
-            if j_new == j:
-                break
-            j = j_new
-    # Newton can stop one step off (far points, curved rods): walk down to the nearest vertex.
-    d2_here = _dist2(v, j, x0, x1, x2)
-    for _ in range(64):
+    j = min(max(seed, lo), hi)
+    d2_best = _dist2(v, j, x0, x1, x2)
+    while True:  # walk down to a local minimum
         moved = False
-        k = max(j - 1, lo)
-        d2 = _dist2(v, k, x0, x1, x2)
-        if d2 < d2_here:
-            j, d2_here, moved = k, d2, True
-        k = min(j + 1, hi)
-        d2 = _dist2(v, k, x0, x1, x2)
-        if d2 < d2_here:
-            j, d2_here, moved = k, d2, True
+        if j > lo:
+            d2 = _dist2(v, j - 1, x0, x1, x2)
+            if d2 < d2_best:
+                j, d2_best, moved = j - 1, d2, True
+        if not moved and j < hi:
+            d2 = _dist2(v, j + 1, x0, x1, x2)
+            if d2 < d2_best:
+                j, d2_best, moved = j + 1, d2, True
         if not moved:
             break
+    best = j
+    d_walk = np.sqrt(d2_best)
+    # Every vertex not scanned is at least ``reach`` from the point (its ball or capsule is).
+    reach = d_walk + _MARGIN_MM
+    g0 = j // _CHUNK
+    first_scanned, last_scanned = hi + 1, lo - 1
+    for n in range(order.shape[1]):
+        # |x - c_h| - r_h >= gaps[g0, h] - |x - v[j]|, as v[j] lies in ball g0
+        if gaps[g0, n] >= d_walk + reach:
+            break
+        h = order[g0, n]
+        first, end = max(h * _CHUNK, lo), min((h + 1) * _CHUNK - 1, hi)
+        if first > end:
+            continue
+        c0, c1, c2 = x0 - balls[h, 0], x1 - balls[h, 1], x2 - balls[h, 2]
+        bound = reach + balls[h, 3]
+        if c0 * c0 + c1 * c1 + c2 * c2 >= bound * bound:
+            continue
+        for p in range(first // _LEAF, end // _LEAF + 1):
+            bound = reach + leaves[p, 7]
+            if _capsule_dist2(leaves, p, x0, x1, x2) >= bound * bound:
+                continue
+            k_first, k_last = max(p * _LEAF, lo), min((p + 1) * _LEAF - 1, hi)
+            first_scanned = min(first_scanned, k_first)
+            last_scanned = max(last_scanned, k_last)
+            for k in range(k_first, k_last + 1):
+                d2 = _dist2(v, k, x0, x1, x2)
+                if d2 < d2_best or (d2 == d2_best and k < best):
+                    best, d2_best = k, d2
+                    reach = min(reach, np.sqrt(d2) + _MARGIN_MM)
+    gap2 = reach * reach
+    for k in range(first_scanned, last_scanned + 1):
+        if abs(k - best) > _WINDOW:
+            gap2 = min(gap2, _dist2(v, k, x0, x1, x2))
+    out[0] = d2_best
+    out[1] = np.sqrt(gap2)
+    return best
+
+
+@_jit
+def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
+    """The nearest vertex of a point that has moved by moved_mm since its nearest vertex was j
+    with that ``gap`` (see :func:`_nearest`): the window j - _WINDOW .. j + _WINDOW is searched;
+    if its best is nearer than gap - moved, it is the nearest of lo..hi (returned, squared
+    distance in out[0]); otherwise -1."""
+    best = -1
+    d2_best = np.inf
+    for k in range(max(j - _WINDOW, lo), min(j + _WINDOW, hi) + 1):
+        d2 = _dist2(v, k, x0, x1, x2)
+        if d2 < d2_best:
+            best, d2_best = k, d2
+    limit = gap_mm - moved_mm
+    if limit <= 0.0 or d2_best >= limit * limit:
+        return -1
+    out[0] = d2_best
+    return best
+
+
+@_jit
+def _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j):
+    """Closest point to (x0, x1, x2) on the segments of lo..hi beside the vertex j: returns
+    its segment k, parameter u (the foot is v[k] + u seg[k]) and the squared distance."""
     best = np.inf
     best_k = lo
     best_u = 0.0
@@ -185,53 +300,39 @@ def _foot(v, tangent, seg, seg_dir, seg_len2, step, lo, hi, x0, x1, x2, j, newto
         d2 = (x0 - f0) ** 2 + (x1 - f1) ** 2 + (x2 - f2) ** 2
         if d2 < best:
             best, best_k, best_u = d2, k, u
-    return (best_k if best_u < 0.5 else best_k + 1), best_k, best_u, best
+    return best_k, best_u, best
 
 
 @_jit
-def _nearest_vertex(v, search, lo, hi, x0, x1, x2, seed):
-    """The vertex lo..hi nearest the point (x0, x1, x2) (exact), from a seed vertex near it.
-
-    A walk from the seed ends at a vertex j nearer than both its neighbours, at distance d.
-    Along the vertices within convex_mm - d of v[j] (arc length) the squared distance is convex
-    (see :func:`_line_arrays`), so none of them is nearer than v[j]. Of the rest, only the runs
-    of vertices whose ball comes nearer than the best so far are searched.
-    """
-    step_max, convex_mm, centres, radii = search
-    j = min(max(seed, lo), hi)
-    d2_best = _dist2(v, j, x0, x1, x2)
-    while True:
+def _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, j, jumps):
+    """A closest point that is not always exact, from the vertex guess j: with ``jumps``,
+    first jumps along the tangent (offset / step, at most 6 times); then a walk down to a
+    local minimum of the vertex distance, then :func:`_foot_at`. Returns (vertex nearest the
+    foot, k, u, d2)."""
+    lo = np.int64(0)  # not the literal 0: one compiled version of the callees
+    j = min(max(j, lo), hi)
+    for _ in range(6 if jumps else 0):
+        offset = ((x0 - v[j, 0]) * tangent[j, 0] + (x1 - v[j, 1]) * tangent[j, 1]
+                  + (x2 - v[j, 2]) * tangent[j, 2])
+        j_new = min(max(j + int(np.rint(offset / step)), 0), hi)
+        if j_new == j:
+            break
+        j = j_new
+    d2_here = _dist2(v, j, x0, x1, x2)
+    for _ in range(64):
         moved = False
-        if j > lo:
-            d2 = _dist2(v, j - 1, x0, x1, x2)
-            if d2 < d2_best:
-                j, d2_best, moved = j - 1, d2, True
-        if not moved and j < hi:
-            d2 = _dist2(v, j + 1, x0, x1, x2)
-            if d2 < d2_best:
-                j, d2_best, moved = j + 1, d2, True
+        k = max(j - 1, 0)
+        d2 = _dist2(v, k, x0, x1, x2)
+        if d2 < d2_here:
+            j, d2_here, moved = k, d2, True
+        k = min(j + 1, hi)
+        d2 = _dist2(v, k, x0, x1, x2)
+        if d2 < d2_here:
+            j, d2_here, moved = k, d2, True
         if not moved:
             break
-    reach = int((convex_mm - np.sqrt(d2_best)) / step_max)
-    w_lo, w_hi = j - max(reach, 0), j + max(reach, 0)  # no vertex in w_lo..w_hi is nearer
-    best = j
-    d_best = np.sqrt(d2_best)
-    for g in range(centres.shape[0]):
-        first, end = max(g * _CHUNK, lo), min((g + 1) * _CHUNK - 1, hi)
-        if first > end or (first >= w_lo and end <= w_hi):
-            continue
-        bound = d_best + radii[g]
-        c0, c1, c2 = x0 - centres[g, 0], x1 - centres[g, 1], x2 - centres[g, 2]
-        if c0 * c0 + c1 * c1 + c2 * c2 >= bound * bound:
-            continue
-        for k in range(first, end + 1):
-            if w_lo <= k <= w_hi:
-                continue
-            d2 = _dist2(v, k, x0, x1, x2)
-            if d2 < d2_best or (d2 == d2_best and k < best):
-                best, d2_best = k, d2
-                d_best = np.sqrt(d2)
-    return best
+    k, u, d2 = _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j)
+    return (k if u < 0.5 else k + 1), k, u, d2
 
 
 @_jit
@@ -257,111 +358,255 @@ def _rotvec_matrix(w0, w1, w2, out):
 
 
 @_jit
-def _pass(points, rotation, guess, lines, newton, exact, omega):
-    """One Newton step on the rotation of the source points (m, 3) about the origin.
+def _rotate_step(rotation, omega, scratch):
+    """rotation <- exp(omega) rotation (in place); scratch (3, 3)."""
+    _rotvec_matrix(omega[0], omega[1], omega[2], scratch)
+    for b in range(3):
+        r0, r1, r2 = rotation[0, b], rotation[1, b], rotation[2, b]
+        for a in range(3):
+            rotation[a, b] = scratch[a, 0] * r0 + scratch[a, 1] * r1 + scratch[a, 2] * r2
 
-    The target is the mirrored polyline of ``lines`` (see :func:`_line_arrays`); the guesses
-    (m,) of the closest vertices are updated in place (``exact``: replaced first by the exact
-    nearest vertices). For a small rotation omega, d x = omega cross x. The gradient of the
-    squared distances is g = sum w (x cross e), e = x - foot (the foot may move: the
-    distance's derivative does not see it). The Hessian of half a squared distance to a curve
-    is I - t t^T / (1 - e . kappa n), so with c = x cross t and mu = 1 / (1 - e . kappa n),
-    A = sum w (|x|^2 I - x x^T - mu c c^T), plus the second-order term of the rotation itself,
-    sum w ((e x^T + x e^T) / 2 - (e . x) I). Points whose foot is an end of the line have
-    t = 0: their distance is to a point. Writes the step into omega (3,) (not applied).
+
+@_jit
+def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
+    """Add one point's terms of Newton's step on the rotation to terms (9,): the Hessian
+    a00 a11 a22 a01 a02 a12 and the right-hand side b0 b1 b2.
+
+    For a small rotation omega, d x = omega cross x. The gradient of the squared distances is
+    g = sum w (x cross e), e = x - foot (the foot may move: the distance's derivative does not
+    see it). The Hessian of half a squared distance to a curve is I - t t^T / (1 - e . kappa n),
+    so with c = x cross t and mu = 1 / (1 - e . kappa n), A = sum w (|x|^2 I - x x^T - mu c c^T),
+    plus the second-order term of the rotation itself, sum w ((e x^T + x e^T) / 2 - (e . x) I).
+    Points whose foot is an end of the line have t = 0: their distance is to a point. The foot
+    is v[k] + u seg[k]; j is the vertex nearest it (for the curvature).
     """
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
-    m = points.shape[0]
     last = v.shape[0] - 1
-    a00 = a11 = a22 = a01 = a02 = a12 = 0.0
-    b0 = b1 = b2 = 0.0
-    for i in range(m):
-        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-        x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
-        x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
-        x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
-        if exact:
-            guess[i] = _nearest_vertex(v, search, 0, last, x0, x1, x2, guess[i])
-        j, k, u, _ = _foot(v, tangent, seg, seg_dir, seg_len2, step, 0, last, x0, x1, x2, guess[i], newton)
-        guess[i] = j
-        e0 = x0 - (v[k, 0] + u * seg[k, 0])
-        e1 = x1 - (v[k, 1] + u * seg[k, 1])
-        e2 = x2 - (v[k, 2] + u * seg[k, 2])
-        if (k == 0 and u <= 0.0) or (k == last - 1 and u >= 1.0):
-            t0 = t1 = t2 = 0.0  # the foot is an end of the line
-        else:
-            t0, t1, t2 = seg_dir[k, 0], seg_dir[k, 1], seg_dir[k, 2]
-        c0, c1, c2 = x1 * t2 - x2 * t1, x2 * t0 - x0 * t2, x0 * t1 - x1 * t0
-        bend = e0 * curvature[j, 0] + e1 * curvature[j, 1] + e2 * curvature[j, 2]
-        mu = 1.0 / max(1.0 - bend, 0.2)
-        ex = e0 * x0 + e1 * x1 + e2 * x2
-        xx = x0 * x0 + x1 * x1 + x2 * x2
-        a00 += xx - ex + e0 * x0 - x0 * x0 - mu * c0 * c0
-        a11 += xx - ex + e1 * x1 - x1 * x1 - mu * c1 * c1
-        a22 += xx - ex + e2 * x2 - x2 * x2 - mu * c2 * c2
-        a01 += 0.5 * (e0 * x1 + x0 * e1) - x0 * x1 - mu * c0 * c1
-        a02 += 0.5 * (e0 * x2 + x0 * e2) - x0 * x2 - mu * c0 * c2
-        a12 += 0.5 * (e1 * x2 + x1 * e2) - x1 * x2 - mu * c1 * c2
-        b0 -= x1 * e2 - x2 * e1
-        b1 -= x2 * e0 - x0 * e2
-        b2 -= x0 * e1 - x1 * e0
+    e0 = x0 - (v[k, 0] + u * seg[k, 0])
+    e1 = x1 - (v[k, 1] + u * seg[k, 1])
+    e2 = x2 - (v[k, 2] + u * seg[k, 2])
+    if (k == 0 and u <= 0.0) or (k == last - 1 and u >= 1.0):
+        t0 = t1 = t2 = 0.0  # the foot is an end of the line
+    else:
+        t0, t1, t2 = seg_dir[k, 0], seg_dir[k, 1], seg_dir[k, 2]
+    c0, c1, c2 = x1 * t2 - x2 * t1, x2 * t0 - x0 * t2, x0 * t1 - x1 * t0
+    bend = e0 * curvature[j, 0] + e1 * curvature[j, 1] + e2 * curvature[j, 2]
+    mu = 1.0 / max(1.0 - bend, 0.2)
+    ex = e0 * x0 + e1 * x1 + e2 * x2
+    xx = x0 * x0 + x1 * x1 + x2 * x2
+    terms[0] += xx - ex + e0 * x0 - x0 * x0 - mu * c0 * c0
+    terms[1] += xx - ex + e1 * x1 - x1 * x1 - mu * c1 * c1
+    terms[2] += xx - ex + e2 * x2 - x2 * x2 - mu * c2 * c2
+    terms[3] += 0.5 * (e0 * x1 + x0 * e1) - x0 * x1 - mu * c0 * c1
+    terms[4] += 0.5 * (e0 * x2 + x0 * e2) - x0 * x2 - mu * c0 * c2
+    terms[5] += 0.5 * (e1 * x2 + x1 * e2) - x1 * x2 - mu * c1 * c2
+    terms[6] -= x1 * e2 - x2 * e1
+    terms[7] -= x2 * e0 - x0 * e2
+    terms[8] -= x0 * e1 - x1 * e0
+
+
+@_jit
+def _solve_step(terms, m, omega):
+    """omega (3,) <- A^-1 b of the summed terms (9,) of m points (the symmetric 3 x 3 system by
+    its adjugate); returns the decrease of the mean squared distance it promises, b . omega / 2."""
     w = 1.0 / m
-    a00, a11, a22 = a00 * w + 1e-12, a11 * w + 1e-12, a22 * w + 1e-12
-    a01, a02, a12 = a01 * w, a02 * w, a12 * w
-    b0, b1, b2 = b0 * w, b1 * w, b2 * w
-    # the symmetric 3 x 3 system by its adjugate
+    a00, a11, a22 = terms[0] * w + 1e-12, terms[1] * w + 1e-12, terms[2] * w + 1e-12
+    a01, a02, a12 = terms[3] * w, terms[4] * w, terms[5] * w
+    b0, b1, b2 = terms[6] * w, terms[7] * w, terms[8] * w
     m00, m01, m02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
     m11, m12, m22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
     det = a00 * m00 + a01 * m01 + a02 * m02
     omega[0] = (m00 * b0 + m01 * b1 + m02 * b2) / det
     omega[1] = (m01 * b0 + m11 * b1 + m12 * b2) / det
     omega[2] = (m02 * b0 + m12 * b1 + m22 * b2) / det
+    return 0.5 * (b0 * omega[0] + b1 * omega[1] + b2 * omega[2])
 
 
 @_jit
-def _newton(points, rotation, guess, iterations, lines, newton, exact_first, scratch):
-    """Newton steps on the rotation (3, 3, updated in place) until every component of the step
-    is below OMEGA_TOLERANCE (D is stationary there: its error is ~|omega|^2) or ``iterations``
-    steps are taken."""
+def _coarse_newton(points, rotation, guess, lines, scratch):
+    """_COARSE_ITERATIONS Newton steps of the coarse points (m, 3) on the rotation (3, 3, in
+    place), closest points by :func:`_walk_foot` from the guesses (m,), updated in place."""
+    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    hi = v.shape[0] - 1
+    terms = np.empty(9)
     omega = np.empty(3)
-    for iteration in range(iterations):
-        _pass(points, rotation, guess, lines, newton, exact_first and iteration == 0, omega)
-        _rotvec_matrix(omega[0], omega[1], omega[2], scratch)
-        rotation[:, :] = scratch @ rotation
+    for _ in range(_COARSE_ITERATIONS):
+        for a in range(9):
+            terms[a] = 0.0
+        for i in range(points.shape[0]):
+            p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+            x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
+            x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
+            x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+            j, k, u, _ = _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, guess[i], True)
+            guess[i] = j
+            _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms)
+        _solve_step(terms, points.shape[0], omega)
+        _rotate_step(rotation, omega, scratch)
         if max(abs(omega[0]), abs(omega[1]), abs(omega[2])) < OMEGA_TOLERANCE:
             break
 
 
 @_jit
-def _target_distances(points, rotation, guess, lines, origin):
-    """Mean and largest squared distance of the rotated points (m, 3) to the target alone (the
-    mirrored line from vertex ``origin`` on), with exact closest points; ``guess`` (m,) are
-    vertices of the mirrored line near the points, used as seeds."""
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, search = lines
-    last = v.shape[0] - 1
+def _target_score(points, rotation, guess, lines, origin):
+    """Mean squared distance of the rotated points (m, 3) to the target alone (the line from
+    vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
+    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    hi = v.shape[0] - 1
+    out = np.empty(2)
     total = 0.0
-    largest = 0.0
     for i in range(points.shape[0]):
         p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
         x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
         x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
-        j = _nearest_vertex(v, search, origin, last, x0, x1, x2, max(guess[i], origin))
-        d2 = _foot(v, tangent, seg, seg_dir, seg_len2, step, origin, last, x0, x1, x2, j, False)[3]
-        total += d2
-        largest = max(largest, d2)
-    return total / points.shape[0], largest
+        j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
+        total += _foot_at(v, seg, seg_len2, origin, hi, x0, x1, x2, j)[2]
+    return total / points.shape[0]
 
 
 @_jit
-def _kabsch(src, dst):
-    """Rotation (3, 3) minimising sum |R src_i - dst_i|^2 (no centring: about the origin)."""
-    h = src.T @ dst
-    u, _, vt = np.linalg.svd(h)
-    d = -1.0 if np.linalg.det(u) * np.linalg.det(vt) < 0 else 1.0
-    fix = np.eye(3)
-    fix[2, 2] = d
-    return vt.T @ fix @ u.T
+def _fine_newton(points, rotation, guess, lines, origin, state, result):
+    """Newton's method on the rotation (3, 3, in place) of the fine points (m, 3) against the
+    mirrored line, then D against the target alone (the line from vertex ``origin`` on).
+
+    The first pass takes the exact nearest vertices from the seeds ``guess`` (m,), the later
+    ones walk from the previous vertices (:func:`_walk_foot`); the guesses are updated in
+    place. Newton stops when the step is below OMEGA_TOLERANCE, or promises a decrease of the
+    mean squared distance below _DECREASE_MM2 + _DECREASE_RELATIVE of it, or after
+    _FINE_ITERATIONS steps. The points are then measured against the target alone with exact
+    closest points: result (2,) <- mean and largest squared distance. ``state`` (m, 5) is
+    scratch: each point's position at the first pass, its nearest vertex and gap there (see
+    :func:`_near_window`). Returns the number of passes.
+    """
+    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    lo, hi = np.int64(0), v.shape[0] - 1  # not the literal 0: one compiled version of the callees
+    m = points.shape[0]
+    terms = np.empty(9)
+    omega = np.empty(3)
+    scratch = np.empty((3, 3))
+    out = np.empty(2)
+    passes = 0
+    for iteration in range(_FINE_ITERATIONS):
+        for a in range(9):
+            terms[a] = 0.0
+        total = 0.0
+        for i in range(m):
+            p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+            x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
+            x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
+            x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+            if iteration == 0:
+                j = _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, guess[i], out)
+                state[i, 0], state[i, 1], state[i, 2], state[i, 3], state[i, 4] = x0, x1, x2, j, out[1]
+                k, u, d2 = _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j)
+            else:
+                _, k, u, d2 = _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, guess[i], False)
+            guess[i] = k if u < 0.5 else k + 1
+            total += d2
+            _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, guess[i], terms)
+        passes += 1
+        decrease = _solve_step(terms, m, omega)
+        if max(abs(omega[0]), abs(omega[1]), abs(omega[2])) < OMEGA_TOLERANCE:
+            _rotate_step(rotation, omega, scratch)
+            break
+        if abs(decrease) <= _DECREASE_MM2 + _DECREASE_RELATIVE * total / m:
+            break
+        _rotate_step(rotation, omega, scratch)
+    # D against the target alone, exact: most points have hardly moved since the first pass,
+    # and their window there decides.
+    total = 0.0
+    largest = 0.0
+    for i in range(m):
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
+        x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
+        x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+        moved = np.sqrt((x0 - state[i, 0]) ** 2 + (x1 - state[i, 1]) ** 2 + (x2 - state[i, 2]) ** 2)
+        j = _near_window(v, origin, hi, x0, x1, x2, int(state[i, 3]), state[i, 4], moved, out)
+        if j < 0:
+            j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
+        d2 = _foot_at(v, seg, seg_len2, origin, hi, x0, x1, x2, j)[2]
+        total += d2
+        largest = max(largest, d2)
+    result[0] = total / m
+    result[1] = largest
+    return passes
+
+
+@_jit
+def _kabsch(src, dst, out):
+    """out (3, 3) <- the rotation minimising sum |R src_i - dst_i|^2 (no centring: about the origin).
+
+    Horn's closed form: the unit quaternion of R is the eigenvector of the largest eigenvalue
+    of a symmetric 4 x 4 matrix built from H = sum src_i dst_i^T (found by Jacobi rotations);
+    it is a rotation by construction (no reflection to correct, as with an SVD).
+    """
+    h = np.zeros((3, 3))
+    for i in range(src.shape[0]):
+        for a in range(3):
+            for b in range(3):
+                h[a, b] += src[i, a] * dst[i, b]
+    n = np.empty((4, 4))
+    n[0, 0] = h[0, 0] + h[1, 1] + h[2, 2]
+    n[1, 1] = h[0, 0] - h[1, 1] - h[2, 2]
+    n[2, 2] = -h[0, 0] + h[1, 1] - h[2, 2]
+    n[3, 3] = -h[0, 0] - h[1, 1] + h[2, 2]
+    n[0, 1] = n[1, 0] = h[1, 2] - h[2, 1]
+    n[0, 2] = n[2, 0] = h[2, 0] - h[0, 2]
+    n[0, 3] = n[3, 0] = h[0, 1] - h[1, 0]
+    n[1, 2] = n[2, 1] = h[0, 1] + h[1, 0]
+    n[1, 3] = n[3, 1] = h[2, 0] + h[0, 2]
+    n[2, 3] = n[3, 2] = h[1, 2] + h[2, 1]
+    vec = np.zeros((4, 4))
+    for a in range(4):
+        vec[a, a] = 1.0
+    scale = 0.0
+    for a in range(4):
+        for b in range(4):
+            scale = max(scale, abs(n[a, b]))
+    for _ in range(64):  # cyclic Jacobi sweeps
+        off = 0.0
+        for p in range(3):
+            for q in range(p + 1, 4):
+                off = max(off, abs(n[p, q]))
+        if off <= 1e-15 * scale:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                if n[p, q] == 0.0:
+                    continue
+                theta = (n[q, q] - n[p, p]) / (2.0 * n[p, q])
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for r in range(4):  # columns p, q of n, then rows
+                    nrp, nrq = n[r, p], n[r, q]
+                    n[r, p] = c * nrp - s * nrq
+                    n[r, q] = s * nrp + c * nrq
+                for r in range(4):
+                    npr, nqr = n[p, r], n[q, r]
+                    n[p, r] = c * npr - s * nqr
+                    n[q, r] = s * npr + c * nqr
+                for r in range(4):
+                    vrp, vrq = vec[r, p], vec[r, q]
+                    vec[r, p] = c * vrp - s * vrq
+                    vec[r, q] = s * vrp + c * vrq
+    top = 0
+    for a in range(1, 4):
+        if n[a, a] > n[top, top]:
+            top = a
+    w, x, y, z = vec[0, top], vec[1, top], vec[2, top], vec[3, top]
+    norm = np.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    out[0, 0] = w * w + x * x - y * y - z * z
+    out[1, 1] = w * w - x * x + y * y - z * z
+    out[2, 2] = w * w - x * x - y * y + z * z
+    out[0, 1] = 2.0 * (x * y - w * z)
+    out[1, 0] = 2.0 * (x * y + w * z)
+    out[0, 2] = 2.0 * (x * z + w * y)
+    out[2, 0] = 2.0 * (x * z - w * y)
+    out[1, 2] = 2.0 * (y * z - w * x)
+    out[2, 1] = 2.0 * (y * z + w * x)
 
 
 @_jit
@@ -379,13 +624,14 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
     For every source: three closed-form starts (Kabsch on same-arc-length and
     proportional-arc-length correspondences, and the identity), each refined by Newton steps
     on the coarse points against the mirrored target and scored there against the target
-    alone; the best refined on the fine points until the step is below OMEGA_TOLERANCE.
+    alone; the best refined on the fine points with exact closest points until converged.
 
     Returns
     -------
-    rotations : (J, 3, 3); rms_mm, max_mm : (J,) of the fine points against the target line.
+    rotations : (J, 3, 3); rms_mm, max_mm : (J,) of the fine points against the target line;
+    iterations : (J,) Newton passes of the fine stage.
     """
-    lines = (mirrored,) + _line_arrays(mirrored)
+    lines = line_arrays(mirrored)
     line = mirrored[origin:]
     s_line = arc_lengths(line)
     step_line = s_line[-1] / (line.shape[0] - 1)  # the mean step, as the guesses use it
@@ -394,49 +640,69 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
     rotations = np.empty((n_sources, 3, 3))
     rms = np.empty(n_sources)
     largest = np.empty(n_sources)
+    iterations = np.empty(n_sources, dtype=np.int64)
     scratch = np.empty((3, 3))
+    result = np.empty(2)
+    state = np.empty((0, 5))
     for j in range(n_sources):
         c_pts = coarse[coarse_start[j]:coarse_start[j + 1]]
         f_pts = fine[fine_start[j]:fine_start[j + 1]]
         s_fine = arc_lengths(f_pts)
         s_coarse = arc_lengths(c_pts)
         total_s = max(s_fine[-1], 1e-12)
-        same = _at_arc_lengths(line, s_line, np.minimum(np.maximum(s_fine, 0.0), total_t))
-        prop = _at_arc_lengths(line, s_line, np.minimum(np.maximum(s_fine * (total_t / total_s), 0.0), total_t))
-        starts = (_kabsch(f_pts, same), _kabsch(f_pts, prop), np.eye(3))
+        s_same = np.empty(f_pts.shape[0])
+        s_prop = np.empty(f_pts.shape[0])
+        for i in range(f_pts.shape[0]):
+            s_same[i] = min(max(s_fine[i], 0.0), total_t)
+            s_prop[i] = min(max(s_fine[i] * (total_t / total_s), 0.0), total_t)
+        same = _at_arc_lengths(line, s_line, s_same)
+        prop = _at_arc_lengths(line, s_line, s_prop)
         coarse_guess = np.empty(c_pts.shape[0], dtype=np.int64)
         for i in range(c_pts.shape[0]):
             coarse_guess[i] = origin + int(np.rint(s_coarse[i] / step_line))
         best_score = np.inf
-        best_rotation = np.eye(3)
-        best_guess = coarse_guess.copy()
-        for r0 in starts:
+        best_rotation = np.zeros((3, 3))
+        best_guess = np.empty(c_pts.shape[0], dtype=np.int64)
+        rotation = np.zeros((3, 3))
+        guess = np.empty(c_pts.shape[0], dtype=np.int64)
+        for start in range(3):
             # Each start refined on the coarse points and scored against the target alone
             # (against the merged target, a source laid along the reflected copy would score
             # as well).
-            rotation = r0.copy()
-            guess = coarse_guess.copy()
-            _newton(c_pts, rotation, guess, _COARSE_ITERATIONS, lines, True, False, scratch)
-            score, _ = _target_distances(c_pts, rotation, guess, lines, origin)
+            if start < 2:
+                _kabsch(f_pts, same if start == 0 else prop, rotation)
+            else:
+                for a in range(3):
+                    for b in range(3):
+                        rotation[a, b] = 1.0 if a == b else 0.0
+            for i in range(c_pts.shape[0]):
+                guess[i] = coarse_guess[i]
+            _coarse_newton(c_pts, rotation, guess, lines, scratch)
+            score = _target_score(c_pts, rotation, guess, lines, origin)
             if score < best_score:
-                best_score, best_rotation, best_guess = score, rotation, guess
+                best_score = score
+                for a in range(3):
+                    for b in range(3):
+                        best_rotation[a, b] = rotation[a, b]
+                for i in range(c_pts.shape[0]):
+                    best_guess[i] = guess[i]
         # Seeds of the fine points: the coarse point at the nearest arc length, plus the
-        # arc-length offset. The fine stage starts from the exact nearest vertices: far from the
-        # target (D of 10 mm and more) the distance along an S-shaped rod can have more than one
-        # local minimum, and a walk from a guess may end in the wrong one.
+        # arc-length offset (the search from a seed is exact; a good seed makes it short).
         fine_guess = np.empty(f_pts.shape[0], dtype=np.int64)
         k = 0
         for i in range(f_pts.shape[0]):
             while k + 1 < s_coarse.shape[0] and abs(s_coarse[k + 1] - s_fine[i]) <= abs(s_coarse[k] - s_fine[i]):
                 k += 1
             fine_guess[i] = best_guess[k] + int(np.rint((s_fine[i] - s_coarse[k]) / step_line))
-        rotation = best_rotation.copy()
-        _newton(f_pts, rotation, fine_guess, _FINE_ITERATIONS, lines, False, True, scratch)
-        mean_d2, max_d2 = _target_distances(f_pts, rotation, fine_guess, lines, origin)
-        rotations[j] = rotation
-        rms[j] = np.sqrt(mean_d2)
-        largest[j] = np.sqrt(max_d2)
-    return rotations, rms, largest
+        if state.shape[0] < f_pts.shape[0]:
+            state = np.empty((f_pts.shape[0], 5))
+        iterations[j] = _fine_newton(f_pts, best_rotation, fine_guess, lines, origin, state, result)
+        for a in range(3):
+            for b in range(3):
+                rotations[j, a, b] = best_rotation[a, b]
+        rms[j] = np.sqrt(result[0])
+        largest[j] = np.sqrt(result[1])
+    return rotations, rms, largest, iterations
 
 
 @_jit
@@ -444,11 +710,15 @@ def prepare(curve, target_step_mm, source_step_mm, coarse_step_mm):
     """A curve (N, 3) mm made ready for :func:`align_batch`: moved to its start point, resampled
     as a target line, its mirrored line (the line and its reflection through the start point),
     and as fine and coarse source points. Returns (line, mirrored, fine, coarse)."""
-    rel = curve - curve[0]
+    rel = np.empty((curve.shape[0], 3))
+    for i in range(curve.shape[0]):
+        for c in range(3):
+            rel[i, c] = curve[i, c] - curve[0, c]
     line = resample(rel, target_step_mm)
     n = line.shape[0]
     mirrored = np.empty((2 * n - 1, 3))
-    for i in range(n - 1):
-        mirrored[i] = -line[n - 1 - i]
-    mirrored[n - 1:] = line
+    for i in range(n):
+        for c in range(3):
+            mirrored[i, c] = -line[n - 1 - i, c]
+            mirrored[n - 1 + i, c] = line[i, c]
     return line, mirrored, resample(rel, source_step_mm), resample(rel, coarse_step_mm)

@@ -154,7 +154,9 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
 
     coarse, coarse_start = stacked([s.coarse for s in sources])
     fine, fine_start = stacked([s.fine for s in sources])
-    return _kernels.align_batch(target.mirrored, len(target.line) - 1, coarse, coarse_start, fine, fine_start)
+    rotations, rms, largest, _ = _kernels.align_batch(target.mirrored, len(target.line) - 1, coarse, coarse_start,
+                                                      fine, fine_start)
+    return rotations, rms, largest
 
 
 def _arc_lengths(points: np.ndarray) -> np.ndarray:

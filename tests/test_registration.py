@@ -168,18 +168,33 @@ def test_matrix_equals_the_numpy_alignment_it_replaced(demo_rods):
 
 
 def test_nearest_vertex_search_is_exact():
-    """The compiled search against a brute-force one, for points near and far from a noisy line."""
+    """The compiled search against a brute-force one, for points near and far from a noisy line:
+    the nearest vertex, the gap it reports (no vertex outside the window around it is nearer),
+    and the window check of a point that has moved (when it answers, it answers right)."""
     from prebent_cad import _kernels
 
     rng = np.random.default_rng(3)
     s = np.linspace(0.0, 300.0, 601)
     line = np.stack([s, 30.0 * np.sin(s / 40.0), 10.0 * np.cos(s / 25.0)], axis=1) + rng.normal(0, 0.05, (601, 3))
-    search = _kernels._line_arrays(line)[-1]
+    v, _, _, _, _, _, _, leaves, balls, order, gaps = _kernels.line_arrays(line)
+    window = _kernels._WINDOW
     points = line[rng.integers(0, 601, 400)] + rng.normal(0, 1, (400, 3)) * rng.choice([0.5, 5.0, 40.0], (400, 1))
+    out = np.empty(2)
+    answered = 0
     for x, seed in zip(points, rng.integers(0, 601, 400)):
-        exact = int(np.argmin(np.sum((line - x) ** 2, axis=1)))
-        found = _kernels._nearest_vertex(line, search, 0, 600, x[0], x[1], x[2], int(seed))
-        assert found == exact
-        lo = 200
-        found = _kernels._nearest_vertex(line, search, lo, 600, x[0], x[1], x[2], int(seed))
-        assert found == lo + int(np.argmin(np.sum((line[lo:] - x) ** 2, axis=1)))
+        for lo in (0, 200):
+            d = np.sqrt(np.sum((line[lo:] - x) ** 2, axis=1))
+            found = _kernels._nearest(v, leaves, balls, order, gaps, lo, 600, x[0], x[1], x[2], int(seed), out)
+            assert found == lo + int(np.argmin(d))
+            assert out[0] == pytest.approx(d.min() ** 2)
+            outside = np.abs(np.arange(lo, 601) - found) > window
+            assert out[1] >= d.min() - 1e-12
+            assert not outside.any() or d[outside].min() >= out[1] - 1e-12
+            gap = out[1]
+            moved = x + rng.normal(0, 1, 3) * rng.choice([1e-4, 0.05, 0.5])
+            shift = float(np.linalg.norm(moved - x))
+            j = _kernels._near_window(v, lo, 600, moved[0], moved[1], moved[2], found, gap, shift, out)
+            if j >= 0:
+                answered += 1
+                assert j == lo + int(np.argmin(np.sum((line[lo:] - moved) ** 2, axis=1)))
+    assert answered > 400  # the window answers for most points that hardly moved
