@@ -120,7 +120,7 @@ def line_arrays(v):
     """What the alignment needs of a target polyline v (M, 3) mm of (nearly) equal steps.
 
     Returns a flat tuple: v; tangents (M, 3) (unit; central differences, one-sided at the
-    ends); segments (M-1, 3), their unit directions and squared lengths (M-1,); curvature
+    ends); segments (M-1, 3), their unit directions and inverse squared lengths (M-1,) 1/mm^2; curvature
     vectors kappa n (M, 3) 1/mm (zero at the ends); the mean step mm; and for
     :func:`_nearest`: the capsules of runs of _LEAF vertices (P, 8): start vertex, chord, squared
     chord length and radius mm (the largest distance of a vertex of the run from the chord);
@@ -131,7 +131,7 @@ def line_arrays(v):
     m = v.shape[0]
     seg = np.empty((m - 1, 3))
     seg_dir = np.empty((m - 1, 3))
-    seg_len2 = np.empty(m - 1)
+    seg_inv2 = np.empty(m - 1)
     total = 0.0
     for i in range(m - 1):
         d2 = 0.0
@@ -142,7 +142,7 @@ def line_arrays(v):
         total += norm
         for k in range(3):
             seg_dir[i, k] = seg[i, k] / max(norm, 1e-300)
-        seg_len2[i] = max(d2, 1e-300)
+        seg_inv2[i] = 1.0 / max(d2, 1e-300)
     step = total / (m - 1)
     tangent = np.empty((m, 3))
     for i in range(m):
@@ -198,7 +198,7 @@ def line_arrays(v):
                 i -= 1
             gaps[g, i] = gap
             order[g, i] = h
-    return (v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps)
+    return (v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps)
 
 
 @_jit
@@ -282,7 +282,7 @@ def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
 
 
 @_jit
-def _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j):
+def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     """Closest point to (x0, x1, x2) on the segments of lo..hi beside the vertex j: returns
     its segment k, parameter u (the foot is v[k] + u seg[k]) and the squared distance."""
     best = np.inf
@@ -292,7 +292,7 @@ def _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j):
         a0 = x0 - v[k, 0]
         a1 = x1 - v[k, 1]
         a2 = x2 - v[k, 2]
-        u = (a0 * seg[k, 0] + a1 * seg[k, 1] + a2 * seg[k, 2]) / seg_len2[k]
+        u = (a0 * seg[k, 0] + a1 * seg[k, 1] + a2 * seg[k, 2]) * seg_inv2[k]
         u = min(max(u, 0.0), 1.0)
         f0 = v[k, 0] + u * seg[k, 0]
         f1 = v[k, 1] + u * seg[k, 1]
@@ -304,7 +304,7 @@ def _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j):
 
 
 @_jit
-def _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, j, jumps):
+def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     """A closest point that is not always exact, from the vertex guess j: with ``jumps``,
     first jumps along the tangent (offset / step, at most 6 times); then a walk down to a
     local minimum of the vertex distance, then :func:`_foot_at`. Returns (vertex nearest the
@@ -331,7 +331,7 @@ def _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, j, jumps):
             j, d2_here, moved = k, d2, True
         if not moved:
             break
-    k, u, d2 = _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j)
+    k, u, d2 = _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j)
     return (k if u < 0.5 else k + 1), k, u, d2
 
 
@@ -425,7 +425,7 @@ def _solve_step(terms, m, omega):
 def _coarse_newton(points, rotation, guess, lines, scratch):
     """_COARSE_ITERATIONS Newton steps of the coarse points (m, 3) on the rotation (3, 3, in
     place), closest points by :func:`_walk_foot` from the guesses (m,), updated in place."""
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
     terms = np.empty(9)
     omega = np.empty(3)
@@ -437,7 +437,7 @@ def _coarse_newton(points, rotation, guess, lines, scratch):
             x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
             x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
             x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
-            j, k, u, _ = _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, guess[i], True)
+            j, k, u, _ = _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, guess[i], True)
             guess[i] = j
             _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms)
         _solve_step(terms, points.shape[0], omega)
@@ -450,7 +450,7 @@ def _coarse_newton(points, rotation, guess, lines, scratch):
 def _target_score(points, rotation, guess, lines, origin):
     """Mean squared distance of the rotated points (m, 3) to the target alone (the line from
     vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
     out = np.empty(2)
     total = 0.0
@@ -460,7 +460,7 @@ def _target_score(points, rotation, guess, lines, origin):
         x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
         x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
         j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
-        total += _foot_at(v, seg, seg_len2, origin, hi, x0, x1, x2, j)[2]
+        total += _foot_at(v, seg, seg_inv2, origin, hi, x0, x1, x2, j)[2]
     return total / points.shape[0]
 
 
@@ -478,7 +478,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     scratch: each point's position at the first pass, its nearest vertex and gap there (see
     :func:`_near_window`). Returns the number of passes.
     """
-    v, tangent, seg, seg_dir, seg_len2, curvature, step, leaves, balls, order, gaps = lines
+    v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     lo, hi = np.int64(0), v.shape[0] - 1  # not the literal 0: one compiled version of the callees
     m = points.shape[0]
     terms = np.empty(9)
@@ -498,9 +498,9 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
             if iteration == 0:
                 j = _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, guess[i], out)
                 state[i, 0], state[i, 1], state[i, 2], state[i, 3], state[i, 4] = x0, x1, x2, j, out[1]
-                k, u, d2 = _foot_at(v, seg, seg_len2, lo, hi, x0, x1, x2, j)
+                k, u, d2 = _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j)
             else:
-                _, k, u, d2 = _walk_foot(v, tangent, seg, seg_len2, step, hi, x0, x1, x2, guess[i], False)
+                _, k, u, d2 = _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, guess[i], False)
             guess[i] = k if u < 0.5 else k + 1
             total += d2
             _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, guess[i], terms)
@@ -525,7 +525,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
         j = _near_window(v, origin, hi, x0, x1, x2, int(state[i, 3]), state[i, 4], moved, out)
         if j < 0:
             j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
-        d2 = _foot_at(v, seg, seg_len2, origin, hi, x0, x1, x2, j)[2]
+        d2 = _foot_at(v, seg, seg_inv2, origin, hi, x0, x1, x2, j)[2]
         total += d2
         largest = max(largest, d2)
     result[0] = total / m
@@ -678,6 +678,12 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
             for i in range(c_pts.shape[0]):
                 guess[i] = coarse_guess[i]
             _coarse_newton(c_pts, rotation, guess, lines, scratch)
+            same_as_best = start > 0
+            for a in range(3):
+                for b in range(3):
+                    same_as_best = same_as_best and abs(rotation[a, b] - best_rotation[a, b]) < 1e-9
+            if same_as_best:
+                continue  # the two starts have met: the same score, and the first one stays
             score = _target_score(c_pts, rotation, guess, lines, origin)
             if score < best_score:
                 best_score = score
