@@ -134,6 +134,9 @@ def run(
     n_std = len(s["standard_rods"])
     if not _state["quiet"]:
         timing = ", ".join(f"{name} {secs:.1f} s" for name, secs in result.timings_s.items())
+        memory = result.peak_memory_mb
+        if memory:
+            timing += f"; peak memory {memory['main']:.0f} MB (largest worker {memory['workers']:.0f} MB)"
         err.print(f"timings: {timing}")
         verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
         sel = s["selection"]

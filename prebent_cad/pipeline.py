@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import stat
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,25 @@ class RodData:
         return chord_length(self.interval)
 
 
+#: Above this many rods the run keeps the dissimilarity matrix on disk as float32
+#: (``dissimilarity.npy`` beside ``dissimilarity.csv``, memory-mapped: 10,000 rods take 400 MB
+#: there instead of 800 MB of memory), and the matrix's blocks bound the memory of its workers.
+MEMMAP_RODS = 3000
+
+
+def peak_memory_mb() -> dict[str, float]:
+    """Peak resident memory MB of this process ("main") and of its largest finished child
+    process ("workers", e.g. joblib's), from ``resource.getrusage``; empty where the
+    ``resource`` module does not exist (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return {}
+    unit = 1024 * 1024 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, KiB on Linux
+    return {"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / unit,
+            "workers": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / unit}
+
+
 @dataclass
 class RunResult:
     out: Path
@@ -59,6 +79,9 @@ class RunResult:
     checks_passed: bool
     timings_s: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    #: peak resident memory MB of the run (see :func:`peak_memory_mb`); not in summary.json,
+    #: which must not change from one run to the next
+    peak_memory_mb: dict[str, float] = field(default_factory=dict)
 
     @property
     def exit_code(self) -> int:
@@ -444,8 +467,10 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         lap("centre lines")
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)
+        on_disk = tmp / "dissimilarity.npy" if n > MEMMAP_RODS else None
         matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance,
-                                      scheduler=scheduler or os.environ.get("PREBENT_SCHEDULER") or None)
+                                      scheduler=scheduler or os.environ.get("PREBENT_SCHEDULER") or None,
+                                      out=on_disk)
         progress.end()
         lap("dissimilarity")
         ids = [r.entry.id for r in rods]
@@ -511,4 +536,4 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     if failure is not None:
         raise StageFailed(folder.given, failure["stage"], failure["error"])
     warnings = [f"{r.entry.id}: {w}" for r in rods for w in r.warnings]
-    return RunResult(folder.given, summary, bool(summary["checks_passed"]), timings, warnings)
+    return RunResult(folder.given, summary, bool(summary["checks_passed"]), timings, warnings, peak_memory_mb())

@@ -195,3 +195,22 @@ def test_select_table_and_method_option(tmp_path):
             load_study(path)
     assert main(["run", str(study), "-o", str(tmp_path / "o"), "--method", "nearest"]) == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_large_studies_keep_the_matrix_on_disk_as_float32(study_dir, tmp_path, monkeypatch):
+    """Above MEMMAP_RODS rods the run writes dissimilarity.npy (float32, memory-mapped) beside the
+    CSV, with the same values; the run reports its peak memory (not in summary.json)."""
+    from prebent_cad import pipeline
+
+    small = run_study(study_dir, tmp_path / "in_memory", cad=False, report=False)
+    monkeypatch.setattr(pipeline, "MEMMAP_RODS", 5)  # the study has 12 rods
+    result = run_study(study_dir, tmp_path / "on_disk", cad=False, report=False)
+    assert not (tmp_path / "in_memory" / "dissimilarity.npy").exists()
+    saved = np.load(tmp_path / "on_disk" / "dissimilarity.npy")
+    assert saved.dtype == np.float32 and saved.shape == (12, 12)
+    csv_values = np.loadtxt(tmp_path / "in_memory" / "dissimilarity.csv", delimiter=",", skiprows=1,
+                            usecols=range(1, 13))
+    assert np.abs(saved - csv_values).max() < 1e-5
+    assert "dissimilarity.npy" in result.summary["files"]
+    assert [c["members"] for c in result.summary["clusters"]] == [c["members"] for c in small.summary["clusters"]]
+    assert result.peak_memory_mb["main"] > 0 and "peak" not in json.dumps(result.summary)
