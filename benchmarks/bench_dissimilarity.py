@@ -13,6 +13,10 @@ worker processes writing the float32 memory-mapped matrix.
 
 Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--jobs 2] [--dask-rods 0]
        [--no-cold]   (0 pairs or rods: skip that part)
+
+Durations on 2 shared cores: the cold compile about 20 s, 200 pairs and the 60-rod matrices
+about a minute (the numpy baseline dominates), 1,000 rods a few minutes; --dask-rods 2000
+(not run by ``make bench``) about 4x the 1,000 rods.
 """
 
 from __future__ import annotations
@@ -69,14 +73,20 @@ def numpy_matrix(curves: list[np.ndarray]) -> np.ndarray:
     return matrix
 
 
-def first_call_s(cache_dir: str) -> float:
-    """Wall time of the first dissimilarity call in a fresh process with this numba cache."""
+def first_call_s(cache_dir: str) -> tuple[float, float]:
+    """Wall times of the first dissimilarity call and of the first call of the fit's kernel
+    (both compile in a cold ``prebent run``) in a fresh process with this numba cache."""
     code = ("import time, numpy as np; from prebent_cad import dissimilarity; "
+            "from prebent_cad._fit_kernels import foot_points; "
             "a = np.c_[np.linspace(0, 300, 300), np.zeros(300), np.zeros(300)]; b = a * [1, 1.01, 1]; "
-            "t = time.perf_counter(); dissimilarity(a, b); print(time.perf_counter() - t)")
+            "t = time.perf_counter(); dissimilarity(a, b); print(time.perf_counter() - t); "
+            "k = np.r_[[0.0] * 4, 0.5, [1.0] * 4]; cp = np.random.default_rng(0).normal(size=(5, 3)); "
+            "t = time.perf_counter(); foot_points(k, cp, 3, cp, np.linspace(0, 1, 5), 0.0, 1.0, 8, 1e-10); "
+            "print(time.perf_counter() - t)")
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-    return float(subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True,
-                                text=True).stdout.split()[-1])
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True).stdout
+    registration_s, fit_s = (float(x) for x in out.split()[-2:])
+    return registration_s, fit_s
 
 
 def peak_mb() -> tuple[float, float]:
@@ -96,10 +106,11 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     if not args.no_cold:
         with tempfile.TemporaryDirectory() as cache:
-            cold = first_call_s(cache)
-            warm = first_call_s(cache)
-        print(f"first dissimilarity call in a fresh process: cold (compiling, empty numba cache) {cold:.1f} s, "
-              f"warm (cache filled) {warm:.2f} s")
+            cold, cold_fit = first_call_s(cache)
+            warm, warm_fit = first_call_s(cache)
+        print(f"first call in a fresh process, cold (compiling, empty numba cache) / warm (cache filled): "
+              f"dissimilarity {cold:.1f} s / {warm:.2f} s, the fit's foot points {cold_fit:.1f} s / {warm_fit:.2f} s; "
+              f"a cold run pays {cold + cold_fit - warm - warm_fit:.1f} s more (target: within 10 s)")
 
     if args.pairs:
         pair_figures(args.pairs)
