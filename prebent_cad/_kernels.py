@@ -30,13 +30,14 @@ import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
-#: Newton stops when every component of the rotation step is below this (rad), or when the
-#: decrease of the mean squared distance the step promises is below _DECREASE_MM2 (+ that
-#: relative to it): D is stationary at the minimum, so what remains of its error is that
-#: decrease over 2 D, far below a micrometre.
+#: The fine stage's Newton takes its last step when every component of the step is below
+#: OMEGA_TOLERANCE (rad), or when the decrease of the mean squared distance the step promises
+#: is below _DECREASE_MM2 + _DECREASE_PER_MM * D. D is stationary at the minimum and the steps
+#: shrink (at least linearly, near it quadratically), so after that step what is left of D's
+#: error is below that decrease over 2 D: under 5e-9 mm + 3e-8 mm at D = 0.
 OMEGA_TOLERANCE = 1e-9
 _DECREASE_MM2 = 1e-15
-_DECREASE_RELATIVE = 1e-11
+_DECREASE_PER_MM = 1e-8
 _COARSE_ITERATIONS = 4
 _FINE_ITERATIONS = 30
 _LEAF = 8  # vertices per capsule of the nearest-vertex search
@@ -471,9 +472,9 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
 
     The first pass takes the exact nearest vertices from the seeds ``guess`` (m,), the later
     ones walk from the previous vertices (:func:`_walk_foot`); the guesses are updated in
-    place. Newton stops when the step is below OMEGA_TOLERANCE, or promises a decrease of the
-    mean squared distance below _DECREASE_MM2 + _DECREASE_RELATIVE of it, or after
-    _FINE_ITERATIONS steps. The points are then measured against the target alone with exact
+    place. Newton's last step is the one below OMEGA_TOLERANCE or promising a decrease of the
+    mean squared distance below _DECREASE_MM2 + _DECREASE_PER_MM D (see there), or the
+    _FINE_ITERATIONS-th. The points are then measured against the target alone with exact
     closest points: result (2,) <- mean and largest squared distance. ``state`` (m, 5) is
     scratch: each point's position at the first pass, its nearest vertex and gap there (see
     :func:`_near_window`). Returns the number of passes.
@@ -506,12 +507,10 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
             _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, guess[i], terms)
         passes += 1
         decrease = _solve_step(terms, m, omega)
-        if max(abs(omega[0]), abs(omega[1]), abs(omega[2])) < OMEGA_TOLERANCE:
-            _rotate_step(rotation, omega, scratch)
-            break
-        if abs(decrease) <= _DECREASE_MM2 + _DECREASE_RELATIVE * total / m:
-            break
         _rotate_step(rotation, omega, scratch)
+        if (max(abs(omega[0]), abs(omega[1]), abs(omega[2])) < OMEGA_TOLERANCE
+                or abs(decrease) <= _DECREASE_MM2 + _DECREASE_PER_MM * np.sqrt(total / m)):
+            break
     # D against the target alone, exact: most points have hardly moved since the first pass,
     # and their window there decides.
     total = 0.0
