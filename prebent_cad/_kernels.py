@@ -206,9 +206,9 @@ def line_arrays(v):
 def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     """The vertex lo..hi of the line nearest the point (x0, x1, x2) (exact), from a seed vertex.
 
-    Writes into out (2,) the squared distance to it and ``gap`` mm: no vertex lo..hi farther
-    than _WINDOW (in index) from the nearest one is nearer the point than gap (at least the
-    distance to the nearest one). See the module docstring.
+    Writes into out[0] the squared distance to it and, if out has 2 entries, into out[1]
+    ``gap`` mm: no vertex lo..hi farther than _WINDOW (in index) from the nearest one is nearer
+    the point than gap (at least the distance to the nearest one). See the module docstring.
     """
     j = min(max(seed, lo), hi)
     d2_best = _dist2(v, j, x0, x1, x2)
@@ -254,12 +254,13 @@ def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
                 if d2 < d2_best or (d2 == d2_best and k < best):
                     best, d2_best = k, d2
                     reach = min(reach, np.sqrt(d2) + _MARGIN_MM)
-    gap2 = reach * reach
-    for k in range(first_scanned, last_scanned + 1):
-        if abs(k - best) > _WINDOW:
-            gap2 = min(gap2, _dist2(v, k, x0, x1, x2))
     out[0] = d2_best
-    out[1] = np.sqrt(gap2)
+    if out.shape[0] > 1:
+        gap2 = reach * reach
+        for k in range(first_scanned, last_scanned + 1):
+            if abs(k - best) > _WINDOW:
+                gap2 = min(gap2, _dist2(v, k, x0, x1, x2))
+        out[1] = np.sqrt(gap2)
     return best
 
 
@@ -453,7 +454,7 @@ def _target_score(points, rotation, guess, lines, origin):
     vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
     v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
-    out = np.empty(2)
+    out = np.empty(1)  # no gap wanted
     total = 0.0
     for i in range(points.shape[0]):
         p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
@@ -486,6 +487,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     omega = np.empty(3)
     scratch = np.empty((3, 3))
     out = np.empty(2)
+    out1 = np.empty(1)
     passes = 0
     for iteration in range(_FINE_ITERATIONS):
         for a in range(9):
@@ -523,7 +525,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
         moved = np.sqrt((x0 - state[i, 0]) ** 2 + (x1 - state[i, 1]) ** 2 + (x2 - state[i, 2]) ** 2)
         j = _near_window(v, origin, hi, x0, x1, x2, int(state[i, 3]), state[i, 4], moved, out)
         if j < 0:
-            j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
+            j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out1)
         d2 = _foot_at(v, seg, seg_inv2, origin, hi, x0, x1, x2, j)[2]
         total += d2
         largest = max(largest, d2)
