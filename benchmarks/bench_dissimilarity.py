@@ -139,25 +139,29 @@ def pair_figures(n_pairs_asked: int) -> None:
     old, d_old = per_pair(lambda a, b: numpy_baseline.dissimilarity(a, b).rms_mm)
     theirs, _ = per_pair(trimesh_pair)
     n_pairs = len(curves) * (len(curves) - 1) / 2
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     m_ours = dissimilarity_matrix(curves, jobs=1)
-    batched = (time.perf_counter() - t) / n_pairs
-    t = time.perf_counter()
+    batched, batched_cpu = (time.perf_counter() - t) / n_pairs, (time.process_time() - cpu) / n_pairs
+    t, cpu = time.perf_counter(), time.process_time()
     m_old = numpy_matrix(curves)
-    batched_old = (time.perf_counter() - t) / n_pairs
+    batched_old, batched_old_cpu = (time.perf_counter() - t) / n_pairs, (time.process_time() - cpu) / n_pairs
+    print(f"load average before the pairs: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'method':<58}{'per pair':>12}{'numpy (269f2cc)':>18}")
     print(f"{'prebent_cad.dissimilarity (one call per pair)':<58}{ours * 1e6:>9.0f} us{old * 1e6:>15.0f} us")
-    print(f"{'prebent_cad.dissimilarity_matrix, 1 core, per pair':<58}{batched * 1e6:>9.0f} us"
+    print(f"{'prebent_cad.dissimilarity_matrix, 1 core, per pair (mean)':<58}{batched * 1e6:>9.0f} us"
           f"{batched_old * 1e6:>15.0f} us")
+    print(f"{'  the same, CPU time (what other processes take is not in it)':<58}{batched_cpu * 1e6:>9.0f} us"
+          f"{batched_old_cpu * 1e6:>15.0f} us")
     print(f"{'trimesh.registration.icp, rotation only':<58}{theirs * 1e6:>9.0f} us")
-    print(f"ratio trimesh / dissimilarity: {theirs / ours:.2f} (target >= 20); matrix per pair: "
-          f"{batched * 1e6:.0f} us (target <= 50 us)")
+    print(f"ratio trimesh / dissimilarity (medians): {theirs / ours:.2f} (target >= 20); matrix per pair: "
+          f"{batched * 1e6:.0f} us wall, {batched_cpu * 1e6:.0f} us CPU (target <= 50 us)")
     print(f"largest |D - D_numpy|: {np.abs(d_ours - d_old).max():.1e} mm on {len(pairs)} pairs, "
           f"{np.abs(m_ours - m_old).max():.1e} mm on the {int(n_pairs)} pairs of the matrix (target 1e-6 mm)")
 
 
 def matrix_figures(rods: int, jobs: int) -> None:
     big = cohort_intervals(rods, seed=2)
+    print(f"load average before the {rods} rods: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     t = time.perf_counter()
     dissimilarity_matrix(big, jobs=jobs)
     elapsed = time.perf_counter() - t

@@ -713,14 +713,19 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
 
 
 @_jit
-def prepare(curve, target_step_mm, source_step_mm, coarse_step_mm):
-    """A curve (N, 3) mm made ready for :func:`align_batch`: moved to its start point, resampled
-    as a target line, its mirrored line (the line and its reflection through the start point),
-    and as fine and coarse source points. Returns (line, mirrored, fine, coarse)."""
+def _from_start(curve):
+    """The curve (N, 3) mm moved so that its start point is the origin."""
     rel = np.empty((curve.shape[0], 3))
     for i in range(curve.shape[0]):
         for c in range(3):
             rel[i, c] = curve[i, c] - curve[0, c]
+    return rel
+
+
+@_jit
+def _target_lines(rel, target_step_mm):
+    """A curve from the origin (N, 3) mm resampled as a target line (L, 3), and its mirrored
+    line (2L - 1, 3): the line and its reflection through the start point, joined there."""
     line = resample(rel, target_step_mm)
     n = line.shape[0]
     mirrored = np.empty((2 * n - 1, 3))
@@ -728,4 +733,30 @@ def prepare(curve, target_step_mm, source_step_mm, coarse_step_mm):
         for c in range(3):
             mirrored[i, c] = -line[n - 1 - i, c]
             mirrored[n - 1 + i, c] = line[i, c]
+    return line, mirrored
+
+
+@_jit
+def prepare(curve, target_step_mm, source_step_mm, coarse_step_mm):
+    """A curve (N, 3) mm made ready for :func:`align_batch`: moved to its start point, resampled
+    as a target line, its mirrored line (the line and its reflection through the start point),
+    and as fine and coarse source points. Returns (line, mirrored, fine, coarse)."""
+    rel = _from_start(curve)
+    line, mirrored = _target_lines(rel, target_step_mm)
     return line, mirrored, resample(rel, source_step_mm), resample(rel, coarse_step_mm)
+
+
+@_jit
+def align_pair(source, target, target_step_mm, source_step_mm, coarse_step_mm):
+    """One pair in one call (:func:`prepare` of both, then :func:`align_batch`): source and
+    target (N, 3), (M, 3) mm in their own frames. Returns the rotation (3, 3) about the common
+    start point, D_rms mm and the largest distance mm."""
+    line, mirrored = _target_lines(_from_start(target), target_step_mm)
+    rel = _from_start(source)
+    fine, coarse = resample(rel, source_step_mm), resample(rel, coarse_step_mm)
+    coarse_start = np.empty(2, dtype=np.int64)
+    fine_start = np.empty(2, dtype=np.int64)
+    coarse_start[0], coarse_start[1] = 0, coarse.shape[0]
+    fine_start[0], fine_start[1] = 0, fine.shape[0]
+    rotations, rms, largest, _ = align_batch(mirrored, line.shape[0] - 1, coarse, coarse_start, fine, fine_start)
+    return rotations[0], rms[0], largest[0]

@@ -253,11 +253,10 @@ def dissimilarity(a: np.ndarray, b: np.ndarray, *, method: str = "direct") -> Di
     """
     a, b = _prepare(a), _prepare(b)
     source, target, target_index = _order_pair(a, b)
-    if method == "direct":
-        s, t = prepare_curve(source), prepare_curve(target)
-        rotations, rms, largest = align_prepared(t, [s])
-        translation = t.start - rotations[0] @ s.start
-        return Dissimilarity(float(rms[0]), float(largest[0]), target_index, rotations[0], translation, 0)
+    if method == "direct":  # one compiled call: prepare both curves, align (as align_prepared)
+        rotation, rms, largest = _kernels.align_pair(np.ascontiguousarray(source), np.ascontiguousarray(target),
+                                                     TARGET_STEP_MM, SOURCE_STEP_MM, COARSE_STEP_MM)
+        return Dissimilarity(float(rms), float(largest), target_index, rotation, target[0] - rotation @ source[0], 0)
     if method == "mirrored":
         rotation, translation, iterations = align_mirrored(source, target)
     else:
