@@ -184,6 +184,22 @@ def curvature_radius(curve: StandardCurve, count: int = 4001) -> tuple[float, fl
     return r_min, float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
+def pairwise_distances_mm(pts: np.ndarray) -> np.ndarray:
+    """(n, n) Euclidean distances between the points (n, 3) mm.
+
+    Summed as (dx^2 + dy^2) + dz^2 per pair, the order of ``((a - b) ** 2).sum(-1)``, so the
+    values are the same to the last bit, without its (n, n, 3) temporary.
+    """
+    x, y, z = (np.ascontiguousarray(pts[:, k], dtype=np.float64) for k in range(3))
+    diff = np.subtract(x[:, None], x[None, :])
+    d2 = diff * diff
+    for c in (y, z):
+        np.subtract(c[:, None], c[None, :], out=diff)
+        diff *= diff
+        d2 += diff
+    return np.sqrt(d2, out=d2)
+
+
 def global_radius(pts: np.ndarray, arc: np.ndarray) -> tuple[float, float, float]:
     """Half the shortest chord between two non-neighbouring centre points that is a local minimum
     of their distance (so normal to the curve at both ends, or ending at a rod end).
@@ -193,14 +209,15 @@ def global_radius(pts: np.ndarray, arc: np.ndarray) -> tuple[float, float, float
     that never comes back towards itself).
     """
     n = len(pts)
-    d = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    d = pairwise_distances_mm(pts)
     padded = np.full((n + 2, n + 2), np.inf)
     padded[1:-1, 1:-1] = d
     is_min = np.ones((n, n), dtype=bool)
+    le = np.empty((n, n), dtype=bool)
     for di in (-1, 0, 1):
         for dj in (-1, 0, 1):
             if di or dj:
-                is_min &= d <= padded[1 + di : n + 1 + di, 1 + dj : n + 1 + dj]
+                is_min &= np.less_equal(d, padded[1 + di : n + 1 + di, 1 + dj : n + 1 + dj], out=le)
     i, j = np.nonzero(np.triu(is_min, k=3))
     if len(i) == 0:
         return math.inf, math.nan, math.nan
@@ -301,7 +318,7 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
     # Clearance between segments at least two apart: estimated from the centre points
     # (centre distance - diameter), measured on the mesh with min_gap where it is small.
     seg_of = np.clip(np.searchsorted(bounds, arc, side="right") - 1, 0, n_seg - 1)
-    dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    dist = pairwise_distances_mm(pts)
     far = np.abs(seg_of[:, None] - seg_of[None, :]) >= 2
     clearance = None
     if far.any():

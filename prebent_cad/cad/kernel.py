@@ -321,6 +321,20 @@ def edge_points_mm(edge: TopoDS_Shape, count: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _triangulation_nodes_mm(tri, loc: TopLoc_Location) -> np.ndarray:
+    """(NbNodes, 3) nodes of a ``Poly_Triangulation`` in mm, the face's location applied.
+
+    Read as coordinate tuples in one pass (``gp_Pnt.Coord``): OCP gives no array view of the
+    nodes. A non-identity location is applied node by node with ``gp_Pnt.Transformed``, as
+    OCCT does, so that the coordinates are the same to the last bit.
+    """
+    n = tri.NbNodes()
+    if loc.IsIdentity():
+        return np.array([tri.Node(i).Coord() for i in range(1, n + 1)], dtype=np.float64).reshape(-1, 3)
+    trsf = loc.Transformation()
+    return np.array([tri.Node(i).Transformed(trsf).Coord() for i in range(1, n + 1)], dtype=np.float64).reshape(-1, 3)
+
+
 def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflection_rad: float) -> tuple[np.ndarray, np.ndarray]:
     """Triangulate every face: (vertices (V, 3) mm, triangles (T, 3) int, outward-oriented).
 
@@ -336,14 +350,8 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
         tri = BRep_Tool.Triangulation_s(face, loc)
         if tri is None:
             raise RuntimeError("face without triangulation")
-        trsf = loc.Transformation()
-        nodes = np.empty((tri.NbNodes(), 3))
-        for i in range(1, tri.NbNodes() + 1):
-            p = tri.Node(i).Transformed(trsf)
-            nodes[i - 1] = (p.X(), p.Y(), p.Z())
-        t = np.empty((tri.NbTriangles(), 3), dtype=np.int64)
-        for i in range(1, tri.NbTriangles() + 1):
-            t[i - 1] = tri.Triangle(i).Get()
+        nodes = _triangulation_nodes_mm(tri, loc)
+        t = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)], dtype=np.int64).reshape(-1, 3)
         t -= 1
         if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
             t = t[:, [0, 2, 1]]
