@@ -483,6 +483,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch, linkage, d_rms, selection)
             if study.die is not None:
                 _add_die_summary(summary, study, die_checks)
+            lap("outputs")
             stage = "report"
             before = set(_file_list(tmp))
             if report:
