@@ -341,23 +341,17 @@ def _named_curves(fits: dict[int, tuple[str, StandardFit]]) -> list:
 
 def _write_cad(tmp: Path, study: Study, fits: dict[int, tuple[str, StandardFit]], epoch: int,
                progress: Progress) -> dict[str, dict]:
-    from .cad import export_assembly, export_standard_rod
+    """The CAD stage: each standard rod's files and checks, the assembly; the check reports by name."""
+    from .cad import export_standard_rods
 
-    checks: dict[str, dict] = {}
     progress.start("CAD", len(fits))
     curves = _named_curves(fits)
-    for curve in curves:
-        name = curve.name
-        rep = export_standard_rod(curve, tmp / "standard_rods", diameter_mm=study.rod_diameter_mm,
-                                  step_schema=study.step_schema, epoch=epoch,
-                                  proximal_extension_mm=study.proximal_extension_mm,
-                                  min_bend_radius_mm=study.min_bend_radius_mm)
-        checks[name] = rep.to_dict()
-        progress.advance(1)
-    export_assembly(curves, tmp / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
-                    step_schema=study.step_schema, epoch=epoch)
+    reports = export_standard_rods(curves, tmp / "standard_rods", tmp / "standard_rods.step",
+                                   diameter_mm=study.rod_diameter_mm, step_schema=study.step_schema, epoch=epoch,
+                                   proximal_extension_mm=study.proximal_extension_mm,
+                                   min_bend_radius_mm=study.min_bend_radius_mm, progress=progress.advance)
     progress.end()
-    return checks
+    return {curve.name: rep.to_dict() for curve, rep in zip(curves, reports)}
 
 
 def _write_matrix_only(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray) -> dict:

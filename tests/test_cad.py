@@ -326,6 +326,23 @@ def test_assembly_side_by_side(tmp_path):
     assert path.read_bytes() == first
 
 
+def test_cad_stage_writes_what_the_single_exports_write(tmp_path):
+    """export_standard_rods (the run's CAD stage, its assembly reusing the solids it built)
+    writes the same files and reports as export_standard_rod per rod plus export_assembly."""
+    from prebent_cad.cad import export_standard_rods
+
+    curves = [s_rod("S1", 200.0, 8.0), s_rod("S2", 220.0, 10.0)]
+    reports = export_standard_rods(curves, tmp_path / "a", tmp_path / "a" / "standard_rods.step",
+                                   diameter_mm=DIAMETER_MM, epoch=0)
+    single = [export_standard_rod(c, tmp_path / "b", diameter_mm=DIAMETER_MM, epoch=0) for c in curves]
+    export_assembly(curves, tmp_path / "b" / "standard_rods.step", diameter_mm=DIAMETER_MM, epoch=0)
+    assert [r.to_dict() for r in reports] == [r.to_dict() for r in single]
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "b").iterdir()) and "standard_rods.step" in names
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
 # ------------------------------------------------------------------------------------------
 # prebent check PATH
 # ------------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import struct
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable, Literal, Sequence
+from typing import Callable, Iterable, Literal, Sequence
 
 import numpy as np
 
@@ -144,6 +144,14 @@ def export_standard_rod(
     (Unix seconds), default ``SOURCE_DATE_EPOCH`` or 0. If the kernel cannot sweep the rod at
     all, nothing is written and the report has a failed ``sweep`` check.
     """
+    return _export_standard_rod(curve, out_dir, diameter_mm=diameter_mm, step_schema=step_schema, epoch=epoch,
+                                proximal_extension_mm=proximal_extension_mm, min_bend_radius_mm=min_bend_radius_mm)[0]
+
+
+def _export_standard_rod(curve: CurveLike, out_dir: str | Path, *, diameter_mm: float | None, step_schema: StepSchemaName,
+                         epoch: int | None, proximal_extension_mm: float,
+                         min_bend_radius_mm: float | None) -> tuple[CheckReport, RodGeometry | None]:
+    """:func:`export_standard_rod`, also returning the rod it built (None when the sweep failed)."""
     c = as_curve(curve)
     if not c.name:
         raise StudyError(None, "name", "a standard rod needs a name for its files")
@@ -151,8 +159,43 @@ def export_standard_rod(
         rod = build_rod(c, diameter_mm, proximal_extension_mm=proximal_extension_mm)
     except kernel.SweepError as exc:  # nothing to write; the report says why
         centre = Centre(c, float(proximal_extension_mm), rod_diameter(c, diameter_mm))
-        return sweep_failure_report(c.name, centre, str(exc), min_bend_radius_mm=min_bend_radius_mm)
-    return export_rod(rod, out_dir, step_schema=step_schema, epoch=epoch, min_bend_radius_mm=min_bend_radius_mm)
+        return sweep_failure_report(c.name, centre, str(exc), min_bend_radius_mm=min_bend_radius_mm), None
+    report = export_rod(rod, out_dir, step_schema=step_schema, epoch=epoch, min_bend_radius_mm=min_bend_radius_mm)
+    return report, rod
+
+
+def export_standard_rods(
+    curves: Sequence[CurveLike],
+    out_dir: str | Path,
+    assembly_path: str | Path,
+    *,
+    diameter_mm: float | None,
+    step_schema: StepSchemaName = "AP242",
+    epoch: int | None = None,
+    proximal_extension_mm: float = 0.0,
+    min_bend_radius_mm: float | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[CheckReport]:
+    """The CAD stage of ``prebent run``: :func:`export_standard_rod` for each curve into
+    ``out_dir``, then :func:`export_assembly` into ``assembly_path``; the check reports in order.
+
+    The assembly holds the rods without their proximal extension; without one
+    (``proximal_extension_mm`` = 0) it reuses the solids just built instead of sweeping them
+    again (the file is the same). ``progress`` is called with 1 after each rod.
+    """
+    reports, rods = [], []
+    for curve in curves:
+        report, rod = _export_standard_rod(curve, out_dir, diameter_mm=diameter_mm, step_schema=step_schema, epoch=epoch,
+                                           proximal_extension_mm=proximal_extension_mm,
+                                           min_bend_radius_mm=min_bend_radius_mm)
+        reports.append(report)
+        rods.append(rod)
+        if progress:
+            progress(1)
+    reuse = float(proximal_extension_mm) == 0.0 and all(r is not None for r in rods)
+    export_assembly(curves, assembly_path, diameter_mm=diameter_mm, step_schema=step_schema, epoch=epoch,
+                    rods=rods if reuse else None)
+    return reports
 
 
 def assembly_offsets_mm(curves: Sequence[StandardCurve], diameter_mm: float) -> list[tuple[float, float, float]]:
@@ -175,14 +218,19 @@ def export_assembly(
     diameter_mm: float | None,
     step_schema: StepSchemaName = "AP242",
     epoch: int | None = None,
+    rods: Sequence[RodGeometry] | None = None,
 ) -> None:
     """``standard_rods.step``: one assembly product holding every rod (solid and centre curve)
-    as named instances, side by side along +x, in mm."""
+    as named instances, side by side along +x, in mm.
+
+    ``rods``: the rods of ``curves`` already built by ``build_rod(curve, diameter_mm)`` (no
+    proximal extension), to reuse instead of building them again.
+    """
     _check_schema(step_schema)
     cs = [as_curve(c) for c in curves]
     if not cs:
         raise StudyError(None, "standard_rods", "no standard rods to assemble")
-    rods = [build_rod(c, diameter_mm) for c in cs]
+    rods = list(rods) if rods is not None else [build_rod(c, diameter_mm) for c in cs]
     offsets = assembly_offsets_mm(cs, max(r.diameter_mm for r in rods))
     parts = []
     for rod, off in zip(rods, offsets):
