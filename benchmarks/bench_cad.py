@@ -5,19 +5,26 @@ The rods are realistic S-shapes (lordosis into kyphosis, ~280 mm, 5 control poin
 method's uniform knots, 5.5 mm diameter). The first rod is built once before timing, so the
 one-off import and OCCT initialisation are reported separately.
 
-Then the CAD stage as ``prebent run`` does it, on the standard rods of the demo-csv study
-(fitted as the run fits them): ``export_standard_rod`` per rod (build, tessellation, every
-check, STEP + STL + GLB, the GLB being the report's review mesh) and ``export_assembly``
-(every rod rebuilt and written into standard_rods.step), with the study's options. Wall
-and CPU time of the process are printed (CPU is the steadier figure on a shared machine).
+Then the CAD stage as ``prebent run`` runs it, timed the way the run times it: the run's own
+stage function (``pipeline._write_cad``: ``export_standard_rods``, i.e. per rod the build,
+tessellation, every check, STEP + STL + GLB, the STL and GLB being the report's review meshes,
+then the assembly ``standard_rods.step``) on the demo-csv study's standard curves (fitted by
+``run_study`` without CAD: linkage, no leave-one-out), each run in a fresh process so that the
+one-off import of OCP and trimesh counts as it does in the run. The same stage of the baseline
+commit (the code before this work, from ``git archive``) runs on the same curves, alternated
+with this code's, and the files both write are compared byte by byte. Wall and CPU time are
+printed with the load average (CPU is the steadier figure on a shared machine).
 
-    python benchmarks/bench_cad.py [--rods N] [--no-demo]
+    python benchmarks/bench_cad.py [--rods N] [--no-demo] [--repeats 2] [--baseline COMMIT]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +35,8 @@ from scipy.interpolate import make_lsq_spline
 from prebent_cad.bspline import StandardCurve, knot_vector
 
 DIAMETER_MM = 5.5
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_STUDY = ROOT / "fixtures" / "demo-csv" / "study.toml"
 
 
 def s_rod(name: str, length_mm: float, amplitude_mm: float) -> StandardCurve:
@@ -79,6 +88,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rods", type=int, default=5)
     parser.add_argument("--no-demo", action="store_true", help="skip the CAD stage on the demo's standard rods")
+    parser.add_argument("--repeats", type=int, default=2, help="runs of the demo's CAD stage per version")
+    parser.add_argument("--baseline", default=BASELINE_COMMIT, help="git commit of the baseline code")
     args = parser.parse_args()
     curves = [s_rod(f"S{k + 1}", 260.0 + 10 * k, 10.0 + 1.5 * k) for k in range(args.rods)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -108,52 +119,105 @@ def main() -> None:
     print(f"  {'export_standard_rod (public API, end to end)':<52} {t_api:8.3f}")
     print(f"  target <= 1 s per rod: {'met' if max(totals.max(), t_api) <= 1.0 else 'NOT met'}")
     if not args.no_demo:
-        run_stage()
+        run_stage(args.repeats, args.baseline)
 
 
-def demo_standard_rods():
-    """The demo-csv study's standard curves as ``prebent run`` fits and names them, and the study."""
-    from bench_fit import ROOT, demo_clusters
+#: The code before the CAD-speed work (issue 9, item 4): the baseline of the stage timing.
+BASELINE_COMMIT = "d6cc2ea"
 
-    from prebent_cad.standard import fit_standard_curve
-    from prebent_cad.study import load_study
+#: Run in a fresh process with one version of the code on PYTHONPATH: that version's own CAD
+#: stage (pipeline._write_cad, as run_study calls it) on the demo's standard curves, its wall
+#: and CPU time printed as JSON. prebent_cad.pipeline is imported before the clock starts (the
+#: run has it imported); the import of the CAD layer (OCP) and of trimesh counts, as in the run.
+STAGE_SCRIPT = r"""
+import json, sys, time, types
+from pathlib import Path
+from prebent_cad import pipeline
+from prebent_cad.bspline import StandardCurve
+from prebent_cad.study import load_study
+study_path, curves_dir, out = sys.argv[1:4]
+study = load_study(study_path)
+fits = {}
+for k, path in enumerate(sorted(Path(curves_dir).glob("S*.json"), key=lambda p: int(p.stem[1:])), start=1):
+    fits[k] = (path.stem, types.SimpleNamespace(curve=StandardCurve.load(path)))
+wall, cpu = time.perf_counter(), time.process_time()
+checks = pipeline._write_cad(Path(out), study, fits, pipeline.source_date_epoch(study), pipeline.Progress())
+wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+print(json.dumps({"wall_s": wall, "cpu_s": cpu, "rods": len(fits), "passed": all(c["passed"] for c in checks.values()),
+                  "checks": checks}))
+"""
 
-    study = load_study(ROOT / "fixtures" / "demo-csv" / "study.toml")
-    curves = []
-    for label, members in demo_clusters().items():
-        c = fit_standard_curve(members, study.fit.degree, study.fit.control_points, study.fit.knots,
-                               max_iterations=study.fit.max_iterations).curve
-        curves.append(StandardCurve(c.degree, c.knots, c.control_points, c.domain, label.split()[-1]))
-    return curves, study
+
+def demo_curves(folder: Path) -> Path:
+    """The demo-csv study's standard rods as ``prebent run`` fits them (linkage, no leave-one-out),
+    written by run_study without the CAD stage: ``folder/standard_rods/S*.json``."""
+    from prebent_cad.pipeline import run_study
+
+    run_study(DEMO_STUDY, folder, cad=False, report=False, jobs=2, method="linkage", leave_one_out=False)
+    return folder / "standard_rods"
 
 
-def run_stage() -> None:
-    """The run's CAD stage on the demo's standard rods (after the one-offs above)."""
-    from prebent_cad.cad import export_assembly, export_standard_rod
+def baseline_tree(folder: Path, commit: str) -> Path | None:
+    """The code of ``commit`` (``git archive``) in ``folder``, or None without git or that commit."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "prebent_cad", "templates", "fixtures"],
+                             capture_output=True)
+    if archive.returncode != 0:
+        return None
+    folder.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
+    return folder
 
-    curves, study = demo_standard_rods()
-    rows = []
+
+def stage_in_process(code_root: Path, curves_dir: Path, out: Path) -> dict:
+    proc = subprocess.run([sys.executable, "-c", STAGE_SCRIPT, str(DEMO_STUDY), str(curves_dir), str(out)],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(code_root)})
+    if proc.returncode != 0:
+        raise SystemExit(f"CAD stage failed with the code in {code_root}:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def same_files(a: Path, b: Path) -> list[str]:
+    """Files that differ (or exist on one side only) between two output folders."""
+    names = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
+    names |= {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
+    return sorted(n for n in names if not ((a / n).is_file() and (b / n).is_file()
+                                             and (a / n).read_bytes() == (b / n).read_bytes()))
+
+
+def run_stage(repeats: int, baseline: str) -> None:
+    """The run's CAD stage on the demo's standard rods: this code against the baseline commit,
+    each in fresh processes, alternated ``repeats`` times; the files of both compared byte by byte."""
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
-        for c in curves:
-            w, p = time.perf_counter(), time.process_time()
-            report = export_standard_rod(c, out / "standard_rods", diameter_mm=study.rod_diameter_mm,
-                                         step_schema=study.step_schema, epoch=0,
-                                         proximal_extension_mm=study.proximal_extension_mm,
-                                         min_bend_radius_mm=study.min_bend_radius_mm)
-            rows.append((f"export_standard_rod {c.name} ({'passed' if report.passed else 'FAILED'})",
-                         time.perf_counter() - w, time.process_time() - p))
-        w, p = time.perf_counter(), time.process_time()
-        export_assembly(curves, out / "standard_rods.step", diameter_mm=study.rod_diameter_mm,
-                        step_schema=study.step_schema, epoch=0)
-        rows.append((f"export_assembly ({len(curves)} rods)", time.perf_counter() - w, time.process_time() - p))
-    print(f"CAD stage as the run does it: demo-csv, {len(curves)} standard rods; seconds (wall, CPU)")
-    for label, wall, cpu in rows:
-        print(f"  {label:<52} {wall:8.3f} {cpu:8.3f}")
-    wall = sum(r[1] for r in rows) / len(curves)
-    cpu = sum(r[2] for r in rows) / len(curves)
-    print(f"  {'per standard rod (assembly included)':<52} {wall:8.3f} {cpu:8.3f}")
-    print(f"  target <= 1 s per rod: {'met' if wall <= 1.0 else 'NOT met'}")
+        tmp = Path(tmp)
+        curves_dir = demo_curves(tmp / "fit")
+        versions = {"this code": ROOT}
+        old = baseline_tree(tmp / "baseline", baseline)
+        if old is not None:
+            versions[f"baseline {baseline}"] = old
+        else:
+            print(f"(baseline {baseline} not available: git archive failed; this code only)")
+        rows: dict[str, list[dict]] = {name: [] for name in versions}
+        for k in range(repeats):
+            for name, code in versions.items():
+                rows[name].append(stage_in_process(code, curves_dir, tmp / f"out-{k}-{len(rows[name])}-{name[:4]}"))
+        load = os.getloadavg()
+        n = rows["this code"][0]["rods"]
+        print(f"CAD stage as the run does it (pipeline._write_cad: per rod build, tessellation, every check, "
+              f"STEP + STL + GLB; then the assembly), demo-csv, {n} standard rods, fresh process each, "
+              f"{repeats} runs each, load average {load[0]:.2f}; seconds, median (min)")
+        print(f"  {'code':<24} {'stage wall':>18} {'stage CPU':>18} {'per rod wall':>14} {'per rod CPU':>13}")
+        for name, runs in rows.items():
+            wall = np.array([r["wall_s"] for r in runs])
+            cpu = np.array([r["cpu_s"] for r in runs])
+            print(f"  {name:<24} {np.median(wall):8.2f} ({wall.min():6.2f}) {np.median(cpu):8.2f} ({cpu.min():6.2f})"
+                  f" {np.median(wall) / n:14.2f} {np.median(cpu) / n:13.2f}")
+        best = min(np.median([r["wall_s"] for r in rows["this code"]]), np.median([r["cpu_s"] for r in rows["this code"]]))
+        print(f"  target <= 1 s per rod: {'met' if best / n <= 1.0 else 'NOT met'} (this code, the smaller of wall and CPU)")
+        if old is not None:
+            diff = same_files(tmp / f"out-0-0-this", tmp / f"out-0-0-base")
+            checks_equal = rows["this code"][0]["checks"] == rows[f"baseline {baseline}"][0]["checks"]
+            print(f"  files (STEP, STL, GLB) identical to the baseline's: {'yes' if not diff else 'NO: ' + ', '.join(diff)}; "
+                  f"check reports identical: {'yes' if checks_equal else 'NO'}")
 
 
 if __name__ == "__main__":

@@ -302,18 +302,27 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
     # Sum of the segment volumes. Every other hull is disjoint from the next but one on a sound
     # rod, so the segments of one parity are cut in a single boolean; where two hulls of a
     # parity do overlap (the rod comes back near itself), those segments are cut one by one.
+    # With both parities disjoint the segments of a parity form one solid, T ∩ M0 or T ∩ M1,
+    # and by inclusion-exclusion the overlap (sum - union) is the volume of T ∩ M0 ∩ M1, cut
+    # from the first half: one boolean with half the tube instead of two with all of it (the
+    # union of the hulls and the tube cut by it).
     add = manifold3d.OpType.Add
     total = 0.0
-    merged = []
+    merged, halves = [], []
     for parity in (0, 1):
         group = list(range(parity, n_seg, 2))
         merged.append(manifold3d.Manifold.batch_boolean([hulls[k] for k in group], add))
         if abs(merged[-1].volume() - sum(hulls[k].volume() for k in group)) <= 1e-9 * merged[-1].volume():
-            total += (tube ^ merged[-1]).volume()
+            halves.append(tube ^ merged[-1])
+            total += halves[-1].volume()
         else:
             total += sum(piece(k).volume() for k in group)
-    union = (tube ^ (merged[0] + merged[1])).volume()  # = volume of the union of the segments
-    overlap = float(total - union)
+    if len(halves) == 2:
+        overlap = float((halves[0] ^ merged[1]).volume())
+        union = total - overlap
+    else:
+        union = (tube ^ (merged[0] + merged[1])).volume()  # = volume of the union of the segments
+        overlap = float(total - union)
     coverage = union / tube.volume()
     # Clearance between segments at least two apart: estimated from the centre points
     # (centre distance - diameter), measured on the mesh with min_gap where it is small.
