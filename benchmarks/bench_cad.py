@@ -143,7 +143,8 @@ for k, path in enumerate(sorted(Path(curves_dir).glob("S*.json"), key=lambda p: 
 wall, cpu = time.perf_counter(), time.process_time()
 checks = pipeline._write_cad(Path(out), study, fits, pipeline.source_date_epoch(study), pipeline.Progress())
 wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-print(json.dumps({"wall_s": wall, "cpu_s": cpu, "rods": len(fits), "passed": all(c["passed"] for c in checks.values()),
+import prebent_cad
+print(json.dumps({"code": prebent_cad.__file__, "wall_s": wall, "cpu_s": cpu, "rods": len(fits), "passed": all(c["passed"] for c in checks.values()),
                   "checks": checks}))
 """
 
@@ -170,7 +171,8 @@ def baseline_tree(folder: Path, commit: str) -> Path | None:
 
 def stage_in_process(code_root: Path, curves_dir: Path, out: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", STAGE_SCRIPT, str(DEMO_STUDY), str(curves_dir), str(out)],
-                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(code_root)})
+                          capture_output=True, text=True, cwd=code_root,  # python -c puts the cwd first on sys.path
+                          env={**os.environ, "PYTHONPATH": str(code_root)})
     if proc.returncode != 0:
         raise SystemExit(f"CAD stage failed with the code in {code_root}:\n{proc.stderr}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -211,13 +213,31 @@ def run_stage(repeats: int, baseline: str) -> None:
             cpu = np.array([r["cpu_s"] for r in runs])
             print(f"  {name:<24} {np.median(wall):8.2f} ({wall.min():6.2f}) {np.median(cpu):8.2f} ({cpu.min():6.2f})"
                   f" {np.median(wall) / n:14.2f} {np.median(cpu) / n:13.2f}")
-        best = min(np.median([r["wall_s"] for r in rows["this code"]]), np.median([r["cpu_s"] for r in rows["this code"]]))
-        print(f"  target <= 1 s per rod: {'met' if best / n <= 1.0 else 'NOT met'} (this code, the smaller of wall and CPU)")
+        for name, runs in rows.items():
+            print(f"  {name}: {runs[0]['code']}")
+        wall = np.median([r["wall_s"] for r in rows["this code"]])
+        print(f"  target <= 1 s per rod (wall, as the run times it): {'met' if wall / n <= 1.0 else 'NOT met'} (this code)")
         if old is not None:
             diff = same_files(tmp / f"out-0-0-this", tmp / f"out-0-0-base")
-            checks_equal = rows["this code"][0]["checks"] == rows[f"baseline {baseline}"][0]["checks"]
-            print(f"  files (STEP, STL, GLB) identical to the baseline's: {'yes' if not diff else 'NO: ' + ', '.join(diff)}; "
-                  f"check reports identical: {'yes' if checks_equal else 'NO'}")
+            print(f"  files (STEP, STL, GLB, the assembly) identical to the baseline's: "
+                  f"{'yes' if not diff else 'NO: ' + ', '.join(diff)}")
+            print(f"  check reports: {check_differences(rows['this code'][0]['checks'], rows[f'baseline {baseline}'][0]['checks'])}")
+
+
+def check_differences(new: dict, old: dict) -> str:
+    """Which checks of which rods differ between two runs' reports (passed, detail or value)."""
+    diff = []
+    for name in sorted(set(new) | set(old)):
+        a = {c["name"]: c for c in new.get(name, {}).get("checks", [])}
+        b = {c["name"]: c for c in old.get(name, {}).get("checks", [])}
+        for check in sorted(set(a) | set(b)):
+            if a.get(check) != b.get(check):
+                same_verdict = check in a and check in b and a[check]["passed"] == b[check]["passed"]
+                diff.append(f"{name}.{check} ({'same verdict' if same_verdict else 'VERDICT DIFFERS'}: "
+                            f"value {b.get(check, {}).get('value')} -> {a.get(check, {}).get('value')})")
+        if {k: v for k, v in new.get(name, {}).items() if k != "checks"} != {k: v for k, v in old.get(name, {}).items() if k != "checks"}:
+            diff.append(f"{name} (report fields)")
+    return "identical to the baseline's" if not diff else "differ from the baseline's in " + "; ".join(diff)
 
 
 if __name__ == "__main__":
