@@ -28,7 +28,6 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_array
-from scipy.stats import binomtest
 
 from .clustering import cluster
 from .registration import PreparedCurve, align_prepared, prepare_curve
@@ -623,6 +622,8 @@ class LeaveOneOut:
 
     def wilson_interval(self, confidence: float = 0.95) -> tuple[float, float]:
         """The Wilson score interval of the fraction covered (``scipy.stats.binomtest``)."""
+        from scipy.stats import binomtest  # imported here: 0.3 s that every start would pay
+
         ci = binomtest(int(np.sum(self.covered)), len(self.covered)).proportion_ci(confidence, method="wilson")
         return float(ci.low), float(ci.high)
 
