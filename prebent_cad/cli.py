@@ -136,7 +136,9 @@ def run(
         timing = ", ".join(f"{name} {secs:.1f} s" for name, secs in result.timings_s.items())
         memory = result.peak_memory_mb
         if memory:
-            timing += f"; peak memory {memory['main']:.0f} MB (largest worker {memory['workers']:.0f} MB)"
+            workers = (f"largest finished worker {memory['workers']:.0f} MB" if memory["workers"] > 0
+                       else "joblib's workers, still running, not counted")
+            timing += f"; peak memory {memory['main']:.0f} MB ({workers})"
         err.print(f"timings: {timing}")
         verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
         sel = s["selection"]
