@@ -58,6 +58,13 @@ class RodData:
 #: there instead of 800 MB of memory), and the matrix's blocks bound the memory of its workers.
 MEMMAP_RODS = 3000
 
+#: Below this many rods the matrix and the held-out coverage run in this process whatever
+#: ``jobs`` says: starting joblib's worker processes (each imports the package and loads the
+#: compiled kernels) costs more than they save. Measured on the 26-rod demo-csv study, 2 cores:
+#: 13.3 s end to end with --jobs 1, 16.0 s with --jobs 2 (2026-12-16, load average 2).
+#: Centre-line extraction from meshes and CT (seconds per rod) always uses ``jobs``.
+PROCESSES_FROM_RODS = 60
+
 
 def peak_memory_mb() -> dict[str, float]:
     """Peak resident memory MB of this process ("main") and of its largest finished child
@@ -462,9 +469,10 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)
         on_disk = tmp / "dissimilarity.npy" if n > MEMMAP_RODS else None
-        matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance,
-                                      scheduler=scheduler or os.environ.get("PREBENT_SCHEDULER") or None,
-                                      out=on_disk)
+        scheduler = scheduler or os.environ.get("PREBENT_SCHEDULER") or None
+        work_jobs = jobs if n >= PROCESSES_FROM_RODS or scheduler else 1
+        matrix = dissimilarity_matrix([r.interval for r in rods], jobs=work_jobs, progress=progress.advance,
+                                      scheduler=scheduler, out=on_disk)
         progress.end()
         lap("dissimilarity")
         ids = [r.entry.id for r in rods]
@@ -478,7 +486,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             lap("standard curves")
             if study.select.leave_one_out:
                 stage = "leave-one-out"
-                selected.leave_one_out(progress, jobs)
+                selected.leave_one_out(progress, jobs if n >= PROCESSES_FROM_RODS else 1)
                 lap("held-out coverage")
             selection = selected.summary()
             lap("cover vs tolerance")
