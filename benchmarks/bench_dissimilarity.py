@@ -14,9 +14,10 @@ worker processes writing the float32 memory-mapped matrix.
 Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--jobs 2] [--dask-rods 0]
        [--no-cold]   (0 pairs or rods: skip that part)
 
-Durations on 2 shared cores: the cold compile about 20 s, 200 pairs and the 60-rod matrices
-about a minute (the numpy baseline dominates), 1,000 rods a few minutes; --dask-rods 2000
-(not run by ``make bench``) about 4x the 1,000 rods.
+Durations on the 2 cores of the development machine (2026-12-16, shared, load average about 5):
+the whole default run (cold compile, 200 pairs, the 60-rod matrices, 1,000 rods) 4 min, of
+which the 1,000 rods 171 s; ``--no-cold --pairs 0 --rods 0 --dask-rods 2000`` (not run by
+``make bench``) 8.5 min (496 s for the matrix). On an idle machine about half of that.
 """
 
 from __future__ import annotations
