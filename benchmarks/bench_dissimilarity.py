@@ -164,10 +164,11 @@ def matrix_figures(rods: int, jobs: int) -> None:
     big = cohort_intervals(rods, seed=2)
     print(f"load average before the {rods} rods: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     t = time.perf_counter()
-    dissimilarity_matrix(big, jobs=jobs)
+    stats: dict[str, float] = {}
+    dissimilarity_matrix(big, jobs=jobs, stats=stats)
     elapsed = time.perf_counter() - t
     n_pairs = rods * (rods - 1) // 2
-    main_mb, child_mb = peak_mb()
+    main_mb, child_mb = peak_mb()[0], stats["worker_peak_mb"]  # joblib's workers are still alive
     print(f"dissimilarity_matrix: {rods} rods ({n_pairs} pairs) on {jobs} workers: {elapsed:.1f} s "
           f"({elapsed / n_pairs * 1e6:.0f} us per pair; target for 1,000 rods: 30 s); peak memory "
           f"{main_mb:.0f} MB in this process, {child_mb:.0f} MB in the largest worker")

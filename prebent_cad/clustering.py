@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -26,7 +27,7 @@ def _target_rows(points: np.ndarray, offsets: np.ndarray, order: np.ndarray, row
 
     The curves come stacked, curve i = points[offsets[i]:offsets[i + 1]], so that a block sends
     one array to its worker; each curve is prepared here (microseconds). Returns (p, D (n-1-p,))
-    for each position.
+    for each position, and the peak resident memory MB of the process that ran the block.
     """
     prepared: dict[int, PreparedCurve] = {}
 
@@ -43,12 +44,22 @@ def _target_rows(points: np.ndarray, offsets: np.ndarray, order: np.ndarray, row
             chunk = later[b: b + _BATCH]
             rms[b: b + len(chunk)] = align_prepared(get(int(order[p])), [get(int(q)) for q in chunk])[1]
         out.append((p, rms))
-    return out
+    return out, _peak_memory_mb()
+
+
+def _peak_memory_mb() -> float:
+    """Peak resident memory MB of this process (0 where the ``resource`` module is missing)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 * 1024 if sys.platform == "darwin" else 1024)
 
 
 def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
                          progress: Callable[[int], None] | None = None, *,
-                         scheduler: str | None = None, out: str | Path | None = None) -> np.ndarray:
+                         scheduler: str | None = None, out: str | Path | None = None,
+                         stats: dict | None = None) -> np.ndarray:
     """Symmetric (n, n) matrix of D_rms mm with a zero diagonal.
 
     Parameters
@@ -61,6 +72,8 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
         Running inside ``joblib.parallel_config(backend="dask")`` does the same.
     out : a ``.npy`` path: the matrix is written there as float32, memory-mapped, and the
         memory-mapped array is returned (for thousands of rods: 10,000 rods take 400 MB).
+    stats : a dict that gets ``worker_peak_mb``: the largest peak resident memory MB of the
+        processes that computed the blocks (this one, with one worker).
 
     Each rod is resampled once per block; each target (the longer chord of a pair) is then
     aligned with all its sources in batches (:func:`prebent_cad.registration.align_prepared`).
@@ -86,7 +99,9 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
     context = _dask_backend(scheduler) if scheduler else contextlib.nullcontext()
     with context:
         parallel = Parallel(n_jobs=workers, return_as="generator")
-        for result in parallel(delayed(_target_rows)(points, offsets, order, r) for r in rows if r):
+        worker_peak_mb = 0.0
+        for result, block_peak_mb in parallel(delayed(_target_rows)(points, offsets, order, r) for r in rows if r):
+            worker_peak_mb = max(worker_peak_mb, block_peak_mb)
             done = 0
             for p, rms in result:
                 i, later = order[p], order[p + 1:]
@@ -97,6 +112,8 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
                 progress(done)
     if out is not None:
         matrix.flush()
+    if stats is not None:
+        stats["worker_peak_mb"] = worker_peak_mb
     return matrix
 
 

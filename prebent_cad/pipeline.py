@@ -59,17 +59,17 @@ class RodData:
 MEMMAP_RODS = 3000
 
 
-def peak_memory_mb() -> dict[str, float]:
-    """Peak resident memory MB of this process ("main") and of its largest finished child
-    process ("workers", e.g. joblib's), from ``resource.getrusage``; empty where the
-    ``resource`` module does not exist (Windows)."""
+def peak_memory_mb(worker_peak_mb: float = 0.0) -> dict[str, float]:
+    """Peak resident memory MB of this process ("main") and of the largest process that
+    computed the dissimilarity matrix or has finished ("workers"), from ``resource.getrusage``;
+    empty where the ``resource`` module does not exist (Windows)."""
     try:
         import resource
     except ImportError:
         return {}
     unit = 1024 * 1024 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, KiB on Linux
     return {"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / unit,
-            "workers": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / unit}
+            "workers": max(worker_peak_mb, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / unit)}
 
 
 @dataclass
@@ -468,9 +468,10 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)
         on_disk = tmp / "dissimilarity.npy" if n > MEMMAP_RODS else None
+        matrix_stats: dict[str, float] = {}
         matrix = dissimilarity_matrix([r.interval for r in rods], jobs=jobs, progress=progress.advance,
                                       scheduler=scheduler or os.environ.get("PREBENT_SCHEDULER") or None,
-                                      out=on_disk)
+                                      out=on_disk, stats=matrix_stats)
         progress.end()
         lap("dissimilarity")
         ids = [r.entry.id for r in rods]
@@ -536,4 +537,5 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     if failure is not None:
         raise StageFailed(folder.given, failure["stage"], failure["error"])
     warnings = [f"{r.entry.id}: {w}" for r in rods for w in r.warnings]
-    return RunResult(folder.given, summary, bool(summary["checks_passed"]), timings, warnings, peak_memory_mb())
+    return RunResult(folder.given, summary, bool(summary["checks_passed"]), timings, warnings,
+                     peak_memory_mb(matrix_stats.get("worker_peak_mb", 0.0)))

@@ -213,4 +213,5 @@ def test_large_studies_keep_the_matrix_on_disk_as_float32(study_dir, tmp_path, m
     assert np.abs(saved - csv_values).max() < 1e-5
     assert "dissimilarity.npy" in result.summary["files"]
     assert [c["members"] for c in result.summary["clusters"]] == [c["members"] for c in small.summary["clusters"]]
-    assert result.peak_memory_mb["main"] > 0 and "peak" not in json.dumps(result.summary)
+    assert result.peak_memory_mb["main"] > 0 and result.peak_memory_mb["workers"] > 0
+    assert "peak" not in json.dumps(result.summary)
