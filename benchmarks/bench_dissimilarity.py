@@ -14,9 +14,10 @@ worker processes writing the float32 memory-mapped matrix.
 Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--jobs 2] [--dask-rods 0]
        [--no-cold]   (0 pairs or rods: skip that part)
 
-Durations on 2 shared cores: the cold compile about 20 s, 200 pairs and the 60-rod matrices
-about a minute (the numpy baseline dominates), 1,000 rods a few minutes; --dask-rods 2000
-(not run by ``make bench``) about 4x the 1,000 rods.
+Durations on the 2 cores of the development machine (2026-12-16, shared, load average about 5):
+the whole default run (cold compile, 200 pairs, the 60-rod matrices, 1,000 rods) 4 min, of
+which the 1,000 rods 171 s (61 s at load average 1.5); ``--no-cold --pairs 0 --rods 0
+--dask-rods 2000`` (not run by ``make bench``) 8.5 min (496 s for the matrix).
 """
 
 from __future__ import annotations
@@ -163,10 +164,11 @@ def matrix_figures(rods: int, jobs: int) -> None:
     big = cohort_intervals(rods, seed=2)
     print(f"load average before the {rods} rods: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     t = time.perf_counter()
-    dissimilarity_matrix(big, jobs=jobs)
+    stats: dict[str, float] = {}
+    dissimilarity_matrix(big, jobs=jobs, stats=stats)
     elapsed = time.perf_counter() - t
     n_pairs = rods * (rods - 1) // 2
-    main_mb, child_mb = peak_mb()
+    main_mb, child_mb = peak_mb()[0], stats["worker_peak_mb"]  # joblib's workers are still alive
     print(f"dissimilarity_matrix: {rods} rods ({n_pairs} pairs) on {jobs} workers: {elapsed:.1f} s "
           f"({elapsed / n_pairs * 1e6:.0f} us per pair; target for 1,000 rods: 30 s); peak memory "
           f"{main_mb:.0f} MB in this process, {child_mb:.0f} MB in the largest worker")
