@@ -137,7 +137,12 @@ def test_cad_stage_failure_keeps_the_matrix_and_curves(study, tmp_path, monkeypa
 def test_sigterm_removes_the_temporary_folder_and_the_workers(tmp_path):
     import psutil
 
-    study = small_study(tmp_path / "study").parent
+    from prebent_cad import synthetic
+    from prebent_cad.pipeline import PROCESSES_FROM_RODS
+
+    # enough rods that the run uses its worker processes (smaller studies stay in one process)
+    patients = [(f"P{p:02d}", p % 5, p % 5) for p in range(PROCESSES_FROM_RODS // 2)]
+    study = synthetic.write_study(tmp_path / "study", synthetic.make_cohort(patients, seed=3)).parent
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", str(Path(__file__).parent.parent)))
     proc = subprocess.Popen([sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out), "-j", "2"],
@@ -147,7 +152,7 @@ def test_sigterm_removes_the_temporary_folder_and_the_workers(tmp_path):
     while time.time() < deadline and proc.poll() is None:
         children = psutil.Process(proc.pid).children(recursive=True)
         if list(tmp_path.glob(".out.prebent-tmp-*")) and len(children) >= 2:
-            time.sleep(3)  # the workers are running the dissimilarity matrix
+            time.sleep(3)  # the workers are running the dissimilarity matrix or the held-out coverage
             children = psutil.Process(proc.pid).children(recursive=True)
             break
         time.sleep(0.2)
