@@ -30,17 +30,19 @@ import OCP
 from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
 from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
-from OCP.BRepAlgoAPI import BRepAlgoAPI_Check
+from OCP.BRepAlgoAPI import BRepAlgoAPI_Check, BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Splitter
 from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeEdge,
+    BRepBuilderAPI_MakeFace,
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
+from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
 from OCP.BRepTools import BRepTools
-from OCP.Geom import Geom_BSplineCurve
+from OCP.Geom import Geom_BSplineCurve, Geom_BSplineSurface
 from OCP.GeomAbs import GeomAbs_CurveType, GeomAbs_SurfaceType
 from OCP.GProp import GProp_GProps
 from OCP.gp import gp_Ax2, gp_Circ, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
@@ -70,11 +72,15 @@ if OCP_MAJOR >= 8:  # build123d 0.13
     from OCP.collections import Array1_double as _ArrayReal
     from OCP.collections import Array1_gp_Pnt as _ArrayPnt
     from OCP.collections import Array1_int as _ArrayInt
+    from OCP.collections import Array2_gp_Pnt as _ArrayPnt2
+    from OCP.collections import List_TopoDS_Shape as _ShapeList
     from OCP.collections import Sequence_TDF_Label as TDF_LabelSequence
 else:  # CadQuery 2.8 (OCP 7.9)
     from OCP.TColgp import TColgp_Array1OfPnt as _ArrayPnt
     from OCP.TColStd import TColStd_Array1OfInteger as _ArrayInt
     from OCP.TColStd import TColStd_Array1OfReal as _ArrayReal
+    from OCP.TColgp import TColgp_Array2OfPnt as _ArrayPnt2
+    from OCP.TopTools import TopTools_ListOfShape as _ShapeList
     from OCP.TDF import TDF_LabelSequence
 
 StepSchema = str  # "AP242" or "AP214"
@@ -314,6 +320,90 @@ def edge_points_mm(edge: TopoDS_Shape, count: int) -> np.ndarray:
         p = adaptor.Value(float(t))
         out[i] = (p.X(), p.Y(), p.Z())
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Die blocks: box, height-field face, Booleans, accurate volumes
+# --------------------------------------------------------------------------------------------
+
+
+def box_solid(lo_mm: Sequence[float], hi_mm: Sequence[float]) -> TopoDS_Shape:
+    """Axis-aligned box solid between the corners ``lo_mm`` and ``hi_mm`` (3,), mm."""
+    return BRepPrimAPI_MakeBox(gp_Pnt(*map(float, lo_mm)), gp_Pnt(*map(float, hi_mm))).Shape()
+
+
+def _knots_mults(knots: np.ndarray):
+    values, counts = np.unique(np.asarray(knots, dtype=float), return_counts=True)
+    kn, mu = _ArrayReal(1, len(values)), _ArrayInt(1, len(values))
+    for i, (k, m) in enumerate(zip(values, counts), start=1):
+        kn.SetValue(i, float(k))
+        mu.SetValue(i, int(m))
+    return kn, mu
+
+
+def height_field_face(poles_mm: np.ndarray, knots_x: np.ndarray, knots_y: np.ndarray, degree: int) -> TopoDS_Shape:
+    """Face on the tensor-product B-spline surface with poles (nx, ny, 3) mm and clamped knot
+    vectors ``knots_x`` (nx + degree + 1,), ``knots_y`` (ny + degree + 1,), bounded by its domain.
+
+    With the poles' x, y at the knots' Greville abscissae the surface is the graph z = h(x, y)
+    of the scalar spline with the poles' z as coefficients (linear precision), parameter u = x, v = y.
+    """
+    poles = np.asarray(poles_mm, dtype=float)
+    arr = _ArrayPnt2(1, poles.shape[0], 1, poles.shape[1])
+    for i in range(poles.shape[0]):
+        for j in range(poles.shape[1]):
+            arr.SetValue(i + 1, j + 1, gp_Pnt(*map(float, poles[i, j])))
+    uk, um = _knots_mults(knots_x)
+    vk, vm = _knots_mults(knots_y)
+    surface = Geom_BSplineSurface(arr, uk, vk, um, vm, int(degree), int(degree))
+    return BRepBuilderAPI_MakeFace(surface, 1e-7).Face()
+
+
+def _shape_list(shapes: Sequence[TopoDS_Shape]):
+    out = _ShapeList()
+    for s in shapes:
+        out.Append(s)
+    return out
+
+
+def cut(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
+    """Boolean difference ``shape - tool`` (BRepAlgoAPI_Cut). Raises ``RuntimeError`` if it fails."""
+    op = BRepAlgoAPI_Cut(shape, tool)
+    if not op.IsDone():
+        raise RuntimeError("Boolean cut failed")
+    return op.Shape()
+
+
+def common(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
+    """Boolean intersection (BRepAlgoAPI_Common). Raises ``RuntimeError`` if it fails."""
+    op = BRepAlgoAPI_Common(shape, tool)
+    if not op.IsDone():
+        raise RuntimeError("Boolean common failed")
+    return op.Shape()
+
+
+def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape) -> list[TopoDS_Shape]:
+    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order."""
+    op = BRepAlgoAPI_Splitter()
+    op.SetArguments(_shape_list([shape]))
+    op.SetTools(_shape_list([tool]))
+    op.Build()
+    if not op.IsDone():
+        raise RuntimeError("Boolean split failed")
+    return subshapes(op.Shape(), "solid")
+
+
+def volume_centre(shape: TopoDS_Shape, epsilon: float = 1e-7) -> tuple[float, np.ndarray]:
+    """(volume mm^3, centre of mass (3,) mm) by adaptive integration to relative ``epsilon``.
+
+    The default ``VolumeProperties`` (a fixed Gauss rule per face) is wrong by several % on a
+    large trimmed B-spline face such as a die's parting surface, while the solid is valid: the
+    adaptive rule gets the volume of a die half to 1e-6.
+    """
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props, float(epsilon), False)
+    c = props.CentreOfMass()
+    return float(props.Mass()), np.array([c.X(), c.Y(), c.Z()])
 
 
 # --------------------------------------------------------------------------------------------
