@@ -333,18 +333,21 @@ def load_study(path: str | Path) -> Study:
 
 
 _DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa",
-             "press_direction", "min_draft_deg"}
+             "press_direction", "min_draft_deg", "clearance_mm", "block_margin_mm"}
 
 
 @dataclass(frozen=True)
 class DieConfig:
     """The [die] table: the rod material (a preset or explicit figures), the press direction
     ("auto": normal of the die curve's best-fit plane, or a vector in the rod frame) and the
-    smallest draft angle between the die curve's tangent and the press direction (degrees)."""
+    smallest draft angle between the die curve's tangent and the press direction (degrees); the
+    die pair's groove clearance over the rod radius and the block's margin around the die curve (mm)."""
 
     material: Any  #: prebent_cad.die.springback.Material
     press_direction: Literal["auto"] | tuple[float, float, float] = "auto"
     min_draft_deg: float = 5.0
+    clearance_mm: float = 0.1
+    block_margin_mm: float = 15.0
 
 
 def _load_die(table: Any, file: Path) -> DieConfig:
@@ -387,7 +390,13 @@ def _load_die(table: Any, file: Path) -> DieConfig:
     draft = _get(table, "min_draft_deg", (int, float), 5.0, file, "die.min_draft_deg")
     if not (math.isfinite(draft) and 0 <= draft < 90):
         raise StudyError(file, "die.min_draft_deg", f"must be at least 0 and below 90 degrees, got {draft!r}")
-    return DieConfig(material, press, float(draft))
+    clearance = _get(table, "clearance_mm", (int, float), 0.1, file, "die.clearance_mm")
+    if not (math.isfinite(clearance) and 0 < clearance <= 5):
+        raise StudyError(file, "die.clearance_mm", f"must be a positive number of millimetres up to 5, got {clearance!r}")
+    margin = _get(table, "block_margin_mm", (int, float), 15.0, file, "die.block_margin_mm")
+    if not (math.isfinite(margin) and 0 < margin <= 500):
+        raise StudyError(file, "die.block_margin_mm", f"must be a positive number of millimetres up to 500, got {margin!r}")
+    return DieConfig(material, press, float(draft), float(clearance), float(margin))
 
 
 def _select_settings(table: Any, file: Path) -> SelectSettings:

@@ -558,3 +558,107 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
     checks.append(Check("die_straight", True, f"stretches where the standard curve bends at more than {STRAIGHT_RADIUS_MM:g} mm and the die stays straight: {text}",
                         float(sum(b - a for a, b in runs))))
     return CheckReport(name, tuple(checks), bend_r, bend_pos, None)
+
+
+# --------------------------------------------------------------------------------------------
+# Die pair checks (prebent_cad.die.blocks): the same form again
+# --------------------------------------------------------------------------------------------
+
+DEFAULT_MIN_WALL_MM = 5.0  # thinnest wall between the groove and a block face
+GROOVE_VOLUME_TOLERANCE = 1e-3  # relative: groove volume of the pair vs pi R^2 L inside the block
+UNDERCUT_TOLERANCE_MM = 0.02  # largest depth of a groove point on the wrong side of the parting surface
+HALVES_OVERLAP_TOLERANCE = 1e-5  # relative to the block volume (the meshes' shared face)
+ROD_OVERLAP_TOLERANCE_MM3 = 1e-3
+
+
+def _solid_check(label: str, shape: Any) -> Check:
+    """One die half: exactly one solid, closed, BRepCheck_Analyzer and BRepAlgoAPI_Check valid."""
+    solids = kernel.subshapes(shape, "solid")
+    closed = len(solids) == 1 and kernel.is_closed(solids[0])
+    analyzer = kernel.analyzer_valid(shape)
+    boolean_ok, faults = kernel.boolean_check(shape)
+    ok = closed and analyzer and boolean_ok
+    detail = (f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}; BRepCheck_Analyzer {'valid' if analyzer else 'INVALID'}; "
+              f"BRepAlgoAPI_Check with self-intersection test: {faults} fault(s)")
+    return Check(f"{label}_solid", ok, detail, float(len(solids)))
+
+
+def _manifold(vertices: np.ndarray, triangles: np.ndarray):
+    import manifold3d
+
+    mesh = manifold3d.Mesh(np.ascontiguousarray(vertices, dtype=np.float32), np.ascontiguousarray(triangles, dtype=np.uint32))
+    mesh.merge()
+    solid = manifold3d.Manifold(mesh)
+    return solid if solid.status() == manifold3d.Error.NoError else None
+
+
+def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
+                   min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None) -> CheckReport:
+    """Checks of a die pair: the two half solids (raw kernel shapes, press frame, mm) against the
+    design ``pair`` (``prebent_cad.die.blocks.DiePair``: block, die curve, parting surface), in order:
+
+    ``upper_solid``, ``lower_solid``  each half exactly one closed solid, valid for
+                       BRepCheck_Analyzer and for BRepAlgoAPI_Check with its self-intersection test
+    ``groove_volume``  block volume minus the halves' volumes (adaptive integration) within
+                       ``GROOVE_VOLUME_TOLERANCE`` of pi (r + clearance)^2 times the spine's length
+                       inside the block (a Boolean that loses part of the groove fails here, even
+                       when BRepCheck calls the result valid)
+    ``halves_overlap`` volume common to the two halves (manifold3d on their tessellations; they
+                       share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
+    ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
+                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (meshed finer than the clearance)
+    ``undercut``       the die curve's tangent stays more than ``min_draft_deg`` from the press
+                       direction (z), and no sampled groove point lies on the wrong side of the
+                       parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
+                       away from the centre line points up belong to the upper half, and down: lower)
+    ``wall_thickness`` thinnest wall between the groove and a block face >= ``min_wall_mm``
+                       (each straight extension's own exit face skipped)
+
+    ``meshes``: (upper, lower, rod) tessellations (vertices, triangles) if already made.
+    """
+    from ..die.blocks import groove_samples, thinnest_wall_mm, undercut_mm
+    from ..die.curve import angle_to_direction_deg
+
+    checks = [_solid_check("upper", upper), _solid_check("lower", lower)]
+    v_upper, v_lower = kernel.volume_centre(upper)[0], kernel.volume_centre(lower)[0]
+    removed = pair.block_volume_mm3 - v_upper - v_lower
+    rel = removed / pair.groove_volume_mm3 - 1
+    checks.append(Check("groove_volume", abs(rel) <= GROOVE_VOLUME_TOLERANCE,
+                        f"block {pair.block_volume_mm3:.1f} mm^3 - upper {v_upper:.1f} - lower {v_lower:.1f} = {removed:.2f} mm^3; "
+                        f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
+                        removed))
+    if meshes is None:
+        deflection = die_mesh_deflection_mm(pair)
+        meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (upper, lower, pair.rod))
+    solids = [_manifold(*m) for m in meshes]
+    if any(s is None for s in solids):
+        checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
+        checks.append(Check("rod_clear", None, "skipped: a tessellation is not a manifold"))
+    else:
+        overlap = (solids[0] ^ solids[1]).volume()
+        limit = HALVES_OVERLAP_TOLERANCE * pair.block_volume_mm3
+        checks.append(Check("halves_overlap", overlap <= limit,
+                            f"common volume of the halves {overlap:.3f} mm^3 (limit {limit:.1f} mm^3: the meshes of the shared parting face)", overlap))
+        rod = [(solids[2] ^ solids[k]).volume() for k in (0, 1)]
+        checks.append(Check("rod_clear", max(rod) <= ROD_OVERLAP_TOLERANCE_MM3,
+                            f"rod (radius {pair.rod_radius_mm:g} mm) common with upper {rod[0]:.4f} mm^3, lower {rod[1]:.4f} mm^3 "
+                            f"(clearance {pair.groove_radius_mm - pair.rod_radius_mm:g} mm)", max(rod)))
+    ts = np.linspace(*pair.curve.domain, 2001)
+    tangents = pair.curve(ts, 1)
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    angle = float(angle_to_direction_deg(tangents, np.array([0.0, 0.0, 1.0])).min())
+    samples = groove_samples(pair.curve, pair.exits, pair.groove_radius_mm)
+    depth = undercut_mm(samples, pair.surface)
+    checks.append(Check("undercut", angle > min_draft_deg and depth <= UNDERCUT_TOLERANCE_MM,
+                        f"smallest angle between tangent and press direction {angle:.2f} deg (needs > {min_draft_deg:g}); "
+                        f"deepest groove point on the wrong side of the parting surface {max(depth, 0.0):.4f} mm "
+                        f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
+    wall, face = thinnest_wall_mm(samples, pair.lo_mm, pair.hi_mm, pair.exits)
+    checks.append(Check("wall_thickness", wall >= min_wall_mm, f"thinnest wall {wall:.2f} mm to the {face} (needs >= {min_wall_mm:g} mm)", wall))
+    return CheckReport(name, tuple(checks))
+
+
+def die_mesh_deflection_mm(pair: Any) -> float:
+    """Linear deflection for the die meshes: fine enough that the rod's and the groove's facets
+    keep most of the clearance between them (a quarter of it, at most the rod mesh's)."""
+    return min(MESH_LINEAR_DEFLECTION_MM, 0.25 * (pair.groove_radius_mm - pair.rod_radius_mm))

@@ -271,6 +271,10 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
 
         return check_die_file(path)
     suffix = path.suffix.lower()
+    if suffix in (".step", ".stp") and path.stem.endswith(("-upper", "-lower")):  # a die half (dies/<name>-upper.step)
+        from ..die.stage import check_die_half_file
+
+        return check_die_half_file(path)
     if suffix == ".json":
         _check_rod_json(path, diameter_mm)
         rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))
@@ -350,3 +354,16 @@ def write_curve_step(curve: StandardCurve, path: str | Path, product_name: str, 
     wire = kernel.wire_from_edges([kernel.edge_from_curve(clamped)])
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     kernel.write_step(path, [kernel.StepPart(product_name, wire)], _header(product_name, epoch, description), schema=step_schema)
+
+
+def write_die_half(shape, mesh: tuple[np.ndarray, np.ndarray], out_dir: str | Path, name: str, *, description: str,
+                   step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
+    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` and
+    ``<name>.glb`` from its tessellation ``mesh`` (vertices mm, triangles); deterministic."""
+    _check_schema(step_schema)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(out_dir / f"{name}.step", [kernel.StepPart(name, shape)], _header(name, epoch, description), schema=step_schema)
+    verts, tris = _merged_mesh(*mesh)
+    write_stl(verts, tris, out_dir / f"{name}.stl", name)
+    write_glb(verts, tris, out_dir / f"{name}.glb", name)

@@ -197,6 +197,7 @@ def sweep_circle(
     radius_mm: float,
     *,
     mode: Literal["corrected_frenet", "frenet"] = "corrected_frenet",
+    seam_direction: Sequence[float] | None = None,
 ) -> TopoDS_Shape:
     """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` (corrected-Frenet mode).
 
@@ -205,9 +206,15 @@ def sweep_circle(
     (``SetMode(True)``) exists only to show why not: the Frenet frame turns over at the
     inflection of an S-shaped rod and the solid comes out several % short in volume, while
     ``BRepCheck_Analyzer`` still calls it valid (tests/test_cad.py). Raises ``SweepError``.
+    ``seam_direction`` (3,), normal to ``tangent``: where the circle's start vertex (and so the
+    swept faces' seam) lies; default: OCCT's choice.
     """
     t = np.asarray(tangent, dtype=float)
-    circle = gp_Circ(gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t)))), float(radius_mm))
+    if seam_direction is None:
+        axes = gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t))))
+    else:
+        axes = gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t))), gp_Dir(*map(float, seam_direction)))
+    circle = gp_Circ(axes, float(radius_mm))
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
     pipe.SetMode(mode == "frenet")

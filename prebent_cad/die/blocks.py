@@ -308,6 +308,31 @@ def thinnest_wall_mm(samples: GrooveSamples, lo_mm: np.ndarray, hi_mm: np.ndarra
     return best, where
 
 
+def seam_direction(curve: StandardCurve) -> np.ndarray:
+    """Where to start the groove's profile circle (unit (3,) normal to the start tangent, press
+    frame) so that the swept faces' seam stays far from the parting line at both ends of the die
+    curve: the parting surface cuts the circles where the straight extensions join the curve at
+    the groove's sides (+-(z x T)), and a seam vertex next to such a cut leaves an edge of a
+    micrometre that BRepAlgoAPI_Check rejects. The sweep (corrected Frenet) carries the seam
+    along the rotation-minimising frame; the start angle is picked on a grid of 72 so that the
+    seam's angle from the horizontal is as large as possible at both ends.
+    """
+    from .curve import rmf_profile
+
+    frames = rmf_profile(curve, 2001).frames[[0, -1]]  # rows T, U1, U2 at both ends
+    phi = np.arange(72) * (2 * math.pi / 72)
+    score = np.full(len(phi), np.inf)
+    for f in frames:
+        d = np.cross([0.0, 0.0, 1.0], f[0])
+        d /= np.linalg.norm(d)
+        b = np.cross(f[0], d)
+        v = np.cos(phi)[:, None] * f[1] + np.sin(phi)[:, None] * f[2]
+        angle = np.abs(np.arctan2(v @ b, v @ d))  # 0..pi from the +d side
+        score = np.minimum(score, np.minimum(angle, math.pi - angle))
+    k = int(np.argmax(score))
+    return np.cos(phi[k]) * frames[0, 1] + np.sin(phi[k]) * frames[0, 2]
+
+
 @dataclass(frozen=True)
 class DiePair:
     """The die pair of one die curve. Shapes are raw kernel solids in the press frame.
@@ -363,7 +388,7 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     _, clamped = kernel_curves(curve)
     curve_edge = kernel.edge_from_curve(clamped)
     spine = kernel.wire_from_edges([kernel.line_edge(a, points[0]), curve_edge, kernel.line_edge(points[-1], b)])
-    groove = kernel.sweep_circle(spine, a, t0, radius)
+    groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve))
     rod = kernel.sweep_circle(kernel.wire_from_edges([curve_edge]), points[0], t0, float(rod_radius_mm))
     box = kernel.box_solid(lo, hi)
     block = kernel.cut(box, groove)

@@ -1,8 +1,12 @@
-"""The die stage of a run: for each standard rod, the compensated die curve, its checks and files.
+"""The die stage of a run: for each standard rod, the compensated die curve, the die pair, their
+checks and files.
 
 Writes ``standard_rods/<name>-die.json`` (the die curve in the standard rod's frame, with the
-material and the springback figures) and ``dies/<name>-die.step`` (the die curve as a wire,
-product ``<name>-die_curve``). Runs only when the study has a ``[die]`` table.
+material, the springback figures, the die pair's press frame and block, and the checks),
+``dies/<name>-die.step`` (the die curve as a wire, product ``<name>-die_curve``) and the die
+halves ``dies/<name>-upper.step`` / ``dies/<name>-lower.step`` (products ``<name>-upper`` /
+``<name>-lower``, press frame) with their ``.stl`` / ``.glb``. Runs only when the study has a
+``[die]`` table.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import numpy as np
 
 from ..bspline import StandardCurve
 from .curve import DieCurve, best_fit_normal, compensate, verify
+
+HALVES = ("upper", "lower")
 
 DIE_SUFFIX = "-die"
 
@@ -58,13 +64,58 @@ def die_json(die: DieCurve, standard_name: str, press_direction: np.ndarray, che
     }
 
 
+def pair_json(pair: Any, config: Any) -> dict[str, Any]:
+    """The die pair's entry in the die JSON: press frame, block, groove, volumes (rounded)."""
+    return {
+        "frame": "press frame: x, y, z rows in the rod frame (z = press direction, upper half on +z), origin = die curve start (rod frame); press = (rod - origin) @ rows^T; mm",
+        "press_frame_rows": [[_f(v) for v in row] for row in pair.frame.rotation],
+        "press_frame_origin_mm": [_f(v) for v in pair.frame.origin_mm],
+        "block_min_mm": [_f(v) for v in pair.lo_mm],
+        "block_max_mm": [_f(v) for v in pair.hi_mm],
+        "block_margin_mm": config.block_margin_mm,
+        "clearance_mm": config.clearance_mm,
+        "groove_radius_mm": _f(pair.groove_radius_mm),
+        "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}"} for e in pair.exits],
+        "volumes_mm3": {"block": round(pair.block_volume_mm3, 3), "upper": round(pair.volumes_mm3[0], 3),
+                        "lower": round(pair.volumes_mm3[1], 3), "groove_expected": round(pair.groove_volume_mm3, 3)},
+        "files": {h: f"dies/{pair.name}-{h}.step" for h in HALVES},
+    }
+
+
+def _pair_report(name: str, curve: StandardCurve, die: DieCurve, press: np.ndarray, config: Any, diameter_mm: float,
+                 out_dir: Path, step_schema: str, epoch: int | None):
+    """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
+    from ..cad import kernel
+    from ..cad.checks import MESH_ANGULAR_DEFLECTION_RAD, Check, check_die_pair, die_mesh_deflection_mm
+    from ..cad.export import write_die_half
+    from .blocks import build_die_pair
+
+    try:
+        pair = build_die_pair(die.curve, press, 0.5 * diameter_mm, clearance_mm=config.clearance_mm,
+                              block_margin_mm=config.block_margin_mm, name=name)
+    except (kernel.SweepError, RuntimeError) as exc:
+        return [Check("die_pair", False, f"no die pair: {exc}")], None
+    if len(pair.halves) != 2:
+        return [Check("die_pair", False, f"the parting surface split the block into {len(pair.halves)} solid(s), not 2")], pair
+    deflection = die_mesh_deflection_mm(pair)
+    meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (*pair.halves, pair.rod))
+    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes)
+    for half, shape, mesh in zip(HALVES, pair.halves, meshes):
+        write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
+                       description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
+                                   f"clearance {config.clearance_mm:g} mm; press frame (z = press direction)",
+                       step_schema=step_schema, epoch=epoch)
+    return list(report.checks), pair
+
+
 def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: float, out_dir: Path,
                   step_schema: str = "AP242", epoch: int | None = None, progress: Any = None) -> dict[str, dict]:
-    """Design, check and write the die curve of every standard rod into ``out_dir``.
+    """Design, check and write the die curve and die pair of every standard rod into ``out_dir``.
 
-    config : ``study.DieConfig``. Returns {standard rod name: die check report dict}.
+    config : ``study.DieConfig``. Returns {standard rod name: die check report dict} (the die
+    curve's checks followed by the die pair's).
     """
-    from ..cad.checks import check_die_curve
+    from ..cad.checks import CheckReport, check_die_curve
     from ..cad.export import write_curve_step
 
     results: dict[str, dict] = {}
@@ -76,14 +127,26 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
         die = compensate(curve, config.material, 0.5 * diameter_mm, name=curve.name + DIE_SUFFIX)
         press = best_fit_normal(die.die.points) if config.press_direction == "auto" else np.asarray(config.press_direction, float)
         press = press / np.linalg.norm(press)
-        report = check_die_curve(die.curve.name, die, press, min_draft_deg=config.min_draft_deg)
+        press = np.array([_f(v) for v in press])  # as published in the die JSON
+        curve_report = check_die_curve(die.curve.name, die, press, min_draft_deg=config.min_draft_deg)
+        # the pair is built on the die curve as published (rounded), as `prebent check` rebuilds it
+        data = die_json(die, curve.name, press, {}, config.min_draft_deg)
+        rounded = StandardCurve(die.curve.degree, np.asarray(data["knots"]), np.asarray(data["control_points"]),
+                                tuple(data["domain"]), die.curve.name)
+        published = DieCurve(rounded, die.material, die.radius_mm, die.standard, die.die, die.released,
+                             die.straight_intervals_mm, die.fit_max_mm, die.release_max_mm)
+        pair_checks, pair = _pair_report(curve.name, curve, published, press, config, diameter_mm, out_dir, step_schema, epoch)
+        report = CheckReport(die.curve.name, tuple(curve_report.checks) + tuple(pair_checks),
+                             curve_report.min_bend_radius_mm, curve_report.min_bend_position_mm, None)
         checks = report.to_dict()
-        data = die_json(die, curve.name, press, checks, config.min_draft_deg)
+        data["checks"] = checks
+        data["clearance_mm"] = config.clearance_mm
+        data["block_margin_mm"] = config.block_margin_mm
+        if pair is not None and len(pair.halves) == 2:
+            data["die_pair"] = pair_json(pair, config)
         path = out_dir / "standard_rods" / f"{die.curve.name}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        rounded = StandardCurve(die.curve.degree, np.asarray(data["knots"]), np.asarray(data["control_points"]),
-                                tuple(data["domain"]), die.curve.name)
         write_curve_step(rounded, out_dir / "dies" / f"{die.curve.name}.step", die.curve.name + "_curve",
                          description=f"springback-compensated die curve of standard rod {curve.name}, {config.material.name}, rod {diameter_mm:g} mm",
                          step_schema=step_schema, epoch=epoch)
@@ -141,3 +204,47 @@ def check_die_file(path: Path) -> Any:
     standard = StandardCurve.load(json_path.parent / f"{standard_name}.json")
     die = verify(die_curve, standard, material, 0.5 * diameter)
     return check_die_curve(die_curve.name, die, press, min_draft_deg=float(data.get("min_draft_deg", 5.0)))
+
+
+def check_die_half_file(path: Path) -> Any:
+    """``prebent check dies/<name>-upper.step`` (or ``-lower``): the die pair checks on the two
+    half STEP files beside each other, against the design rebuilt from ``standard_rods/<name>-die.json``
+    (die curve, press direction, rod diameter, clearance and margin; the parting surface and the
+    block follow from them). Bad input raises ``StudyError``. Returns a ``CheckReport``.
+    """
+    from ..cad import kernel
+    from ..cad.checks import check_die_pair
+    from ..errors import StudyError
+    from .blocks import build_die_pair
+
+    path = Path(path)
+    name, _, _ = path.stem.rpartition("-")
+    json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
+    if not json_path.is_file():
+        raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    try:
+        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
+        radius = 0.5 * float(data["rod_diameter_mm"])
+        clearance, margin = float(data["clearance_mm"]), float(data["block_margin_mm"])
+        block = np.asarray([data["die_pair"]["block_min_mm"], data["die_pair"]["block_max_mm"]], dtype=float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StudyError(json_path, "die_pair/press_direction/rod_diameter_mm/clearance_mm", f"missing or invalid: {exc}") from None
+    halves = []
+    for half in HALVES:
+        file = path.parent / f"{name}-{half}.step"
+        if not file.is_file():
+            raise StudyError(path, None, f"the other die half is needed too, not found: {file}")
+        try:
+            contents = kernel.read_step(file)
+        except ValueError as exc:
+            raise StudyError(file, None, str(exc)) from None
+        items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
+        if len(items) != 1 or items[0][0] != f"{name}-{half}":
+            raise StudyError(file, None, f"expected one solid product named {name}-{half}, found {[n for n, _ in items]}")
+        halves.append(items[0][1])
+    pair = build_die_pair(StandardCurve.load(json_path), press, radius, clearance_mm=clearance, block_margin_mm=margin, name=name)
+    gap = float(np.abs(np.stack([pair.lo_mm, pair.hi_mm]) - block).max())
+    if gap > 1e-3:
+        raise StudyError(json_path, "die_pair.block_min_mm", f"the block rebuilt from the die curve differs from the file's by {gap:.3g} mm")
+    return check_die_pair(name, halves[0], halves[1], pair, min_draft_deg=float(data.get("min_draft_deg", 5.0)))

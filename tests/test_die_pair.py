@@ -1,0 +1,107 @@
+"""The die pair: on the demo with [die] material = "Ti-6Al-4V", every pair passes its checks,
+gmsh reads each half as one solid with its product name, the halves are byte-identical on a
+rerun, `prebent check` takes a half; the geometry's parts against known answers; a failing pair."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import run_study
+from prebent_cad.bspline import StandardCurve
+
+from test_cad import gmsh_read
+from test_die import study_with
+
+pytestmark = pytest.mark.slow  # one demo run with the die stage (about 3 minutes on 2 cores)
+
+PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "wall_thickness"]
+
+
+@pytest.fixture(scope="module")
+def demo_die(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("die")
+    study = study_with(tmp, '[die]\nmaterial = "Ti-6Al-4V"\n')
+    out = tmp / "out"
+    result = run_study(study, out, report=False, leave_one_out=False, jobs=1)
+    return out, result
+
+
+def test_every_demo_die_pair_passes_its_checks(demo_die):
+    out, result = demo_die
+    names = sorted(result.summary["die"]["standard_rods"])
+    assert names and result.checks_passed
+    for name in names:
+        data = json.loads((out / "standard_rods" / f"{name}-die.json").read_text())
+        checks = {c["name"]: c for c in data["checks"]["checks"]}
+        assert [n for n in checks if n in PAIR_CHECKS] == PAIR_CHECKS
+        assert all(c["passed"] for c in checks.values()), [c for c in checks.values() if not c["passed"]]
+        # the groove the halves leave is the groove swept: pi R^2 L inside the block, to 1e-4
+        v = data["die_pair"]["volumes_mm3"]
+        assert abs((v["block"] - v["upper"] - v["lower"]) / v["groove_expected"] - 1) < 1e-4
+        assert checks["wall_thickness"]["value"] >= 5.0
+
+
+def test_gmsh_reads_each_die_half_as_one_named_solid(demo_die):
+    out, result = demo_die
+    for name in sorted(result.summary["die"]["standard_rods"]):
+        data = json.loads((out / "standard_rods" / f"{name}-die.json").read_text())
+        for half in ("upper", "lower"):
+            volumes, names, _ = gmsh_read(out / "dies" / f"{name}-{half}.step")
+            assert len(volumes) == 1 and names[0].endswith(f"{name}-{half}")
+            assert volumes[0] == pytest.approx(data["die_pair"]["volumes_mm3"][half], rel=1e-4)
+            assert (out / "dies" / f"{name}-{half}.stl").stat().st_size > 0 and (out / "dies" / f"{name}-{half}.glb").is_file()
+
+
+def test_die_halves_are_byte_identical_on_a_rerun(demo_die, tmp_path):
+    from prebent_cad.die.springback import PRESETS
+    from prebent_cad.die.stage import run_die_stage
+    from prebent_cad.study import DieConfig
+
+    out, _ = demo_die
+    curve = StandardCurve.load(out / "standard_rods" / "S1.json")
+    curve = StandardCurve(curve.degree, curve.knots, curve.control_points, curve.domain, "S1")
+    run_die_stage([curve], DieConfig(PRESETS["Ti-6Al-4V"]), diameter_mm=5.5, out_dir=tmp_path, epoch=1767225600)
+    for rel in ("dies/S1-upper.step", "dies/S1-lower.step", "dies/S1-die.step", "standard_rods/S1-die.json",
+                "dies/S1-upper.stl", "dies/S1-lower.glb"):
+        assert (tmp_path / rel).read_bytes() == (out / rel).read_bytes(), rel
+
+
+def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
+    import shutil
+
+    from prebent_cad.cad import check_path
+
+    out, _ = demo_die
+    report = check_path(out / "dies" / "S1-upper.step")
+    assert report.passed and [c.name for c in report.checks] == PAIR_CHECKS
+    # a half that is not the one the die JSON describes: the lower half of another rod
+    copy = tmp_path / "run"
+    shutil.copytree(out / "standard_rods", copy / "standard_rods")
+    (copy / "dies").mkdir()
+    shutil.copy(out / "dies" / "S1-upper.step", copy / "dies" / "S1-upper.step")
+    shutil.copy(out / "dies" / "S2-lower.step", copy / "dies" / "S1-lower.step")
+    from prebent_cad.errors import StudyError
+
+    with pytest.raises(StudyError):  # the product inside is named S2-lower
+        check_path(copy / "dies" / "S1-upper.step")
+
+
+def test_thin_margin_fails_the_wall_check_and_the_run(tmp_path):
+    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails, `prebent run` exits 1."""
+    from prebent_cad.die.springback import PRESETS
+    from prebent_cad.die.stage import run_die_stage
+    from prebent_cad.study import DieConfig
+
+    from test_die_springback import s_curve
+
+    res = run_die_stage([s_curve()], DieConfig(PRESETS["Ti-6Al-4V"], block_margin_mm=6.0), diameter_mm=5.5,
+                        out_dir=tmp_path, epoch=0)["S1"]
+    failed = [c["name"] for c in res["checks"] if c["passed"] is False]
+    assert failed == ["wall_thickness"] and not res["passed"]
+    wall = next(c for c in res["checks"] if c["name"] == "wall_thickness")["value"]
+    assert wall == pytest.approx(6.0 - 2.85, abs=0.01)
