@@ -32,6 +32,9 @@ def test_die_presets_and_explicit_figures(tmp_path):
     die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\n')).die
     assert die.material.name == "CoCr" and die.material.youngs_modulus_gpa == 230.0
     assert "ASTM F1537" in die.material.source and die.press_direction == "auto"
+    assert (die.clearance_mm, die.block_margin_mm) == (0.1, 15.0)
+    die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\nclearance_mm = 0.25\nblock_margin_mm = 20\n')).die
+    assert (die.clearance_mm, die.block_margin_mm) == (0.25, 20.0)
     die = load_study(study_with(tmp_path, '[die]\nyoungs_modulus_gpa = 105\nyield_strength_mpa = 900\nhardening_modulus_gpa = 1.5\npress_direction = [0, 1, 0]\n')).die
     assert (die.material.youngs_modulus_gpa, die.material.yield_strength_mpa, die.material.hardening_modulus_gpa) == (105.0, 900.0, 1.5)
     assert die.press_direction == (0.0, 1.0, 0.0)
@@ -49,6 +52,10 @@ def test_die_presets_and_explicit_figures(tmp_path):
     ('[die]\nmaterial = "316L"\nmin_draft_deg = 95\n', "die.min_draft_deg"),
     ('[die]\nmaterial = "316L"\nclearance = 0.1\n', "die.clearance"),
     ('[[die]]\nmaterial = "CoCr"\n', "die"),
+    ('[die]\nmaterial = "316L"\nclearance_mm = 0\n', "die.clearance_mm"),
+    ('[die]\nmaterial = "316L"\nclearance_mm = true\n', "die.clearance_mm"),
+    ('[die]\nmaterial = "316L"\nblock_margin_mm = "wide"\n', "die.block_margin_mm"),
+    ('[die]\nmaterial = "316L"\nblock_margin_mm = -15\n', "die.block_margin_mm"),
 ])
 def test_bad_die_table_names_file_and_field(tmp_path, table, field):
     with pytest.raises(StudyError) as err:
@@ -68,8 +75,8 @@ def test_die_stage_writes_deterministic_files(tmp_path):
     from prebent_cad.die.stage import run_die_stage
 
     curve = s_curve()
-    first = run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "a", epoch=0)
-    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "b", epoch=0)
+    first = run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "a", epoch=0, die_pair=False)
+    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path / "b", epoch=0, die_pair=False)
     assert first["S1"]["passed"]
     for rel in ("dies/S1-die.step", "standard_rods/S1-die.json"):
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
@@ -91,7 +98,7 @@ def test_die_stage_writes_deterministic_files(tmp_path):
 def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):
     from prebent_cad.die.stage import run_die_stage
 
-    res = run_die_stage([s_curve()], _config((0.0, 0.0, 1.0)), diameter_mm=5.5, out_dir=tmp_path, epoch=0)["S1"]
+    res = run_die_stage([s_curve()], _config((0.0, 0.0, 1.0)), diameter_mm=5.5, out_dir=tmp_path, epoch=0, die_pair=False)["S1"]
     failed = [c["name"] for c in res["checks"] if c["passed"] is False]
     assert failed == ["die_draft"] and not res["passed"]
 
@@ -101,7 +108,7 @@ def test_prebent_check_takes_a_die_file(tmp_path):
     from prebent_cad.die.stage import run_die_stage
 
     curve = s_curve()
-    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path, epoch=0)
+    run_die_stage([curve], _config(), diameter_mm=5.5, out_dir=tmp_path, epoch=0, die_pair=False)
     (tmp_path / "standard_rods" / "S1.json").write_text(json.dumps(curve.to_json_dict()), encoding="utf-8")
     die_json = tmp_path / "standard_rods" / "S1-die.json"
     for path in (die_json, tmp_path / "dies" / "S1-die.step"):

@@ -109,11 +109,13 @@ def _pair_report(name: str, curve: StandardCurve, die: DieCurve, press: np.ndarr
 
 
 def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: float, out_dir: Path,
-                  step_schema: str = "AP242", epoch: int | None = None, progress: Any = None) -> dict[str, dict]:
+                  step_schema: str = "AP242", epoch: int | None = None, progress: Any = None,
+                  die_pair: bool = True) -> dict[str, dict]:
     """Design, check and write the die curve and die pair of every standard rod into ``out_dir``.
 
     config : ``study.DieConfig``. Returns {standard rod name: die check report dict} (the die
-    curve's checks followed by the die pair's).
+    curve's checks followed by the die pair's). ``die_pair=False``: the die curves only (their
+    files and checks; for tests of the curve stage, the pair takes most of the time).
     """
     from ..cad.checks import CheckReport, check_die_curve
     from ..cad.export import write_curve_step
@@ -135,7 +137,8 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
                                 tuple(data["domain"]), die.curve.name)
         published = DieCurve(rounded, die.material, die.radius_mm, die.standard, die.die, die.released,
                              die.straight_intervals_mm, die.fit_max_mm, die.release_max_mm)
-        pair_checks, pair = _pair_report(curve.name, curve, published, press, config, diameter_mm, out_dir, step_schema, epoch)
+        pair_checks, pair = ((), None) if not die_pair else _pair_report(curve.name, curve, published, press, config, diameter_mm,
+                                                                        out_dir, step_schema, epoch)
         report = CheckReport(die.curve.name, tuple(curve_report.checks) + tuple(pair_checks),
                              curve_report.min_bend_radius_mm, curve_report.min_bend_position_mm, None)
         checks = report.to_dict()

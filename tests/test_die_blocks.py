@@ -1,0 +1,80 @@
+"""The die pair's numeric parts (prebent_cad.die.blocks), without the kernel: block extent,
+parting height field, undercut and wall measures against known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from prebent_cad.bspline import StandardCurve
+from prebent_cad.die import blocks
+
+
+def test_block_grows_so_a_rising_extension_leaves_through_one_face_with_a_full_margin():
+    pts = np.stack([np.linspace(0, 100, 101), np.zeros(101), np.zeros(101)], axis=1)
+    up = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    lo, hi, (start, end) = blocks.block_extent(pts, np.array([1.0, 0, 0]), up, 15.0)
+    assert (start.axis, start.side, end.axis, end.side) == (0, -1, 0, 1)
+    assert start.length_mm == pytest.approx(15.0) and end.length_mm == pytest.approx(15.0 / up[0])
+    # the plain box would end at z = 15; the exit is at z = 15 tan 30 = 8.66, so the top moves to 23.66
+    assert hi[2] == pytest.approx(15.0 * math.tan(math.radians(30)) + 15.0) and lo[2] == pytest.approx(-15.0)
+    assert hi[0] == pytest.approx(115.0) and lo[0] == pytest.approx(-15.0)
+
+
+def _planar_s_curve_rising() -> StandardCurve:
+    """An S in plan view (x, y) that rises along x (z = 0.15 x + 4 sin): mm."""
+    from scipy.interpolate import make_interp_spline
+
+    x = np.linspace(0.0, 240.0, 121)
+    pts = np.stack([x, 25.0 * np.sin(2 * math.pi * x / 240.0), 0.15 * x + 4.0 * np.sin(math.pi * x / 240.0)], axis=1)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = make_interp_spline(s, pts, k=3)
+    return StandardCurve(3, spline.t, spline.c, (0.0, float(s[-1])), "T")
+
+
+@pytest.fixture(scope="module")
+def design():
+    curve = _planar_s_curve_rising()
+    ts = np.linspace(*curve.domain, 2001)
+    pts = curve(ts)
+    t0, t1 = curve(curve.domain[0], 1), curve(curve.domain[1], 1)
+    t0, t1 = t0 / np.linalg.norm(t0), t1 / np.linalg.norm(t1)
+    lo, hi, exits = blocks.block_extent(pts, t0, t1, 15.0)
+    reach = float(np.linalg.norm(hi - lo)) + 10.0
+    ext = np.linspace(0.0, reach, 200)[1:]
+    centre = np.concatenate([pts[0] - ext[::-1, None] * t0, pts, pts[-1] + ext[:, None] * t1])
+    surface = blocks.parting_surface(centre, lo, hi, 2.85, blocks.plan_bend_radius_mm(curve))
+    return curve, lo, hi, exits, surface
+
+
+def test_parting_surface_holds_the_groove_silhouette(design):
+    """At the groove's sides seen along z (centre +- R (z x T)), h equals the centre's height."""
+    curve, _, _, _, surface = design
+    ts = np.linspace(*curve.domain, 1001)
+    c, tan = curve(ts), curve(ts, 1)
+    side = np.cross([0.0, 0.0, 1.0], tan)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    for sign in (1, -1):
+        p = c + sign * 2.85 * side
+        assert np.abs(surface(p[:, 0], p[:, 1]) - c[:, 2]).max() < 0.02
+
+
+def test_undercut_measure_is_zero_on_the_parting_surface_and_sees_a_shifted_one(design):
+    curve, lo, hi, exits, surface = design
+    samples = blocks.groove_samples(curve, exits, 2.85)
+    assert blocks.undercut_mm(samples, surface) <= 0.02
+    lifted = blocks.HeightField(surface.knots_x, surface.knots_y, surface.coefficients + 1.0, surface.degree)
+    # lifted by 1 mm: the groove's upper side just above the old parting line is now below it,
+    # by 1 mm less the height of the first sample above that line (R sin(pi / 64) |T_xy| <= 0.14 mm)
+    assert 1.0 - 2.85 * math.sin(math.pi / 64) - 0.02 <= blocks.undercut_mm(samples, lifted) <= 1.0
+    # the B-spline as parametric poles (what the kernel gets) is the same graph
+    poles = surface.poles_mm()
+    assert poles.shape == surface.coefficients.shape + (3,)
+
+
+def test_thinnest_wall_is_the_margin_minus_the_groove_radius(design):
+    curve, lo, hi, exits, _ = design
+    wall, face = blocks.thinnest_wall_mm(blocks.groove_samples(curve, exits, 2.85), lo, hi, exits)
+    assert wall == pytest.approx(15.0 - 2.85, abs=0.01)
