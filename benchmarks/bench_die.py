@@ -1,7 +1,11 @@
 """Die stage benchmark: seconds per standard rod (target: <= 2 s per rod).
 
 Steps per rod: the compensated die curve (RMF profile, die curvature per point, frame
-integration, B-spline fit, release back), the die checks, and the die JSON + die-curve STEP.
+integration, B-spline fit, release back), the die curve checks, the die pair (block, groove
+sweep and cut, parting surface, split), the die pair checks (BRepCheck, BRepAlgoAPI_Check with
+self-intersection on each half, volumes, mesh overlaps, undercut, wall) and the files (die JSON,
+die-curve STEP, two half STEPs, STL, GLB). Baseline in the same run: the die curve stage alone
+(``die_pair=False``, what the stage did before the pair).
 The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 mm) in
 Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OCCT start-up).
 
@@ -11,6 +15,7 @@ Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OC
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -33,19 +38,26 @@ def main() -> None:
 
     config = DieConfig(PRESETS["Ti-6Al-4V"])
     rods = [s_rod(f"S{k + 1}", 260.0 + 10 * k, 30.0 + 5 * k) for k in range(args.rods)]
+    print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         run_die_stage(rods[:1], config, diameter_mm=5.5, out_dir=Path(tmp) / "warm", epoch=0)
         warm = time.perf_counter() - t0
-        times = []
+        curve_only, times = [], []
         for rod in rods:
+            t = time.perf_counter()
+            report = run_die_stage([rod], config, diameter_mm=5.5, out_dir=Path(tmp) / "curve", epoch=0, die_pair=False)[rod.name]
+            curve_only.append(time.perf_counter() - t)
+            assert report["passed"], report
             t = time.perf_counter()
             report = run_die_stage([rod], config, diameter_mm=5.5, out_dir=Path(tmp), epoch=0)[rod.name]
             times.append(time.perf_counter() - t)
-            assert report["passed"], report
+            assert report["passed"], [c for c in report["checks"] if not c["passed"]]
     print(f"first rod incl. imports and OCCT start-up: {warm:.2f} s")
-    print(f"die stage per standard rod: median {np.median(times):.2f} s, max {max(times):.2f} s "
+    print(f"baseline, die curve only: median {np.median(curve_only):.2f} s per rod")
+    print(f"die stage incl. the die pair per standard rod: median {np.median(times):.2f} s, max {max(times):.2f} s "
           f"over {len(times)} rods (target <= {TARGET_S:g} s)")
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 
 if __name__ == "__main__":

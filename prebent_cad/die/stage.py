@@ -21,6 +21,8 @@ from ..bspline import StandardCurve
 from .curve import DieCurve, best_fit_normal, compensate, verify
 
 HALVES = ("upper", "lower")
+FILE_MESH_LINEAR_DEFLECTION_MM = 0.1  # the die halves' STL / GLB (the checks mesh finer than the clearance)
+FILE_MESH_ANGULAR_DEFLECTION_RAD = 0.5
 
 DIE_SUFFIX = "-die"
 
@@ -82,7 +84,7 @@ def pair_json(pair: Any, config: Any) -> dict[str, Any]:
     }
 
 
-def _pair_report(name: str, curve: StandardCurve, die: DieCurve, press: np.ndarray, config: Any, diameter_mm: float,
+def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diameter_mm: float,
                  out_dir: Path, step_schema: str, epoch: int | None):
     """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
     from ..cad import kernel
@@ -100,7 +102,9 @@ def _pair_report(name: str, curve: StandardCurve, die: DieCurve, press: np.ndarr
     deflection = die_mesh_deflection_mm(pair)
     meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (*pair.halves, pair.rod))
     report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes)
-    for half, shape, mesh in zip(HALVES, pair.halves, meshes):
+    for half, shape in zip(HALVES, pair.halves):
+        # the files' meshes (STL, GLB, the report's 3D view) are coarser than the checks'
+        mesh = kernel.tessellate(shape, FILE_MESH_LINEAR_DEFLECTION_MM, FILE_MESH_ANGULAR_DEFLECTION_RAD)
         write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
                        description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
                                    f"clearance {config.clearance_mm:g} mm; press frame (z = press direction)",
@@ -137,7 +141,7 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
                                 tuple(data["domain"]), die.curve.name)
         published = DieCurve(rounded, die.material, die.radius_mm, die.standard, die.die, die.released,
                              die.straight_intervals_mm, die.fit_max_mm, die.release_max_mm)
-        pair_checks, pair = ((), None) if not die_pair else _pair_report(curve.name, curve, published, press, config, diameter_mm,
+        pair_checks, pair = ((), None) if not die_pair else _pair_report(curve.name, published, press, config, diameter_mm,
                                                                         out_dir, step_schema, epoch)
         report = CheckReport(die.curve.name, tuple(curve_report.checks) + tuple(pair_checks),
                              curve_report.min_bend_radius_mm, curve_report.min_bend_position_mm, None)

@@ -208,6 +208,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "assembly": assembly,
         "min_cluster_size": params.get("min_cluster_size"),
         "coverage": coverage,
+        "die_view_gap_mm": DIE_VIEW_GAP_MM,
     }
 
 
@@ -229,8 +230,40 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
     downloads = [{"label": label, "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024}
                  for label, rel in (("die curve STEP", f"dies/{name}-die.step"), ("die curve JSON", f"standard_rods/{name}-die.json"))
                  if (out_dir / rel).is_file()]
+    for half in ("upper", "lower"):
+        for label, ext in (("STEP", "step"), ("STL", "stl"), ("GLB", "glb")):
+            rel = f"dies/{name}-{half}.{ext}"
+            if (out_dir / rel).is_file():
+                downloads.append({"label": f"{half} half {label}", "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
     return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
-            "press_direction": data.get("press_direction"), "downloads": downloads}
+            "press_direction": data.get("press_direction"), "downloads": downloads,
+            "pair": data.get("die_pair"), "mesh": _die_pair_mesh(out_dir, name, path, data)}
+
+
+#: In the report's 3D view of a die pair the upper half is lifted by this much along the press direction.
+DIE_VIEW_GAP_MM = 30.0
+
+
+def _die_pair_mesh(out_dir: Path, name: str, path: Path, data: dict) -> str | None:
+    """The 3D viewer's data of a die pair: both halves from their STL (press frame, mm), the
+    upper one lifted by ``DIE_VIEW_GAP_MM`` along z to show the groove, and the die curve in
+    the lower half; None without the halves."""
+    from ..bspline import StandardCurve
+    from ..errors import StudyError
+
+    files = [out_dir / "dies" / f"{name}-{half}.stl" for half in ("upper", "lower")]
+    if "die_pair" not in data or not all(f.is_file() for f in files):
+        return None
+    try:
+        rows = np.asarray(data["die_pair"]["press_frame_rows"], dtype=float).reshape(3, 3)
+        origin = np.asarray(data["die_pair"]["press_frame_origin_mm"], dtype=float).reshape(3)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StudyError(path, "die_pair.press_frame_rows", f"missing or invalid: {exc}") from None
+    (v_up, t_up), (v_lo, t_lo) = (read_mesh(f) for f in files)
+    vertices = np.concatenate([v_up + np.float32([0.0, 0.0, DIE_VIEW_GAP_MM]), v_lo])
+    triangles = np.concatenate([t_up, t_lo + len(v_up)])
+    curve = (StandardCurve.load(path).sample(400) - origin) @ rows.T
+    return html.mesh_payload(f"{name} die pair", vertices, triangles, curve, {}, set())
 
 
 def _methods(sel: dict) -> list[str]:
