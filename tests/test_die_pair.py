@@ -106,3 +106,49 @@ def test_thin_margin_fails_the_wall_check_and_the_run(tmp_path):
     assert failed == ["wall_thickness"] and not res["passed"]
     wall = next(c for c in res["checks"] if c["name"] == "wall_thickness")["value"]
     assert wall == pytest.approx(6.0 - 2.85, abs=0.01)
+
+
+def test_report_shows_each_die_pair_in_a_3d_view(demo_die):
+    """The report of the die run in Chromium: one die-pair viewer per standard rod, each drew
+    the halves (non-blank pixels), the die checks are listed; no console error."""
+    import os
+    import sys
+
+    from prebent_cad.report import write_report
+
+    if os.environ.get("PREBENT_SKIP_BROWSER") == "1":
+        pytest.skip("PREBENT_SKIP_BROWSER=1")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from cdp import Browser, find_chromium
+
+    out, result = demo_die
+    write_report(out, result.summary)
+    exe = find_chromium()
+    assert exe is not None, "chromium not found (/usr/bin/chromium); PREBENT_SKIP_BROWSER=1 to skip"
+    browser = Browser(exe)
+    try:
+        for domain in ("Runtime", "Log", "Page"):
+            browser.call(f"{domain}.enable")
+        browser.call("Emulation.setDeviceMetricsOverride", width=1280, height=900, deviceScaleFactor=1, mobile=False)
+        browser.call("Page.navigate", url=(out / "report.html").as_uri())
+        browser.wait_for("Page.loadEventFired")
+        browser.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(1))))", await_promise=True)
+        views = browser.evaluate("""Array.from(document.querySelectorAll('canvas.viewer[id$="-die"]')).map(c => {
+          const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
+          const g = t.getContext('2d'); g.drawImage(c, 0, 0);
+          const d = g.getImageData(0, 0, t.width, t.height).data; let n = 0;
+          for (let i = 0; i < d.length; i += 4)
+            if (Math.abs(d[i] - 244) + Math.abs(d[i + 1] - 246) + Math.abs(d[i + 2] - 248) > 30) n++;
+          return {id: c.id, drawn: c.getAttribute('data-drawn'), nonblank: n / (d.length / 4)};
+        })""")
+        names = sorted(result.summary["die"]["standard_rods"])
+        assert [v["id"] for v in views] == [f"viewer-{n}-die" for n in names]
+        assert all(v["drawn"] == "yes" and v["nonblank"] > 0.05 for v in views), views  # two blocks fill the view
+        rows = browser.evaluate("Array.from(document.querySelectorAll('table.checks td:first-child')).map(td => td.innerText)")
+        for check in PAIR_CHECKS:
+            assert rows.count(check) == len(names), check
+        errors = [e for e in browser.events if e["method"] == "Runtime.exceptionThrown"
+                  or (e["method"] == "Runtime.consoleAPICalled" and e["params"]["type"] in ("error", "assert"))]
+        assert errors == []
+    finally:
+        browser.close()

@@ -576,7 +576,7 @@ def _solid_check(label: str, shape: Any) -> Check:
     solids = kernel.subshapes(shape, "solid")
     closed = len(solids) == 1 and kernel.is_closed(solids[0])
     analyzer = kernel.analyzer_valid(shape)
-    boolean_ok, faults = kernel.boolean_check(shape)
+    boolean_ok, faults = kernel.boolean_check(shape, parallel=True)
     ok = closed and analyzer and boolean_ok
     detail = (f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}; BRepCheck_Analyzer {'valid' if analyzer else 'INVALID'}; "
               f"BRepAlgoAPI_Check with self-intersection test: {faults} fault(s)")
@@ -620,7 +620,10 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     from ..die.curve import angle_to_direction_deg
 
     checks = [_solid_check("upper", upper), _solid_check("lower", lower)]
-    v_upper, v_lower = kernel.volume_centre(upper)[0], kernel.volume_centre(lower)[0]
+    if len(pair.halves) == 2 and upper is pair.halves[0] and lower is pair.halves[1]:
+        v_upper, v_lower = pair.volumes_mm3  # the build's own halves: already integrated
+    else:
+        v_upper, v_lower = kernel.volume_centre(upper)[0], kernel.volume_centre(lower)[0]
     removed = pair.block_volume_mm3 - v_upper - v_lower
     rel = removed / pair.groove_volume_mm3 - 1
     checks.append(Check("groove_volume", abs(rel) <= GROOVE_VOLUME_TOLERANCE,

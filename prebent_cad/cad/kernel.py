@@ -246,9 +246,16 @@ def analyzer_valid(shape: TopoDS_Shape) -> bool:
     return bool(BRepCheck_Analyzer(shape).IsValid())
 
 
-def boolean_check(shape: TopoDS_Shape) -> tuple[bool, int]:
-    """``BRepAlgoAPI_Check`` with small-edge and self-intersection tests: (valid, number of faults)."""
-    check = BRepAlgoAPI_Check(shape, True, True)
+def boolean_check(shape: TopoDS_Shape, *, parallel: bool = False) -> tuple[bool, int]:
+    """``BRepAlgoAPI_Check`` with small-edge and self-intersection tests: (valid, number of faults).
+
+    ``parallel``: OCCT's own threads for the face/face intersections (a die half: about 1.5x
+    faster on 2 cores; the result is the same).
+    """
+    check = BRepAlgoAPI_Check()
+    check.SetData(shape, True, True)
+    check.SetRunParallel(bool(parallel))
+    check.Perform()
     faults = check.Result()
     return bool(check.IsValid()), int(faults.Size())
 
