@@ -169,12 +169,15 @@ def init(
 
 @app.command()
 def check(
-    path: Path = typer.Argument(..., help="A standard rod's .step or .json file."),
+    path: Path = typer.Argument(..., help="A standard rod's .step or .json file, a die curve (dies/S1-die.step, "
+                                          "standard_rods/S1-die.json) or a die half (dies/S1-upper.step)."),
     as_json: bool = typer.Option(False, "--json", help="Print the checks as JSON."),
     diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (a .step needs it unless its name says)."),
     min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),
 ) -> None:
-    """Check a standard rod's solid: validity, self-intersection, thickness, mesh overlap.
+    """Check a standard rod's solid (validity, self-intersection, thickness, mesh overlap), a die
+    curve (release, fit, curvature, draft) or a die pair (both halves: validity, groove volume,
+    overlap, rod clearance, undercut, wall).
 
     Exit 0 when every check passes, 1 when one fails, 2 on bad input.
     Example: prebent check prebent-out/standard_rods/S1.step --json

@@ -253,6 +253,8 @@ def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
 def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
     standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
+    A die curve (``<name>-die.json`` / ``.step``) or a die half (``dies/<name>-upper.step`` or
+    ``-lower.step``, checked as a pair with the other half) gets the die checks instead.
 
     A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
     may save it) is reported as skipped, and a skipped check fails the report.
