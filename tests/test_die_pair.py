@@ -93,20 +93,27 @@ def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
         check_path(copy / "dies" / "S1-upper.step")
 
 
-def test_thin_margin_fails_the_wall_check_and_the_run(tmp_path):
-    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails, `prebent run` exits 1."""
-    from prebent_cad.die.springback import PRESETS
-    from prebent_cad.die.stage import run_die_stage
-    from prebent_cad.study import DieConfig
+def test_thin_margin_fails_the_wall_check_and_prebent_run_exits_1(tmp_path, capsys):
+    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails for every die pair,
+    `prebent run` exits 1, and the files are still written (two families, two standard rods)."""
+    from prebent_cad.cli import main
 
-    from test_die_springback import s_curve
+    from conftest import small_study
 
-    res = run_die_stage([s_curve()], DieConfig(PRESETS["Ti-6Al-4V"], block_margin_mm=6.0), diameter_mm=5.5,
-                        out_dir=tmp_path, epoch=0)["S1"]
-    failed = [c["name"] for c in res["checks"] if c["passed"] is False]
-    assert failed == ["wall_thickness"] and not res["passed"]
-    wall = next(c for c in res["checks"] if c["name"] == "wall_thickness")["value"]
-    assert wall == pytest.approx(6.0 - 2.85, abs=0.01)
+    patients = (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1), ("P04", 1, 1))
+    study = small_study(tmp_path / "study", patients=patients,
+                        extra='[die]\nmaterial = "Ti-6Al-4V"\nblock_margin_mm = 6\n')
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out), "--no-leave-one-out", "-j", "1"]) == 1
+    assert "CHECKS FAILED" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["checks_passed"] is False and summary["die"]["standard_rods"]
+    for name, rod in summary["die"]["standard_rods"].items():
+        assert rod["failed"] == ["wall_thickness"], rod
+        wall = next(c for c in json.loads((out / "standard_rods" / f"{name}-die.json").read_text())["checks"]["checks"]
+                    if c["name"] == "wall_thickness")
+        assert wall["value"] == pytest.approx(6.0 - 2.85, abs=0.01)
+        assert (out / "dies" / f"{name}-upper.step").is_file() and (out / "dies" / f"{name}-lower.step").is_file()
 
 
 def test_report_shows_each_die_pair_in_a_3d_view(demo_die):
