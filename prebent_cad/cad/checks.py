@@ -571,15 +571,18 @@ HALVES_OVERLAP_TOLERANCE = 1e-5  # relative to the block volume (the meshes' sha
 ROD_OVERLAP_TOLERANCE_MM3 = 1e-3
 
 
-def _solid_check(label: str, shape: Any) -> Check:
-    """One die half: exactly one solid, closed, BRepCheck_Analyzer and BRepAlgoAPI_Check valid."""
+def _solid_check(label: str, shape: Any, self_intersection: bool = True) -> Check:
+    """One die half: exactly one solid, closed, BRepCheck_Analyzer and BRepAlgoAPI_Check valid
+    (with its self-intersection test unless ``self_intersection=False``; the detail says which)."""
     solids = kernel.subshapes(shape, "solid")
     closed = len(solids) == 1 and kernel.is_closed(solids[0])
     analyzer = kernel.analyzer_valid(shape)
-    boolean_ok, faults = kernel.boolean_check(shape, parallel=True)
+    boolean_ok, faults = kernel.boolean_check(shape, parallel=True, self_intersection=self_intersection)
     ok = closed and analyzer and boolean_ok
+    test = ("with self-intersection test" if self_intersection
+            else "WITHOUT its self-intersection test (not run in prebent run; prebent check on the half file runs it)")
     detail = (f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}; BRepCheck_Analyzer {'valid' if analyzer else 'INVALID'}; "
-              f"BRepAlgoAPI_Check with self-intersection test: {faults} fault(s)")
+              f"BRepAlgoAPI_Check {test}: {faults} fault(s)")
     return Check(f"{label}_solid", ok, detail, float(len(solids)))
 
 
@@ -593,12 +596,15 @@ def _manifold(vertices: np.ndarray, triangles: np.ndarray):
 
 
 def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
-                   min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None) -> CheckReport:
+                   min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None,
+                   self_intersection: bool = True) -> CheckReport:
     """Checks of a die pair: the two half solids (raw kernel shapes, press frame, mm) against the
     design ``pair`` (``prebent_cad.die.blocks.DiePair``: block, die curve, parting surface), in order:
 
     ``upper_solid``, ``lower_solid``  each half exactly one closed solid, valid for
                        BRepCheck_Analyzer and for BRepAlgoAPI_Check with its self-intersection test
+                       (``self_intersection=False``: BRepAlgoAPI_Check without it, as ``prebent run``
+                       does, the test taking seconds per half; ``prebent check`` on a half file runs it)
     ``groove_volume``  block volume minus the halves' volumes (adaptive integration) within
                        ``GROOVE_VOLUME_TOLERANCE`` of pi (r + clearance)^2 times the spine's length
                        inside the block (a Boolean that loses part of the groove fails here, even
@@ -606,7 +612,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     ``halves_overlap`` volume common to the two halves (manifold3d on their tessellations; they
                        share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
     ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
-                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (meshed finer than the clearance)
+                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves meshed at a
+                       quarter of the clearance, the rod by ``rod_mesh``)
     ``undercut``       the die curve's tangent stays more than ``min_draft_deg`` from the press
                        direction (z), and no sampled groove point lies on the wrong side of the
                        parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
@@ -614,12 +621,13 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     ``wall_thickness`` thinnest wall between the groove and a block face >= ``min_wall_mm``
                        (each straight extension's own exit face skipped)
 
-    ``meshes``: (upper, lower, rod) tessellations (vertices, triangles) if already made.
+    ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made. The rod's
+    mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, 0.0033 mm chord deflection).
     """
-    from ..die.blocks import groove_samples, thinnest_wall_mm, undercut_mm
+    from ..die.blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
     from ..die.curve import angle_to_direction_deg
 
-    checks = [_solid_check("upper", upper), _solid_check("lower", lower)]
+    checks = [_solid_check("upper", upper, self_intersection), _solid_check("lower", lower, self_intersection)]
     if len(pair.halves) == 2 and upper is pair.halves[0] and lower is pair.halves[1]:
         v_upper, v_lower = pair.volumes_mm3  # the build's own halves: already integrated
     else:
@@ -632,8 +640,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         removed))
     if meshes is None:
         deflection = die_mesh_deflection_mm(pair)
-        meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (upper, lower, pair.rod))
-    solids = [_manifold(*m) for m in meshes]
+        meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (upper, lower))
+    solids = [_manifold(*m) for m in (*meshes, rod_mesh(pair.curve, pair.rod_radius_mm))]
     if any(s is None for s in solids):
         checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
         checks.append(Check("rod_clear", None, "skipped: a tessellation is not a manifold"))

@@ -246,14 +246,17 @@ def analyzer_valid(shape: TopoDS_Shape) -> bool:
     return bool(BRepCheck_Analyzer(shape).IsValid())
 
 
-def boolean_check(shape: TopoDS_Shape, *, parallel: bool = False) -> tuple[bool, int]:
-    """``BRepAlgoAPI_Check`` with small-edge and self-intersection tests: (valid, number of faults).
+def boolean_check(shape: TopoDS_Shape, *, parallel: bool = False, self_intersection: bool = True) -> tuple[bool, int]:
+    """``BRepAlgoAPI_Check`` with small-edge and (unless ``self_intersection=False``)
+    self-intersection tests: (valid, number of faults).
 
     ``parallel``: OCCT's own threads for the face/face intersections (a die half: about 1.5x
-    faster on 2 cores; the result is the same).
+    faster on 2 cores; the result is the same). Without the self-intersection test the check
+    still runs BOPAlgo_ArgumentAnalyzer's type, small-edge, rebuild-face, continuity, tangency
+    and curve-on-surface tests (milliseconds on a die half; the self-intersection test: seconds).
     """
     check = BRepAlgoAPI_Check()
-    check.SetData(shape, True, True)
+    check.SetData(shape, True, bool(self_intersection))
     check.SetRunParallel(bool(parallel))
     check.Perform()
     faults = check.Result()

@@ -333,14 +333,44 @@ def seam_direction(curve: StandardCurve) -> np.ndarray:
     return np.cos(phi[k]) * frames[0, 1] + np.sin(phi[k]) * frames[0, 2]
 
 
+ROD_MESH_STEP_MM = 0.5  # rings of the rod's check mesh along the die curve
+ROD_MESH_SIDES = 64  # vertices per ring (chord deflection r (1 - cos(pi / 64)) = 0.0033 mm at r = 2.75)
+
+
+def rod_mesh(curve: StandardCurve, radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Closed triangle mesh of the rod: radius ``radius_mm`` along ``curve`` (mm, any frame),
+    flat end caps. (vertices (V, 3) mm, triangles (T, 3), outward). Rings of ``ROD_MESH_SIDES``
+    vertices on the tube, every ``ROD_MESH_STEP_MM`` of arc length, in the curve's
+    rotation-minimising frame (no twist between rings); a cap is a fan around the end point.
+    Every vertex lies on the tube; the facets lie inside it by at most the chord deflection.
+    """
+    from .curve import rmf_profile
+
+    n = max(50, int(math.ceil(curve.length_mm(2001) / ROD_MESH_STEP_MM)) + 1)
+    profile = rmf_profile(curve, n)
+    centre, u, w = profile.points, profile.frames[:, 1], profile.frames[:, 2]
+    theta = np.arange(ROD_MESH_SIDES) * (2 * math.pi / ROD_MESH_SIDES)
+    rings = centre[:, None, :] + radius_mm * (np.cos(theta)[None, :, None] * u[:, None, :]
+                                             + np.sin(theta)[None, :, None] * w[:, None, :])
+    vertices = np.concatenate([rings.reshape(-1, 3), centre[[0, -1]]])
+    m = ROD_MESH_SIDES
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(m), indexing="ij")
+    a, b = i * m + j, i * m + (j + 1) % m  # (a, b) along theta, (a, a + m) along the curve
+    side = np.concatenate([np.stack([a, b, a + m], -1).reshape(-1, 3), np.stack([b, b + m, a + m], -1).reshape(-1, 3)])
+    k = np.arange(m)
+    first, last = n * m, n * m + 1
+    caps = np.concatenate([np.stack([np.full(m, first), (k + 1) % m, k], 1),  # normal -T
+                           np.stack([np.full(m, last), (n - 1) * m + k, (n - 1) * m + (k + 1) % m], 1)])  # +T
+    return vertices, np.concatenate([side, caps]).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class DiePair:
     """The die pair of one die curve. Shapes are raw kernel solids in the press frame.
 
     ``curve``: the die curve in the press frame. ``lo_mm``, ``hi_mm``: the block's corners.
     ``groove_radius_mm``: rod radius + clearance. ``exits``: the straight extensions.
-    ``surface``: the parting height field. ``groove``: the swept groove tool; ``rod``: the rod
-    (rod radius, along the die curve only). ``halves``: (upper, lower) solids of the split, or
+    ``surface``: the parting height field. ``groove``: the swept groove tool. ``halves``: (upper, lower) solids of the split, or
     fewer/more if the split did not give two. ``volumes_mm3`` their volumes (adaptive rule).
     ``block_volume_mm3``; ``groove_volume_mm3``: pi R^2 times the spine's length inside the block.
     """
@@ -355,7 +385,6 @@ class DiePair:
     exits: tuple[Exit, Exit]
     surface: HeightField
     groove: object
-    rod: object
     halves: tuple
     volumes_mm3: tuple[float, ...]
     block_volume_mm3: float
@@ -389,7 +418,6 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     curve_edge = kernel.edge_from_curve(clamped)
     spine = kernel.wire_from_edges([kernel.line_edge(a, points[0]), curve_edge, kernel.line_edge(points[-1], b)])
     groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve))
-    rod = kernel.sweep_circle(kernel.wire_from_edges([curve_edge]), points[0], t0, float(rod_radius_mm))
     box = kernel.box_solid(lo, hi)
     block = kernel.cut(box, groove)
     reach = float(np.linalg.norm(hi - lo)) + 2 * SURFACE_OVERHANG_MM  # the polyline must pass the surface's edges
@@ -404,12 +432,12 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     length_inside = curve.length_mm(20001) + exits[0].length_mm + exits[1].length_mm
     return DiePair(
         name=name or die_curve.name, frame=frame, curve=curve, lo_mm=lo, hi_mm=hi, rod_radius_mm=float(rod_radius_mm),
-        groove_radius_mm=radius, exits=exits, surface=surface, groove=groove, rod=rod,
+        groove_radius_mm=radius, exits=exits, surface=surface, groove=groove,
         halves=tuple(solids[i] for i in order), volumes_mm3=tuple(props[i][0] for i in order),
         block_volume_mm3=float(np.prod(hi - lo)), groove_volume_mm3=math.pi * radius * radius * length_inside,
     )
 
 
 __all__ = ["DiePair", "Exit", "GrooveSamples", "HeightField", "PressFrame", "block_extent", "build_die_pair",
-           "groove_samples", "parting_surface", "press_frame", "thinnest_wall_mm", "undercut_mm",
+           "groove_samples", "parting_surface", "press_frame", "rod_mesh", "thinnest_wall_mm", "undercut_mm",
            "DEFAULT_BLOCK_MARGIN_MM", "DEFAULT_CLEARANCE_MM"]

@@ -100,8 +100,11 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
     if len(pair.halves) != 2:
         return [Check("die_pair", False, f"the parting surface split the block into {len(pair.halves)} solid(s), not 2")], pair
     deflection = die_mesh_deflection_mm(pair)
-    meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (*pair.halves, pair.rod))
-    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes)
+    meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in pair.halves)
+    # the run leaves out BRepAlgoAPI_Check's self-intersection test (seconds per half; `prebent
+    # check dies/<name>-upper.step` runs it); the check's detail says so
+    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes,
+                            self_intersection=False)
     for half, shape in zip(HALVES, pair.halves):
         # the files' meshes (STL, GLB, the report's 3D view) are coarser than the checks'
         mesh = kernel.tessellate(shape, FILE_MESH_LINEAR_DEFLECTION_MM, FILE_MESH_ANGULAR_DEFLECTION_RAD)
