@@ -78,3 +78,82 @@ def test_thinnest_wall_is_the_margin_minus_the_groove_radius(design):
     curve, lo, hi, exits, _ = design
     wall, face = blocks.thinnest_wall_mm(blocks.groove_samples(curve, exits, 2.85), lo, hi, exits)
     assert wall == pytest.approx(15.0 - 2.85, abs=0.01)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole pair on one short synthetic rod (kernel; a few seconds): the demo's slow test runs
+# the same checks on every demo pair
+# --------------------------------------------------------------------------------------------
+
+
+def _short_curve() -> StandardCurve:
+    """An 83 mm rod bending in plan view and rising along x (press frame z up): mm."""
+    from scipy.interpolate import make_interp_spline
+
+    x = np.linspace(0.0, 80.0, 41)
+    pts = np.stack([x, 8.0 * np.sin(math.pi * x / 80.0), 0.05 * x + 3.0 * np.sin(math.pi * x / 80.0)], axis=1)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = make_interp_spline(s, pts, k=3)
+    return StandardCurve(3, spline.t, spline.c, (0.0, float(s[-1])), "T")
+
+
+@pytest.fixture(scope="module")
+def short_pair():
+    from prebent_cad.cad import checks, kernel
+
+    pair = blocks.build_die_pair(_short_curve(), np.array([0.0, 0.0, 1.0]), 2.75, name="T")
+    meshes = tuple(kernel.tessellate(s, checks.die_mesh_deflection_mm(pair), checks.MESH_ANGULAR_DEFLECTION_RAD)
+                   for s in pair.halves)
+    return pair, meshes
+
+
+def test_rod_mesh_is_a_closed_tube_on_the_rod():
+    from prebent_cad.cad.checks import _manifold
+
+    curve = _short_curve()
+    vertices, triangles = blocks.rod_mesh(curve, 2.75)
+    solid = _manifold(vertices, triangles)
+    assert solid is not None  # closed, oriented, no open edge
+    # an inscribed 64-gon tube: volume pi r^2 L times sin(2 pi / 64) / (2 pi / 64)
+    inscribed = math.sin(2 * math.pi / 64) / (2 * math.pi / 64)
+    assert solid.volume() == pytest.approx(math.pi * 2.75 ** 2 * curve.length_mm() * inscribed, rel=1e-4)
+    # every ring vertex lies on the tube: distance r from the curve
+    ts = np.linspace(*curve.domain, 20001)
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(curve(ts)).query(vertices[:-2])
+    assert np.abs(dist - 2.75).max() < 2e-3
+
+
+def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pair):
+    from prebent_cad.cad.checks import check_die_pair
+
+    pair, meshes = short_pair
+    assert len(pair.halves) == 2
+    report = check_die_pair("T", *pair.halves, pair, meshes=meshes)  # self_intersection=True: prebent check's form
+    assert report.passed, [c for c in report.checks if not c.passed]
+    assert [c.name for c in report.checks] == ["upper_solid", "lower_solid", "groove_volume", "halves_overlap",
+                                               "rod_clear", "undercut", "wall_thickness"]
+    assert "with self-intersection test: 0 fault(s)" in report.checks[0].detail
+    # the run's form leaves the self-intersection test out and says so in the detail
+    run = check_die_pair("T", *pair.halves, pair, meshes=meshes, self_intersection=False)
+    assert run.passed and "WITHOUT its self-intersection test" in run.checks[0].detail
+    assert abs(run.checks[2].value / pair.groove_volume_mm3 - 1) < 1e-4
+
+
+def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short_pair):
+    """A rod 0.05 mm thicker than the groove fails rod_clear (and nothing else); the plain box as
+    the upper half fails groove_volume, halves_overlap and rod_clear."""
+    import dataclasses
+
+    from prebent_cad.cad import kernel
+    from prebent_cad.cad.checks import check_die_pair
+
+    pair, meshes = short_pair
+    thick = dataclasses.replace(pair, rod_radius_mm=pair.groove_radius_mm + 0.05)
+    report = check_die_pair("T", *pair.halves, thick, meshes=meshes, self_intersection=False)
+    assert [c.name for c in report.failures] == ["rod_clear"]
+    box = kernel.box_solid(pair.lo_mm, pair.hi_mm)
+    box_mesh = kernel.tessellate(box, 0.1, 0.5)
+    report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
+    assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
