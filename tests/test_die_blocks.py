@@ -99,12 +99,23 @@ def _short_curve() -> StandardCurve:
 
 @pytest.fixture(scope="module")
 def short_pair():
-    from prebent_cad.cad import checks, kernel
+    from prebent_cad.cad import checks
 
     pair = blocks.build_die_pair(_short_curve(), np.array([0.0, 0.0, 1.0]), 2.75, name="T")
-    meshes = tuple(kernel.tessellate(s, checks.die_mesh_deflection_mm(pair), checks.MESH_ANGULAR_DEFLECTION_RAD)
-                   for s in pair.halves)
-    return pair, meshes
+    return pair, checks.die_check_meshes(*pair.halves, pair)
+
+
+def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
+    """The graded meshes close (manifold3d takes them), the halves' shared parting faces carry the
+    same triangles (no common volume), and the groove is meshed finer than in the file mesh."""
+    from prebent_cad.cad import checks, kernel
+
+    pair, meshes = short_pair
+    solids = [checks._manifold(*m) for m in meshes]
+    assert all(s is not None for s in solids)
+    assert abs((solids[0] ^ solids[1]).volume()) < 1e-6
+    coarse = [kernel.tessellate(h, *checks.DIE_FILE_MESH_DEFLECTION) for h in pair.halves]
+    assert all(len(m[1]) > 2 * len(c[1]) for m, c in zip(meshes, coarse))
 
 
 def test_rod_mesh_is_a_closed_tube_on_the_rod():

@@ -612,8 +612,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     ``halves_overlap`` volume common to the two halves (manifold3d on their tessellations; they
                        share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
     ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
-                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves meshed at a
-                       quarter of the clearance, the rod by ``rod_mesh``)
+                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves' groove
+                       faces meshed at a quarter of the clearance, the rod by ``rod_mesh``)
     ``undercut``       the die curve's tangent stays more than ``min_draft_deg`` from the press
                        direction (z), and no sampled groove point lies on the wrong side of the
                        parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
@@ -621,7 +621,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     ``wall_thickness`` thinnest wall between the groove and a block face >= ``min_wall_mm``
                        (each straight extension's own exit face skipped)
 
-    ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made. The rod's
+    ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
+    ``die_check_meshes``). The rod's
     mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, 0.0033 mm chord deflection).
     """
     from ..die.blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
@@ -639,8 +640,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
                         removed))
     if meshes is None:
-        deflection = die_mesh_deflection_mm(pair)
-        meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in (upper, lower))
+        meshes = die_check_meshes(upper, lower, pair)
     solids = [_manifold(*m) for m in (*meshes, rod_mesh(pair.curve, pair.rod_radius_mm))]
     if any(s is None for s in solids):
         checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
@@ -667,6 +667,25 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     wall, face = thinnest_wall_mm(samples, pair.lo_mm, pair.hi_mm, pair.exits)
     checks.append(Check("wall_thickness", wall >= min_wall_mm, f"thinnest wall {wall:.2f} mm to the {face} (needs >= {min_wall_mm:g} mm)", wall))
     return CheckReport(name, tuple(checks))
+
+
+def die_check_meshes(upper: Any, lower: Any, pair: Any) -> tuple:
+    """The two halves' meshes (vertices, triangles) for ``halves_overlap`` and ``rod_clear``:
+    the groove's faces (those neither planar nor shared by the two halves, which share the
+    parting faces) at ``die_mesh_deflection_mm`` (a quarter of the clearance: the groove's facets
+    reach at most that far towards the rod), the parting and block faces at the die files'
+    coarser deflection (``DIE_FILE_MESH_DEFLECTION``: they do not come near the rod; the shared
+    parting faces are meshed once, the same in both halves)."""
+    faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
+    groove = [f for k in (0, 1) for f in faces[k]
+              if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
+    fine = (die_mesh_deflection_mm(pair), MESH_ANGULAR_DEFLECTION_RAD)
+    return tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION))
+
+
+#: (linear mm, angular rad) deflection of the die halves' files (STL, GLB, the report's 3D view)
+#: and of the parting and block faces in the checks' meshes
+DIE_FILE_MESH_DEFLECTION = (0.1, 0.5)
 
 
 def die_mesh_deflection_mm(pair: Any) -> float:

@@ -436,6 +436,39 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
     """
     BRepTools.Clean_s(shape)
     BRepMesh_IncrementalMesh(shape, float(linear_deflection_mm), False, float(angular_deflection_rad), False)
+    mesh = _triangulation_arrays(shape)
+    BRepTools.Clean_s(shape)
+    return mesh
+
+
+def tessellate_graded(shapes: Sequence[TopoDS_Shape], fine_faces: Sequence[TopoDS_Shape], fine: tuple[float, float],
+                      coarse: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Triangulate ``shapes`` with (linear mm, angular rad) deflection ``fine`` on ``fine_faces``
+    and ``coarse`` on every other face: one mesh (vertices, triangles) per shape, as :func:`tessellate`.
+
+    The fine faces are meshed first; BRepMesh then keeps their triangulations and their edges'
+    discretisation when it meshes the rest, so the meshes stay watertight. A face shared by two of
+    the shapes is meshed once (the same triangles in both). Deterministic for one input.
+    """
+    for shape in shapes:
+        BRepTools.Clean_s(shape)
+    for face in fine_faces:
+        BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
+    for shape in shapes:
+        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), False)
+    meshes = [_triangulation_arrays(shape) for shape in shapes]
+    for shape in shapes:
+        BRepTools.Clean_s(shape)
+    return meshes
+
+
+def is_planar(face: TopoDS_Shape) -> bool:
+    """Whether a face lies on a plane."""
+    return BRepAdaptor_Surface(TopoDS.Face(face)).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane
+
+
+def _triangulation_arrays(shape: TopoDS_Shape) -> tuple[np.ndarray, np.ndarray]:
+    """The faces' triangulations as (vertices (V, 3) mm, triangles (T, 3), outward-oriented)."""
     verts, tris, base = [], [], 0
     for f in subshapes(shape, "face"):
         face = TopoDS.Face(f)
@@ -457,7 +490,6 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
         verts.append(nodes)
         tris.append(t + base)
         base += len(nodes)
-    BRepTools.Clean_s(shape)
     return np.concatenate(verts), np.concatenate(tris)
 
 

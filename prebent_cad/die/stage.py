@@ -21,8 +21,6 @@ from ..bspline import StandardCurve
 from .curve import DieCurve, best_fit_normal, compensate, verify
 
 HALVES = ("upper", "lower")
-FILE_MESH_LINEAR_DEFLECTION_MM = 0.1  # the die halves' STL / GLB (the checks mesh finer than the clearance)
-FILE_MESH_ANGULAR_DEFLECTION_RAD = 0.5
 
 DIE_SUFFIX = "-die"
 
@@ -88,7 +86,7 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
                  out_dir: Path, step_schema: str, epoch: int | None):
     """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
     from ..cad import kernel
-    from ..cad.checks import MESH_ANGULAR_DEFLECTION_RAD, Check, check_die_pair, die_mesh_deflection_mm
+    from ..cad.checks import DIE_FILE_MESH_DEFLECTION, Check, check_die_pair
     from ..cad.export import write_die_half
     from .blocks import build_die_pair
 
@@ -99,15 +97,13 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
         return [Check("die_pair", False, f"no die pair: {exc}")], None
     if len(pair.halves) != 2:
         return [Check("die_pair", False, f"the parting surface split the block into {len(pair.halves)} solid(s), not 2")], pair
-    deflection = die_mesh_deflection_mm(pair)
-    meshes = tuple(kernel.tessellate(s, deflection, MESH_ANGULAR_DEFLECTION_RAD) for s in pair.halves)
     # the run leaves out BRepAlgoAPI_Check's self-intersection test (seconds per half; `prebent
     # check dies/<name>-upper.step` runs it); the check's detail says so
-    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes,
-                            self_intersection=False)
+    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, self_intersection=False)
     for half, shape in zip(HALVES, pair.halves):
-        # the files' meshes (STL, GLB, the report's 3D view) are coarser than the checks'
-        mesh = kernel.tessellate(shape, FILE_MESH_LINEAR_DEFLECTION_MM, FILE_MESH_ANGULAR_DEFLECTION_RAD)
+        # the files' meshes (STL, GLB, the report's 3D view, which embeds them) are coarser than the
+        # checks' on the groove (there 4x the triangles) and the same elsewhere
+        mesh = kernel.tessellate(shape, *DIE_FILE_MESH_DEFLECTION)
         write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
                        description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
                                    f"clearance {config.clearance_mm:g} mm; press frame (z = press direction)",
