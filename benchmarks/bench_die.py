@@ -2,8 +2,9 @@
 
 Steps per rod: the compensated die curve (RMF profile, die curvature per point, frame
 integration, B-spline fit, release back), the die curve checks, the die pair (block, groove
-sweep and cut, parting surface, split), the die pair checks (BRepCheck, BRepAlgoAPI_Check with
-self-intersection on each half, volumes, mesh overlaps, undercut, wall) and the files (die JSON,
+sweep and cut, parting surface, split), the die pair checks as `prebent run` does them
+(BRepCheck, BRepAlgoAPI_Check without its self-intersection test, volumes, mesh overlaps,
+undercut, wall) and the files (die JSON,
 die-curve STEP, two half STEPs, STL, GLB). Baseline in the same run: the die curve stage alone
 (``die_pair=False``, what the stage did before the pair).
 The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 mm) in

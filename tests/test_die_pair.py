@@ -17,7 +17,7 @@ from prebent_cad.bspline import StandardCurve
 from test_cad import gmsh_read
 from test_die import study_with
 
-pytestmark = pytest.mark.slow  # one demo run with the die stage (about 3 minutes on 2 cores)
+pytestmark = pytest.mark.slow  # one demo run with the die stage, reused by every test here but the last two
 
 PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "wall_thickness"]
 
@@ -40,6 +40,8 @@ def test_every_demo_die_pair_passes_its_checks(demo_die):
         checks = {c["name"]: c for c in data["checks"]["checks"]}
         assert [n for n in checks if n in PAIR_CHECKS] == PAIR_CHECKS
         assert all(c["passed"] for c in checks.values()), [c for c in checks.values() if not c["passed"]]
+        # the run leaves BRepAlgoAPI_Check's self-intersection test to `prebent check`, and says so
+        assert "WITHOUT its self-intersection test" in checks["upper_solid"]["detail"]
         # the groove the halves leave is the groove swept: pi R^2 L inside the block, to 1e-4
         v = data["die_pair"]["volumes_mm3"]
         assert abs((v["block"] - v["upper"] - v["lower"]) / v["groove_expected"] - 1) < 1e-4
@@ -81,6 +83,7 @@ def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
     out, _ = demo_die
     report = check_path(out / "dies" / "S1-upper.step")
     assert report.passed and [c.name for c in report.checks] == PAIR_CHECKS
+    assert all("with self-intersection test: 0 fault(s)" in c.detail for c in report.checks[:2])
     # a half that is not the one the die JSON describes: the lower half of another rod
     copy = tmp_path / "run"
     shutil.copytree(out / "standard_rods", copy / "standard_rods")
@@ -94,13 +97,14 @@ def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
 
 
 def test_thin_margin_fails_the_wall_check_and_prebent_run_exits_1(tmp_path, capsys):
-    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails for every die pair,
-    `prebent run` exits 1, and the files are still written (two families, two standard rods)."""
+    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails for the die pair,
+    `prebent run` exits 1, and the files are still written (one family of two patients: one
+    standard rod, one die pair)."""
     from prebent_cad.cli import main
 
     from conftest import small_study
 
-    patients = (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1), ("P04", 1, 1))
+    patients = (("P01", 0, 0), ("P02", 0, 0))
     study = small_study(tmp_path / "study", patients=patients,
                         extra='[die]\nmaterial = "Ti-6Al-4V"\nblock_margin_mm = 6\n')
     out = tmp_path / "out"

@@ -675,12 +675,20 @@ def die_check_meshes(upper: Any, lower: Any, pair: Any) -> tuple:
     parting faces) at ``die_mesh_deflection_mm`` (a quarter of the clearance: the groove's facets
     reach at most that far towards the rod), the parting and block faces at the die files'
     coarser deflection (``DIE_FILE_MESH_DEFLECTION``: they do not come near the rod; the shared
-    parting faces are meshed once, the same in both halves)."""
+    parting faces are meshed once, the same in both halves).
+
+    Where a graded mesh does not close (seen on halves read back from their STEP files, which
+    share no face: BRepMesh re-discretises some edges there), both halves are meshed at the fine
+    deflection throughout instead: slower, the same check.
+    """
     faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
     groove = [f for k in (0, 1) for f in faces[k]
               if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
     fine = (die_mesh_deflection_mm(pair), MESH_ANGULAR_DEFLECTION_RAD)
-    return tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION))
+    meshes = tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION))
+    if all(_manifold(*m) is not None for m in meshes):
+        return meshes
+    return tuple(kernel.tessellate(s, *fine) for s in (upper, lower))
 
 
 #: (linear mm, angular rad) deflection of the die halves' files (STL, GLB, the report's 3D view)
