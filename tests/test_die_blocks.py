@@ -158,13 +158,13 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     import dataclasses
 
     from prebent_cad.cad import kernel
-    from prebent_cad.cad.checks import check_die_pair
+    from prebent_cad.cad.checks import DIE_FILE_MESH_DEFLECTION, check_die_pair
 
     pair, meshes = short_pair
     thick = dataclasses.replace(pair, rod_radius_mm=pair.groove_radius_mm + 0.05)
     report = check_die_pair("T", *pair.halves, thick, meshes=meshes, self_intersection=False)
     assert [c.name for c in report.failures] == ["rod_clear"]
     box = kernel.box_solid(pair.lo_mm, pair.hi_mm)
-    box_mesh = kernel.tessellate(box, 0.1, 0.5)
+    box_mesh = kernel.tessellate(box, *DIE_FILE_MESH_DEFLECTION)
     report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
     assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
