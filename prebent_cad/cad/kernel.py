@@ -30,17 +30,19 @@ import OCP
 from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
 from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
-from OCP.BRepAlgoAPI import BRepAlgoAPI_Check
+from OCP.BRepAlgoAPI import BRepAlgoAPI_Check, BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Splitter
 from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeEdge,
+    BRepBuilderAPI_MakeFace,
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
+from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
 from OCP.BRepTools import BRepTools
-from OCP.Geom import Geom_BSplineCurve
+from OCP.Geom import Geom_BSplineCurve, Geom_BSplineSurface
 from OCP.GeomAbs import GeomAbs_CurveType, GeomAbs_SurfaceType
 from OCP.GProp import GProp_GProps
 from OCP.gp import gp_Ax2, gp_Circ, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
@@ -70,11 +72,15 @@ if OCP_MAJOR >= 8:  # build123d 0.13
     from OCP.collections import Array1_double as _ArrayReal
     from OCP.collections import Array1_gp_Pnt as _ArrayPnt
     from OCP.collections import Array1_int as _ArrayInt
+    from OCP.collections import Array2_gp_Pnt as _ArrayPnt2
+    from OCP.collections import List_TopoDS_Shape as _ShapeList
     from OCP.collections import Sequence_TDF_Label as TDF_LabelSequence
 else:  # CadQuery 2.8 (OCP 7.9)
     from OCP.TColgp import TColgp_Array1OfPnt as _ArrayPnt
     from OCP.TColStd import TColStd_Array1OfInteger as _ArrayInt
     from OCP.TColStd import TColStd_Array1OfReal as _ArrayReal
+    from OCP.TColgp import TColgp_Array2OfPnt as _ArrayPnt2
+    from OCP.TopTools import TopTools_ListOfShape as _ShapeList
     from OCP.TDF import TDF_LabelSequence
 
 StepSchema = str  # "AP242" or "AP214"
@@ -191,6 +197,7 @@ def sweep_circle(
     radius_mm: float,
     *,
     mode: Literal["corrected_frenet", "frenet"] = "corrected_frenet",
+    seam_direction: Sequence[float] | None = None,
 ) -> TopoDS_Shape:
     """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` (corrected-Frenet mode).
 
@@ -199,9 +206,15 @@ def sweep_circle(
     (``SetMode(True)``) exists only to show why not: the Frenet frame turns over at the
     inflection of an S-shaped rod and the solid comes out several % short in volume, while
     ``BRepCheck_Analyzer`` still calls it valid (tests/test_cad.py). Raises ``SweepError``.
+    ``seam_direction`` (3,), normal to ``tangent``: where the circle's start vertex (and so the
+    swept faces' seam) lies; default: OCCT's choice.
     """
     t = np.asarray(tangent, dtype=float)
-    circle = gp_Circ(gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t)))), float(radius_mm))
+    if seam_direction is None:
+        axes = gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t))))
+    else:
+        axes = gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t))), gp_Dir(*map(float, seam_direction)))
+    circle = gp_Circ(axes, float(radius_mm))
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
     pipe.SetMode(mode == "frenet")
@@ -233,9 +246,19 @@ def analyzer_valid(shape: TopoDS_Shape) -> bool:
     return bool(BRepCheck_Analyzer(shape).IsValid())
 
 
-def boolean_check(shape: TopoDS_Shape) -> tuple[bool, int]:
-    """``BRepAlgoAPI_Check`` with small-edge and self-intersection tests: (valid, number of faults)."""
-    check = BRepAlgoAPI_Check(shape, True, True)
+def boolean_check(shape: TopoDS_Shape, *, parallel: bool = False, self_intersection: bool = True) -> tuple[bool, int]:
+    """``BRepAlgoAPI_Check`` with small-edge and (unless ``self_intersection=False``)
+    self-intersection tests: (valid, number of faults).
+
+    ``parallel``: OCCT's own threads for the face/face intersections (a die half: about 1.5x
+    faster on 2 cores; the result is the same). Without the self-intersection test the check
+    still runs BOPAlgo_ArgumentAnalyzer's type, small-edge, rebuild-face, continuity, tangency
+    and curve-on-surface tests (milliseconds on a die half; the self-intersection test: seconds).
+    """
+    check = BRepAlgoAPI_Check()
+    check.SetData(shape, True, bool(self_intersection))
+    check.SetRunParallel(bool(parallel))
+    check.Perform()
     faults = check.Result()
     return bool(check.IsValid()), int(faults.Size())
 
@@ -317,6 +340,90 @@ def edge_points_mm(edge: TopoDS_Shape, count: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+# Die blocks: box, height-field face, Booleans, accurate volumes
+# --------------------------------------------------------------------------------------------
+
+
+def box_solid(lo_mm: Sequence[float], hi_mm: Sequence[float]) -> TopoDS_Shape:
+    """Axis-aligned box solid between the corners ``lo_mm`` and ``hi_mm`` (3,), mm."""
+    return BRepPrimAPI_MakeBox(gp_Pnt(*map(float, lo_mm)), gp_Pnt(*map(float, hi_mm))).Shape()
+
+
+def _knots_mults(knots: np.ndarray):
+    values, counts = np.unique(np.asarray(knots, dtype=float), return_counts=True)
+    kn, mu = _ArrayReal(1, len(values)), _ArrayInt(1, len(values))
+    for i, (k, m) in enumerate(zip(values, counts), start=1):
+        kn.SetValue(i, float(k))
+        mu.SetValue(i, int(m))
+    return kn, mu
+
+
+def height_field_face(poles_mm: np.ndarray, knots_x: np.ndarray, knots_y: np.ndarray, degree: int) -> TopoDS_Shape:
+    """Face on the tensor-product B-spline surface with poles (nx, ny, 3) mm and clamped knot
+    vectors ``knots_x`` (nx + degree + 1,), ``knots_y`` (ny + degree + 1,), bounded by its domain.
+
+    With the poles' x, y at the knots' Greville abscissae the surface is the graph z = h(x, y)
+    of the scalar spline with the poles' z as coefficients (linear precision), parameter u = x, v = y.
+    """
+    poles = np.asarray(poles_mm, dtype=float)
+    arr = _ArrayPnt2(1, poles.shape[0], 1, poles.shape[1])
+    for i in range(poles.shape[0]):
+        for j in range(poles.shape[1]):
+            arr.SetValue(i + 1, j + 1, gp_Pnt(*map(float, poles[i, j])))
+    uk, um = _knots_mults(knots_x)
+    vk, vm = _knots_mults(knots_y)
+    surface = Geom_BSplineSurface(arr, uk, vk, um, vm, int(degree), int(degree))
+    return BRepBuilderAPI_MakeFace(surface, 1e-7).Face()
+
+
+def _shape_list(shapes: Sequence[TopoDS_Shape]):
+    out = _ShapeList()
+    for s in shapes:
+        out.Append(s)
+    return out
+
+
+def cut(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
+    """Boolean difference ``shape - tool`` (BRepAlgoAPI_Cut). Raises ``RuntimeError`` if it fails."""
+    op = BRepAlgoAPI_Cut(shape, tool)
+    if not op.IsDone():
+        raise RuntimeError("Boolean cut failed")
+    return op.Shape()
+
+
+def common(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
+    """Boolean intersection (BRepAlgoAPI_Common). Raises ``RuntimeError`` if it fails."""
+    op = BRepAlgoAPI_Common(shape, tool)
+    if not op.IsDone():
+        raise RuntimeError("Boolean common failed")
+    return op.Shape()
+
+
+def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape) -> list[TopoDS_Shape]:
+    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order."""
+    op = BRepAlgoAPI_Splitter()
+    op.SetArguments(_shape_list([shape]))
+    op.SetTools(_shape_list([tool]))
+    op.Build()
+    if not op.IsDone():
+        raise RuntimeError("Boolean split failed")
+    return subshapes(op.Shape(), "solid")
+
+
+def volume_centre(shape: TopoDS_Shape, epsilon: float = 1e-7) -> tuple[float, np.ndarray]:
+    """(volume mm^3, centre of mass (3,) mm) by adaptive integration to relative ``epsilon``.
+
+    The default ``VolumeProperties`` (a fixed Gauss rule per face) is wrong by several % on a
+    large trimmed B-spline face such as a die's parting surface, while the solid is valid: the
+    adaptive rule gets the volume of a die half to 1e-6.
+    """
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props, float(epsilon), False)
+    c = props.CentreOfMass()
+    return float(props.Mass()), np.array([c.X(), c.Y(), c.Z()])
+
+
+# --------------------------------------------------------------------------------------------
 # Tessellation
 # --------------------------------------------------------------------------------------------
 
@@ -343,6 +450,39 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
     """
     BRepTools.Clean_s(shape)
     BRepMesh_IncrementalMesh(shape, float(linear_deflection_mm), False, float(angular_deflection_rad), False)
+    mesh = _triangulation_arrays(shape)
+    BRepTools.Clean_s(shape)
+    return mesh
+
+
+def tessellate_graded(shapes: Sequence[TopoDS_Shape], fine_faces: Sequence[TopoDS_Shape], fine: tuple[float, float],
+                      coarse: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Triangulate ``shapes`` with (linear mm, angular rad) deflection ``fine`` on ``fine_faces``
+    and ``coarse`` on every other face: one mesh (vertices, triangles) per shape, as :func:`tessellate`.
+
+    The fine faces are meshed first; BRepMesh then keeps their triangulations and their edges'
+    discretisation when it meshes the rest, so the meshes stay watertight. A face shared by two of
+    the shapes is meshed once (the same triangles in both). Deterministic for one input.
+    """
+    for shape in shapes:
+        BRepTools.Clean_s(shape)
+    for face in fine_faces:
+        BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
+    for shape in shapes:
+        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), False)
+    meshes = [_triangulation_arrays(shape) for shape in shapes]
+    for shape in shapes:
+        BRepTools.Clean_s(shape)
+    return meshes
+
+
+def is_planar(face: TopoDS_Shape) -> bool:
+    """Whether a face lies on a plane."""
+    return BRepAdaptor_Surface(TopoDS.Face(face)).GetType() == GeomAbs_SurfaceType.GeomAbs_Plane
+
+
+def _triangulation_arrays(shape: TopoDS_Shape) -> tuple[np.ndarray, np.ndarray]:
+    """The faces' triangulations as (vertices (V, 3) mm, triangles (T, 3), outward-oriented)."""
     verts, tris, base = [], [], 0
     for f in subshapes(shape, "face"):
         face = TopoDS.Face(f)
@@ -358,7 +498,6 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
         verts.append(nodes)
         tris.append(t + base)
         base += len(nodes)
-    BRepTools.Clean_s(shape)
     return np.concatenate(verts), np.concatenate(tris)
 
 

@@ -1,0 +1,166 @@
+"""The die pair: on the demo with [die] material = "Ti-6Al-4V", every pair passes its checks,
+gmsh reads each half as one solid with its product name, the halves are byte-identical on a
+rerun, `prebent check` takes a half; the geometry's parts against known answers; a failing pair."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import run_study
+from prebent_cad.bspline import StandardCurve
+
+from test_cad import gmsh_read
+from test_die import study_with
+
+pytestmark = pytest.mark.slow  # one demo run with the die stage, reused by every test here but the last two
+
+PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "wall_thickness"]
+
+
+@pytest.fixture(scope="module")
+def demo_die(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("die")
+    study = study_with(tmp, '[die]\nmaterial = "Ti-6Al-4V"\n')
+    out = tmp / "out"
+    result = run_study(study, out, report=False, leave_one_out=False, jobs=1)
+    return out, result
+
+
+def test_every_demo_die_pair_passes_its_checks(demo_die):
+    out, result = demo_die
+    names = sorted(result.summary["die"]["standard_rods"])
+    assert names and result.checks_passed
+    for name in names:
+        data = json.loads((out / "standard_rods" / f"{name}-die.json").read_text())
+        checks = {c["name"]: c for c in data["checks"]["checks"]}
+        assert [n for n in checks if n in PAIR_CHECKS] == PAIR_CHECKS
+        assert all(c["passed"] for c in checks.values()), [c for c in checks.values() if not c["passed"]]
+        # the run leaves BRepAlgoAPI_Check's self-intersection test to `prebent check`, and says so
+        assert "WITHOUT its self-intersection test" in checks["upper_solid"]["detail"]
+        # the groove the halves leave is the groove swept: pi R^2 L inside the block, to 1e-4
+        v = data["die_pair"]["volumes_mm3"]
+        assert abs((v["block"] - v["upper"] - v["lower"]) / v["groove_expected"] - 1) < 1e-4
+        assert checks["wall_thickness"]["value"] >= 5.0
+
+
+def test_gmsh_reads_each_die_half_as_one_named_solid(demo_die):
+    out, result = demo_die
+    for name in sorted(result.summary["die"]["standard_rods"]):
+        data = json.loads((out / "standard_rods" / f"{name}-die.json").read_text())
+        for half in ("upper", "lower"):
+            volumes, names, _ = gmsh_read(out / "dies" / f"{name}-{half}.step")
+            assert len(volumes) == 1 and names[0].endswith(f"{name}-{half}")
+            # gmsh's mass is OCCT's fixed Gauss rule, up to 1.1e-3 off on the demo's parting faces
+            # (ours is adaptive, to 1e-7): a check that gmsh read the half, not of its volume
+            assert volumes[0] == pytest.approx(data["die_pair"]["volumes_mm3"][half], rel=5e-3)
+            assert (out / "dies" / f"{name}-{half}.stl").stat().st_size > 0 and (out / "dies" / f"{name}-{half}.glb").is_file()
+
+
+def test_die_halves_are_byte_identical_on_a_rerun(demo_die, tmp_path):
+    from prebent_cad.die.springback import PRESETS
+    from prebent_cad.die.stage import run_die_stage
+    from prebent_cad.study import DieConfig
+
+    out, _ = demo_die
+    curve = StandardCurve.load(out / "standard_rods" / "S1.json")
+    curve = StandardCurve(curve.degree, curve.knots, curve.control_points, curve.domain, "S1")
+    run_die_stage([curve], DieConfig(PRESETS["Ti-6Al-4V"]), diameter_mm=5.5, out_dir=tmp_path, epoch=1767225600)
+    for rel in ("dies/S1-upper.step", "dies/S1-lower.step", "dies/S1-die.step", "standard_rods/S1-die.json",
+                "dies/S1-upper.stl", "dies/S1-lower.glb"):
+        assert (tmp_path / rel).read_bytes() == (out / rel).read_bytes(), rel
+
+
+def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
+    import shutil
+
+    from prebent_cad.cad import check_path
+
+    out, _ = demo_die
+    report = check_path(out / "dies" / "S1-upper.step")
+    assert report.passed and [c.name for c in report.checks] == PAIR_CHECKS
+    assert all("with self-intersection test: 0 fault(s)" in c.detail for c in report.checks[:2])
+    # a half that is not the one the die JSON describes: the lower half of another rod
+    copy = tmp_path / "run"
+    shutil.copytree(out / "standard_rods", copy / "standard_rods")
+    (copy / "dies").mkdir()
+    shutil.copy(out / "dies" / "S1-upper.step", copy / "dies" / "S1-upper.step")
+    shutil.copy(out / "dies" / "S2-lower.step", copy / "dies" / "S1-lower.step")
+    from prebent_cad.errors import StudyError
+
+    with pytest.raises(StudyError):  # the product inside is named S2-lower
+        check_path(copy / "dies" / "S1-upper.step")
+
+
+def test_thin_margin_fails_the_wall_check_and_prebent_run_exits_1(tmp_path, capsys):
+    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails for the die pair,
+    `prebent run` exits 1, and the files are still written (one family of two patients: one
+    standard rod, one die pair)."""
+    from prebent_cad.cli import main
+
+    from conftest import small_study
+
+    patients = (("P01", 0, 0), ("P02", 0, 0))
+    study = small_study(tmp_path / "study", patients=patients,
+                        extra='[die]\nmaterial = "Ti-6Al-4V"\nblock_margin_mm = 6\n')
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out), "--no-leave-one-out", "-j", "1"]) == 1
+    assert "CHECKS FAILED" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["checks_passed"] is False and summary["die"]["standard_rods"]
+    for name, rod in summary["die"]["standard_rods"].items():
+        assert rod["failed"] == ["wall_thickness"], rod
+        wall = next(c for c in json.loads((out / "standard_rods" / f"{name}-die.json").read_text())["checks"]["checks"]
+                    if c["name"] == "wall_thickness")
+        assert wall["value"] == pytest.approx(6.0 - 2.85, abs=0.01)
+        assert (out / "dies" / f"{name}-upper.step").is_file() and (out / "dies" / f"{name}-lower.step").is_file()
+
+
+def test_report_shows_each_die_pair_in_a_3d_view(demo_die):
+    """The report of the die run in Chromium: one die-pair viewer per standard rod, each drew
+    the halves (non-blank pixels), the die checks are listed; no console error."""
+    import os
+    import sys
+
+    from prebent_cad.report import write_report
+
+    if os.environ.get("PREBENT_SKIP_BROWSER") == "1":
+        pytest.skip("PREBENT_SKIP_BROWSER=1")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from cdp import Browser, find_chromium
+
+    out, result = demo_die
+    write_report(out, result.summary)
+    exe = find_chromium()
+    assert exe is not None, "chromium not found (/usr/bin/chromium); PREBENT_SKIP_BROWSER=1 to skip"
+    browser = Browser(exe)
+    try:
+        for domain in ("Runtime", "Log", "Page"):
+            browser.call(f"{domain}.enable")
+        browser.call("Emulation.setDeviceMetricsOverride", width=1280, height=900, deviceScaleFactor=1, mobile=False)
+        browser.call("Page.navigate", url=(out / "report.html").as_uri())
+        browser.wait_for("Page.loadEventFired")
+        browser.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(1))))", await_promise=True)
+        views = browser.evaluate("""Array.from(document.querySelectorAll('canvas.viewer[id$="-die"]')).map(c => {
+          const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
+          const g = t.getContext('2d'); g.drawImage(c, 0, 0);
+          const d = g.getImageData(0, 0, t.width, t.height).data; let n = 0;
+          for (let i = 0; i < d.length; i += 4)
+            if (Math.abs(d[i] - 244) + Math.abs(d[i + 1] - 246) + Math.abs(d[i + 2] - 248) > 30) n++;
+          return {id: c.id, drawn: c.getAttribute('data-drawn'), nonblank: n / (d.length / 4)};
+        })""")
+        names = sorted(result.summary["die"]["standard_rods"])
+        assert [v["id"] for v in views] == [f"viewer-{n}-die" for n in names]
+        assert all(v["drawn"] == "yes" and v["nonblank"] > 0.05 for v in views), views  # two blocks fill the view
+        rows = browser.evaluate("Array.from(document.querySelectorAll('table.checks td:first-child')).map(td => td.innerText)")
+        for check in PAIR_CHECKS:
+            assert rows.count(check) == len(names), check
+        errors = [e for e in browser.events if e["method"] == "Runtime.exceptionThrown"
+                  or (e["method"] == "Runtime.consoleAPICalled" and e["params"]["type"] in ("error", "assert"))]
+        assert errors == []
+    finally:
+        browser.close()
