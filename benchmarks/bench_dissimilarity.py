@@ -82,7 +82,7 @@ def first_call_s(cache_dir: str) -> tuple[float, float]:
             "a = np.c_[np.linspace(0, 300, 300), np.zeros(300), np.zeros(300)]; b = a * [1, 1.01, 1]; "
             "t = time.perf_counter(); dissimilarity(a, b); print(time.perf_counter() - t); "
             "k = np.r_[[0.0] * 4, 0.5, [1.0] * 4]; cp = np.random.default_rng(0).normal(size=(5, 3)); "
-            "t = time.perf_counter(); foot_points(k, cp, 3, cp, np.linspace(0, 1, 5), 0.0, 1.0, 8, 1e-10); "
+            "t = time.perf_counter(); foot_points(k, cp, 3, cp, np.linspace(0, 1, 5), np.zeros(5, bool), 0.0, 1.0, 8, 1e-10); "
             "print(time.perf_counter() - t)")
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True).stdout

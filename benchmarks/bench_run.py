@@ -68,7 +68,8 @@ def line(name: str, wall: float, peak_mb: float, summary: dict, timings: str, ta
     loo = summary.get("leave_one_out", {}).get(sel["method"], {})
     return (f"{name}: {wall:.1f} s wall (target {target_s:.0f} s: {'met' if wall <= target_s else 'NOT met'}), "
             f"peak resident {peak_mb:.0f} MB; {sel['standard_rods']} standard rods ({sel['method']}), "
-            f"leave-one-out {loo.get('covered', '-')}/{loo.get('rods_left_out', '-')}\n    {timings}")
+            f"{loo.get('scheme', 'held out')} {loo.get('covered', '-')}/{loo.get('rods_left_out', '-')} covered"
+            f"\n    {timings}")
 
 
 def main() -> None:
