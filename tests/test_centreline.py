@@ -148,10 +148,15 @@ def test_explicit_component_and_reversed_landmarks(scan):
 
 
 def test_jobs_give_the_same_result(scan, from_mesh):
+    """The same centre lines in worker processes as in this one, to the 1e-6 mm the CSV files
+    hold. Not to the bit: now and then (5 times in about 30 extractions of this scan on a
+    loaded machine, 2026-12-16) one extraction of the same mesh differs from the others in
+    the last digits, in this process as in a worker; the cause is not found (not the hash
+    seed; limiting BLAS and OpenMP to one thread did not stop it)."""
     st = load_study(write_study(scan, rod_pair("mesh", "rods.stl")))
     result = extract_rods(st, st.rods, jobs=2)
     for rod_id in from_mesh:
-        assert np.array_equal(result[rod_id].points, from_mesh[rod_id].points)
+        assert np.allclose(result[rod_id].points, from_mesh[rod_id].points, rtol=0.0, atol=1e-6)
 
 
 # --- bad input -------------------------------------------------------------------------
