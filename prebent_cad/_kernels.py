@@ -338,6 +338,15 @@ def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
 
 
 @_jit
+def _rotated(rotation, points, i):
+    """Point i of points (m, 3) mm rotated by rotation (3, 3) about the origin: three floats."""
+    p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+    return (rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2,
+            rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2,
+            rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2)
+
+
+@_jit
 def _rotvec_matrix(w0, w1, w2, out):
     """Rotation matrix (3, 3) of the rotation vector (w0, w1, w2) rad (Rodrigues)."""
     theta2 = w0 * w0 + w1 * w1 + w2 * w2
@@ -435,10 +444,7 @@ def _coarse_newton(points, rotation, guess, lines, scratch):
         for a in range(9):
             terms[a] = 0.0
         for i in range(points.shape[0]):
-            p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-            x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
-            x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
-            x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+            x0, x1, x2 = _rotated(rotation, points, i)
             j, k, u, _ = _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, guess[i], True)
             guess[i] = j
             _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms)
@@ -457,10 +463,7 @@ def _target_score(points, rotation, guess, lines, origin):
     out = np.empty(1)  # no gap wanted
     total = 0.0
     for i in range(points.shape[0]):
-        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-        x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
-        x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
-        x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+        x0, x1, x2 = _rotated(rotation, points, i)
         j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
         total += _foot_at(v, seg, seg_inv2, origin, hi, x0, x1, x2, j)[2]
     return total / points.shape[0]
@@ -494,10 +497,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
             terms[a] = 0.0
         total = 0.0
         for i in range(m):
-            p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-            x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
-            x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
-            x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+            x0, x1, x2 = _rotated(rotation, points, i)
             if iteration == 0:
                 j = _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, guess[i], out)
                 state[i, 0], state[i, 1], state[i, 2], state[i, 3], state[i, 4] = x0, x1, x2, j, out[1]
@@ -518,10 +518,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     total = 0.0
     largest = 0.0
     for i in range(m):
-        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-        x0 = rotation[0, 0] * p0 + rotation[0, 1] * p1 + rotation[0, 2] * p2
-        x1 = rotation[1, 0] * p0 + rotation[1, 1] * p1 + rotation[1, 2] * p2
-        x2 = rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2
+        x0, x1, x2 = _rotated(rotation, points, i)
         moved = np.sqrt((x0 - state[i, 0]) ** 2 + (x1 - state[i, 1]) ** 2 + (x2 - state[i, 2]) ** 2)
         j = _near_window(v, origin, hi, x0, x1, x2, int(state[i, 3]), state[i, 4], moved, out)
         if j < 0:

@@ -298,6 +298,15 @@ def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
         raise StudyError(path, "name", "must be a string")
 
 
+def read_step_file(path: str | Path) -> "kernel.StepContents":
+    """A STEP file's products and shapes (:func:`kernel.read_step`); a file that is not
+    readable STEP raises StudyError naming it."""
+    try:
+        return kernel.read_step(path)
+    except ValueError as exc:
+        raise StudyError(path, None, str(exc)) from None
+
+
 def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
     standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
@@ -331,10 +340,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
         return check_rod(rod, min_bend_radius_mm=min_bend_radius_mm)
     if suffix not in (".step", ".stp"):
         raise StudyError(path, None, "expected a .step/.stp file or a standard rod .json")
-    try:
-        contents = kernel.read_step(path)
-    except ValueError as exc:
-        raise StudyError(path, None, str(exc)) from None
+    contents = read_step_file(path)
     solid_items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
     if not solid_items:
         raise StudyError(path, None, "no solid in the STEP file")

@@ -60,9 +60,6 @@ class PressFrame:
     rotation: np.ndarray
     origin_mm: np.ndarray
 
-    def to_press(self, points_mm: np.ndarray) -> np.ndarray:
-        return (np.asarray(points_mm, dtype=float) - self.origin_mm) @ self.rotation.T
-
     def curve(self, curve: StandardCurve) -> StandardCurve:
         """The curve in the press frame (control points mapped; exact)."""
         return curve.transformed(self.rotation, -self.rotation @ self.origin_mm)

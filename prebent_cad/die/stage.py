@@ -172,6 +172,7 @@ def check_die_file(path: Path) -> Any:
     """
     from ..cad import kernel
     from ..cad.checks import check_die_curve
+    from ..cad.export import read_step_file
     from ..errors import StudyError
     from .springback import Material
 
@@ -180,10 +181,7 @@ def check_die_file(path: Path) -> Any:
         json_path = path.parent.parent / "standard_rods" / f"{path.stem}.json"
         if not json_path.is_file():
             raise StudyError(path, None, f"a die STEP is checked with its die JSON, not found: {json_path}")
-        try:
-            contents = kernel.read_step(path)
-        except ValueError as exc:
-            raise StudyError(path, None, str(exc)) from None
+        contents = read_step_file(path)
         edges = [e for s in contents.shapes for e in kernel.subshapes(s, "edge")]
         splines = [kernel.edge_bspline(e) for e in edges]
         if len(edges) != 1 or splines[0] is None:
@@ -220,6 +218,7 @@ def check_die_half_file(path: Path) -> Any:
     """
     from ..cad import kernel
     from ..cad.checks import check_die_pair
+    from ..cad.export import read_step_file
     from ..errors import StudyError
     from .blocks import build_die_pair
 
@@ -241,10 +240,7 @@ def check_die_half_file(path: Path) -> Any:
         file = path.parent / f"{name}-{half}.step"
         if not file.is_file():
             raise StudyError(path, None, f"the other die half is needed too, not found: {file}")
-        try:
-            contents = kernel.read_step(file)
-        except ValueError as exc:
-            raise StudyError(file, None, str(exc)) from None
+        contents = read_step_file(file)
         items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
         if len(items) != 1 or items[0][0] != f"{name}-{half}":
             raise StudyError(file, None, f"expected one solid product named {name}-{half}, found {[n for n, _ in items]}")
