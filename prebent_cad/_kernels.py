@@ -29,6 +29,11 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+#: The loops that allocate nothing are compiled without numba's reference counting: with it,
+#: every call that passes an array in pays an atomic increment and decrement of its count
+#: (perf showed NRT_incref/NRT_decref at a third of the kernel's time). Their arrays all
+#: belong to a caller that holds them for the whole call.
+_loop = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
 
 #: The fine stage's Newton takes its last step when every component of the step is below
 #: OMEGA_TOLERANCE (rad), or when the decrease of the mean squared distance the step promises
@@ -96,7 +101,7 @@ def resample(polyline, step_mm):
     return _at_arc_lengths(polyline, s_vertex, s)
 
 
-@_jit
+@_loop
 def _dist2(v, j, x0, x1, x2):
     d0 = x0 - v[j, 0]
     d1 = x1 - v[j, 1]
@@ -104,7 +109,7 @@ def _dist2(v, j, x0, x1, x2):
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
-@_jit
+@_loop
 def _capsule_dist2(leaves, i, x0, x1, x2):
     """Squared distance from (x0, x1, x2) to the chord of capsule i (see :func:`line_arrays`)."""
     p0, p1, p2 = x0 - leaves[i, 0], x1 - leaves[i, 1], x2 - leaves[i, 2]
@@ -202,7 +207,7 @@ def line_arrays(v):
     return (v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps)
 
 
-@_jit
+@_loop
 def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     """The vertex lo..hi of the line nearest the point (x0, x1, x2) (exact), from a seed vertex.
 
@@ -264,7 +269,7 @@ def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     return best
 
 
-@_jit
+@_loop
 def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
     """The nearest vertex of a point that has moved by moved_mm since its nearest vertex was j
     with that ``gap`` (see :func:`_nearest`): the window j - _WINDOW .. j + _WINDOW is searched;
@@ -283,7 +288,7 @@ def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
     return best
 
 
-@_jit
+@_loop
 def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     """Closest point to (x0, x1, x2) on the segments of lo..hi beside the vertex j: returns
     its segment k, parameter u (the foot is v[k] + u seg[k]) and the squared distance."""
@@ -305,7 +310,7 @@ def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     return best_k, best_u, best
 
 
-@_jit
+@_loop
 def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     """A closest point that is not always exact, from the vertex guess j: with ``jumps``,
     first jumps along the tangent (offset / step, at most 6 times); then a walk down to a
@@ -337,7 +342,7 @@ def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     return (k if u < 0.5 else k + 1), k, u, d2
 
 
-@_jit
+@_loop
 def _rotated(rotation, points, i):
     """Point i of points (m, 3) mm rotated by rotation (3, 3) about the origin: three floats."""
     p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
@@ -346,7 +351,7 @@ def _rotated(rotation, points, i):
             rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2)
 
 
-@_jit
+@_loop
 def _rotvec_matrix(w0, w1, w2, out):
     """Rotation matrix (3, 3) of the rotation vector (w0, w1, w2) rad (Rodrigues)."""
     theta2 = w0 * w0 + w1 * w1 + w2 * w2
@@ -368,7 +373,7 @@ def _rotvec_matrix(w0, w1, w2, out):
     out[2, 1] = b * w1 * w2 + a * w0
 
 
-@_jit
+@_loop
 def _rotate_step(rotation, omega, scratch):
     """rotation <- exp(omega) rotation (in place); scratch (3, 3)."""
     _rotvec_matrix(omega[0], omega[1], omega[2], scratch)
@@ -378,7 +383,7 @@ def _rotate_step(rotation, omega, scratch):
             rotation[a, b] = scratch[a, 0] * r0 + scratch[a, 1] * r1 + scratch[a, 2] * r2
 
 
-@_jit
+@_loop
 def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
     """Add one point's terms of Newton's step on the rotation to terms (9,): the Hessian
     a00 a11 a22 a01 a02 a12 and the right-hand side b0 b1 b2.
@@ -415,7 +420,7 @@ def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
     terms[8] -= x0 * e1 - x1 * e0
 
 
-@_jit
+@_loop
 def _solve_step(terms, m, omega):
     """omega (3,) <- A^-1 b of the summed terms (9,) of m points (the symmetric 3 x 3 system by
     its adjugate); returns the decrease of the mean squared distance it promises, b . omega / 2."""
@@ -432,14 +437,14 @@ def _solve_step(terms, m, omega):
     return 0.5 * (b0 * omega[0] + b1 * omega[1] + b2 * omega[2])
 
 
-@_jit
-def _coarse_newton(points, rotation, guess, lines, scratch):
+@_loop
+def _coarse_newton(points, rotation, guess, lines, work):
     """_COARSE_ITERATIONS Newton steps of the coarse points (m, 3) on the rotation (3, 3, in
-    place), closest points by :func:`_walk_foot` from the guesses (m,), updated in place."""
+    place), closest points by :func:`_walk_foot` from the guesses (m,), updated in place.
+    ``work``: the scratch arrays of :func:`_scratch`."""
     v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
-    terms = np.empty(9)
-    omega = np.empty(3)
+    terms, omega, scratch, _, _ = work
     for _ in range(_COARSE_ITERATIONS):
         for a in range(9):
             terms[a] = 0.0
@@ -454,13 +459,13 @@ def _coarse_newton(points, rotation, guess, lines, scratch):
             break
 
 
-@_jit
-def _target_score(points, rotation, guess, lines, origin):
+@_loop
+def _target_score(points, rotation, guess, lines, origin, work):
     """Mean squared distance of the rotated points (m, 3) to the target alone (the line from
     vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
     v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
-    out = np.empty(1)  # no gap wanted
+    out = work[4]  # one entry: no gap wanted
     total = 0.0
     for i in range(points.shape[0]):
         x0, x1, x2 = _rotated(rotation, points, i)
@@ -469,8 +474,8 @@ def _target_score(points, rotation, guess, lines, origin):
     return total / points.shape[0]
 
 
-@_jit
-def _fine_newton(points, rotation, guess, lines, origin, state, result):
+@_loop
+def _fine_newton(points, rotation, guess, lines, origin, state, result, work):
     """Newton's method on the rotation (3, 3, in place) of the fine points (m, 3) against the
     mirrored line, then D against the target alone (the line from vertex ``origin`` on).
 
@@ -481,16 +486,13 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     _FINE_ITERATIONS-th. The points are then measured against the target alone with exact
     closest points: result (2,) <- mean and largest squared distance. ``state`` (m, 5) is
     scratch: each point's position at the first pass, its nearest vertex and gap there (see
-    :func:`_near_window`). Returns the number of passes.
+    :func:`_near_window`); ``work`` the scratch arrays of :func:`_scratch`. Returns the number
+    of passes.
     """
     v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     lo, hi = np.int64(0), v.shape[0] - 1  # not the literal 0: one compiled version of the callees
     m = points.shape[0]
-    terms = np.empty(9)
-    omega = np.empty(3)
-    scratch = np.empty((3, 3))
-    out = np.empty(2)
-    out1 = np.empty(1)
+    terms, omega, scratch, out, out1 = work
     passes = 0
     for iteration in range(_FINE_ITERATIONS):
         for a in range(9):
@@ -529,6 +531,13 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     result[0] = total / m
     result[1] = largest
     return passes
+
+
+@_jit
+def _scratch():
+    """The scratch arrays of the Newton loops: terms (9,), omega (3,), a rotation (3, 3), and
+    the outputs of :func:`_nearest` with (2,) and without (1,) its gap."""
+    return np.empty(9), np.empty(3), np.empty((3, 3)), np.empty(2), np.empty(1)
 
 
 @_jit
@@ -639,7 +648,7 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
     rms = np.empty(n_sources)
     largest = np.empty(n_sources)
     iterations = np.empty(n_sources, dtype=np.int64)
-    scratch = np.empty((3, 3))
+    work = _scratch()
     result = np.empty(2)
     state = np.empty((0, 5))
     for j in range(n_sources):
@@ -675,14 +684,14 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
                         rotation[a, b] = 1.0 if a == b else 0.0
             for i in range(c_pts.shape[0]):
                 guess[i] = coarse_guess[i]
-            _coarse_newton(c_pts, rotation, guess, lines, scratch)
+            _coarse_newton(c_pts, rotation, guess, lines, work)
             same_as_best = start > 0
             for a in range(3):
                 for b in range(3):
                     same_as_best = same_as_best and abs(rotation[a, b] - best_rotation[a, b]) < 1e-9
             if same_as_best:
                 continue  # the two starts have met: the same score, and the first one stays
-            score = _target_score(c_pts, rotation, guess, lines, origin)
+            score = _target_score(c_pts, rotation, guess, lines, origin, work)
             if score < best_score:
                 best_score = score
                 for a in range(3):
@@ -700,7 +709,7 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
             fine_guess[i] = best_guess[k] + int(np.rint((s_fine[i] - s_coarse[k]) / step_line))
         if state.shape[0] < f_pts.shape[0]:
             state = np.empty((f_pts.shape[0], 5))
-        iterations[j] = _fine_newton(f_pts, best_rotation, fine_guess, lines, origin, state, result)
+        iterations[j] = _fine_newton(f_pts, best_rotation, fine_guess, lines, origin, state, result, work)
         for a in range(3):
             for b in range(3):
                 rotations[j, a, b] = best_rotation[a, b]
