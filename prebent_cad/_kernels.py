@@ -34,6 +34,9 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 #: (perf showed NRT_incref/NRT_decref at a third of the kernel's time). Their arrays all
 #: belong to a caller that holds them for the whole call.
 _loop = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+#: The few-line helpers called once per point are inlined where they are called (numba IR),
+#: which LLVM does not do by itself across their many array arguments (about 5 % each).
+_inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
 
 #: The fine stage's Newton takes its last step when every component of the step is below
 #: OMEGA_TOLERANCE (rad), or when the decrease of the mean squared distance the step promises
@@ -101,7 +104,7 @@ def resample(polyline, step_mm):
     return _at_arc_lengths(polyline, s_vertex, s)
 
 
-@_loop
+@_inline
 def _dist2(v, j, x0, x1, x2):
     d0 = x0 - v[j, 0]
     d1 = x1 - v[j, 1]
@@ -109,7 +112,7 @@ def _dist2(v, j, x0, x1, x2):
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
-@_loop
+@_inline
 def _capsule_dist2(leaves, i, x0, x1, x2):
     """Squared distance from (x0, x1, x2) to the chord of capsule i (see :func:`line_arrays`)."""
     p0, p1, p2 = x0 - leaves[i, 0], x1 - leaves[i, 1], x2 - leaves[i, 2]
@@ -288,7 +291,7 @@ def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
     return best
 
 
-@_loop
+@_inline
 def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     """Closest point to (x0, x1, x2) on the segments of lo..hi beside the vertex j: returns
     its segment k, parameter u (the foot is v[k] + u seg[k]) and the squared distance."""
@@ -342,7 +345,7 @@ def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     return (k if u < 0.5 else k + 1), k, u, d2
 
 
-@_loop
+@_inline
 def _rotated(rotation, points, i):
     """Point i of points (m, 3) mm rotated by rotation (3, 3) about the origin: three floats."""
     p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
@@ -460,17 +463,22 @@ def _coarse_newton(points, rotation, guess, lines, work):
 
 
 @_loop
-def _target_score(points, rotation, guess, lines, origin, work):
+def _target_score(points, rotation, guess, lines, origin, work, beat):
     """Mean squared distance of the rotated points (m, 3) to the target alone (the line from
-    vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
+    vertex ``origin`` on), exact closest points seeded by ``guess`` (m,); inf as soon as the
+    partial sum shows that it is not below ``beat`` (the best score so far): such a start
+    loses whatever its remaining points add."""
     v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps = lines
     hi = v.shape[0] - 1
     out = work[4]  # one entry: no gap wanted
     total = 0.0
+    stop = beat * points.shape[0] * (1.0 + 1e-12)  # above it, total / m >= beat despite rounding
     for i in range(points.shape[0]):
         x0, x1, x2 = _rotated(rotation, points, i)
         j = _nearest(v, leaves, balls, order, gaps, origin, hi, x0, x1, x2, max(guess[i], origin), out)
         total += _foot_at(v, seg, seg_inv2, origin, hi, x0, x1, x2, j)[2]
+        if total > stop:
+            return np.inf
     return total / points.shape[0]
 
 
@@ -691,7 +699,7 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
                     same_as_best = same_as_best and abs(rotation[a, b] - best_rotation[a, b]) < 1e-9
             if same_as_best:
                 continue  # the two starts have met: the same score, and the first one stays
-            score = _target_score(c_pts, rotation, guess, lines, origin, work)
+            score = _target_score(c_pts, rotation, guess, lines, origin, work, best_score)
             if score < best_score:
                 best_score = score
                 for a in range(3):
