@@ -34,7 +34,7 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 #: (perf showed NRT_incref/NRT_decref at a third of the kernel's time). Their arrays all
 #: belong to a caller that holds them for the whole call.
 _loop = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-#: The few-line helpers called once per point are inlined where they are called (numba IR),
+#: The helpers called once per point are inlined where they are called (numba IR),
 #: which LLVM does not do by itself across their many array arguments (about 5 % each).
 _inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
 
@@ -313,7 +313,7 @@ def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     return best_k, best_u, best
 
 
-@_loop
+@_inline
 def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     """A closest point that is not always exact, from the vertex guess j: with ``jumps``,
     first jumps along the tangent (offset / step, at most 6 times); then a walk down to a
@@ -386,7 +386,7 @@ def _rotate_step(rotation, omega, scratch):
             rotation[a, b] = scratch[a, 0] * r0 + scratch[a, 1] * r1 + scratch[a, 2] * r2
 
 
-@_loop
+@_inline
 def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
     """Add one point's terms of Newton's step on the rotation to terms (9,): the Hessian
     a00 a11 a22 a01 a02 a12 and the right-hand side b0 b1 b2.
