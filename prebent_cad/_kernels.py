@@ -197,16 +197,23 @@ def line_arrays(v):
     order = np.empty((chunks, chunks), dtype=np.int64)
     gaps = np.empty((chunks, chunks))
     for g in range(chunks):
-        for h in range(chunks):  # insertion sort by gap (a few dozen balls)
+        # Insertion sort by (gap, index), the balls taken outward from g: along a line the
+        # gaps then come nearly in order, and each insertion moves few entries.
+        filled = 0
+        for n in range(2 * chunks):
+            h = g + (n + 1) // 2 if n % 2 else g - n // 2
+            if h < 0 or h >= chunks:
+                continue
             gap = np.sqrt(_dist2(balls, h, balls[g, 0], balls[g, 1], balls[g, 2])) - balls[g, 3] - balls[h, 3]
             gap = (gap - 1e-9) * (1.0 - 1e-12)
-            i = h
-            while i > 0 and gaps[g, i - 1] > gap:
+            i = filled
+            while i > 0 and (gaps[g, i - 1] > gap or (gaps[g, i - 1] == gap and order[g, i - 1] > h)):
                 gaps[g, i] = gaps[g, i - 1]
                 order[g, i] = order[g, i - 1]
                 i -= 1
             gaps[g, i] = gap
             order[g, i] = h
+            filled += 1
     return (v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps)
 
 
