@@ -322,7 +322,7 @@ def mesh_overlap(tube, centre: Centre) -> tuple[Check, float | None]:
         union = total - overlap
     else:
         union = (tube ^ (merged[0] + merged[1])).volume()  # = volume of the union of the segments
-        overlap = float(total - union)
+        overlap = max(float(total - union), 0.0)  # a difference of volumes: its rounding noise can be < 0
     coverage = union / tube.volume()
     # Clearance between segments at least two apart: estimated from the centre points
     # (centre distance - diameter), measured on the mesh with min_gap where it is small.
