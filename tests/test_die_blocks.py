@@ -107,7 +107,10 @@ def short_pair():
 
 def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
     """The graded meshes close (manifold3d takes them), the halves' shared parting faces carry the
-    same triangles (no common volume), and the groove is meshed finer than in the file mesh."""
+    same triangles (no common volume), and the groove's facets reach at most half the clearance
+    into the groove (the mesh at the files' deflection alone: twice that, the whole clearance)."""
+    from scipy.spatial import cKDTree
+
     from prebent_cad.cad import checks, kernel
 
     pair, meshes = short_pair
@@ -115,7 +118,21 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
     assert all(s is not None for s in solids)
     assert abs((solids[0] ^ solids[1]).volume()) < 1e-6
     coarse = [kernel.tessellate(h, *checks.DIE_FILE_MESH_DEFLECTION) for h in pair.halves]
-    assert all(len(m[1]) > 2 * len(c[1]) for m, c in zip(meshes, coarse))
+    assert all(len(m[1]) > len(c[1]) for m, c in zip(meshes, coarse))
+    tree = cKDTree(pair.curve(np.linspace(*pair.curve.domain, 40001)))
+
+    def groove_depth_mm(mesh):
+        """Deepest facet point (centroids, edge midpoints) inside the groove along the die curve."""
+        vertices, triangles = mesh
+        on_groove = (np.abs(tree.query(vertices)[0][triangles] - pair.groove_radius_mm) < 1e-3).all(axis=1)
+        tri = vertices[triangles[on_groove]]
+        points = np.concatenate([tri.mean(axis=1), (0.5 * (tri + np.roll(tri, 1, axis=1))).reshape(-1, 3)])
+        return pair.groove_radius_mm - tree.query(points)[0].min()
+
+    clearance = pair.groove_radius_mm - pair.rod_radius_mm
+    assert checks.die_mesh_deflection_mm(pair) == pytest.approx(0.5 * clearance)
+    for mesh, file_mesh in zip(meshes, coarse):
+        assert groove_depth_mm(mesh) <= 0.5 * clearance + 1e-3 < 0.9 * clearance < groove_depth_mm(file_mesh)
 
 
 def test_rod_mesh_is_a_closed_tube_on_the_rod():
@@ -168,3 +185,20 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     box_mesh = kernel.tessellate(box, *DIE_FILE_MESH_DEFLECTION)
     report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
     assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
+
+
+def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):
+    """kernel.volume_centres integrates the parting faces the halves share once (negated for the
+    half that holds them reversed): the same volumes and centres as each half on its own."""
+    from prebent_cad.cad import kernel
+
+    pair, _ = short_pair
+    alone = [kernel.volume_centre(h) for h in pair.halves]
+    for v, (v_alone, _) in zip(pair.volumes_mm3, alone):
+        assert v == pytest.approx(v_alone, rel=1e-9)
+    together = kernel.volume_centres(pair.halves, 0.5 * (pair.lo_mm + pair.hi_mm))
+    for (v, c), (v_alone, c_alone) in zip(together, alone):
+        assert v == pytest.approx(v_alone, rel=1e-9) and np.abs(c - c_alone).max() < 1e-6
+    # one shape twice: its faces are met again with the same orientation
+    (v1, _), (v2, _) = kernel.volume_centres([pair.halves[0]] * 2, (0.0, 0.0, 0.0))
+    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-9)

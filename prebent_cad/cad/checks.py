@@ -639,7 +639,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
     ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
                        volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves' groove
-                       faces meshed at a quarter of the clearance, the rod by ``rod_mesh``)
+                       faces meshed at half the clearance, the rod by ``rod_mesh``)
     ``undercut``       the die curve's tangent stays more than ``min_draft_deg`` from the press
                        direction (z), and no sampled groove point lies on the wrong side of the
                        parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
@@ -648,7 +648,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        (each straight extension's own exit face skipped)
 
     ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
-    ``die_check_meshes``). The rod's
+    ``die_check_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB). The rod's
     mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, 0.0033 mm chord deflection).
     """
     from ..die.blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
@@ -658,7 +658,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     if len(pair.halves) == 2 and upper is pair.halves[0] and lower is pair.halves[1]:
         v_upper, v_lower = pair.volumes_mm3  # the build's own halves: already integrated
     else:
-        v_upper, v_lower = kernel.volume_centre(upper)[0], kernel.volume_centre(lower)[0]
+        (v_upper, _), (v_lower, _) = kernel.volume_centres((upper, lower), 0.5 * (pair.lo_mm + pair.hi_mm))
     removed = pair.block_volume_mm3 - v_upper - v_lower
     rel = removed / pair.groove_volume_mm3 - 1
     checks.append(Check("groove_volume", abs(rel) <= GROOVE_VOLUME_TOLERANCE,
@@ -666,8 +666,10 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
                         removed))
     if meshes is None:
-        meshes = die_check_meshes(upper, lower, pair)
-    solids = [_manifold(*m) for m in (*meshes, rod_mesh(pair.curve, pair.rod_radius_mm))]
+        meshes, solids = _check_meshes(upper, lower, pair)
+    else:
+        solids = [_manifold(*m) for m in meshes]
+    solids = [*solids, _manifold(*rod_mesh(pair.curve, pair.rod_radius_mm))]
     if any(s is None for s in solids):
         checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
         checks.append(Check("rod_clear", None, "skipped: a tessellation is not a manifold"))
@@ -696,33 +698,45 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
 
 
 def die_check_meshes(upper: Any, lower: Any, pair: Any) -> tuple:
-    """The two halves' meshes (vertices, triangles) for ``halves_overlap`` and ``rod_clear``:
-    the groove's faces (those neither planar nor shared by the two halves, which share the
-    parting faces) at ``die_mesh_deflection_mm`` (a quarter of the clearance: the groove's facets
-    reach at most that far towards the rod), the parting and block faces at the die files'
-    coarser deflection (``DIE_FILE_MESH_DEFLECTION``: they do not come near the rod; the shared
-    parting faces are meshed once, the same in both halves).
+    """The two halves' meshes (vertices, triangles) for ``halves_overlap`` and ``rod_clear``, and
+    the die files' (STL, GLB, the report's 3D view): the groove's faces (those neither planar nor
+    shared by the two halves, which share the parting faces) at ``die_mesh_deflection_mm`` (half
+    the clearance: the groove's facets reach at most that far towards the rod), the parting and
+    block faces at the coarser ``DIE_FILE_MESH_DEFLECTION`` (they do not come near the rod; the
+    shared parting faces are meshed once, the same in both halves).
 
     Where a graded mesh does not close (seen on halves read back from their STEP files, which
     share no face: BRepMesh re-discretises some edges there), both halves are meshed at the fine
     deflection throughout instead: slower, the same check.
     """
+    return _check_meshes(upper, lower, pair)[0]
+
+
+def _check_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
+    """``die_check_meshes`` and their manifold3d solids (built once for the check of closure
+    here and for the Booleans of ``check_die_pair``; None where a mesh is not a manifold)."""
     faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
     groove = [f for k in (0, 1) for f in faces[k]
               if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
     fine = (die_mesh_deflection_mm(pair), MESH_ANGULAR_DEFLECTION_RAD)
     meshes = tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION))
-    if all(_manifold(*m) is not None for m in meshes):
-        return meshes
-    return tuple(kernel.tessellate(s, *fine) for s in (upper, lower))
+    solids = [_manifold(*m) for m in meshes]
+    if all(s is not None for s in solids):
+        return meshes, solids
+    meshes = tuple(kernel.tessellate(s, *fine) for s in (upper, lower))
+    return meshes, [_manifold(*m) for m in meshes]
 
 
-#: (linear mm, angular rad) deflection of the die halves' files (STL, GLB, the report's 3D view)
-#: and of the parting and block faces in the checks' meshes
+#: (linear mm, angular rad) deflection of the die halves' parting and block faces in their meshes
+#: (the checks' and the files': STL, GLB, the report's 3D view); the groove's is finer
 DIE_FILE_MESH_DEFLECTION = (0.1, 0.5)
 
 
 def die_mesh_deflection_mm(pair: Any) -> float:
-    """Linear deflection for the die meshes: fine enough that the rod's and the groove's facets
-    keep most of the clearance between them (a quarter of it, at most the rod mesh's)."""
-    return min(MESH_LINEAR_DEFLECTION_MM, 0.25 * (pair.groove_radius_mm - pair.rod_radius_mm))
+    """Linear deflection of the groove faces in the die meshes: fine enough that the groove's
+    facets, which lie inside the groove (towards the rod) by at most this, keep half the
+    clearance between them and the rod (at most the rod checks' ``MESH_LINEAR_DEFLECTION_MM``).
+    A coarser mesh only makes ``rod_clear`` stricter (it could fail a sound die, never pass a
+    groove that cuts into the rod); half the clearance keeps the sound dies' margin and
+    takes a third of a quarter's meshing time."""
+    return min(MESH_LINEAR_DEFLECTION_MM, 0.5 * (pair.groove_radius_mm - pair.rod_radius_mm))

@@ -37,7 +37,7 @@ from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
-from OCP.BRepGProp import BRepGProp
+from OCP.BRepGProp import BRepGProp, BRepGProp_Domain, BRepGProp_Face, BRepGProp_Vinert
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
 from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
@@ -421,6 +421,46 @@ def volume_centre(shape: TopoDS_Shape, epsilon: float = 1e-7) -> tuple[float, np
     BRepGProp.VolumeProperties_s(shape, props, float(epsilon), False)
     c = props.CentreOfMass()
     return float(props.Mass()), np.array([c.X(), c.Y(), c.Z()])
+
+
+def volume_centres(shapes: Sequence[TopoDS_Shape], reference_mm: Sequence[float], epsilon: float = 1e-7
+                   ) -> list[tuple[float, np.ndarray]]:
+    """(volume mm^3, centre of mass (3,) mm) of each closed shape, by the adaptive rule of
+    :func:`volume_centre`, integrating a face shared by two of the shapes once.
+
+    Each face contributes the signed volume of the cone from ``reference_mm`` (3,) over it
+    (divergence theorem; one reference point for every face and shape). A face shared by two
+    shapes (the same face, ``IsSame``, as the halves of a split share their parting faces)
+    is integrated once: its contribution to a shape holding it with the opposite orientation
+    is the negative (same centre). Same figures as :func:`volume_centre` per shape to its
+    ``epsilon``; on a split die the parting faces, most of the integration time, are done once.
+    """
+    origin = gp_Pnt(*map(float, reference_mm))
+    done: list[tuple[TopoDS_Shape, float, np.ndarray]] = []  # face, volume, volume * centre
+    out = []
+    for shape in shapes:
+        volume, moment = 0.0, np.zeros(3)
+        for f in subshapes(shape, "face"):
+            hit = next(((g, v, m) for g, v, m in done if g.IsSame(f)), None)
+            if hit is not None:
+                sign = 1.0 if hit[0].Orientation() == f.Orientation() else -1.0
+                volume, moment = volume + sign * hit[1], moment + sign * hit[2]
+                continue
+            face = TopoDS.Face(f)
+            props = BRepGProp_Vinert()
+            props.SetLocation(origin)
+            surface = BRepGProp_Face(face)
+            if surface.NaturalRestriction():
+                props.Perform(surface, origin, float(epsilon))
+            else:
+                props.Perform(surface, BRepGProp_Domain(face), origin, float(epsilon))
+            c = props.CentreOfMass()
+            v = float(props.Mass())
+            m = v * np.array([c.X(), c.Y(), c.Z()])
+            done.append((f, v, m))
+            volume, moment = volume + v, moment + m
+        out.append((volume, moment / volume if volume else np.full(3, np.nan)))
+    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -139,21 +139,28 @@ def block_extent(points_mm: np.ndarray, start_tangent: np.ndarray, end_tangent: 
     return lo, hi, (exits[0], exits[1])
 
 
-def _foot_points(polyline: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _foot_points(polyline: np.ndarray, query: np.ndarray, max_distance_mm: float = math.inf
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest point on a 2D polyline (k, 2) of each query point (m, 2): (segment index (m,),
     fraction along it (m,), distance (m,) mm). Exact for the polyline (KD-tree seed, then the
-    two segments at the nearest vertex)."""
-    _, nearest = cKDTree(polyline).query(query)
+    two segments at the nearest vertex). A query point whose nearest vertex is farther than
+    ``max_distance_mm`` gets distance inf, segment 0, fraction 0 (the KD-tree search stops
+    there: far from a dense polyline it is most of the search time)."""
+    vertex_d, nearest = cKDTree(polyline).query(query, distance_upper_bound=max_distance_mm)
     best_d = np.full(len(query), np.inf)
     best_seg = np.zeros(len(query), dtype=int)
     best_f = np.zeros(len(query))
+    found = np.isfinite(vertex_d)
+    query, nearest = query[found], nearest[found]
+    d_found, seg_found, f_found = best_d[found], best_seg[found], best_f[found]
     for seg in (nearest - 1, nearest):
         seg = np.clip(seg, 0, len(polyline) - 2)
         a, ab = polyline[seg], polyline[seg + 1] - polyline[seg]
         f = np.clip(np.einsum("ij,ij->i", query - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
         d = np.linalg.norm(a + f[:, None] * ab - query, axis=1)
-        better = d < best_d
-        best_d[better], best_seg[better], best_f[better] = d[better], seg[better], f[better]
+        better = d < d_found
+        d_found[better], seg_found[better], f_found[better] = d[better], seg[better], f[better]
+    best_d[found], best_seg[found], best_f[found] = d_found, seg_found, f_found
     return best_seg, best_f, best_d
 
 
@@ -210,7 +217,10 @@ def parting_surface(centre_mm: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray,
     ys = np.arange(lo_mm[1] - SURFACE_OVERHANG_MM, hi_mm[1] + SURFACE_OVERHANG_MM + GRID_STEP_MM / 2, GRID_STEP_MM)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     query = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    seg, frac, dist = _foot_points(centre_mm[:, :2], query)
+    # beyond `far` only the far field counts (blend 0): the foot point is needed within it, so
+    # the nearest vertex within far + the longest segment (the same heights as a full search)
+    longest = float(np.linalg.norm(np.diff(centre_mm[:, :2], axis=0), axis=1).max())
+    seg, frac, dist = _foot_points(centre_mm[:, :2], query, max_distance_mm=far + longest)
     near_h = centre_mm[seg, 2] * (1 - frac) + centre_mm[seg + 1, 2] * frac
     coarse = centre_mm[:: max(1, len(centre_mm) // 400)]
     bins = np.arange(xs[0], xs[-1] + GRID_STEP_MM / 2, GRID_STEP_MM)
@@ -368,7 +378,8 @@ class DiePair:
     ``curve``: the die curve in the press frame. ``lo_mm``, ``hi_mm``: the block's corners.
     ``groove_radius_mm``: rod radius + clearance. ``exits``: the straight extensions.
     ``surface``: the parting height field. ``groove``: the swept groove tool. ``halves``: (upper, lower) solids of the split, or
-    fewer/more if the split did not give two. ``volumes_mm3`` their volumes (adaptive rule).
+    fewer/more if the split did not give two. ``volumes_mm3`` their volumes (adaptive rule,
+    ``kernel.volume_centres``: a face shared by the halves integrated once).
     ``block_volume_mm3``; ``groove_volume_mm3``: pi R^2 times the spine's length inside the block.
     """
 
@@ -423,7 +434,8 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     surface = parting_surface(centre, lo, hi, radius, plan_bend_radius_mm(curve))
     face = kernel.height_field_face(surface.poles_mm(), surface.knots_x, surface.knots_y, surface.degree)
     solids = kernel.split_solids(block, face)
-    props = [kernel.volume_centre(s) for s in solids]
+    # the halves share their parting faces: integrated once (kernel.volume_centres)
+    props = kernel.volume_centres(solids, 0.5 * (lo + hi))
     above = [float(c[2] - surface(c[:1], c[1:2])[0]) for _, c in props]
     order = sorted(range(len(solids)), key=lambda i: -above[i])
     length_inside = curve.length_mm(20001) + exits[0].length_mm + exits[1].length_mm

@@ -86,7 +86,7 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
                  out_dir: Path, step_schema: str, epoch: int | None):
     """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
     from ..cad import kernel
-    from ..cad.checks import DIE_FILE_MESH_DEFLECTION, Check, check_die_pair
+    from ..cad.checks import Check, check_die_pair, die_check_meshes
     from ..cad.export import write_die_half
     from .blocks import build_die_pair
 
@@ -97,13 +97,13 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
         return [Check("die_pair", False, f"no die pair: {exc}")], None
     if len(pair.halves) != 2:
         return [Check("die_pair", False, f"the parting surface split the block into {len(pair.halves)} solid(s), not 2")], pair
+    # one mesh per half: the mesh checks' and the files' (STL, GLB, the report's 3D view, which
+    # embeds them): the groove at half the clearance, the parting and block faces coarser
+    meshes = die_check_meshes(*pair.halves, pair)
     # the run leaves out BRepAlgoAPI_Check's self-intersection test (seconds per half; `prebent
     # check dies/<name>-upper.step` runs it); the check's detail says so
-    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, self_intersection=False)
-    for half, shape in zip(HALVES, pair.halves):
-        # the files' meshes (STL, GLB, the report's 3D view, which embeds them) are coarser than the
-        # checks' on the groove (there 4x the triangles) and the same elsewhere
-        mesh = kernel.tessellate(shape, *DIE_FILE_MESH_DEFLECTION)
+    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes, self_intersection=False)
+    for half, shape, mesh in zip(HALVES, pair.halves, meshes):
         write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
                        description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
                                    f"clearance {config.clearance_mm:g} mm; press frame (z = press direction)",
