@@ -153,6 +153,27 @@ def test_rod_mesh_is_a_closed_tube_on_the_rod():
     assert np.abs(dist - 2.75).max() < 2e-3
 
 
+def test_rod_mesh_facets_stay_near_the_tube_on_a_tight_bend():
+    """On a 12 mm bend the rings come closer than the 1 mm step: the facets (centroids, edge
+    midpoints) lie inside the tube by at most twice a ring's chord deflection."""
+    from scipy.spatial import cKDTree
+
+    s = np.linspace(0.0, 0.75 * math.pi * 12.0, 200)
+    pts = np.stack([12.0 * np.sin(s / 12.0), 12.0 * (1 - np.cos(s / 12.0)), 0.1 * s], axis=1)
+    from scipy.interpolate import make_interp_spline
+
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = make_interp_spline(arc, pts, k=3)
+    curve = StandardCurve(3, spline.t, spline.c, (0.0, float(arc[-1])), "B")
+    vertices, triangles = blocks.rod_mesh(curve, 2.75)
+    assert len(vertices) > 64 * curve.length_mm() / blocks.ROD_MESH_MAX_STEP_MM * 1.5  # rings closer than 1 mm
+    tri = vertices[triangles[:-128]]  # the tube, without the caps' fans
+    points = np.concatenate([tri.mean(axis=1), (0.5 * (tri + np.roll(tri, 1, axis=1))).reshape(-1, 3)])
+    dist, _ = cKDTree(curve(np.linspace(*curve.domain, 40001))).query(points)
+    sag = 2.75 * (1 - math.cos(math.pi / blocks.ROD_MESH_SIDES))
+    assert 2.75 - dist.max() < 1e-3 and 2.75 - dist.min() <= 2 * sag + 2e-4
+
+
 def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pair):
     from prebent_cad.cad.checks import check_die_pair
 

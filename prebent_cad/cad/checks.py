@@ -623,7 +623,7 @@ def _manifold(vertices: np.ndarray, triangles: np.ndarray):
 
 def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
                    min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None,
-                   self_intersection: bool = True) -> CheckReport:
+                   manifolds: list | None = None, self_intersection: bool = True) -> CheckReport:
     """Checks of a die pair: the two half solids (raw kernel shapes, press frame, mm) against the
     design ``pair`` (``prebent_cad.die.blocks.DiePair``: block, die curve, parting surface), in order:
 
@@ -648,8 +648,10 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        (each straight extension's own exit face skipped)
 
     ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
-    ``die_check_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB). The rod's
-    mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, 0.0033 mm chord deflection).
+    ``die_check_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB) and
+    ``manifolds`` their manifold3d solids if already built (``die_meshes``). The rod's
+    mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, facets inside it by about
+    0.007 mm at most: 0.0033 mm chord around, as much along the bend).
     """
     from ..die.blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
     from ..die.curve import angle_to_direction_deg
@@ -666,9 +668,9 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
                         removed))
     if meshes is None:
-        meshes, solids = _check_meshes(upper, lower, pair)
+        meshes, solids = die_meshes(upper, lower, pair)
     else:
-        solids = [_manifold(*m) for m in meshes]
+        solids = list(manifolds) if manifolds is not None else [_manifold(*m) for m in meshes]
     solids = [*solids, _manifold(*rod_mesh(pair.curve, pair.rod_radius_mm))]
     if any(s is None for s in solids):
         checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
@@ -709,11 +711,11 @@ def die_check_meshes(upper: Any, lower: Any, pair: Any) -> tuple:
     share no face: BRepMesh re-discretises some edges there), both halves are meshed at the fine
     deflection throughout instead: slower, the same check.
     """
-    return _check_meshes(upper, lower, pair)[0]
+    return die_meshes(upper, lower, pair)[0]
 
 
-def _check_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
-    """``die_check_meshes`` and their manifold3d solids (built once for the check of closure
+def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
+    """``die_check_meshes`` and their manifold3d solids (built once: for the test of closure
     here and for the Booleans of ``check_die_pair``; None where a mesh is not a manifold)."""
     faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
     groove = [f for k in (0, 1) for f in faces[k]

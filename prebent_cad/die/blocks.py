@@ -340,20 +340,29 @@ def seam_direction(curve: StandardCurve) -> np.ndarray:
     return np.cos(phi[k]) * frames[0, 1] + np.sin(phi[k]) * frames[0, 2]
 
 
-ROD_MESH_STEP_MM = 0.5  # rings of the rod's check mesh along the die curve
+ROD_MESH_MAX_STEP_MM = 1.0  # largest ring spacing of the rod's check mesh along the die curve
 ROD_MESH_SIDES = 64  # vertices per ring (chord deflection r (1 - cos(pi / 64)) = 0.0033 mm at r = 2.75)
 
 
 def rod_mesh(curve: StandardCurve, radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Closed triangle mesh of the rod: radius ``radius_mm`` along ``curve`` (mm, any frame),
     flat end caps. (vertices (V, 3) mm, triangles (T, 3), outward). Rings of ``ROD_MESH_SIDES``
-    vertices on the tube, every ``ROD_MESH_STEP_MM`` of arc length, in the curve's
-    rotation-minimising frame (no twist between rings); a cap is a fan around the end point.
-    Every vertex lies on the tube; the facets lie inside it by at most the chord deflection.
+    vertices on the tube at equal steps of the curve's parameter (its arc length for a die
+    curve), in the curve's rotation-minimising frame (no twist between rings); a cap is a fan
+    around the end point. The step is at most ``ROD_MESH_MAX_STEP_MM`` and, at the curve's
+    largest curvature kappa, short enough that the chord between two rings on the bend's outer
+    side (radius 1 / kappa + r) sags by no more than a ring's chord (step^2 (1 + r kappa) kappa / 8
+    <= r (1 - cos(pi / sides))). Every vertex lies on the tube; the facets lie inside it by at
+    most about twice the ring's chord deflection.
     """
     from .curve import rmf_profile
 
-    n = max(50, int(math.ceil(curve.length_mm(2001) / ROD_MESH_STEP_MM)) + 1)
+    length = curve.length_mm(2001)
+    coarse = rmf_profile(curve, 2001)
+    kappa = float(np.hypot(coarse.k1, coarse.k2).max())
+    sag = radius_mm * (1 - math.cos(math.pi / ROD_MESH_SIDES))
+    step = ROD_MESH_MAX_STEP_MM if kappa <= 0 else min(ROD_MESH_MAX_STEP_MM, math.sqrt(8 * sag / (kappa * (1 + radius_mm * kappa))))
+    n = max(50, int(math.ceil(length / step)) + 1)
     profile = rmf_profile(curve, n)
     centre, u, w = profile.points, profile.frames[:, 1], profile.frames[:, 2]
     theta = np.arange(ROD_MESH_SIDES) * (2 * math.pi / ROD_MESH_SIDES)

@@ -86,7 +86,7 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
                  out_dir: Path, step_schema: str, epoch: int | None):
     """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
     from ..cad import kernel
-    from ..cad.checks import Check, check_die_pair, die_check_meshes
+    from ..cad.checks import Check, check_die_pair, die_meshes
     from ..cad.export import write_die_half
     from .blocks import build_die_pair
 
@@ -99,10 +99,11 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
         return [Check("die_pair", False, f"the parting surface split the block into {len(pair.halves)} solid(s), not 2")], pair
     # one mesh per half: the mesh checks' and the files' (STL, GLB, the report's 3D view, which
     # embeds them): the groove at half the clearance, the parting and block faces coarser
-    meshes = die_check_meshes(*pair.halves, pair)
+    meshes, manifolds = die_meshes(*pair.halves, pair)
     # the run leaves out BRepAlgoAPI_Check's self-intersection test (seconds per half; `prebent
     # check dies/<name>-upper.step` runs it); the check's detail says so
-    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes, self_intersection=False)
+    report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes, manifolds=manifolds,
+                            self_intersection=False)
     for half, shape, mesh in zip(HALVES, pair.halves, meshes):
         write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
                        description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
