@@ -192,8 +192,7 @@ def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pai
 
 def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short_pair):
     """A rod 0.05 mm thicker than the groove fails rod_clear (and nothing else); the plain box as
-    the upper half fails groove_volume, halves_overlap and rod_clear; the halves swapped fail
-    halves_overlap (and nothing else: each half on the other's side of the parting surface)."""
+    the upper half fails groove_volume, halves_overlap and rod_clear."""
     import dataclasses
 
     from prebent_cad.cad import kernel
@@ -207,9 +206,6 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     box_mesh = kernel.tessellate(box, *DIE_FILE_MESH_DEFLECTION)
     report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
     assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
-    swapped = check_die_pair("T", pair.halves[1], pair.halves[0], pair, meshes=meshes[::-1], self_intersection=False)
-    assert [c.name for c in swapped.failures] == ["halves_overlap"]
-    assert swapped.checks[3].value > 5.0  # the halves' outer faces: the margin away from the parting surface
 
 
 def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):

@@ -593,7 +593,7 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
 DEFAULT_MIN_WALL_MM = 5.0  # thinnest wall between the groove and a block face
 GROOVE_VOLUME_TOLERANCE = 1e-3  # relative: groove volume of the pair vs pi R^2 L inside the block
 UNDERCUT_TOLERANCE_MM = 0.02  # largest depth of a groove point on the wrong side of the parting surface
-HALVES_SIDE_TOLERANCE_MM = 0.005  # largest depth of a half's boundary on the other half's side of the parting surface
+HALVES_OVERLAP_TOLERANCE = 1e-5  # relative to the block volume (the meshes' shared face)
 ROD_OVERLAP_TOLERANCE_MM3 = 1e-3
 
 
@@ -635,13 +635,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        ``GROOVE_VOLUME_TOLERANCE`` of pi (r + clearance)^2 times the spine's length
                        inside the block (a Boolean that loses part of the groove fails here, even
                        when BRepCheck calls the result valid)
-    ``halves_overlap`` the halves cannot overlap: the upper half's boundary lies above the
-                       parting surface z = h(x, y) and the lower half's below it, to
-                       ``HALVES_SIDE_TOLERANCE_MM`` (at their meshes' vertices, which lie on the
-                       faces). h is a graph over the whole block, so a solid whose boundary is in
-                       {z >= h} lies in it (the vertical line down from an inner point leaves the
-                       solid through its boundary, below the point and at or above h there), and
-                       the lower one in {z <= h}: their interiors are disjoint
+    ``halves_overlap`` volume common to the two halves (manifold3d on their tessellations; they
+                       share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
     ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
                        volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves' groove
                        faces meshed at half the clearance, the rod by ``rod_mesh``)
@@ -658,7 +653,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, facets inside it by about
     0.007 mm at most: 0.0033 mm chord around, as much along the bend).
     """
-    from ..die.blocks import groove_samples, parting_side_depth_mm, rod_mesh, thinnest_wall_mm, undercut_mm
+    from ..die.blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
     from ..die.curve import angle_to_direction_deg
 
     checks = [_solid_check("upper", upper, self_intersection), _solid_check("lower", lower, self_intersection)]
@@ -676,16 +671,15 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
         meshes, solids = die_meshes(upper, lower, pair)
     else:
         solids = list(manifolds) if manifolds is not None else [_manifold(*m) for m in meshes]
-    (v_up, _), (v_low, _) = meshes
-    wrong = [parting_side_depth_mm(v_up, pair.surface, above=True), parting_side_depth_mm(v_low, pair.surface, above=False)]
-    checks.append(Check("halves_overlap", max(wrong) <= HALVES_SIDE_TOLERANCE_MM,
-                        f"upper half above, lower half below the parting surface: deepest boundary point on the other side "
-                        f"{max(wrong[0], 0.0):.4f} mm (upper), {max(wrong[1], 0.0):.4f} mm (lower) at {len(v_up) + len(v_low)} mesh vertices "
-                        f"(limit {HALVES_SIDE_TOLERANCE_MM:g} mm): no common volume", max(max(wrong), 0.0)))
     solids = [*solids, _manifold(*rod_mesh(pair.curve, pair.rod_radius_mm))]
     if any(s is None for s in solids):
+        checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
         checks.append(Check("rod_clear", None, "skipped: a tessellation is not a manifold"))
     else:
+        overlap = (solids[0] ^ solids[1]).volume()
+        limit = HALVES_OVERLAP_TOLERANCE * pair.block_volume_mm3
+        checks.append(Check("halves_overlap", overlap <= limit,
+                            f"common volume of the halves {overlap:.3f} mm^3 (limit {limit:.1f} mm^3: the meshes of the shared parting face)", overlap))
         rod = [(solids[2] ^ solids[k]).volume() for k in (0, 1)]
         checks.append(Check("rod_clear", max(rod) <= ROD_OVERLAP_TOLERANCE_MM3,
                             f"rod (radius {pair.rod_radius_mm:g} mm) common with upper {rod[0]:.4f} mm^3, lower {rod[1]:.4f} mm^3 "

@@ -298,15 +298,6 @@ def undercut_mm(samples: GrooveSamples, surface: HeightField) -> float:
     return float(wrong.max())
 
 
-def parting_side_depth_mm(points_mm: np.ndarray, surface: HeightField, *, above: bool) -> float:
-    """Largest depth (mm, along z) of points (k, 3) (press frame) on the wrong side of the
-    parting surface: below it when they should be ``above`` (the upper half's), above it
-    otherwise. 0 or less: every point is on its side."""
-    p = np.asarray(points_mm, dtype=float)
-    gap = p[:, 2] - surface(p[:, 0], p[:, 1])  # > 0: above the parting surface
-    return float((-gap if above else gap).max())
-
-
 def thinnest_wall_mm(samples: GrooveSamples, lo_mm: np.ndarray, hi_mm: np.ndarray, exits: tuple[Exit, Exit]) -> tuple[float, str]:
     """Smallest distance from the groove surface to a block face (mm), and which face; each
     extension's own exit face is skipped for that extension's samples (the groove opens there)."""
@@ -466,5 +457,5 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
 
 
 __all__ = ["DiePair", "Exit", "GrooveSamples", "HeightField", "PressFrame", "block_extent", "build_die_pair",
-           "groove_samples", "parting_side_depth_mm", "parting_surface", "press_frame", "rod_mesh", "thinnest_wall_mm", "undercut_mm",
+           "groove_samples", "parting_surface", "press_frame", "rod_mesh", "thinnest_wall_mm", "undercut_mm",
            "DEFAULT_BLOCK_MARGIN_MM", "DEFAULT_CLEARANCE_MM"]
