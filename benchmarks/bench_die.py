@@ -2,13 +2,18 @@
 
 Steps per rod: the compensated die curve (RMF profile, die curvature per point, frame
 integration, B-spline fit, release back), the die curve checks, the die pair (block, groove
-sweep and cut, parting surface, split), the die pair checks as `prebent run` does them
-(BRepCheck, BRepAlgoAPI_Check without its self-intersection test, volumes, mesh overlaps,
-undercut, wall) and the files (die JSON,
-die-curve STEP, two half STEPs, STL, GLB). Baseline in the same run: the die curve stage alone
-(``die_pair=False``, what the stage did before the pair).
+sweep and cut, parting surface, split, the halves' volumes with their shared parting faces
+integrated once), one mesh per half (groove at half the clearance), the die pair checks as
+`prebent run` does them (BRepCheck, BRepAlgoAPI_Check without its self-intersection test,
+groove volume, manifold3d Booleans of the meshes: halves overlap, rod against each half;
+undercut, wall) and the files (die JSON, die-curve STEP, two half STEPs, STL and GLB from the check
+meshes). Baseline in the same run: the die curve stage alone (``die_pair=False``, what the
+stage did before the pair).
 The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 mm) in
 Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OCCT start-up).
+One rod per call, in this process. Besides the wall time the run prints the process's CPU time
+per rod (``time.process_time``: all its threads; BRepAlgoAPI_Check runs on OCCT's threads):
+under load from other processes the wall time grows more than the CPU time.
 
     python benchmarks/bench_die.py [--rods N]
 """
@@ -44,20 +49,21 @@ def main() -> None:
         t0 = time.perf_counter()
         run_die_stage(rods[:1], config, diameter_mm=5.5, out_dir=Path(tmp) / "warm", epoch=0)
         warm = time.perf_counter() - t0
-        curve_only, times = [], []
+        curve_only, times, cpu_times = [], [], []
         for rod in rods:
             t = time.perf_counter()
             report = run_die_stage([rod], config, diameter_mm=5.5, out_dir=Path(tmp) / "curve", epoch=0, die_pair=False)[rod.name]
             curve_only.append(time.perf_counter() - t)
             assert report["passed"], report
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             report = run_die_stage([rod], config, diameter_mm=5.5, out_dir=Path(tmp), epoch=0)[rod.name]
             times.append(time.perf_counter() - t)
+            cpu_times.append(time.process_time() - cpu)
             assert report["passed"], [c for c in report["checks"] if not c["passed"]]
     print(f"first rod incl. imports and OCCT start-up: {warm:.2f} s")
     print(f"baseline, die curve only: median {np.median(curve_only):.2f} s per rod")
     print(f"die stage incl. the die pair per standard rod: median {np.median(times):.2f} s, max {max(times):.2f} s "
-          f"over {len(times)} rods (target <= {TARGET_S:g} s)")
+          f"over {len(times)} rods (target <= {TARGET_S:g} s); CPU time median {np.median(cpu_times):.2f} s per rod")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 
