@@ -198,6 +198,8 @@ def sweep_circle(
     *,
     mode: Literal["corrected_frenet", "frenet"] = "corrected_frenet",
     seam_direction: Sequence[float] | None = None,
+    max_degree: int | None = None,
+    max_segments: int | None = None,
 ) -> TopoDS_Shape:
     """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` (corrected-Frenet mode).
 
@@ -207,7 +209,10 @@ def sweep_circle(
     inflection of an S-shaped rod and the solid comes out several % short in volume, while
     ``BRepCheck_Analyzer`` still calls it valid (tests/test_cad.py). Raises ``SweepError``.
     ``seam_direction`` (3,), normal to ``tangent``: where the circle's start vertex (and so the
-    swept faces' seam) lies; default: OCCT's choice.
+    swept faces' seam) lies; default: OCCT's choice. ``max_degree`` / ``max_segments``: the
+    swept surface's largest degree and number of spans along the spine (``SetMaxDegree`` /
+    ``SetMaxSegments``; default OCCT's 11 and 30); the approximation keeps its 3D tolerance
+    (1e-4 mm) either way, a lower degree with more spans is cheaper to intersect, mesh and integrate.
     """
     t = np.asarray(tangent, dtype=float)
     if seam_direction is None:
@@ -218,6 +223,10 @@ def sweep_circle(
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
     pipe.SetMode(mode == "frenet")
+    if max_degree is not None:
+        pipe.SetMaxDegree(int(max_degree))
+    if max_segments is not None:
+        pipe.SetMaxSegments(int(max_segments))
     pipe.Add(profile, False, False)
     try:
         pipe.Build()
@@ -624,7 +633,8 @@ def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, 
     if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
         raise RuntimeError("STEP transfer failed")
     model = writer.ChangeWriter().Model()
-    _renumber_assembly_occurrences(model)
+    if root is not None:  # only an assembly's components make NEXT_ASSEMBLY_USAGE_OCCURRENCEs
+        _renumber_assembly_occurrences(model)
     hdr = APIHeaderSection_MakeHeader(model)
     if not hdr.IsDone():  # OCP 7.9: the model has no header yet
         hdr = APIHeaderSection_MakeHeader(0)

@@ -50,6 +50,11 @@ NEAR_WEIGHT = 100.0  # least-squares weight of the height samples near the groov
 SURFACE_OVERHANG_MM = 5.0  # the parting surface reaches this far past the block in x and y
 SAMPLE_STEP_MM = 0.5  # groove samples along the spine for the numeric checks
 SAMPLE_ANGLES = 64  # groove samples around the circle (offset half a step off the parting line)
+#: the groove sweep's surface: degree 5 with up to 200 spans along the spine instead of OCCT's
+#: degree 9-11 on 30 (same 1e-4 mm tolerance): the split, the meshes and the volumes evaluate it
+#: faster (about 0.2-0.3 s of a pair's 2.5 s)
+GROOVE_SWEEP_MAX_DEGREE = 5
+GROOVE_SWEEP_MAX_SEGMENTS = 200
 
 
 @dataclass(frozen=True)
@@ -434,7 +439,8 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     _, clamped = kernel_curves(curve)
     curve_edge = kernel.edge_from_curve(clamped)
     spine = kernel.wire_from_edges([kernel.line_edge(a, points[0]), curve_edge, kernel.line_edge(points[-1], b)])
-    groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve))
+    groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve),
+                                 max_degree=GROOVE_SWEEP_MAX_DEGREE, max_segments=GROOVE_SWEEP_MAX_SEGMENTS)
     box = kernel.box_solid(lo, hi)
     block = kernel.cut(box, groove)
     reach = float(np.linalg.norm(hi - lo)) + 2 * SURFACE_OVERHANG_MM  # the polyline must pass the surface's edges
