@@ -13,9 +13,12 @@ The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 
 Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OCCT start-up).
 One rod per call, in this process. Besides the wall time the run prints the process's CPU time
 per rod (``time.process_time``: all its threads; BRepAlgoAPI_Check runs on OCCT's threads):
-under load from other processes the wall time grows more than the CPU time.
+under load from other processes the wall time grows more than the CPU time. Then, with
+``--jobs N`` (default 2; 1 skips it), all rods in one call shared by N joblib worker processes
+(``run_die_stage(jobs=N)``, as ``prebent run -j N`` does): wall time per rod, the workers'
+start-up (imports, OCCT) included.
 
-    python benchmarks/bench_die.py [--rods N]
+    python benchmarks/bench_die.py [--rods N] [--jobs N]
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ TARGET_S = 2.0
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rods", type=int, default=4)
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes for the parallel run (1: skip it)")
     args = parser.parse_args()
 
     from prebent_cad.die.springback import PRESETS
@@ -60,10 +64,19 @@ def main() -> None:
             times.append(time.perf_counter() - t)
             cpu_times.append(time.process_time() - cpu)
             assert report["passed"], [c for c in report["checks"] if not c["passed"]]
+        parallel = None
+        if args.jobs > 1:
+            t = time.perf_counter()
+            reports = run_die_stage(rods, config, diameter_mm=5.5, out_dir=Path(tmp) / "parallel", epoch=0, jobs=args.jobs)
+            parallel = (time.perf_counter() - t) / len(rods)
+            assert all(r["passed"] for r in reports.values())
     print(f"first rod incl. imports and OCCT start-up: {warm:.2f} s")
     print(f"baseline, die curve only: median {np.median(curve_only):.2f} s per rod")
     print(f"die stage incl. the die pair per standard rod: median {np.median(times):.2f} s, max {max(times):.2f} s "
           f"over {len(times)} rods (target <= {TARGET_S:g} s); CPU time median {np.median(cpu_times):.2f} s per rod")
+    if parallel is not None:
+        print(f"parallel: {len(rods)} rods in one call over {args.jobs} worker processes (start-up included): "
+              f"{parallel:.2f} s wall per rod (target <= {TARGET_S:g} s)")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 

@@ -114,53 +114,69 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
 
 def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: float, out_dir: Path,
                   step_schema: str = "AP242", epoch: int | None = None, progress: Any = None,
-                  die_pair: bool = True) -> dict[str, dict]:
+                  die_pair: bool = True, jobs: int | None = None) -> dict[str, dict]:
     """Design, check and write the die curve and die pair of every standard rod into ``out_dir``.
 
     config : ``study.DieConfig``. Returns {standard rod name: die check report dict} (the die
-    curve's checks followed by the die pair's). ``die_pair=False``: the die curves only (their
-    files and checks; for tests of the curve stage, the pair takes most of the time).
+    curve's checks followed by the die pair's), in the order of ``curves``. ``die_pair=False``:
+    the die curves only (their files and checks; for tests of the curve stage, the pair takes
+    most of the time). ``jobs``: joblib worker processes sharing the rods (None or 1: this
+    process; -1: all cores); a rod's files and checks are its own, the same either way.
     """
-    from ..cad.checks import CheckReport, check_die_curve
-    from ..cad.export import write_curve_step
+    args = dict(config=config, diameter_mm=diameter_mm, out_dir=out_dir, step_schema=step_schema, epoch=epoch, die_pair=die_pair)
+    if jobs in (None, 1) or len(curves) < 2:
+        reports = (die_rod(curve, **args) for curve in curves)
+    else:
+        from joblib import Parallel, delayed
 
+        reports = Parallel(n_jobs=jobs, return_as="generator")(delayed(die_rod)(curve, **args) for curve in curves)
     results: dict[str, dict] = {}
-    for curve in curves:
-        # the die follows the standard curve as published in standard_rods/<name>.json (6 decimals)
-        curve = StandardCurve(curve.degree, np.array([_f(k) for k in curve.knots]),
-                              np.array([[_f(v) for v in p] for p in curve.control_points]),
-                              (_f(curve.domain[0]), _f(curve.domain[1])), curve.name)
-        die = compensate(curve, config.material, 0.5 * diameter_mm, name=curve.name + DIE_SUFFIX)
-        press = best_fit_normal(die.die.points) if config.press_direction == "auto" else np.asarray(config.press_direction, float)
-        press = press / np.linalg.norm(press)
-        press = np.array([_f(v) for v in press])  # as published in the die JSON
-        curve_report = check_die_curve(die.curve.name, die, press, min_draft_deg=config.min_draft_deg)
-        # the pair is built on the die curve as published (rounded), as `prebent check` rebuilds it
-        data = die_json(die, curve.name, press, {}, config.min_draft_deg)
-        rounded = StandardCurve(die.curve.degree, np.asarray(data["knots"]), np.asarray(data["control_points"]),
-                                tuple(data["domain"]), die.curve.name)
-        published = DieCurve(rounded, die.material, die.radius_mm, die.standard, die.die, die.released,
-                             die.straight_intervals_mm, die.fit_max_mm, die.release_max_mm)
-        pair_checks, pair = ((), None) if not die_pair else _pair_report(curve.name, published, press, config, diameter_mm,
-                                                                        out_dir, step_schema, epoch)
-        report = CheckReport(die.curve.name, tuple(curve_report.checks) + tuple(pair_checks),
-                             curve_report.min_bend_radius_mm, curve_report.min_bend_position_mm, None)
-        checks = report.to_dict()
-        data["checks"] = checks
-        data["clearance_mm"] = config.clearance_mm
-        data["block_margin_mm"] = config.block_margin_mm
-        if pair is not None and len(pair.halves) == 2:
-            data["die_pair"] = pair_json(pair, config)
-        path = out_dir / "standard_rods" / f"{die.curve.name}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        write_curve_step(rounded, out_dir / "dies" / f"{die.curve.name}.step", die.curve.name + "_curve",
-                         description=f"springback-compensated die curve of standard rod {curve.name}, {config.material.name}, rod {diameter_mm:g} mm",
-                         step_schema=step_schema, epoch=epoch)
+    for curve, checks in zip(curves, reports):
         results[curve.name] = checks
         if progress is not None:
             progress(1)
     return results
+
+
+def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: Path, step_schema: str,
+            epoch: int | None, die_pair: bool) -> dict:
+    """The die stage of one standard rod (``run_die_stage``): its die curve, die pair, checks and
+    files. Returns the die check report dict."""
+    from ..cad.checks import CheckReport, check_die_curve
+    from ..cad.export import write_curve_step
+
+    # the die follows the standard curve as published in standard_rods/<name>.json (6 decimals)
+    curve = StandardCurve(curve.degree, np.array([_f(k) for k in curve.knots]),
+                          np.array([[_f(v) for v in p] for p in curve.control_points]),
+                          (_f(curve.domain[0]), _f(curve.domain[1])), curve.name)
+    die = compensate(curve, config.material, 0.5 * diameter_mm, name=curve.name + DIE_SUFFIX)
+    press = best_fit_normal(die.die.points) if config.press_direction == "auto" else np.asarray(config.press_direction, float)
+    press = press / np.linalg.norm(press)
+    press = np.array([_f(v) for v in press])  # as published in the die JSON
+    curve_report = check_die_curve(die.curve.name, die, press, min_draft_deg=config.min_draft_deg)
+    # the pair is built on the die curve as published (rounded), as `prebent check` rebuilds it
+    data = die_json(die, curve.name, press, {}, config.min_draft_deg)
+    rounded = StandardCurve(die.curve.degree, np.asarray(data["knots"]), np.asarray(data["control_points"]),
+                            tuple(data["domain"]), die.curve.name)
+    published = DieCurve(rounded, die.material, die.radius_mm, die.standard, die.die, die.released,
+                         die.straight_intervals_mm, die.fit_max_mm, die.release_max_mm)
+    pair_checks, pair = ((), None) if not die_pair else _pair_report(curve.name, published, press, config, diameter_mm,
+                                                                    out_dir, step_schema, epoch)
+    report = CheckReport(die.curve.name, tuple(curve_report.checks) + tuple(pair_checks),
+                         curve_report.min_bend_radius_mm, curve_report.min_bend_position_mm, None)
+    checks = report.to_dict()
+    data["checks"] = checks
+    data["clearance_mm"] = config.clearance_mm
+    data["block_margin_mm"] = config.block_margin_mm
+    if pair is not None and len(pair.halves) == 2:
+        data["die_pair"] = pair_json(pair, config)
+    path = out_dir / "standard_rods" / f"{die.curve.name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    write_curve_step(rounded, out_dir / "dies" / f"{die.curve.name}.step", die.curve.name + "_curve",
+                     description=f"springback-compensated die curve of standard rod {curve.name}, {config.material.name}, rod {diameter_mm:g} mm",
+                     step_schema=step_schema, epoch=epoch)
+    return checks
 
 
 def check_die_file(path: Path) -> Any:
