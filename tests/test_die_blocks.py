@@ -135,6 +135,39 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
         assert groove_depth_mm(mesh) <= 0.5 * clearance + 1e-3 < 0.9 * clearance < groove_depth_mm(file_mesh)
 
 
+def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
+    """die_check_meshes lets BRepMesh use OCCT's threads: the same triangles as one face at a time."""
+    from prebent_cad.cad import checks, kernel
+
+    pair, meshes = short_pair
+    faces = [kernel.subshapes(h, "face") for h in pair.halves]
+    groove = [f for k in (0, 1) for f in faces[k] if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
+    fine = (checks.die_mesh_deflection_mm(pair), checks.MESH_ANGULAR_DEFLECTION_RAD)
+    serial = kernel.tessellate_graded(pair.halves, groove, fine, checks.DIE_FILE_MESH_DEFLECTION, parallel=False)
+    for (v, t), (vs, ts) in zip(meshes, serial):
+        assert np.array_equal(v, vs) and np.array_equal(t, ts)
+
+
+def test_split_on_threads_is_the_serial_split(short_pair, tmp_path):
+    """build_die_pair splits on OCCT's threads: the same halves, to the byte of their STEP files."""
+    from prebent_cad.cad import kernel
+
+    pair, _ = short_pair
+    block = kernel.cut(kernel.box_solid(pair.lo_mm, pair.hi_mm), pair.groove)
+    surface = pair.surface
+    face = kernel.height_field_face(surface.poles_mm(), surface.knots_x, surface.knots_y, surface.degree)
+    header = kernel.StepHeader("T", "2026-01-01T00:00:00", "a", "o", "s", "z", "d")
+    files = []
+    for parallel in (False, True):
+        halves = kernel.split_solids(block, face, parallel=parallel)
+        assert len(halves) == 2
+        for k, half in enumerate(halves):
+            path = tmp_path / f"{parallel}-{k}.step"
+            kernel.write_step(path, [kernel.StepPart("T", half)], header)
+            files.append(path.read_bytes())
+    assert files[:2] == files[2:]
+
+
 def test_rod_mesh_is_a_closed_tube_on_the_rod():
     from prebent_cad.cad.checks import _manifold
 

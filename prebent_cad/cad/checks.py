@@ -721,7 +721,7 @@ def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
     groove = [f for k in (0, 1) for f in faces[k]
               if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
     fine = (die_mesh_deflection_mm(pair), MESH_ANGULAR_DEFLECTION_RAD)
-    meshes = tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION))
+    meshes = tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION, parallel=True))
     solids = [_manifold(*m) for m in meshes]
     if all(s is not None for s in solids):
         return meshes, solids

@@ -28,7 +28,7 @@ import numpy as np
 
 import OCP
 from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
-from OCP.BRep import BRep_Tool
+from OCP.BRep import BRep_Builder, BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Check, BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Splitter
 from OCP.BRepBuilderAPI import (
@@ -60,7 +60,7 @@ from OCP.TDocStd import TDocStd_Document
 from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Shape
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 from OCP.XCAFApp import XCAFApp_Application
 from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 from OCP.XSControl import XSControl_WorkSession
@@ -408,11 +408,13 @@ def common(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
     return op.Shape()
 
 
-def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape) -> list[TopoDS_Shape]:
-    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order."""
+def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape, *, parallel: bool = False) -> list[TopoDS_Shape]:
+    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order.
+    ``parallel``: the intersections on OCCT's threads (``SetRunParallel``; the same result)."""
     op = BRepAlgoAPI_Splitter()
     op.SetArguments(_shape_list([shape]))
     op.SetTools(_shape_list([tool]))
+    op.SetRunParallel(bool(parallel))
     op.Build()
     if not op.IsDone():
         raise RuntimeError("Boolean split failed")
@@ -505,20 +507,29 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
 
 
 def tessellate_graded(shapes: Sequence[TopoDS_Shape], fine_faces: Sequence[TopoDS_Shape], fine: tuple[float, float],
-                      coarse: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+                      coarse: tuple[float, float], *, parallel: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
     """Triangulate ``shapes`` with (linear mm, angular rad) deflection ``fine`` on ``fine_faces``
     and ``coarse`` on every other face: one mesh (vertices, triangles) per shape, as :func:`tessellate`.
 
     The fine faces are meshed first; BRepMesh then keeps their triangulations and their edges'
     discretisation when it meshes the rest, so the meshes stay watertight. A face shared by two of
     the shapes is meshed once (the same triangles in both). Deterministic for one input.
+    ``parallel``: BRepMesh meshes the faces of each pass on OCCT's threads (the fine faces in one
+    pass, as a compound); the same triangles as without.
     """
     for shape in shapes:
         BRepTools.Clean_s(shape)
-    for face in fine_faces:
-        BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
+    if parallel:
+        builder, fine_compound = BRep_Builder(), TopoDS_Compound()
+        builder.MakeCompound(fine_compound)
+        for face in fine_faces:
+            builder.Add(fine_compound, face)
+        BRepMesh_IncrementalMesh(fine_compound, float(fine[0]), False, float(fine[1]), True)
+    else:
+        for face in fine_faces:
+            BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
     for shape in shapes:
-        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), False)
+        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), bool(parallel))
     meshes = [_triangulation_arrays(shape) for shape in shapes]
     for shape in shapes:
         BRepTools.Clean_s(shape)
