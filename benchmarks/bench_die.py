@@ -12,7 +12,7 @@ stage did before the pair).
 The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 mm) in
 Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OCCT start-up).
 One rod per call, in this process. Besides the wall time the run prints the process's CPU time
-per rod (``time.process_time``: all its threads; the split, BRepMesh and BRepAlgoAPI_Check run on OCCT's threads):
+per rod (``time.process_time``: all its threads; BRepMesh and BRepAlgoAPI_Check run on OCCT's threads):
 under load from other processes the wall time grows more than the CPU time. Then, with
 ``--jobs N`` (default 2; 1 skips it), all rods in one call shared by N joblib worker processes
 (``run_die_stage(jobs=N)``, as ``prebent run -j N`` does): wall time per rod, the workers'

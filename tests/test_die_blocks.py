@@ -148,26 +148,6 @@ def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
         assert np.array_equal(v, vs) and np.array_equal(t, ts)
 
 
-def test_split_on_threads_is_the_serial_split(short_pair, tmp_path):
-    """build_die_pair splits on OCCT's threads: the same halves, to the byte of their STEP files."""
-    from prebent_cad.cad import kernel
-
-    pair, _ = short_pair
-    block = kernel.cut(kernel.box_solid(pair.lo_mm, pair.hi_mm), pair.groove)
-    surface = pair.surface
-    face = kernel.height_field_face(surface.poles_mm(), surface.knots_x, surface.knots_y, surface.degree)
-    header = kernel.StepHeader("T", "2026-01-01T00:00:00", "a", "o", "s", "z", "d")
-    files = []
-    for parallel in (False, True):
-        halves = kernel.split_solids(block, face, parallel=parallel)
-        assert len(halves) == 2
-        for k, half in enumerate(halves):
-            path = tmp_path / f"{parallel}-{k}.step"
-            kernel.write_step(path, [kernel.StepPart("T", half)], header)
-            files.append(path.read_bytes())
-    assert files[:2] == files[2:]
-
-
 def test_rod_mesh_is_a_closed_tube_on_the_rod():
     from prebent_cad.cad.checks import _manifold
 

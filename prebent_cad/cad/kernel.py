@@ -408,13 +408,11 @@ def common(shape: TopoDS_Shape, tool: TopoDS_Shape) -> TopoDS_Shape:
     return op.Shape()
 
 
-def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape, *, parallel: bool = False) -> list[TopoDS_Shape]:
-    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order.
-    ``parallel``: the intersections on OCCT's threads (``SetRunParallel``; the same result)."""
+def split_solids(shape: TopoDS_Shape, tool: TopoDS_Shape) -> list[TopoDS_Shape]:
+    """The solids of ``shape`` split by ``tool`` (a face; BRepAlgoAPI_Splitter), in result order."""
     op = BRepAlgoAPI_Splitter()
     op.SetArguments(_shape_list([shape]))
     op.SetTools(_shape_list([tool]))
-    op.SetRunParallel(bool(parallel))
     op.Build()
     if not op.IsDone():
         raise RuntimeError("Boolean split failed")

@@ -448,7 +448,7 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     centre = np.concatenate([points[0] - ext[::-1, None] * t0, points, points[-1] + ext[:, None] * t1])
     surface = parting_surface(centre, lo, hi, radius, plan_bend_radius_mm(curve))
     face = kernel.height_field_face(surface.poles_mm(), surface.knots_x, surface.knots_y, surface.degree)
-    solids = kernel.split_solids(block, face, parallel=True)
+    solids = kernel.split_solids(block, face)
     # the halves share their parting faces: integrated once (kernel.volume_centres)
     props = kernel.volume_centres(solids, 0.5 * (lo + hi))
     above = [float(c[2] - surface(c[:1], c[1:2])[0]) for _, c in props]
