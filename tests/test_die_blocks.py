@@ -107,7 +107,10 @@ def short_pair():
 
 def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
     """The graded meshes close (manifold3d takes them), the halves' shared parting faces carry the
-    same triangles (no common volume), and the groove is meshed finer than in the file mesh."""
+    same triangles (no common volume), and the groove's facets reach at most half the clearance
+    into the groove (the mesh at the files' deflection alone: twice that, the whole clearance)."""
+    from scipy.spatial import cKDTree
+
     from prebent_cad.cad import checks, kernel
 
     pair, meshes = short_pair
@@ -115,7 +118,34 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
     assert all(s is not None for s in solids)
     assert abs((solids[0] ^ solids[1]).volume()) < 1e-6
     coarse = [kernel.tessellate(h, *checks.DIE_FILE_MESH_DEFLECTION) for h in pair.halves]
-    assert all(len(m[1]) > 2 * len(c[1]) for m, c in zip(meshes, coarse))
+    assert all(len(m[1]) > len(c[1]) for m, c in zip(meshes, coarse))
+    tree = cKDTree(pair.curve(np.linspace(*pair.curve.domain, 40001)))
+
+    def groove_depth_mm(mesh):
+        """Deepest facet point (centroids, edge midpoints) inside the groove along the die curve."""
+        vertices, triangles = mesh
+        on_groove = (np.abs(tree.query(vertices)[0][triangles] - pair.groove_radius_mm) < 1e-3).all(axis=1)
+        tri = vertices[triangles[on_groove]]
+        points = np.concatenate([tri.mean(axis=1), (0.5 * (tri + np.roll(tri, 1, axis=1))).reshape(-1, 3)])
+        return pair.groove_radius_mm - tree.query(points)[0].min()
+
+    clearance = pair.groove_radius_mm - pair.rod_radius_mm
+    assert checks.die_mesh_deflection_mm(pair) == pytest.approx(0.5 * clearance)
+    for mesh, file_mesh in zip(meshes, coarse):
+        assert groove_depth_mm(mesh) <= 0.5 * clearance + 1e-3 < 0.9 * clearance < groove_depth_mm(file_mesh)
+
+
+def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
+    """die_check_meshes lets BRepMesh use OCCT's threads: the same triangles as one face at a time."""
+    from prebent_cad.cad import checks, kernel
+
+    pair, meshes = short_pair
+    faces = [kernel.subshapes(h, "face") for h in pair.halves]
+    groove = [f for k in (0, 1) for f in faces[k] if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
+    fine = (checks.die_mesh_deflection_mm(pair), checks.MESH_ANGULAR_DEFLECTION_RAD)
+    serial = kernel.tessellate_graded(pair.halves, groove, fine, checks.DIE_FILE_MESH_DEFLECTION, parallel=False)
+    for (v, t), (vs, ts) in zip(meshes, serial):
+        assert np.array_equal(v, vs) and np.array_equal(t, ts)
 
 
 def test_rod_mesh_is_a_closed_tube_on_the_rod():
@@ -134,6 +164,27 @@ def test_rod_mesh_is_a_closed_tube_on_the_rod():
 
     dist, _ = cKDTree(curve(ts)).query(vertices[:-2])
     assert np.abs(dist - 2.75).max() < 2e-3
+
+
+def test_rod_mesh_facets_stay_near_the_tube_on_a_tight_bend():
+    """On a 12 mm bend the rings come closer than the 1 mm step: the facets (centroids, edge
+    midpoints) lie inside the tube by at most twice a ring's chord deflection."""
+    from scipy.spatial import cKDTree
+
+    s = np.linspace(0.0, 0.75 * math.pi * 12.0, 200)
+    pts = np.stack([12.0 * np.sin(s / 12.0), 12.0 * (1 - np.cos(s / 12.0)), 0.1 * s], axis=1)
+    from scipy.interpolate import make_interp_spline
+
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = make_interp_spline(arc, pts, k=3)
+    curve = StandardCurve(3, spline.t, spline.c, (0.0, float(arc[-1])), "B")
+    vertices, triangles = blocks.rod_mesh(curve, 2.75)
+    assert len(vertices) > 64 * curve.length_mm() / blocks.ROD_MESH_MAX_STEP_MM * 1.5  # rings closer than 1 mm
+    tri = vertices[triangles[:-128]]  # the tube, without the caps' fans
+    points = np.concatenate([tri.mean(axis=1), (0.5 * (tri + np.roll(tri, 1, axis=1))).reshape(-1, 3)])
+    dist, _ = cKDTree(curve(np.linspace(*curve.domain, 40001))).query(points)
+    sag = 2.75 * (1 - math.cos(math.pi / blocks.ROD_MESH_SIDES))
+    assert 2.75 - dist.max() < 1e-3 and 2.75 - dist.min() <= 2 * sag + 2e-4
 
 
 def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pair):
@@ -168,3 +219,20 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     box_mesh = kernel.tessellate(box, *DIE_FILE_MESH_DEFLECTION)
     report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
     assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
+
+
+def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):
+    """kernel.volume_centres integrates the parting faces the halves share once (negated for the
+    half that holds them reversed): the same volumes and centres as each half on its own."""
+    from prebent_cad.cad import kernel
+
+    pair, _ = short_pair
+    alone = [kernel.volume_centre(h) for h in pair.halves]
+    for v, (v_alone, _) in zip(pair.volumes_mm3, alone):
+        assert v == pytest.approx(v_alone, rel=1e-9)
+    together = kernel.volume_centres(pair.halves, 0.5 * (pair.lo_mm + pair.hi_mm))
+    for (v, c), (v_alone, c_alone) in zip(together, alone):
+        assert v == pytest.approx(v_alone, rel=1e-9) and np.abs(c - c_alone).max() < 1e-6
+    # one shape twice: its faces are met again with the same orientation
+    (v1, _), (v2, _) = kernel.volume_centres([pair.halves[0]] * 2, (0.0, 0.0, 0.0))
+    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-9)

@@ -28,7 +28,7 @@ import numpy as np
 
 import OCP
 from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
-from OCP.BRep import BRep_Tool
+from OCP.BRep import BRep_Builder, BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Surface
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Check, BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Splitter
 from OCP.BRepBuilderAPI import (
@@ -37,7 +37,7 @@ from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
-from OCP.BRepGProp import BRepGProp
+from OCP.BRepGProp import BRepGProp, BRepGProp_Domain, BRepGProp_Face, BRepGProp_Vinert
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
 from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
@@ -60,7 +60,7 @@ from OCP.TDocStd import TDocStd_Document
 from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Shape
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 from OCP.XCAFApp import XCAFApp_Application
 from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 from OCP.XSControl import XSControl_WorkSession
@@ -198,6 +198,8 @@ def sweep_circle(
     *,
     mode: Literal["corrected_frenet", "frenet"] = "corrected_frenet",
     seam_direction: Sequence[float] | None = None,
+    max_degree: int | None = None,
+    max_segments: int | None = None,
 ) -> TopoDS_Shape:
     """Solid swept by a circle of ``radius_mm`` along ``spine_wire`` (corrected-Frenet mode).
 
@@ -207,7 +209,10 @@ def sweep_circle(
     inflection of an S-shaped rod and the solid comes out several % short in volume, while
     ``BRepCheck_Analyzer`` still calls it valid (tests/test_cad.py). Raises ``SweepError``.
     ``seam_direction`` (3,), normal to ``tangent``: where the circle's start vertex (and so the
-    swept faces' seam) lies; default: OCCT's choice.
+    swept faces' seam) lies; default: OCCT's choice. ``max_degree`` / ``max_segments``: the
+    swept surface's largest degree and number of spans along the spine (``SetMaxDegree`` /
+    ``SetMaxSegments``; default OCCT's 11 and 30); the approximation keeps its 3D tolerance
+    (1e-4 mm) either way, a lower degree with more spans is cheaper to intersect, mesh and integrate.
     """
     t = np.asarray(tangent, dtype=float)
     if seam_direction is None:
@@ -218,6 +223,10 @@ def sweep_circle(
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
     pipe.SetMode(mode == "frenet")
+    if max_degree is not None:
+        pipe.SetMaxDegree(int(max_degree))
+    if max_segments is not None:
+        pipe.SetMaxSegments(int(max_segments))
     pipe.Add(profile, False, False)
     try:
         pipe.Build()
@@ -423,6 +432,46 @@ def volume_centre(shape: TopoDS_Shape, epsilon: float = 1e-7) -> tuple[float, np
     return float(props.Mass()), np.array([c.X(), c.Y(), c.Z()])
 
 
+def volume_centres(shapes: Sequence[TopoDS_Shape], reference_mm: Sequence[float], epsilon: float = 1e-7
+                   ) -> list[tuple[float, np.ndarray]]:
+    """(volume mm^3, centre of mass (3,) mm) of each closed shape, by the adaptive rule of
+    :func:`volume_centre`, integrating a face shared by two of the shapes once.
+
+    Each face contributes the signed volume of the cone from ``reference_mm`` (3,) over it
+    (divergence theorem; one reference point for every face and shape). A face shared by two
+    shapes (the same face, ``IsSame``, as the halves of a split share their parting faces)
+    is integrated once: its contribution to a shape holding it with the opposite orientation
+    is the negative (same centre). Same figures as :func:`volume_centre` per shape to its
+    ``epsilon``; on a split die the parting faces, most of the integration time, are done once.
+    """
+    origin = gp_Pnt(*map(float, reference_mm))
+    done: list[tuple[TopoDS_Shape, float, np.ndarray]] = []  # face, volume, volume * centre
+    out = []
+    for shape in shapes:
+        volume, moment = 0.0, np.zeros(3)
+        for f in subshapes(shape, "face"):
+            hit = next(((g, v, m) for g, v, m in done if g.IsSame(f)), None)
+            if hit is not None:
+                sign = 1.0 if hit[0].Orientation() == f.Orientation() else -1.0
+                volume, moment = volume + sign * hit[1], moment + sign * hit[2]
+                continue
+            face = TopoDS.Face(f)
+            props = BRepGProp_Vinert()
+            props.SetLocation(origin)
+            surface = BRepGProp_Face(face)
+            if surface.NaturalRestriction():
+                props.Perform(surface, origin, float(epsilon))
+            else:
+                props.Perform(surface, BRepGProp_Domain(face), origin, float(epsilon))
+            c = props.CentreOfMass()
+            v = float(props.Mass())
+            m = v * np.array([c.X(), c.Y(), c.Z()])
+            done.append((f, v, m))
+            volume, moment = volume + v, moment + m
+        out.append((volume, moment / volume if volume else np.full(3, np.nan)))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Tessellation
 # --------------------------------------------------------------------------------------------
@@ -456,20 +505,29 @@ def tessellate(shape: TopoDS_Shape, linear_deflection_mm: float, angular_deflect
 
 
 def tessellate_graded(shapes: Sequence[TopoDS_Shape], fine_faces: Sequence[TopoDS_Shape], fine: tuple[float, float],
-                      coarse: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+                      coarse: tuple[float, float], *, parallel: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
     """Triangulate ``shapes`` with (linear mm, angular rad) deflection ``fine`` on ``fine_faces``
     and ``coarse`` on every other face: one mesh (vertices, triangles) per shape, as :func:`tessellate`.
 
     The fine faces are meshed first; BRepMesh then keeps their triangulations and their edges'
     discretisation when it meshes the rest, so the meshes stay watertight. A face shared by two of
     the shapes is meshed once (the same triangles in both). Deterministic for one input.
+    ``parallel``: BRepMesh meshes the faces of each pass on OCCT's threads (the fine faces in one
+    pass, as a compound); the same triangles as without.
     """
     for shape in shapes:
         BRepTools.Clean_s(shape)
-    for face in fine_faces:
-        BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
+    if parallel:
+        builder, fine_compound = BRep_Builder(), TopoDS_Compound()
+        builder.MakeCompound(fine_compound)
+        for face in fine_faces:
+            builder.Add(fine_compound, face)
+        BRepMesh_IncrementalMesh(fine_compound, float(fine[0]), False, float(fine[1]), True)
+    else:
+        for face in fine_faces:
+            BRepMesh_IncrementalMesh(face, float(fine[0]), False, float(fine[1]), False)
     for shape in shapes:
-        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), False)
+        BRepMesh_IncrementalMesh(shape, float(coarse[0]), False, float(coarse[1]), bool(parallel))
     meshes = [_triangulation_arrays(shape) for shape in shapes]
     for shape in shapes:
         BRepTools.Clean_s(shape)
@@ -584,7 +642,8 @@ def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, 
     if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
         raise RuntimeError("STEP transfer failed")
     model = writer.ChangeWriter().Model()
-    _renumber_assembly_occurrences(model)
+    if root is not None:  # only an assembly's components make NEXT_ASSEMBLY_USAGE_OCCURRENCEs
+        _renumber_assembly_occurrences(model)
     hdr = APIHeaderSection_MakeHeader(model)
     if not hdr.IsDone():  # OCP 7.9: the model has no header yet
         hdr = APIHeaderSection_MakeHeader(0)
