@@ -8,12 +8,20 @@ time, the run's stage timings (its "timings:" line), the counts, and the peak me
 largest resident set of any one process of the run (the run itself or a worker it waited for;
 getrusage of a wrapper's children), not the sum over processes.
 
-Before the timed runs, one untimed run of the demo warms numba's cache (the targets are for a
-warm cache; the cold first run is bench_dissimilarity.py's figure).
+Cold against warm: the demo run once with an empty numba cache (NUMBA_CACHE_DIR a new temporary
+folder: what a fresh install pays, every kernel compiled) and once more with that cache filled;
+both wall times and their difference are printed. The run checks that NUMBA_CACHE_DIR took all
+of numba's cache files (none written beside the package's sources, where an installed wheel
+would write them into site-packages). ``--baseline PATH`` measures another checkout (e.g. the
+commit before a change, from ``git archive``) the same way in the same run, before this one.
 
-Targets (issue 9): demo <= 15 s, 200 rods <= 60 s, on 2 cores.
+Before the other timed runs, one untimed run of the demo warms numba's default cache (the
+targets are for a warm cache).
 
-    python benchmarks/bench_run.py [--rods 200] [--skip-large]
+Targets (issue 9): demo <= 15 s, 200 rods <= 60 s, on 2 cores; a cold demo run within 10 s of a
+warm one.
+
+    python benchmarks/bench_run.py [--rods 200] [--skip-large] [--skip-cold] [--cold-only] [--baseline PATH]
 """
 
 from __future__ import annotations
@@ -33,9 +41,10 @@ ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "fixtures" / "demo-csv"
 
 
-def run(study: Path, out: Path, jobs: str) -> tuple[float, float, dict, str]:
+def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
+        env: dict[str, str] | None = None) -> tuple[float, float, dict, str]:
     """(wall s, peak resident MB of the run's processes, summary.json, the run's timings line)
-    of one `prebent run`."""
+    of one `prebent run` of the package in ``root``, with these extra environment variables."""
     code = ("import resource, subprocess, sys; p = subprocess.run(sys.argv[1:]); "
             "s = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
             "c = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss; "
@@ -43,7 +52,7 @@ def run(study: Path, out: Path, jobs: str) -> tuple[float, float, dict, str]:
     cmd = [sys.executable, "-c", code, sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out),
            "--jobs", jobs]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "500"})
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(root), "COLUMNS": "500", **(env or {})})
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 1):
         raise SystemExit(f"prebent run {study} failed ({proc.returncode}):\n{proc.stderr}")
@@ -72,17 +81,62 @@ def line(name: str, wall: float, peak_mb: float, summary: dict, timings: str, ta
             f"\n    {timings}")
 
 
+def numba_files(root: Path) -> set[Path]:
+    """numba's cache files (index and data) under a folder."""
+    return {p for pattern in ("*.nbi", "*.nbc") for p in root.rglob(pattern)}
+
+
+def cold_and_warm(root: Path, jobs: str, tmp: Path) -> tuple[float, float, str, str]:
+    """Wall s of a demo run with an empty numba cache, then of one with that cache filled, and
+    their timings lines. Fails if a numba cache file appeared beside the package's sources."""
+    package = root / "prebent_cad"
+    before = numba_files(package)
+    cache = tmp / f"numba-cache-{len(list(tmp.iterdir()))}"
+    cache.mkdir()
+    env = {"NUMBA_CACHE_DIR": str(cache), "PYTHONDONTWRITEBYTECODE": "1"}
+    cold, _, cold_summary, cold_timings = run(DEMO, tmp / f"{cache.name}-cold", jobs, root, env)
+    filled = len(numba_files(cache))
+    warm, _, warm_summary, warm_timings = run(DEMO, tmp / f"{cache.name}-warm", jobs, root, env)
+    stray = numba_files(package) - before
+    if stray or not filled:
+        raise SystemExit(f"NUMBA_CACHE_DIR did not take numba's cache: {filled} files in it, "
+                         f"{len(stray)} new beside the sources (e.g. {sorted(stray)[:1]})")
+    if cold_summary["file_sha256"] != warm_summary["file_sha256"]:
+        raise SystemExit("the cold and the warm run wrote different files")
+    return cold, warm, cold_timings, warm_timings
+
+
+def cold_line(name: str, cold: float, warm: float, cold_timings: str, warm_timings: str) -> str:
+    difference = cold - warm
+    return (f"{name}: cold (empty numba cache) {cold:.1f} s, warm (that cache filled) {warm:.1f} s: "
+            f"difference {difference:.1f} s (target <= 10 s: {'met' if difference <= 10.0 else 'NOT met'})"
+            f"\n    cold {cold_timings}\n    warm {warm_timings}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rods", type=int, default=200, help="size of the generated study")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--jobs", default="2")
     ap.add_argument("--skip-large", action="store_true", help="only the demo")
+    ap.add_argument("--skip-cold", action="store_true", help="no cold-against-warm runs")
+    ap.add_argument("--cold-only", action="store_true", help="only the cold-against-warm runs")
+    ap.add_argument("--baseline", type=Path, help="a checkout (folder holding prebent_cad/) measured cold "
+                                                  "against warm too, first")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f}, --jobs {args.jobs}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        if not args.skip_cold:
+            if args.baseline:
+                print(cold_line(f"26-rod CSV demo, baseline {args.baseline}",
+                                *cold_and_warm(args.baseline.resolve(), args.jobs, tmp)), flush=True)
+                print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+            print(cold_line("26-rod CSV demo", *cold_and_warm(ROOT, args.jobs, tmp)), flush=True)
+            print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+            if args.cold_only:
+                return
         run(DEMO, tmp / "warm", args.jobs)  # numba's cache, imports on disk
         print(line("26-rod CSV demo", *run(DEMO, tmp / "demo", args.jobs), 15.0), flush=True)
         if not args.skip_large:
