@@ -97,7 +97,8 @@ def span_polynomials(knots, cp, degree):
                 for k in range(p, 0, -1):
                     poly[k] = poly[k - 1] - x[j] * poly[k]
                 poly[0] = d[j, c] - x[j] * poly[0]
-            coef[s, :, c] = poly
+            for k in range(p + 1):  # a loop: the slice assignment coef[s, :, c] = poly would compile
+                coef[s, k, c] = poly[k]  # numba's shape-mismatch message (2 s of string code, cold)
     return coef
 
 
