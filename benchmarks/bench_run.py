@@ -52,7 +52,8 @@ def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
     cmd = [sys.executable, "-c", code, sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out),
            "--jobs", jobs]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(root), "COLUMNS": "500", **(env or {})})
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=root,  # -m puts the working folder first
+                          env={**os.environ, "PYTHONPATH": str(root), "COLUMNS": "500", **(env or {})})
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 1):
         raise SystemExit(f"prebent run {study} failed ({proc.returncode}):\n{proc.stderr}")

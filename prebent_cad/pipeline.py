@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from ._warmup import compile_missing
 from .bspline import curve_json_fields
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
@@ -466,6 +467,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         rods = load_rods(study, progress, jobs)
         _check_fit_samples(study, rods)
         lap("centre lines")
+        if compile_missing():  # a cold cache (the first run after an install): on two cores
+            lap("compiling kernels")
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)
         on_disk = tmp / "dissimilarity.npy" if n > MEMMAP_RODS else None

@@ -1,0 +1,149 @@
+"""numba's kernels compiled ahead of a run, on two cores, when the cache does not hold them.
+
+The kernels (:mod:`prebent_cad._kernels`, :mod:`prebent_cad._fit_kernels`) are compiled with
+``cache=True``: the first run after an install (or after the sources change) compiles them
+(seconds each), later processes load them from numba's cache. Left to themselves they compile
+one after the other, on one core, when the run first calls them. :func:`compile_missing`
+instead compiles them before the dissimilarity matrix, split in two *disjoint* sets of
+compiled functions:
+
+* a background process (:func:`background`) compiles the alignment's inner loops: the
+  callees of :func:`~prebent_cad._kernels.align_batch` in BACKGROUND and everything they call;
+* meanwhile this process compiles the rest: the curve preparation and the fit's kernels
+  (FOREGROUND; the two shares take about as long);
+* then, once the background process has exited, ``align_batch`` itself, which loads the
+  background's functions from the cache instead of compiling them.
+
+Why disjoint, and why wait for the exit: numba's cache is a per-function index file and
+numbered data files, each replaced atomically, but a writer saves the index before the data,
+and two writers of one function can give two signatures the same data file. So no function
+is ever compiled by both processes, and this process reads what the background wrote only
+after it has exited (``tests/test_warmup.py`` checks that the two sets share no compiled
+function, and that ``align_batch`` then finds the background's functions in the cache).
+
+A warm run (every entry point's signature in the cache index) pays one small file read per
+entry point and starts no process. If the background process fails or runs past
+BACKGROUND_TIMEOUT_S, it is ended and this process compiles what is missing itself, as
+without this module: slower, never wrong.
+
+The signatures are those the run calls with (C-contiguous float64 arrays, int64 offsets,
+Python ints and floats): :func:`prebent_cad.registration.prepare_curve` and
+:func:`~prebent_cad.registration.align_prepared`, :func:`prebent_cad.bspline.project_to_curve`
+and the fit's normal equations. A call with other types compiles its own version, as before.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numba
+from numba import types
+
+from . import _fit_kernels, _kernels
+
+#: Seconds this process waits for the background compile (a few seconds on 2 cores) before it
+#: ends it and compiles the rest itself.
+BACKGROUND_TIMEOUT_S = 300.0
+
+_F1 = types.float64[::1]  # C-contiguous float64 (K,)
+_F2 = types.float64[:, ::1]  # C-contiguous float64 (K, 3)
+_I1 = types.int64[::1]
+_B1 = types.boolean[::1]
+_F, _I = types.float64, types.int64
+
+#: The signature of align_batch as registration.align_prepared calls it.
+ALIGN_BATCH = (_F2, _I, _F2, _I1, _F2, _I1)
+#: Compiled here while the background process compiles BACKGROUND: (module, function, signature).
+FOREGROUND = (
+    (_kernels, "prepare", (_F2, _F, _F, _F)),
+    (_fit_kernels, "foot_points", (_F1, _F2, _I, _F2, _F1, _B1, _F, _F, _I, _F)),
+    (_fit_kernels, "normal_equations", (_F1, _I, _I, _F1, _F2, _F2)),
+)
+#: What a warm run must find in the cache: every entry point the run calls.
+ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND
+
+
+def background_signatures() -> list[tuple[object, str, tuple]]:
+    """The background set, (module, function, signature) in compile order: the callees of
+    align_batch that are not in FOREGROUND (``lines`` is line_arrays' result, whose type
+    comes from its compiled signature)."""
+    _kernels.line_arrays.compile((_F2,))
+    lines = _kernels.line_arrays.overloads[(_F2,)].signature.return_type
+    return [
+        (_kernels, "line_arrays", (_F2,)),
+        (_kernels, "_fine_newton", (_F2, _F2, _I1, lines, _I, _F2, _F1)),
+        (_kernels, "_target_score", (_F2, _F2, _I1, lines, _I)),
+        (_kernels, "_coarse_newton", (_F2, _F2, _I1, lines, _F2)),
+        (_kernels, "_kabsch", (_F2, _F2, _F2)),
+    ]
+
+
+def is_cached(dispatcher, signature: tuple) -> bool:
+    """Whether numba's cache index holds this function compiled for this signature (and this
+    machine, numba and source); reads the function's index file only."""
+    cache = dispatcher._cache
+    key = cache._index_key(signature, dispatcher.targetctx.codegen())
+    return key in cache._cache_file._load_index()
+
+
+def missing_entry_points() -> list[str]:
+    """Names of the run's entry points not in numba's cache; empty where the cache cannot be
+    read this way (caching off, numba's internals changed): then nothing is compiled ahead."""
+    try:
+        return [name for module, name, sig in ENTRY_POINTS if not is_cached(getattr(module, name), sig)]
+    except (AttributeError, OSError, EOFError, ValueError, TypeError):
+        return []
+
+
+def background_command() -> list[str]:
+    """The background process: this interpreter, importing this module of this package's
+    folder without running the package's ``__init__`` (its imports, scipy's among them, would
+    cost the background process most of a second; this module needs numba only)."""
+    package = str(Path(__file__).resolve().parent)
+    code = ("import sys, types; package = types.ModuleType('prebent_cad'); "
+            f"package.__path__ = [{package!r}]; sys.modules['prebent_cad'] = package; "
+            "from prebent_cad._warmup import background; background()")
+    return [sys.executable, "-c", code]
+
+
+def background() -> None:
+    """The background process's work: compile BACKGROUND's functions, which writes them to
+    numba's cache."""
+    for module, name, sig in background_signatures():
+        getattr(module, name).compile(sig)
+
+
+def compile_missing() -> dict[str, float]:
+    """Compile the run's kernels missing from numba's cache, on two cores (see the module
+    docstring). Returns {} when nothing was missing, else the seconds spent here
+    (``"compile_s"``) and the background process's exit status (``"background_status"``:
+    0 done, anything else failed or ended; then this process compiled its share)."""
+    missing = missing_entry_points()
+    if not missing:
+        return {}
+    start = time.perf_counter()
+    env = dict(os.environ)
+    if numba.config.CACHE_DIR:
+        env["NUMBA_CACHE_DIR"] = numba.config.CACHE_DIR  # the cache this process uses
+    process = None
+    if "align_batch" in missing:
+        try:
+            process = subprocess.Popen(background_command(), env=env, stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        except OSError:
+            process = None
+    for module, name, sig in FOREGROUND:
+        getattr(module, name).compile(sig)
+    status = -1
+    if process is not None:
+        try:
+            status = process.wait(timeout=BACKGROUND_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    _kernels.align_batch.compile(ALIGN_BATCH)
+    return {"compile_s": time.perf_counter() - start, "background_status": float(status)}
