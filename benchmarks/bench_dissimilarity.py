@@ -111,7 +111,8 @@ def main() -> None:
             warm, warm_fit = first_call_s(cache)
         print(f"first call in a fresh process, cold (compiling, empty numba cache) / warm (cache filled): "
               f"dissimilarity {cold:.1f} s / {warm:.2f} s, the fit's foot points {cold_fit:.1f} s / {warm_fit:.2f} s; "
-              f"a cold run pays {cold + cold_fit - warm - warm_fit:.1f} s more (target: within 10 s)")
+              f"{cold + cold_fit - warm - warm_fit:.1f} s more when called one after the other (a cold "
+              f"`prebent run` compiles on two cores: its difference from a warm one is bench_run.py's figure)")
 
     if args.pairs:
         pair_figures(args.pairs)
