@@ -14,8 +14,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+#: Functions only other kernels call: no wrappers for calls from Python (they shorten the cold
+#: compile); calling one from Python raises TypeError.
+_inner = numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
-@numba.njit(cache=True)
+
+@_inner
 def _span(knots, degree, n_ctrl, t):
     """Index i in [degree, n_ctrl - 1] with knots[i] <= t < knots[i + 1] (the last span for
     t at or past its end, the first for t before it: the polynomial pieces extrapolate)."""
@@ -33,7 +37,7 @@ def _span(knots, degree, n_ctrl, t):
     return lo
 
 
-@numba.njit(cache=True)
+@_inner
 def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
     """The Cox-de Boor triangle of t's span into ndu (p+1, p+1) (left and right (p+1,) are
     scratch); returns the span. Column m of its upper triangle, ndu[j, m] for j = 0..m, holds
@@ -43,7 +47,7 @@ def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
     return span
 
 
-@numba.njit(cache=True)
+@_inner
 def _basis_at_span(knots, degree, span, t, ndu, left, right):
     """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu."""
     p = degree
@@ -102,7 +106,7 @@ def span_polynomials(knots, cp, degree):
     return coef
 
 
-@numba.njit(cache=True)
+@_inner
 def _piece(coef, s, u):
     """S, S' and S'' (nine floats: x, y, z of each) of span s's piece (:func:`span_polynomials`)
     at u = t - the span's first knot, by Horner's rule for a polynomial and its derivatives."""

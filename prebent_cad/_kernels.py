@@ -29,6 +29,9 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+#: The same for functions only other kernels call: no wrappers for calls from Python (a tenth
+#: of the cold compile, measured 2026-12-16); calling one from Python raises TypeError.
+_inner = numba.njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 #: The fine stage's Newton takes its last step when every component of the step is below
 #: OMEGA_TOLERANCE (rad), or when the decrease of the mean squared distance the step promises
@@ -60,7 +63,7 @@ def arc_lengths(points):
     return s
 
 
-@_jit
+@_inner
 def _at_arc_lengths(polyline, s_vertex, s):
     """Points (K, 3) at ascending arc lengths s (K,) along a polyline with vertex arc lengths
     s_vertex (linear interpolation, as np.interp: values beyond the ends are the end points)."""
@@ -96,7 +99,7 @@ def resample(polyline, step_mm):
     return _at_arc_lengths(polyline, s_vertex, s)
 
 
-@_jit
+@_inner
 def _dist2(v, j, x0, x1, x2):
     d0 = x0 - v[j, 0]
     d1 = x1 - v[j, 1]
@@ -104,7 +107,7 @@ def _dist2(v, j, x0, x1, x2):
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
-@_jit
+@_inner
 def _capsule_dist2(leaves, i, x0, x1, x2):
     """Squared distance from (x0, x1, x2) to the chord of capsule i (see :func:`line_arrays`)."""
     p0, p1, p2 = x0 - leaves[i, 0], x1 - leaves[i, 1], x2 - leaves[i, 2]
@@ -283,7 +286,7 @@ def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
     return best
 
 
-@_jit
+@_inner
 def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     """Closest point to (x0, x1, x2) on the segments of lo..hi beside the vertex j: returns
     its segment k, parameter u (the foot is v[k] + u seg[k]) and the squared distance."""
@@ -305,7 +308,7 @@ def _foot_at(v, seg, seg_inv2, lo, hi, x0, x1, x2, j):
     return best_k, best_u, best
 
 
-@_jit
+@_inner
 def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     """A closest point that is not always exact, from the vertex guess j: with ``jumps``,
     first jumps along the tangent (offset / step, at most 6 times); then a walk down to a
@@ -337,7 +340,7 @@ def _walk_foot(v, tangent, seg, seg_inv2, step, hi, x0, x1, x2, j, jumps):
     return (k if u < 0.5 else k + 1), k, u, d2
 
 
-@_jit
+@_inner
 def _rotated(rotation, points, i):
     """Point i of points (m, 3) mm rotated by rotation (3, 3) about the origin: three floats."""
     p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
@@ -346,7 +349,7 @@ def _rotated(rotation, points, i):
             rotation[2, 0] * p0 + rotation[2, 1] * p1 + rotation[2, 2] * p2)
 
 
-@_jit
+@_inner
 def _rotvec_matrix(w0, w1, w2, out):
     """Rotation matrix (3, 3) of the rotation vector (w0, w1, w2) rad (Rodrigues)."""
     theta2 = w0 * w0 + w1 * w1 + w2 * w2
@@ -368,7 +371,7 @@ def _rotvec_matrix(w0, w1, w2, out):
     out[2, 1] = b * w1 * w2 + a * w0
 
 
-@_jit
+@_inner
 def _rotate_step(rotation, omega, scratch):
     """rotation <- exp(omega) rotation (in place); scratch (3, 3)."""
     _rotvec_matrix(omega[0], omega[1], omega[2], scratch)
@@ -378,7 +381,7 @@ def _rotate_step(rotation, omega, scratch):
             rotation[a, b] = scratch[a, 0] * r0 + scratch[a, 1] * r1 + scratch[a, 2] * r2
 
 
-@_jit
+@_inner
 def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
     """Add one point's terms of Newton's step on the rotation to terms (9,): the Hessian
     a00 a11 a22 a01 a02 a12 and the right-hand side b0 b1 b2.
@@ -415,7 +418,7 @@ def _newton_terms(x0, x1, x2, v, seg, seg_dir, curvature, k, u, j, terms):
     terms[8] -= x0 * e1 - x1 * e0
 
 
-@_jit
+@_inner
 def _solve_step(terms, m, omega):
     """omega (3,) <- A^-1 b of the summed terms (9,) of m points (the symmetric 3 x 3 system by
     its adjugate); returns the decrease of the mean squared distance it promises, b . omega / 2."""
@@ -432,7 +435,7 @@ def _solve_step(terms, m, omega):
     return 0.5 * (b0 * omega[0] + b1 * omega[1] + b2 * omega[2])
 
 
-@_jit
+@_inner
 def _coarse_newton(points, rotation, guess, lines, scratch):
     """_COARSE_ITERATIONS Newton steps of the coarse points (m, 3) on the rotation (3, 3, in
     place), closest points by :func:`_walk_foot` from the guesses (m,), updated in place."""
@@ -454,7 +457,7 @@ def _coarse_newton(points, rotation, guess, lines, scratch):
             break
 
 
-@_jit
+@_inner
 def _target_score(points, rotation, guess, lines, origin):
     """Mean squared distance of the rotated points (m, 3) to the target alone (the line from
     vertex ``origin`` on), exact closest points seeded by ``guess`` (m,)."""
@@ -469,7 +472,7 @@ def _target_score(points, rotation, guess, lines, origin):
     return total / points.shape[0]
 
 
-@_jit
+@_inner
 def _fine_newton(points, rotation, guess, lines, origin, state, result):
     """Newton's method on the rotation (3, 3, in place) of the fine points (m, 3) against the
     mirrored line, then D against the target alone (the line from vertex ``origin`` on).
@@ -531,7 +534,7 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result):
     return passes
 
 
-@_jit
+@_inner
 def _kabsch(src, dst, out):
     """out (3, 3) <- the rotation minimising sum |R src_i - dst_i|^2 (no centring: about the origin).
 
@@ -709,7 +712,7 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
     return rotations, rms, largest, iterations
 
 
-@_jit
+@_inner
 def _from_start(curve):
     """The curve (N, 3) mm moved so that its start point is the origin."""
     rel = np.empty((curve.shape[0], 3))
@@ -719,7 +722,7 @@ def _from_start(curve):
     return rel
 
 
-@_jit
+@_inner
 def _target_lines(rel, target_step_mm):
     """A curve from the origin (N, 3) mm resampled as a target line (L, 3), and its mirrored
     line (2L - 1, 3): the line and its reflection through the start point, joined there."""
