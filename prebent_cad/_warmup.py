@@ -8,9 +8,11 @@ instead compiles them before the dissimilarity matrix, split in two *disjoint* s
 compiled functions:
 
 * a background process (:func:`background`) compiles the alignment's inner loops: the
-  callees of :func:`~prebent_cad._kernels.align_batch` in BACKGROUND and everything they call;
-* meanwhile this process compiles the rest: the curve preparation and the fit's kernels
-  (FOREGROUND; the two shares take about as long);
+  callees of :func:`~prebent_cad._kernels.align_batch` that :func:`background_signatures`
+  lists, and everything they call;
+* meanwhile this process compiles the rest: the curve preparation, the fit's kernels and
+  the closed-form start (FOREGROUND; the two shares take about as long, 5 s each on this
+  machine);
 * then, once the background process has exited, ``align_batch`` itself, which loads the
   background's functions from the cache instead of compiling them.
 
@@ -57,14 +59,16 @@ _F, _I = types.float64, types.int64
 
 #: The signature of align_batch as registration.align_prepared calls it.
 ALIGN_BATCH = (_F2, _I, _F2, _I1, _F2, _I1)
-#: Compiled here while the background process compiles BACKGROUND: (module, function, signature).
+#: Compiled here while the background process compiles its share: (module, function, signature).
 FOREGROUND = (
     (_kernels, "prepare", (_F2, _F, _F, _F)),
     (_fit_kernels, "foot_points", (_F1, _F2, _I, _F2, _F1, _B1, _F, _F, _I, _F)),
     (_fit_kernels, "normal_equations", (_F1, _I, _I, _F1, _F2, _F2)),
+    (_kernels, "_kabsch", (_F2, _F2, _F2)),
 )
-#: What a warm run must find in the cache: every entry point the run calls.
-ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND
+#: What a warm run must find in the cache: every entry point the run calls (_kabsch is
+#: align_batch's callee, compiled into it).
+ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND[:3]
 
 
 def background_signatures() -> list[tuple[object, str, tuple]]:
@@ -78,7 +82,6 @@ def background_signatures() -> list[tuple[object, str, tuple]]:
         (_kernels, "_fine_newton", (_F2, _F2, _I1, lines, _I, _F2, _F1)),
         (_kernels, "_target_score", (_F2, _F2, _I1, lines, _I)),
         (_kernels, "_coarse_newton", (_F2, _F2, _I1, lines, _F2)),
-        (_kernels, "_kabsch", (_F2, _F2, _F2)),
     ]
 
 
@@ -111,7 +114,7 @@ def background_command() -> list[str]:
 
 
 def background() -> None:
-    """The background process's work: compile BACKGROUND's functions, which writes them to
+    """The background process's work: compile background_signatures()'s functions, which writes them to
     numba's cache."""
     for module, name, sig in background_signatures():
         getattr(module, name).compile(sig)

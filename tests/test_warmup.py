@@ -56,7 +56,7 @@ def test_background_compiles_what_the_alignment_loads_and_nothing_the_foreground
     python("from prebent_cad._warmup import background; background()", cache, tmp_path)
     background = cached_functions(cache)
     assert {"_kernels.line_arrays", "_kernels._fine_newton", "_kernels._target_score",
-            "_kernels._coarse_newton", "_kernels._kabsch"} <= background
+            "_kernels._coarse_newton"} <= background
     # 2. the foreground's share, then align_batch, then the calls the run makes, in that cache
     out = python(textwrap.dedent(STATS) + textwrap.dedent("""
         import json
@@ -82,10 +82,11 @@ def test_background_compiles_what_the_alignment_loads_and_nothing_the_foreground
     # the foreground neither compiled nor loaded anything the background wrote: no function
     # is written by both processes
     assert not touched & background, touched & background
-    assert {"_kernels.prepare", "_fit_kernels.foot_points", "_fit_kernels.normal_equations"} <= touched
+    assert {"_kernels.prepare", "_kernels._kabsch", "_fit_kernels.foot_points",
+            "_fit_kernels.normal_equations"} <= touched
     # align_batch compiled here and found the background's functions in the cache
     for name in ("_kernels.line_arrays", "_kernels._fine_newton", "_kernels._target_score",
-                 "_kernels._coarse_newton", "_kernels._kabsch"):
+                 "_kernels._coarse_newton"):
         assert result["ahead"][name] == [1, 1, 0], name
     assert result["ahead"]["_kernels.align_batch"] == [1, 0, 1]
     # the run's own calls used the versions compiled ahead: no second version, nothing compiled
