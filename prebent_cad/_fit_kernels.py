@@ -38,18 +38,10 @@ def _span(knots, degree, n_ctrl, t):
 
 
 @_inner
-def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
-    """The Cox-de Boor triangle of t's span into ndu (p+1, p+1) (left and right (p+1,) are
-    scratch); returns the span. Column m of its upper triangle, ndu[j, m] for j = 0..m, holds
-    the degree-m basis functions N_(span-m+j, m)(t)."""
-    span = _span(knots, degree, n_ctrl, t)
-    _basis_at_span(knots, degree, span, t, ndu, left, right)
-    return span
-
-
-@_inner
 def _basis_at_span(knots, degree, span, t, ndu, left, right):
-    """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu."""
+    """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu (p+1, p+1)
+    (left and right (p+1,) are scratch). Column m of its upper triangle, ndu[j, m] for
+    j = 0..m, holds the degree-m basis functions N_(span-m+j, m)(t)."""
     p = degree
     ndu[0, 0] = 1.0
     for j in range(1, p + 1):
@@ -206,7 +198,8 @@ def normal_equations(knots, degree, n_ctrl, t, tangents, points):
     m = np.empty((3, 3))
     mq = np.empty(3)
     for k in range(t.shape[0]):
-        span = _basis_triangle(knots, p, n_ctrl, t[k], ndu, left, right)
+        span = _span(knots, p, n_ctrl, t[k])
+        _basis_at_span(knots, p, span, t[k], ndu, left, right)
         for c in range(3):
             for d in range(3):
                 m[c, d] = (1.0 if c == d else 0.0) - tangents[k, c] * tangents[k, d]

@@ -114,8 +114,8 @@ def background_command() -> list[str]:
 
 
 def background() -> None:
-    """The background process's work: compile background_signatures()'s functions, which writes them to
-    numba's cache."""
+    """The background process's work: compile the functions of :func:`background_signatures`,
+    which writes them to numba's cache."""
     for module, name, sig in background_signatures():
         getattr(module, name).compile(sig)
 
