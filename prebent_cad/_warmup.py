@@ -37,6 +37,7 @@ and the fit's normal equations. A call with other types compiles its own version
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
 import time
@@ -98,7 +99,7 @@ def missing_entry_points() -> list[str]:
     read this way (caching off, numba's internals changed): then nothing is compiled ahead."""
     try:
         return [name for module, name, sig in ENTRY_POINTS if not is_cached(getattr(module, name), sig)]
-    except (AttributeError, OSError, EOFError, ValueError, TypeError):
+    except (AttributeError, OSError, EOFError, ValueError, TypeError, pickle.UnpicklingError):
         return []
 
 
@@ -120,11 +121,34 @@ def background() -> None:
         getattr(module, name).compile(sig)
 
 
+def _compile(module, name: str, signature: tuple) -> None:
+    """Compile one function for one signature (loaded instead when the cache holds it). A
+    signature the function no longer accepts (its arguments changed) is skipped: the run's own
+    call then compiles what it needs, as without this module (tests/test_warmup.py fails on it)."""
+    try:
+        getattr(module, name).compile(signature)
+    except numba.core.errors.NumbaError:
+        pass
+
+
+def _finish(process: subprocess.Popen | None) -> int:
+    """Wait for the background process (at most BACKGROUND_TIMEOUT_S, then end it): its exit
+    status, -1 when there was none. After this, nothing writes the background's functions."""
+    if process is None:
+        return -1
+    try:
+        return process.wait(timeout=BACKGROUND_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.wait()
+
+
 def compile_missing() -> dict[str, float]:
     """Compile the run's kernels missing from numba's cache, on two cores (see the module
     docstring). Returns {} when nothing was missing, else the seconds spent here
     (``"compile_s"``) and the background process's exit status (``"background_status"``:
-    0 done, anything else failed or ended; then this process compiled its share)."""
+    0 done, -1 none started, anything else failed or ended; then align_batch's compile here
+    compiled the background's share too)."""
     missing = missing_entry_points()
     if not missing:
         return {}
@@ -139,14 +163,10 @@ def compile_missing() -> dict[str, float]:
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError:
             process = None
-    for module, name, sig in FOREGROUND:
-        getattr(module, name).compile(sig)
-    status = -1
-    if process is not None:
-        try:
-            status = process.wait(timeout=BACKGROUND_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-    _kernels.align_batch.compile(ALIGN_BATCH)
+    try:
+        for module, name, sig in FOREGROUND:
+            _compile(module, name, sig)
+    finally:
+        status = _finish(process)
+    _compile(_kernels, "align_batch", ALIGN_BATCH)
     return {"compile_s": time.perf_counter() - start, "background_status": float(status)}
