@@ -143,9 +143,10 @@ def _finish(process: subprocess.Popen | None) -> int:
         return process.wait()
 
 
-def compile_missing() -> dict[str, float]:
+def compile_missing(*, background: bool = True) -> dict[str, float]:
     """Compile the run's kernels missing from numba's cache, on two cores (see the module
-    docstring). Returns {} when nothing was missing, else the seconds spent here
+    docstring; ``background=False``: all in this process, on one). Returns {} when nothing
+    was missing, else the seconds spent here
     (``"compile_s"``) and the background process's exit status (``"background_status"``:
     0 done, -1 none started, anything else failed or ended; then align_batch's compile here
     compiled the background's share too)."""
@@ -157,7 +158,7 @@ def compile_missing() -> dict[str, float]:
     if numba.config.CACHE_DIR:
         env["NUMBA_CACHE_DIR"] = numba.config.CACHE_DIR  # the cache this process uses
     process = None
-    if "align_batch" in missing:
+    if background and "align_batch" in missing:
         try:
             process = subprocess.Popen(background_command(), env=env, stdin=subprocess.DEVNULL,
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -467,7 +467,9 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         rods = load_rods(study, progress, jobs)
         _check_fit_samples(study, rods)
         lap("centre lines")
-        if compile_missing():  # a cold cache (the first run after an install): on two cores
+        # a cold numba cache (the first run after an install): compile on two cores, unless the
+        # run was asked for one (--jobs 1) or the machine has one
+        if compile_missing(background=jobs != 1 and (os.cpu_count() or 1) > 1):
             lap("compiling kernels")
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)

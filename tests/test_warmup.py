@@ -109,27 +109,30 @@ RUN = """
     missing = _warmup.missing_entry_points()
     calls = []
     compile_missing = _warmup.compile_missing
-    def recorded():
-        calls.append(compile_missing())
+    def recorded(**options):
+        calls.append(compile_missing(**options))
         return calls[-1]
     import prebent_cad.pipeline
     prebent_cad.pipeline.compile_missing = recorded
-    result = run_study(sys.argv[2], sys.argv[3], cad=False, report=False)
+    result = run_study(sys.argv[2], sys.argv[3], cad=False, report=False, jobs=int(sys.argv[4]))
     print(json.dumps({"missing": missing, "compiled": calls, "files": result.summary["file_sha256"]}))
 """
 
 
-def run_in(cache: Path, mode: str, study: Path, out: Path) -> dict:
+def run_in(cache: Path, mode: str, study: Path, out: Path, jobs: int = 2) -> dict:
+    """run_study in a fresh interpreter with this numba cache; mode "failing": its background
+    process fails, "none": starting one fails the run, "normal". Returns the entry points
+    missing at its start, what compile_missing returned, and summary.json's file hashes."""
     code = textwrap.dedent(RUN)
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-c", code, mode, str(study), str(out)], env=env, cwd=out.parent,
+    proc = subprocess.run([sys.executable, "-c", code, mode, str(study), str(out), str(jobs)], env=env, cwd=out.parent,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.splitlines()[-1])
 
 
 @pytest.mark.slow
-def test_a_cold_run_with_a_failing_background_gives_the_same_outputs_and_a_warm_run_starts_none(tmp_path):
+def test_cold_runs_with_a_failing_or_no_background_give_the_same_outputs_and_a_warm_run_starts_none(tmp_path):
     study = small_study(tmp_path / "study", extra="[select]\nleave_one_out = false")
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -139,6 +142,12 @@ def test_a_cold_run_with_a_failing_background_gives_the_same_outputs_and_a_warm_
     warm = run_in(cache, "none", study, tmp_path / "warm")  # the failed background left it complete
     assert warm["missing"] == [] and warm["compiled"] == [{}]
     assert cold["files"] == warm["files"]
+    # --jobs 1: everything compiled in the run's process, no background process
+    serial_cache = tmp_path / "serial-cache"
+    serial_cache.mkdir()
+    serial = run_in(serial_cache, "none", study, tmp_path / "serial", jobs=1)
+    assert serial["compiled"][0]["background_status"] == -1.0
+    assert serial["files"] == warm["files"]
     # a run whose NUMBA_CACHE_DIR cannot be used (a file): numba falls back to another cache
     # folder, the background process gets the same, and the outputs are the same
     not_a_folder = tmp_path / "not-a-folder"
