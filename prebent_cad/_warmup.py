@@ -11,8 +11,8 @@ compiled functions:
   callees of :func:`~prebent_cad._kernels.align_batch` that :func:`background_signatures`
   lists, and everything they call;
 * meanwhile this process compiles the rest: the curve preparation, the fit's kernels and
-  the closed-form start (FOREGROUND; the two shares take about as long, 5 s each on this
-  machine);
+  the closed-form start (FOREGROUND; the two shares take about as long, some 5 s each on
+  the 2-core development machine);
 * then, once the background process has exited, ``align_batch`` itself, which loads the
   background's functions from the cache instead of compiling them.
 
@@ -26,7 +26,8 @@ function, and that ``align_batch`` then finds the background's functions in the 
 A warm run (every entry point's signature in the cache index) pays one small file read per
 entry point and starts no process. If the background process fails or runs past
 BACKGROUND_TIMEOUT_S, it is ended and this process compiles what is missing itself, as
-without this module: slower, never wrong.
+without this module: slower, never wrong. With ``background=False`` (the run's ``jobs=1``, or
+a one-core machine) everything is compiled here.
 
 The signatures are those the run calls with (C-contiguous float64 arrays, int64 offsets,
 Python ints and floats): :func:`prebent_cad.registration.prepare_curve` and
