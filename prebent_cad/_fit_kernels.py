@@ -14,8 +14,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+#: Functions only other kernels call: no wrappers for calls from Python (they shorten the cold
+#: compile); calling one from Python raises TypeError.
+_inner = numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
-@numba.njit(cache=True)
+
+@_inner
 def _span(knots, degree, n_ctrl, t):
     """Index i in [degree, n_ctrl - 1] with knots[i] <= t < knots[i + 1] (the last span for
     t at or past its end, the first for t before it: the polynomial pieces extrapolate)."""
@@ -33,19 +37,11 @@ def _span(knots, degree, n_ctrl, t):
     return lo
 
 
-@numba.njit(cache=True)
-def _basis_triangle(knots, degree, n_ctrl, t, ndu, left, right):
-    """The Cox-de Boor triangle of t's span into ndu (p+1, p+1) (left and right (p+1,) are
-    scratch); returns the span. Column m of its upper triangle, ndu[j, m] for j = 0..m, holds
-    the degree-m basis functions N_(span-m+j, m)(t)."""
-    span = _span(knots, degree, n_ctrl, t)
-    _basis_at_span(knots, degree, span, t, ndu, left, right)
-    return span
-
-
-@numba.njit(cache=True)
+@_inner
 def _basis_at_span(knots, degree, span, t, ndu, left, right):
-    """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu."""
+    """The Cox-de Boor triangle of the polynomial piece of span ``span`` at t into ndu (p+1, p+1)
+    (left and right (p+1,) are scratch). Column m of its upper triangle, ndu[j, m] for
+    j = 0..m, holds the degree-m basis functions N_(span-m+j, m)(t)."""
     p = degree
     ndu[0, 0] = 1.0
     for j in range(1, p + 1):
@@ -97,11 +93,12 @@ def span_polynomials(knots, cp, degree):
                 for k in range(p, 0, -1):
                     poly[k] = poly[k - 1] - x[j] * poly[k]
                 poly[0] = d[j, c] - x[j] * poly[0]
-            coef[s, :, c] = poly
+            for k in range(p + 1):  # a loop: the slice assignment coef[s, :, c] = poly would compile
+                coef[s, k, c] = poly[k]  # numba's shape-mismatch message (2 s of string code, cold)
     return coef
 
 
-@numba.njit(cache=True)
+@_inner
 def _piece(coef, s, u):
     """S, S' and S'' (nine floats: x, y, z of each) of span s's piece (:func:`span_polynomials`)
     at u = t - the span's first knot, by Horner's rule for a polynomial and its derivatives."""
@@ -201,7 +198,8 @@ def normal_equations(knots, degree, n_ctrl, t, tangents, points):
     m = np.empty((3, 3))
     mq = np.empty(3)
     for k in range(t.shape[0]):
-        span = _basis_triangle(knots, p, n_ctrl, t[k], ndu, left, right)
+        span = _span(knots, p, n_ctrl, t[k])
+        _basis_at_span(knots, p, span, t[k], ndu, left, right)
         for c in range(3):
             for d in range(3):
                 m[c, d] = (1.0 if c == d else 0.0) - tangents[k, c] * tangents[k, d]

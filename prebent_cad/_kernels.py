@@ -29,14 +29,21 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+#: The same for functions only other kernels call: no wrappers for calls from Python (a tenth
+#: of the cold compile, measured 2026-12-16); calling one from Python raises TypeError.
+_inner = numba.njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
 #: The loops that allocate nothing are compiled without numba's reference counting: with it,
 #: every call that passes an array in pays an atomic increment and decrement of its count
 #: (perf showed NRT_incref/NRT_decref at a third of the kernel's time). Their arrays all
-#: belong to a caller that holds them for the whole call.
-_loop = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-#: The helpers called once per point are inlined where they are called (numba IR),
-#: which LLVM does not do by itself across their many array arguments (about 5 % each).
-_inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+#: belong to a caller that holds them for the whole call. _loop_callable: the same, callable
+#: from Python (the tests call them).
+_loop_callable = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+_loop = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True,
+                   no_cfunc_wrapper=True)
+#: The helpers called once per point are inlined where they are called (numba IR), which
+#: LLVM does not do by itself across their many array arguments (about 5 % each).
+_inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always",
+                     no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 #: The fine stage's Newton takes its last step when every component of the step is below
 #: OMEGA_TOLERANCE (rad), or when the decrease of the mean squared distance the step promises
@@ -68,7 +75,7 @@ def arc_lengths(points):
     return s
 
 
-@_jit
+@_inner
 def _at_arc_lengths(polyline, s_vertex, s):
     """Points (K, 3) at ascending arc lengths s (K,) along a polyline with vertex arc lengths
     s_vertex (linear interpolation, as np.interp: values beyond the ends are the end points)."""
@@ -217,7 +224,7 @@ def line_arrays(v):
     return (v, tangent, seg, seg_dir, seg_inv2, curvature, step, leaves, balls, order, gaps)
 
 
-@_loop
+@_loop_callable
 def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     """The vertex lo..hi of the line nearest the point (x0, x1, x2) (exact), from a seed vertex.
 
@@ -279,7 +286,7 @@ def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     return best
 
 
-@_loop
+@_loop_callable
 def _near_window(v, lo, hi, x0, x1, x2, j, gap_mm, moved_mm, out):
     """The nearest vertex of a point that has moved by moved_mm since its nearest vertex was j
     with that ``gap`` (see :func:`_nearest`): the window j - _WINDOW .. j + _WINDOW is searched;
@@ -548,14 +555,14 @@ def _fine_newton(points, rotation, guess, lines, origin, state, result, work):
     return passes
 
 
-@_jit
+@_inner
 def _scratch():
     """The scratch arrays of the Newton loops: terms (9,), omega (3,), a rotation (3, 3), and
     the outputs of :func:`_nearest` with (2,) and without (1,) its gap."""
     return np.empty(9), np.empty(3), np.empty((3, 3)), np.empty(2), np.empty(1)
 
 
-@_jit
+@_inner
 def _kabsch(src, dst, out):
     """out (3, 3) <- the rotation minimising sum |R src_i - dst_i|^2 (no centring: about the origin).
 
@@ -733,7 +740,7 @@ def align_batch(mirrored, origin, coarse, coarse_start, fine, fine_start):
     return rotations, rms, largest, iterations
 
 
-@_jit
+@_inner
 def _from_start(curve):
     """The curve (N, 3) mm moved so that its start point is the origin."""
     rel = np.empty((curve.shape[0], 3))
@@ -743,7 +750,7 @@ def _from_start(curve):
     return rel
 
 
-@_jit
+@_inner
 def _target_lines(rel, target_step_mm):
     """A curve from the origin (N, 3) mm resampled as a target line (L, 3), and its mirrored
     line (2L - 1, 3): the line and its reflection through the start point, joined there."""
