@@ -2,8 +2,9 @@
 # Install and run prebent-cad as a user does: build the sdist and the wheel (the wheel from the
 # sdist), install the wheel into a fresh virtual environment in a temporary folder outside the
 # checkout, and from an empty temporary folder run the demo, `check` on a STEP file and on a
-# JSON file, `init` and `report`. Nothing of the checkout is on the path: the commands only
-# work if the wheel ships what they need.
+# JSON file, `report`, `match`, the demo with a [die] section and `check` on a die half, and
+# `init`. Nothing of the checkout is on the path: the commands only work if the wheel ships
+# what they need.
 #   usage: bash .ci/user-install.sh       (PYTHON311 overrides python3.11; KEEP=1 keeps the temp folder)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -68,6 +69,15 @@ rc=0
 "$BIN/prebent" match "$DEMO_STUDY" --against demo-out -o match-out || rc=$?
 [ "$rc" -le 1 ] || { echo "user-install: prebent match exited $rc" >&2; exit 1; }  # 1: a rod beyond the tolerance
 test -s match-out/matches.csv
+
+step "prebent run with [die] (the bundled demo, Ti-6Al-4V), prebent check on a die half"
+cp -r "$(dirname "$DEMO_STUDY")" die-study
+printf '\n[die]\nmaterial = "Ti-6Al-4V"\n' >>die-study/study.toml
+"$BIN/prebent" run die-study -o die-out --jobs 2
+test -s die-out/dies/S1-upper.step
+test -s die-out/standard_rods/S1-die.json
+"$BIN/prebent" check die-out/dies/S1-upper.step --json >die-check.json
+"$BIN/python" -c 'import json; r = json.load(open("die-check.json")); assert r["passed"], r'
 
 step "prebent init"
 "$BIN/prebent" init new-study

@@ -38,6 +38,15 @@ def test_every_template_and_demo_file_is_built_into_the_package():
             f"{path}: not matched by package-data of {package}"
 
 
+def test_every_python_package_is_in_the_wheel():
+    """Each folder of prebent_cad with an __init__.py is listed (setuptools builds only the
+    listed packages: a missing one installs without error and fails at import)."""
+    listed = set(_setuptools()["packages"])
+    for init in (ROOT / "prebent_cad").rglob("__init__.py"):
+        package = ".".join(init.parent.relative_to(ROOT).parts)
+        assert package in listed, f"pyproject.toml: [tool.setuptools] packages lacks {package!r}"
+
+
 def test_resources_are_found():
     assert resources.study_template().is_file()
     assert (resources.report_templates() / "report.html.j2").is_file()
