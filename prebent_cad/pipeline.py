@@ -510,7 +510,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                 progress.start("dies", len(fits))
                 die_checks = run_die_stage(_named_curves(fits), study.die, diameter_mm=study.rod_diameter_mm,
                                            out_dir=tmp, step_schema=study.step_schema, epoch=epoch,
-                                           progress=progress.advance)
+                                           progress=progress.advance, jobs=jobs)
                 progress.end()
                 lap("dies")
             stage = "outputs"
