@@ -127,7 +127,8 @@ def pair_figures(n_pairs_asked: int) -> None:
     rng = np.random.default_rng(0)
     pairs = [tuple(rng.choice(len(curves), 2, replace=False)) for _ in range(n_pairs_asked)]
     print(f"points per curve: median {int(np.median([len(c) for c in curves]))}")
-    dissimilarity(curves[0], curves[1])  # load the compiled code
+    dissimilarity(curves[0], curves[1])  # load the compiled code (align_pair)
+    dissimilarity_matrix(curves[:3], jobs=1)  # and the matrix's (prepare, align_batch): 0.1-0.2 s once
 
     def per_pair(fn):
         times, values = [], []
