@@ -96,17 +96,22 @@ def test_die_stage_writes_deterministic_files(tmp_path):
 
 
 def test_die_stage_in_worker_processes_writes_the_same_files(tmp_path):
-    """jobs=2: two rods in joblib workers give the checks and files of this process, in order."""
+    """jobs=2: three rods shared by two joblib workers (one run of consecutive rods each) give
+    the checks and files of this process, in order, and the progress of every rod."""
     from prebent_cad.bspline import StandardCurve
     from prebent_cad.die.stage import run_die_stage
 
     base = s_curve()
-    other = StandardCurve(base.degree, base.knots, base.control_points * np.array([1.0, 1.1, 1.0]), base.domain, "S2")
-    here = run_die_stage([base, other], _config(), diameter_mm=5.5, out_dir=tmp_path / "a", epoch=0, die_pair=False)
-    workers = run_die_stage([base, other], _config(), diameter_mm=5.5, out_dir=tmp_path / "b", epoch=0, die_pair=False, jobs=2)
-    assert list(workers) == ["S1", "S2"] and workers == here
-    for rel in ("dies/S1-die.step", "dies/S2-die.step", "standard_rods/S1-die.json", "standard_rods/S2-die.json"):
-        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    curves = [base] + [StandardCurve(base.degree, base.knots, base.control_points * np.array([1.0, f, 1.0]),
+                                     base.domain, name) for f, name in ((1.1, "S2"), (0.9, "S3"))]
+    here = run_die_stage(curves, _config(), diameter_mm=5.5, out_dir=tmp_path / "a", epoch=0, die_pair=False)
+    steps = []
+    workers = run_die_stage(curves, _config(), diameter_mm=5.5, out_dir=tmp_path / "b", epoch=0, die_pair=False,
+                            jobs=2, progress=steps.append)
+    assert list(workers) == ["S1", "S2", "S3"] and workers == here and sum(steps) == 3 and len(steps) == 2
+    for name in ("S1", "S2", "S3"):
+        for rel in (f"dies/{name}-die.step", f"standard_rods/{name}-die.json"):
+            assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
 
 
 def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):

@@ -125,17 +125,30 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
     """
     args = dict(config=config, diameter_mm=diameter_mm, out_dir=out_dir, step_schema=step_schema, epoch=epoch, die_pair=die_pair)
     if jobs in (None, 1) or len(curves) < 2:
-        reports = (die_rod(curve, **args) for curve in curves)
+        chunks = [[curve] for curve in curves]
+        reports = ([die_rod(curve, **args)] for curve in curves)
     else:
-        from joblib import Parallel, delayed
+        from joblib import Parallel, delayed, effective_n_jobs
 
-        reports = Parallel(n_jobs=jobs, return_as="generator")(delayed(die_rod)(curve, **args) for curve in curves)
+        # One task per worker, a run of consecutive rods each: after a task loky restarts a
+        # worker whose memory grew by more than 300 MB since its first one (a die pair's
+        # OCCT and mesh memory does), and the new worker pays the OCP import again.
+        workers = min(effective_n_jobs(jobs), len(curves))
+        bounds = np.linspace(0, len(curves), workers + 1).round().astype(int)
+        chunks = [curves[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        reports = Parallel(n_jobs=workers, return_as="generator")(delayed(_die_rods)(chunk, args) for chunk in chunks)
     results: dict[str, dict] = {}
-    for curve, checks in zip(curves, reports):
-        results[curve.name] = checks
+    for chunk, chunk_reports in zip(chunks, reports):
+        for curve, checks in zip(chunk, chunk_reports):
+            results[curve.name] = checks
         if progress is not None:
-            progress(1)
+            progress(len(chunk))
     return results
+
+
+def _die_rods(curves: list[StandardCurve], args: dict) -> list[dict]:
+    """:func:`die_rod` of each curve, in order (one worker's share of ``run_die_stage``)."""
+    return [die_rod(curve, **args) for curve in curves]
 
 
 def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: Path, step_schema: str,
