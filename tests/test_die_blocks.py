@@ -102,7 +102,7 @@ def short_pair():
     from prebent_cad.cad import checks
 
     pair = blocks.build_die_pair(_short_curve(), np.array([0.0, 0.0, 1.0]), 2.75, name="T")
-    return pair, checks.die_check_meshes(*pair.halves, pair)
+    return pair, checks.die_meshes(*pair.halves, pair)[0]
 
 
 def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
@@ -136,7 +136,7 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
 
 
 def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
-    """die_check_meshes lets BRepMesh use OCCT's threads: the same triangles as one face at a time."""
+    """die_meshes lets BRepMesh use OCCT's threads: the same triangles as one face at a time."""
     from prebent_cad.cad import checks, kernel
 
     pair, meshes = short_pair

@@ -648,8 +648,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        (each straight extension's own exit face skipped)
 
     ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
-    ``die_check_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB) and
-    ``manifolds`` their manifold3d solids if already built (``die_meshes``). The rod's
+    ``die_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB) and
+    ``manifolds`` their manifold3d solids if already built (``die_meshes`` builds both). The rod's
     mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, facets inside it by about
     0.007 mm at most: 0.0033 mm chord around, as much along the bend).
     """
@@ -699,24 +699,20 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     return CheckReport(name, tuple(checks))
 
 
-def die_check_meshes(upper: Any, lower: Any, pair: Any) -> tuple:
+def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
     """The two halves' meshes (vertices, triangles) for ``halves_overlap`` and ``rod_clear``, and
-    the die files' (STL, GLB, the report's 3D view): the groove's faces (those neither planar nor
-    shared by the two halves, which share the parting faces) at ``die_mesh_deflection_mm`` (half
-    the clearance: the groove's facets reach at most that far towards the rod), the parting and
-    block faces at the coarser ``DIE_FILE_MESH_DEFLECTION`` (they do not come near the rod; the
-    shared parting faces are meshed once, the same in both halves).
+    the die files' (STL, GLB, the report's 3D view), with their manifold3d solids (built once:
+    for the test of closure here and for the Booleans of ``check_die_pair``; None where a mesh
+    is not a manifold): the groove's faces (those neither planar nor shared by the two halves,
+    which share the parting faces) at ``die_mesh_deflection_mm`` (half the clearance: the
+    groove's facets reach at most that far towards the rod), the parting and block faces at the
+    coarser ``DIE_FILE_MESH_DEFLECTION`` (they do not come near the rod; the shared parting faces
+    are meshed once, the same in both halves).
 
     Where a graded mesh does not close (seen on halves read back from their STEP files, which
     share no face: BRepMesh re-discretises some edges there), both halves are meshed at the fine
     deflection throughout instead: slower, the same check.
     """
-    return die_meshes(upper, lower, pair)[0]
-
-
-def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
-    """``die_check_meshes`` and their manifold3d solids (built once: for the test of closure
-    here and for the Booleans of ``check_die_pair``; None where a mesh is not a manifold)."""
     faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
     groove = [f for k in (0, 1) for f in faces[k]
               if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]

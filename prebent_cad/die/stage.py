@@ -126,7 +126,7 @@ def run_die_stage(curves: list[StandardCurve], config: Any, *, diameter_mm: floa
     args = dict(config=config, diameter_mm=diameter_mm, out_dir=out_dir, step_schema=step_schema, epoch=epoch, die_pair=die_pair)
     if jobs in (None, 1) or len(curves) < 2:
         chunks = [[curve] for curve in curves]
-        reports = ([die_rod(curve, **args)] for curve in curves)
+        reports = (_die_rods(chunk, args) for chunk in chunks)
     else:
         from joblib import Parallel, delayed, effective_n_jobs
 
