@@ -58,7 +58,11 @@ _FINE_ITERATIONS = 30
 _LEAF = 8  # vertices per capsule of the nearest-vertex search
 _CHUNK = 32  # vertices per ball (a multiple of _LEAF)
 _WINDOW = 3  # vertices either side of a nearest vertex rechecked when its point has moved
-_MARGIN_MM = 0.3  # the search scans this much beyond the best distance, to bound the gap
+#: A search that returns the gap scans this much beyond the best distance, to bound it (a search
+#: without it scans only what can be nearer). Any margin gives the same vertex; 0.1 mm was the
+#: fastest of 0.1-1 mm with windows of 3-10 vertices on 100 rods (2026-12-16).
+_MARGIN_MM = 0.1
+_NO_MARGIN_MM = 1e-6  # not 0: no rounding in a bound prunes a vertex as near as the best (ties: lower index)
 
 
 @_jit
@@ -249,7 +253,8 @@ def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
     best = j
     d_walk = np.sqrt(d2_best)
     # Every vertex not scanned is at least ``reach`` from the point (its ball or capsule is).
-    reach = d_walk + _MARGIN_MM
+    margin = _MARGIN_MM if out.shape[0] > 1 else _NO_MARGIN_MM
+    reach = d_walk + margin
     g0 = j // _CHUNK
     first_scanned, last_scanned = hi + 1, lo - 1
     for n in range(order.shape[1]):
@@ -275,7 +280,7 @@ def _nearest(v, leaves, balls, order, gaps, lo, hi, x0, x1, x2, seed, out):
                 d2 = _dist2(v, k, x0, x1, x2)
                 if d2 < d2_best or (d2 == d2_best and k < best):
                     best, d2_best = k, d2
-                    reach = min(reach, np.sqrt(d2) + _MARGIN_MM)
+                    reach = min(reach, np.sqrt(d2) + margin)
     out[0] = d2_best
     if out.shape[0] > 1:
         gap2 = reach * reach
