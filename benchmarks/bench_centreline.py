@@ -5,7 +5,8 @@ partial volume, 0.4 mm Gaussian blur, 20 HU noise, marching cubes at 1500 HU; ab
 faces each): six scans of one rod, and scans of a patient's two rods in one oblique grid
 with metal specks (the rods' surfaces taken as the scan's two largest components, as
 ``prebent run`` does). Extracts the centre line with
-``prebent_cad.centreline.centreline_from_mesh`` and, when installed, with skeletor (``pip
+``prebent_cad.centreline.centreline_from_mesh``, with its baseline ("checked": the same with
+the re-meshing's surface-distance check, as before 2026-12-16) and, when installed, with skeletor (``pip
 install skeletor``; the ``bench`` extra), and prints mean/max distance to the true axis, end
 error (distance to the true end point), end offset (the end points' distance from the true
 axis, across it), diameter error and time per rod.
@@ -29,7 +30,9 @@ from scipy.spatial import cKDTree
 from prebent_cad import phantoms as ph
 from prebent_cad.phantoms import axis_errors, end_axis_distances
 from prebent_cad.centreline import centreline_from_mesh
+from prebent_cad.centreline.contraction import initial_axis
 from prebent_cad.centreline.mesh import remesh_isotropic, split_components
+from prebent_cad.centreline.refine import refine_axis, resample_curve
 from prebent_cad.synthetic import make_cohort
 
 
@@ -70,6 +73,13 @@ def pair_rods(seed: int, patient: int, tilt_deg: float) -> list[tuple[str, objec
     return out
 
 
+def checked_remesh_centreline(mesh) -> tuple[np.ndarray, float]:
+    """The baseline: this package's centre line as it was before 2026-12-16, its re-meshing
+    with pymeshlab's surface-distance check at 0.5 mm (the rest is the same)."""
+    refined = refine_axis(mesh, initial_axis(remesh_isotropic(mesh, target_edge_mm=1.0, max_surface_distance_mm=0.5)))
+    return resample_curve(refined.points, 0.5), refined.diameter_mm
+
+
 def skeletor_centreline(mesh) -> tuple[np.ndarray, float]:
     """skeletor: contraction (defaults), vertex clusters at 1 mm, longest path, knn radii."""
     import skeletor as sk
@@ -94,7 +104,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=len(PAIR_CASES), help="how many of the two-rod scans")
     parser.add_argument("--no-skeletor", action="store_true")
     args = parser.parse_args()
-    methods = [("prebent-cad", centreline_from_mesh)]
+    methods = [("prebent-cad", centreline_from_mesh), ("checked", checked_remesh_centreline)]
     if not args.no_skeletor:
         if importlib.util.find_spec("skeletor") is None:
             print("skeletor is not installed (pip install skeletor): only this package is measured")
@@ -129,6 +139,7 @@ def main() -> None:
               f"(target <= 0.10), |diam err| {max(abs(r[7]) for r in sel):.3f} mm, "
               f"wall {np.mean([r[8] for r in sel]):.2f} s/rod (max {max(r[8] for r in sel):.2f}), "
               f"cpu {np.mean([r[9] for r in sel]):.2f} s/rod")
+    print("checked: the same with the re-meshing's surface-distance check (as before 2026-12-16), the baseline")
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes slow the wall times)")
 
 

@@ -21,7 +21,11 @@ targets are for a warm cache).
 Targets (issue 9): demo <= 15 s, 200 rods <= 60 s, on 2 cores; a cold demo run within 10 s of a
 warm one.
 
+``--mesh-demo`` adds the bundled demo (26 rods from 13 CT-like meshes, so centre-line extraction
+is in it), after the baseline's run of it when there is a baseline.
+
     python benchmarks/bench_run.py [--rods 200] [--skip-large] [--skip-cold] [--cold-only] [--baseline PATH]
+                                   [--mesh-demo]
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "fixtures" / "demo-csv"
+MESH_DEMO = ROOT / "fixtures" / "demo"  # the bundled demo: 26 rods in 13 CT-like meshes
 
 
 def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
@@ -76,7 +81,10 @@ def large_study(folder: Path, n_rods: int, seed: int) -> Path:
 def line(name: str, wall: float, peak_mb: float, summary: dict, timings: str, target_s: float) -> str:
     sel = summary["selection"]
     loo = summary.get("leave_one_out", {}).get(sel["method"], {})
-    return (f"{name}: {wall:.1f} s wall (target {target_s:.0f} s: {'met' if wall <= target_s else 'NOT met'}), "
+    target = "no target"
+    if target_s < float("inf"):
+        target = f"target {target_s:.0f} s: {'met' if wall <= target_s else 'NOT met'}"
+    return (f"{name}: {wall:.1f} s wall ({target}), "
             f"peak resident {peak_mb:.0f} MB; {sel['standard_rods']} standard rods ({sel['method']}), "
             f"{loo.get('scheme', 'held out')} {loo.get('covered', '-')}/{loo.get('rods_left_out', '-')} covered"
             f"\n    {timings}")
@@ -123,7 +131,9 @@ def main() -> None:
     ap.add_argument("--skip-cold", action="store_true", help="no cold-against-warm runs")
     ap.add_argument("--cold-only", action="store_true", help="only the cold-against-warm runs")
     ap.add_argument("--baseline", type=Path, help="a checkout (folder holding prebent_cad/) measured cold "
-                                                  "against warm too, first")
+                                                  "against warm too, first (and on the mesh demo)")
+    ap.add_argument("--mesh-demo", action="store_true", help="also the bundled demo (centre lines from 13 "
+                                                             "CT-like meshes; no target), after the baseline's")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f}, --jobs {args.jobs}")
@@ -140,6 +150,13 @@ def main() -> None:
                 return
         run(DEMO, tmp / "warm", args.jobs)  # numba's cache, imports on disk
         print(line("26-rod CSV demo", *run(DEMO, tmp / "demo", args.jobs), 15.0), flush=True)
+        if args.mesh_demo:
+            if args.baseline:
+                run(DEMO, tmp / "warm-baseline", args.jobs, args.baseline.resolve())
+                print(line(f"bundled mesh demo, baseline {args.baseline}",
+                           *run(MESH_DEMO, tmp / "mesh-baseline", args.jobs, args.baseline.resolve()), float("inf")))
+            print(line("bundled mesh demo (26 rods, 13 CT-like meshes)", *run(MESH_DEMO, tmp / "mesh", args.jobs),
+                       float("inf")), flush=True)
         if not args.skip_large:
             study = large_study(tmp / "large", args.rods, args.seed)
             print(line(f"{args.rods}-rod generated CSV study, 5 families", *run(study, tmp / "large-out", args.jobs),
