@@ -17,7 +17,8 @@ Usage: python benchmarks/bench_dissimilarity.py [--pairs 200] [--rods 1000] [--j
 Durations on the 2 cores of the development machine (2026-12-16, shared, load average about 5):
 the whole default run (cold compile, 200 pairs, the 60-rod matrices, 1,000 rods) 4 min, of
 which the 1,000 rods 171 s (61 s at load average 1.5); ``--no-cold --pairs 0 --rods 0
---dask-rods 2000`` (not run by ``make bench``) 8.5 min (496 s for the matrix).
+--dask-rods 2000`` (not run by ``make bench``) 8.5 min (496 s for the matrix); the latter idle
+(13:55, this afternoon's kernel) about 3.5 min (182 s for the matrix).
 """
 
 from __future__ import annotations

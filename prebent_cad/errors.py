@@ -22,6 +22,13 @@ class StudyError(Exception):
         parts = [p for p in (self.file, self.field) if p]
         return ": ".join(parts + [self.reason])
 
+    def __reduce__(self):
+        # Rebuilt from its three fields when pickled: a StudyError raised in a worker process
+        # (joblib) then reaches the command line as itself. From ``args`` (the message alone)
+        # it could not be rebuilt, and the parent saw "BrokenProcessPool: A result has failed
+        # to un-serialize" instead.
+        return (type(self), (self.file, self.field, self.reason))
+
 
 class StageFailed(Exception):
     """A stage after the dissimilarity matrix failed for a reason that is not bad input.
@@ -42,3 +49,6 @@ class StageFailed(Exception):
         if self.stage == "report":
             text += f"; once the cause is fixed, `prebent report {self.out}` rebuilds the page"
         return text
+
+    def __reduce__(self):
+        return (type(self), (self.out, self.stage, self.error))  # see StudyError.__reduce__

@@ -90,9 +90,9 @@ def scan(tmp_path_factory):
     return folder
 
 
-def run(folder: Path, rods: list[dict], **study) -> dict[str, ExtractedCentreline]:
+def run(folder: Path, rods: list[dict], jobs: int | None = None, **study) -> dict[str, ExtractedCentreline]:
     st = load_study(write_study(folder, rods, **study))
-    return extract_rods(st, st.rods)
+    return extract_rods(st, st.rods, jobs=jobs)
 
 
 @pytest.fixture(scope="module")
@@ -182,9 +182,10 @@ def short_pair(kind: str, source: str, other: str | None = None, **extra) -> lis
     ]
 
 
-def expect_error(folder: Path, rods: list[dict], rod_field: str, words: str, **study) -> StudyError:
+def expect_error(folder: Path, rods: list[dict], rod_field: str, words: str, jobs: int | None = None,
+                 **study) -> StudyError:
     with pytest.raises(StudyError) as info:
-        run(folder, rods, **study)
+        run(folder, rods, jobs, **study)
     err = info.value
     assert rod_field in (err.field or ""), str(err)
     assert err.file and Path(err.file).name, str(err)
@@ -289,12 +290,15 @@ def test_small_hole_is_bridged_with_a_warning(tmp_path, short_mesh, other_mesh):
     assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
 
 
-def test_large_hole_names_the_broken_part(tmp_path, short_mesh, other_mesh):
+@pytest.mark.parametrize("jobs", [None, 2])
+def test_large_hole_names_the_broken_part(tmp_path, short_mesh, other_mesh, jobs):
+    """In this process and in worker processes (``prebent run`` extracts on every core): the
+    error found in a worker reaches the caller as the same StudyError."""
     mid = SHORT[len(SHORT) // 2]
     holed = _cut(short_mesh, lambda c: ~((np.abs(c[:, 2] - mid[2]) < 6.0) & (c[:, 0] > mid[0])))
     holed.export(tmp_path / "holed.ply")
     other_mesh.export(tmp_path / "ok.stl")
-    err = expect_error(tmp_path, short_pair("mesh", "holed.ply", "ok.stl"), "rods[id=A]", "hole")
+    err = expect_error(tmp_path, short_pair("mesh", "holed.ply", "ok.stl"), "rods[id=A]", "hole", jobs)
     assert "near (" in err.reason
 
 

@@ -531,3 +531,32 @@ def test_ctrl_c_stops_the_progress_bar_before_its_message(study, tmp_path, capsy
     assert not cli._active and all(not bar.live.is_started for bar in seen["bars"])
     assert capsys.readouterr().err.strip().splitlines()[-1] == "aborted"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
+
+
+def test_bad_input_found_in_a_worker_process_is_one_line_and_exit_2(tmp_path, capsys):
+    """Centre lines are extracted on every core: a rod surface with a hole, found in a worker
+    process, gave "BrokenProcessPool: A result has failed to un-serialize" (a StudyError could
+    not be rebuilt from its pickle) instead of the one-line error naming the file and the rod."""
+    from prebent_cad import phantoms as ph
+
+    arc_a, arc_b = ph.planar_arc(60.0, 120.0), ph.planar_arc(60.0, 120.0, start_mm=(30.0, 0.0, 0.0))
+    holed = ph.rod_mesh(arc_a, diameter_mm=5.5, seed=5)
+    mid, centres = arc_a[len(arc_a) // 2], holed.triangles_center
+    holed.update_faces(~((np.abs(centres[:, 2] - mid[2]) < 6.0) & (centres[:, 0] > mid[0])))
+    holed.remove_unreferenced_vertices()
+    folder = tmp_path / "study"
+    folder.mkdir()
+    holed.export(folder / "holed.ply")
+    ph.rod_mesh(arc_b, diameter_mm=5.5, seed=6).export(folder / "ok.stl")
+
+    def rod(rod_id: str, source: str, arc: np.ndarray) -> str:
+        def point(p):
+            return "[" + ", ".join(f"{v:.6f}" for v in p) + "]"
+        return f'[[rods]]\nid = "{rod_id}"\nmesh = "{source}"\nsacral_point = {point(arc[0])}\nt10_point = {point(arc[-1])}\n'
+
+    (folder / "study.toml").write_text('[study]\nname = "a hole"\n' + rod("A", "holed.ply", arc_a) + rod("B", "ok.stl", arc_b))
+    out = tmp_path / "out"
+    assert main(["run", str(folder), "-o", str(out), "--jobs", "2", "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "holed.ply" in line and "rods[id=A]" in line and "hole" in line, line
+    assert not out.exists()
