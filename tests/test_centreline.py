@@ -161,6 +161,23 @@ def test_jobs_give_the_same_result(scan, from_mesh):
 
 # --- bad input -------------------------------------------------------------------------
 
+
+def test_whole_files_in_workers_give_the_same_result(tmp_path, short_mesh, other_mesh):
+    """With at least as many files as workers each worker reads whole files (their own
+    reading, splitting and centre lines): the same centre lines, diameters, warnings and file
+    hashes as in this process, and progress adds up to the rods."""
+    short_mesh.export(tmp_path / "a.stl")
+    other_mesh.export(tmp_path / "b.stl")
+    st = load_study(write_study(tmp_path, short_pair("mesh", "a.stl", "b.stl")))
+    done = []
+    here, workers = extract_rods(st, st.rods), extract_rods(st, st.rods, jobs=2, progress=done.append)
+    assert list(workers) == ["A", "B"] and sum(done) == 2
+    for rod_id, got in workers.items():
+        assert np.allclose(got.points, here[rod_id].points, rtol=0.0, atol=1e-6)
+        assert got.diameter_mm == pytest.approx(here[rod_id].diameter_mm, abs=1e-9)
+        assert (got.warnings, got.source_sha256) == (here[rod_id].warnings, here[rod_id].source_sha256)
+
+
 SHORT = ph.planar_arc(60.0, 120.0)
 SHORT_B = ph.planar_arc(60.0, 120.0, start_mm=(30.0, 0.0, 0.0))
 

@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
-from joblib import Parallel, delayed
+from joblib import Parallel, delayed, effective_n_jobs
 
 from ..errors import StudyError
 from ..study import RodEntry, Study, file_sha256
@@ -128,6 +128,24 @@ def _read_surface(study: Study, kind: str, source: Path, field: str) -> tuple[tr
     return mesh, ScanBox.of(image)
 
 
+def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[_Task]:
+    """Read one source file, split its surface and give each of its entries its component."""
+    field = ", ".join(r.field_prefix for r in entries)
+    surface, scan = _read_surface(study, kind, source, field)
+    components = split_components(surface)
+    chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
+                               scale_to_mm=study.scale_to_mm,
+                               landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
+    digest = file_sha256(source)
+    return [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
+
+
+def _extract_source(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[ExtractedCentreline]:
+    """The centre lines of one source file's entries, in their order (one worker's task)."""
+    return [_extract_one(task, study.rod_diameter_mm, study.scale_to_mm)
+            for task in _source_tasks(study, kind, source, entries)]
+
+
 def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = None,
                  progress: Callable[[int], None] | None = None) -> dict[str, ExtractedCentreline]:
     """Centre lines of rods given as meshes or CT volumes.
@@ -142,9 +160,12 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         ``landmark_tolerance_mm`` are used). File coordinates are multiplied by
         ``study.scale_to_mm`` (CT physical coordinates are LPS, normally mm).
     rods : entries with ``source_kind`` "mesh" or "ct".
-    jobs : worker processes for the per-rod extraction; None or 1 runs in this process,
-        -1 uses every core.
-    progress : called with 1 each time a rod is done.
+    jobs : worker processes; None or 1 runs in this process, -1 uses every core. With at
+        least as many source files as workers each worker reads whole files (and a bad file
+        is reported when its turn comes); with fewer, the files are read here first and the
+        workers share the rods.
+    progress : called with the number of rods done each time a rod (or, with whole files in
+        the workers, a file's rods) is done.
 
     Returns
     -------
@@ -159,19 +180,23 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         if rod.source_kind not in ("mesh", "ct"):
             raise ValueError(f"{rod.field_prefix}: extract_rods takes mesh or ct entries, got {rod.source_kind!r}")
         groups.setdefault((rod.source_kind, rod.source), []).append(rod)
-    tasks: list[_Task] = []
-    for (kind, source), entries in groups.items():
-        field = ", ".join(r.field_prefix for r in entries)
-        surface, scan = _read_surface(study, kind, source, field)
-        components = split_components(surface)
-        chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
-                                   scale_to_mm=study.scale_to_mm,
-                                   landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
-        digest = file_sha256(source)
-        tasks += [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
-
     results: dict[str, ExtractedCentreline] = {}
-    if jobs is None or jobs == 1 or len(tasks) <= 1:
+    workers = 1 if jobs is None or jobs == 1 or len(rods) <= 1 else effective_n_jobs(jobs)
+    if workers > 1 and len(groups) >= workers:
+        # Enough files for every worker: each reads its file too (a CT volume's read and
+        # marching cubes take about as long as a rod's centre line; in this process they
+        # would run one file after another before the workers start).
+        outputs = Parallel(n_jobs=jobs, return_as="generator")(
+            delayed(_extract_source)(study, kind, source, entries) for (kind, source), entries in groups.items())
+        for entries, extracted in zip(groups.values(), outputs):
+            results.update((rod.id, out) for rod, out in zip(entries, extracted))
+            if progress is not None:
+                progress(len(entries))
+        return {rod.id: results[rod.id] for rod in rods}
+    # Fewer files than workers (a patient's scan holding both rods): the files are read here,
+    # and the rods shared by the workers.
+    tasks = [task for (kind, source), entries in groups.items() for task in _source_tasks(study, kind, source, entries)]
+    if workers == 1:
         for task in tasks:
             results[task.rod.id] = _extract_one(task, study.rod_diameter_mm, study.scale_to_mm)
             if progress is not None:
