@@ -146,6 +146,12 @@ def _finish(process: subprocess.Popen | None) -> int:
         return process.wait()
 
 
+def background_for(jobs: int | None) -> bool:
+    """Whether a command run with ``--jobs`` = jobs compiles on two cores: not when it was asked
+    for one (``jobs`` 1) or the machine has one."""
+    return jobs != 1 and (os.cpu_count() or 1) > 1
+
+
 def compile_missing(*, background: bool = True) -> dict[str, float]:
     """Compile the run's kernels missing from numba's cache, on two cores (see the module
     docstring; ``background=False``: all in this process, on one). Returns {} when nothing

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._warmup import compile_missing
+from ._warmup import background_for, compile_missing
 from .bspline import StandardCurve
 from .errors import StudyError
 from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
@@ -111,9 +110,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
                           manifest="matches.json")
     try:
         rods = load_rods(new_study, progress, jobs)
-        # a cold numba cache (the first use after an install): compile on two cores, as `prebent
-        # run` does, unless asked for one (--jobs 1) or the machine has one
-        compile_missing(background=jobs != 1 and (os.cpu_count() or 1) > 1)
+        compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
         matches = match_rods({r.entry.id: r.interval for r in rods}, curves)
         result = MatchResult(folder.given, tolerance, matches)
         try:

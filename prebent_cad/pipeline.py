@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from ._warmup import compile_missing
+from ._warmup import background_for, compile_missing
 from .bspline import curve_json_fields
 from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
@@ -467,9 +467,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         rods = load_rods(study, progress, jobs)
         _check_fit_samples(study, rods)
         lap("centre lines")
-        # a cold numba cache (the first run after an install): compile on two cores, unless the
-        # run was asked for one (--jobs 1) or the machine has one
-        if compile_missing(background=jobs != 1 and (os.cpu_count() or 1) > 1):
+        # a cold numba cache (the first run after an install): compile on two cores
+        if compile_missing(background=background_for(jobs)):
             lap("compiling kernels")
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)

@@ -140,10 +140,14 @@ def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]
     return [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
 
 
+def _extract_tasks(tasks: list[_Task], rod_diameter_mm: float, scale_to_mm: float) -> list[ExtractedCentreline]:
+    """:func:`_extract_one` of each task, in order."""
+    return [_extract_one(task, rod_diameter_mm, scale_to_mm) for task in tasks]
+
+
 def _extract_source(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[ExtractedCentreline]:
     """The centre lines of one source file's entries, in their order (one worker's task)."""
-    return [_extract_one(task, study.rod_diameter_mm, study.scale_to_mm)
-            for task in _source_tasks(study, kind, source, entries)]
+    return _extract_tasks(_source_tasks(study, kind, source, entries), study.rod_diameter_mm, study.scale_to_mm)
 
 
 def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = None,
@@ -180,19 +184,26 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         if rod.source_kind not in ("mesh", "ct"):
             raise ValueError(f"{rod.field_prefix}: extract_rods takes mesh or ct entries, got {rod.source_kind!r}")
         groups.setdefault((rod.source_kind, rod.source), []).append(rod)
-    results: dict[str, ExtractedCentreline] = {}
     workers = 1 if jobs is None or jobs == 1 or len(rods) <= 1 else effective_n_jobs(jobs)
     if workers > 1 and len(groups) >= workers:
         # Enough files for every worker: each reads its file too (a CT volume's read and
         # marching cubes take about as long as a rod's centre line; in this process they
         # would run one file after another before the workers start).
-        outputs = Parallel(n_jobs=jobs, return_as="generator")(
-            delayed(_extract_source)(study, kind, source, entries) for (kind, source), entries in groups.items())
-        for entries, extracted in zip(groups.values(), outputs):
-            results.update((rod.id, out) for rod, out in zip(entries, extracted))
-            if progress is not None:
-                progress(len(entries))
-        return {rod.id: results[rod.id] for rod in rods}
+        units = [(entries, delayed(_extract_source)(study, kind, source, entries))
+                 for (kind, source), entries in groups.items()]
+    else:
+        # In this process, or fewer files than workers (a patient's scan holding both rods):
+        # the files are read here, and the rods shared by the workers.
+        tasks = [task for (kind, source), entries in groups.items() for task in _source_tasks(study, kind, source, entries)]
+        units = [([task.rod], delayed(_extract_tasks)([task], study.rod_diameter_mm, study.scale_to_mm))
+                 for task in tasks]
+    results: dict[str, ExtractedCentreline] = {}
+    outputs = Parallel(n_jobs=workers, return_as="generator")(call for _, call in units)
+    for (entries, _), extracted in zip(units, outputs):
+        results.update(zip((rod.id for rod in entries), extracted))
+        if progress is not None:
+            progress(len(entries))
+    return {rod.id: results[rod.id] for rod in rods}
     # Fewer files than workers (a patient's scan holding both rods): the files are read here,
     # and the rods shared by the workers.
     tasks = [task for (kind, source), entries in groups.items() for task in _source_tasks(study, kind, source, entries)]
