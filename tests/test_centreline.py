@@ -178,6 +178,33 @@ def test_whole_files_in_workers_give_the_same_result(tmp_path, short_mesh, other
         assert (got.warnings, got.source_sha256) == (here[rod_id].warnings, here[rod_id].source_sha256)
 
 
+@pytest.mark.parametrize("bad, words", [("bad.nii", "cannot read CT volume"), ("empty_dicom", "no DICOM series"),
+                                        ("flat.nrrd", "expected a 3-D volume")])
+def test_bad_scan_header_is_reported_before_any_extraction(tmp_path, short_mesh, bad, words, monkeypatch):
+    """Whole files in the workers: a scan whose header is bad is found before the workers
+    start (with many files, not when its turn comes after minutes of extraction)."""
+    import prebent_cad.centreline as centreline
+
+    short_mesh.export(tmp_path / "ok.stl")
+    if bad == "bad.nii":
+        (tmp_path / bad).write_bytes(b"not a volume\x00" * 50)
+    elif bad == "empty_dicom":
+        (tmp_path / bad).mkdir()
+    else:
+        sitk.WriteImage(sitk.Image(8, 8, sitk.sitkInt16), str(tmp_path / bad))
+    rods = short_pair("mesh", "ok.stl")
+    rods[1] = dict(id="B", ct=bad, sacral_point=SHORT_B[0], t10_point=SHORT_B[-1])
+    st = load_study(write_study(tmp_path, rods))
+
+    def no_workers(*args, **kwargs):
+        raise AssertionError("the workers were started before the bad file was found")
+
+    monkeypatch.setattr(centreline, "Parallel", no_workers)
+    with pytest.raises(StudyError) as info:
+        extract_rods(st, st.rods, jobs=2)
+    assert info.value.file.endswith(bad) and "rods[id=B]" in info.value.field and words in info.value.reason
+
+
 SHORT = ph.planar_arc(60.0, 120.0)
 SHORT_B = ph.planar_arc(60.0, 120.0, start_mm=(30.0, 0.0, 0.0))
 

@@ -19,9 +19,10 @@ from joblib import Parallel, delayed, effective_n_jobs
 from ..errors import StudyError
 from ..study import RodEntry, Study, file_sha256
 from .contraction import initial_axis
-from .mesh import Component, assign_components, check_diameter, read_mesh, remesh_isotropic, split_components
+from .mesh import (Component, assign_components, check_diameter, probe_mesh, read_mesh, remesh_isotropic,
+                   split_components)
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
-from .volume import ScanBox, read_volume, volume_surface
+from .volume import ScanBox, probe_volume, read_volume, volume_surface
 
 __all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "STEP_MM",
            "DIAMETER_WARNING_MM"]
@@ -128,10 +129,14 @@ def _read_surface(study: Study, kind: str, source: Path, field: str) -> tuple[tr
     return mesh, ScanBox.of(image)
 
 
+def _fields(entries: list[RodEntry]) -> str:
+    """How errors about a file name the entries that use it."""
+    return ", ".join(r.field_prefix for r in entries)
+
+
 def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[_Task]:
     """Read one source file, split its surface and give each of its entries its component."""
-    field = ", ".join(r.field_prefix for r in entries)
-    surface, scan = _read_surface(study, kind, source, field)
+    surface, scan = _read_surface(study, kind, source, _fields(entries))
     components = split_components(surface)
     chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
                                scale_to_mm=study.scale_to_mm,
@@ -165,9 +170,9 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         ``study.scale_to_mm`` (CT physical coordinates are LPS, normally mm).
     rods : entries with ``source_kind`` "mesh" or "ct".
     jobs : worker processes; None or 1 runs in this process, -1 uses every core. With at
-        least as many source files as workers each worker reads whole files (and a bad file
-        is reported when its turn comes); with fewer, the files are read here first and the
-        workers share the rods.
+        least as many source files as workers each worker reads whole files (a file whose
+        header is bad is reported before any work starts, one whose data is bad when its
+        turn comes); with fewer, the files are read here first and the workers share the rods.
     progress : called with the number of rods done each time a rod (or, with whole files in
         the workers, a file's rods) is done.
 
@@ -188,7 +193,12 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
     if workers > 1 and len(groups) >= workers:
         # Enough files for every worker: each reads its file too (a CT volume's read and
         # marching cubes take about as long as a rod's centre line; in this process they
-        # would run one file after another before the workers start).
+        # would run one file after another before the workers start). What can be checked
+        # without reading the data is checked here first, so that a wrong file is reported
+        # before minutes of extraction, not when its turn comes.
+        for (kind, source), entries in groups.items():
+            probe = probe_mesh if kind == "mesh" else probe_volume
+            probe(source, field=_fields(entries))
         units = [(entries, delayed(_extract_source)(study, kind, source, entries))
                  for (kind, source), entries in groups.items()]
     else:
@@ -203,20 +213,4 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         results.update(zip((rod.id for rod in entries), extracted))
         if progress is not None:
             progress(len(entries))
-    return {rod.id: results[rod.id] for rod in rods}
-    # Fewer files than workers (a patient's scan holding both rods): the files are read here,
-    # and the rods shared by the workers.
-    tasks = [task for (kind, source), entries in groups.items() for task in _source_tasks(study, kind, source, entries)]
-    if workers == 1:
-        for task in tasks:
-            results[task.rod.id] = _extract_one(task, study.rod_diameter_mm, study.scale_to_mm)
-            if progress is not None:
-                progress(1)
-    else:
-        outputs = Parallel(n_jobs=jobs, return_as="generator")(
-            delayed(_extract_one)(task, study.rod_diameter_mm, study.scale_to_mm) for task in tasks)
-        for task, out in zip(tasks, outputs):
-            results[task.rod.id] = out
-            if progress is not None:
-                progress(1)
     return {rod.id: results[rod.id] for rod in rods}

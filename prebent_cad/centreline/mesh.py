@@ -27,6 +27,18 @@ FAR_DIAMETER_RATIO = 2.0
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 
 
+def probe_mesh(path: str | Path, *, field: str | None = None) -> None:
+    """The checks of :func:`read_mesh` that read nothing: a supported suffix, a regular file
+    that is not empty. Raises StudyError as :func:`read_mesh` would."""
+    path = Path(path)
+    if path.suffix.lower() not in _MESH_SUFFIXES:
+        raise StudyError(path, field, f"unsupported mesh format {path.suffix!r} (use STL, PLY, OBJ or OFF)")
+    if not path.is_file():
+        raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+    if path.stat().st_size == 0:
+        raise StudyError(path, field, "no triangles found: the file is empty")
+
+
 def read_mesh(path: str | Path, *, scale_to_mm: float = 1.0, field: str | None = None) -> trimesh.Trimesh:
     """Read a surface mesh (STL, PLY, OBJ, OFF) and scale it to millimetres.
 
@@ -40,8 +52,7 @@ def read_mesh(path: str | Path, *, scale_to_mm: float = 1.0, field: str | None =
     StudyError for an unreadable, empty or non-finite mesh.
     """
     path = Path(path)
-    if path.suffix.lower() not in _MESH_SUFFIXES:
-        raise StudyError(path, field, f"unsupported mesh format {path.suffix!r} (use STL, PLY, OBJ or OFF)")
+    probe_mesh(path, field=field)
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files; the file is the user's

@@ -22,6 +22,17 @@ __all__ = ["read_volume", "dicom_series_files", "volume_surface", "ScanBox"]
 _SLICE_GAP_TOLERANCE = 0.05
 
 
+def _series_id(folder: Path, field: str | None) -> str:
+    """The id of the one DICOM series in ``folder`` (StudyError for none or several)."""
+    series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder))
+    if not series_ids:
+        raise StudyError(folder, field, "no DICOM series found in this folder")
+    if len(series_ids) > 1:
+        raise StudyError(folder, field, f"the folder holds {len(series_ids)} DICOM series; "
+                         "give a folder with one series (or a NIfTI/NRRD/MHA file)")
+    return series_ids[0]
+
+
 def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     """The files of the one DICOM series in ``folder``, sorted along the slice normal.
 
@@ -35,13 +46,7 @@ def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     unevenly spaced slices.
     """
     folder = Path(folder)
-    series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder))
-    if not series_ids:
-        raise StudyError(folder, field, "no DICOM series found in this folder")
-    if len(series_ids) > 1:
-        raise StudyError(folder, field, f"the folder holds {len(series_ids)} DICOM series; "
-                         "give a folder with one series (or a NIfTI/NRRD/MHA file)")
-    files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), series_ids[0]))
+    files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), _series_id(folder, field)))
     if len(files) < 2:
         raise StudyError(folder, field, "the DICOM series has fewer than 2 slices")
     positions, normal = [], None
@@ -149,19 +154,61 @@ def read_volume(path: str | Path, *, field: str | None = None) -> sitk.Image:
             reader.SetOutputPixelType(sitk.sitkFloat32)
             image = reader.Execute()
         else:
-            if not path.is_file():
-                raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+            _check_regular_file(path, field)
             _check_nifti_size(path, field)
             image = sitk.ReadImage(str(path), sitk.sitkFloat32)
     except RuntimeError as exc:
-        lines = [l.strip() for l in str(exc).strip().splitlines() if l.strip()] or ["unknown error"]
-        telling = [l for l in lines if any(w in l for w in ("expected", "completely", "ideal", "actual"))]
-        raise StudyError(path, field, f"cannot read CT volume (truncated or corrupt?): {' '.join(telling) or lines[-1]}") from None
+        raise _unreadable(path, field, exc) from None
     finally:
         sitk.ProcessObject.SetGlobalWarningDisplay(warn)
-    if image.GetDimension() != 3:
-        raise StudyError(path, field, f"expected a 3-D volume, got {image.GetDimension()}-D")
+    _check_dimension(path, field, image.GetDimension())
     return image
+
+
+def probe_volume(path: str | Path, *, field: str | None = None) -> None:
+    """The checks of :func:`read_volume` that read no voxel, in a fraction of its time.
+
+    A DICOM folder must hold exactly one series (its slices' spacing is checked when it is
+    read); a file must be a regular file whose header SimpleITK reads as a 3-D image.
+    Truncated voxel data is found only by :func:`read_volume`.
+
+    Raises
+    ------
+    StudyError as :func:`read_volume` would.
+    """
+    path = Path(path)
+    warn = sitk.ProcessObject.GetGlobalWarningDisplay()
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
+    try:
+        if path.is_dir():
+            _series_id(path, field)
+            return
+        _check_regular_file(path, field)
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(str(path))
+        reader.ReadImageInformation()
+    except RuntimeError as exc:
+        raise _unreadable(path, field, exc) from None
+    finally:
+        sitk.ProcessObject.SetGlobalWarningDisplay(warn)
+    _check_dimension(path, field, reader.GetDimension())
+
+
+def _check_regular_file(path: Path, field: str | None) -> None:
+    if not path.is_file():
+        raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+
+
+def _check_dimension(path: Path, field: str | None, dimension: int) -> None:
+    if dimension != 3:
+        raise StudyError(path, field, f"expected a 3-D volume, got {dimension}-D")
+
+
+def _unreadable(path: Path, field: str | None, exc: RuntimeError) -> StudyError:
+    """The one-line error for SimpleITK's multi-line message about a file it cannot read."""
+    lines = [l.strip() for l in str(exc).strip().splitlines() if l.strip()] or ["unknown error"]
+    telling = [l for l in lines if any(w in l for w in ("expected", "completely", "ideal", "actual"))]
+    return StudyError(path, field, f"cannot read CT volume (truncated or corrupt?): {' '.join(telling) or lines[-1]}")
 
 
 def volume_surface(image: sitk.Image, threshold_hu: float, *, file: str | Path | None = None,
