@@ -180,9 +180,11 @@ def check(
     diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (a .step needs it unless its name says)."),
     min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),
 ) -> None:
-    """Check a standard rod's solid (validity, self-intersection, thickness, mesh overlap), a die
-    curve (release, fit, curvature, draft) or a die pair (both halves: validity, groove volume,
-    overlap, rod clearance, undercut, wall).
+    """Check a standard rod's solid, a die curve or a die pair.
+
+    A rod: validity, self-intersection, thickness, mesh overlap.
+    A die curve: release, fit, curvature, draft.
+    A die pair (both halves): validity, groove volume, overlap, rod clearance, undercut, wall.
 
     Exit 0 when every check passes, 1 when one fails, 2 on bad input.
     Example: prebent check prebent-out/standard_rods/S1.step --json
