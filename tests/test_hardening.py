@@ -393,6 +393,18 @@ def test_check_json_output_has_no_kernel_messages(rod_step, tmp_path, capfd):
     assert "****" not in captured.out
 
 
+def test_truncated_step_is_one_line_with_the_parsers_reason(rod_step, tmp_path, capfd):
+    """OCCT's STEP parser prints its syntax error to the console: it becomes the reason in the
+    one error line (with the line of the file), and nothing else is printed."""
+    cut = tmp_path / "cut.step"
+    cut.write_bytes(rod_step.read_bytes()[:3000])
+    assert main(["check", str(cut)]) == 2
+    captured = capfd.readouterr()
+    assert captured.out == "" and "****" not in captured.err
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and "cut.step" in lines[0] and "end of file" in lines[0] and "Line " in lines[0], lines
+
+
 # ---------------------------------------------------------------------------------------
 # (b) one line and exit 2, found up front
 

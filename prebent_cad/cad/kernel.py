@@ -19,7 +19,10 @@ on a writer's model may report not-done in 7.9 (handled in :func:`write_step`).
 from __future__ import annotations
 
 import os
+import re
+import sys
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -695,6 +698,31 @@ class StepContents:
     shapes: list[TopoDS_Shape]
 
 
+@contextmanager
+def _console_into(lines: list[str]):
+    """Run the block with this process's standard output and error (file descriptors 1 and
+    2) sent to a temporary file, and append the lines written there to ``lines`` without
+    terminal colours and OCCT's ``****`` frames. OCCT's STEP parser prints its syntax errors
+    (with the line of the file) to the console instead of returning them. Only for calls
+    made while no other thread writes to the console (``prebent check``)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as tmp:
+        saved = os.dup(1), os.dup(2)
+        try:
+            os.dup2(tmp.fileno(), 1)
+            os.dup2(tmp.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            tmp.seek(0)
+            text = re.sub(r"\x1b\[[0-9;]*m", "", tmp.read().decode("utf-8", "replace"))
+            lines.extend(line.strip(" *\t") for line in text.splitlines() if line.strip(" *\t"))
+
+
 def read_step(path: str | Path) -> StepContents:
     """Read a STEP file with XCAF: (product names, shapes with placements applied).
 
@@ -705,11 +733,14 @@ def read_step(path: str | Path) -> StepContents:
     XCAFApp_Application.GetApplication_s().InitDocument(doc)
     reader = STEPCAFControl_Reader()
     reader.SetNameMode(True)
-    status = reader.ReadFile(str(path))
+    console: list[str] = []
+    with _console_into(console):
+        status = reader.ReadFile(str(path))
     if status != IFSelect_ReturnStatus.IFSelect_RetDone:
-        raise ValueError(f"not a readable STEP file ({status})")
+        said = [line.split("Undefined Parsing:", 1)[-1].strip() for line in console]
+        raise ValueError("not a readable STEP file" + (f": {'; '.join(said)}" if said else f" ({status.name})"))
     if not reader.Transfer(doc):
-        raise ValueError("STEP transfer failed")
+        raise ValueError("STEP transfer failed: the file holds no shape that could be read")
     tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
     labels = TDF_LabelSequence()
     tool.GetFreeShapes(labels)
