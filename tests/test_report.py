@@ -211,3 +211,53 @@ def test_cli_report(demo, tmp_path):
     assert ok.returncode == 0, ok.stderr
     bad = subprocess.run([str(exe), "report", str(tmp_path / "missing")], capture_output=True, text=True)
     assert bad.returncode == 2 and "missing" in bad.stderr
+
+
+def _captured(monkeypatch) -> list:
+    """Collect the figures the report's figure functions save (they still write their PNGs)."""
+    from prebent_cad.report import figures
+
+    saved = []
+    save = figures._save
+
+    def keep(fig, path):
+        saved.append(fig)
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    return saved
+
+
+# the linkage of the die tests' two-patient study ("thin margin"): every merge below 0.8 mm
+TWO_PATIENTS_Z = [[2, 3, 0.27, 2], [0, 1, 0.35, 2], [4, 5, 0.78, 4]]
+TWO_PATIENTS_IDS = ["P01-L", "P01-R", "P02-L", "P02-R"]
+
+
+@pytest.mark.parametrize("tolerance_mm", [6.0, 1.0, 0.5])
+def test_dendrogram_tolerance_above_the_highest_merge(tmp_path, monkeypatch, tolerance_mm):
+    """Far above every merge (6 mm) the tolerance is named inside the axes, the tree keeps its
+    scale; just above (1 mm) or below it (0.5 mm) its line is drawn inside the axes. No layout
+    warning: the label used to sit at 6 mm on a 0.8 mm axis, far outside the figure, and
+    constrained layout gave up ("axes sizes collapsed to zero")."""
+    import warnings
+
+    import numpy as np
+
+    from prebent_cad.report import figures
+
+    saved = _captured(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        figures.dendrogram(np.array(TWO_PATIENTS_Z, dtype=float), TWO_PATIENTS_IDS, dict.fromkeys(TWO_PATIENTS_IDS, 1),
+                           tolerance_mm, tmp_path / "dendrogram.png")
+    (ax,) = saved[0].axes
+    top = ax.get_ylim()[1]
+    texts = [t.get_text() for t in ax.texts]
+    if tolerance_mm == 6.0:
+        assert top == pytest.approx(0.78 * 1.05 * 1.15) and texts == ["tolerance 6 mm: above the highest merge, off scale"]
+    else:
+        assert top == pytest.approx(max(0.78 * 1.05, 1.1 * tolerance_mm)) and texts == [f"tolerance {tolerance_mm:g} mm"]
+    renderer = saved[0].canvas.get_renderer()
+    for text in ax.texts:
+        box = text.get_window_extent(renderer)
+        assert ax.bbox.x0 <= box.x0 and box.x1 <= ax.bbox.x1 and ax.bbox.y0 <= box.y0 and box.y1 <= ax.bbox.y1

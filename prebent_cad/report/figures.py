@@ -102,9 +102,20 @@ def dendrogram(z: np.ndarray, ids: Sequence[str], labels: dict[str, int], tolera
     d = _dendrogram(z, labels=list(ids), ax=ax, link_color_func=colour, leaf_rotation=90)
     for tick in ax.get_xticklabels():
         tick.set_color(cluster_colour(labels[tick.get_text()]))
-    ax.axhline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
-    ax.annotate(f"tolerance {tolerance_mm:g} mm", (1.0, tolerance_mm), xycoords=("axes fraction", "data"),
-                xytext=(-4, 4), textcoords="offset points", ha="right", va="bottom", color=BEYOND)
+    top = ax.get_ylim()[1]  # scipy's: 1.05 x the highest merge (mm)
+    label = f"tolerance {tolerance_mm:g} mm"
+    if tolerance_mm <= 1.6 * top:
+        # the line and its label (above it) inside the axes, even when the tolerance is at or
+        # above the highest merge
+        ax.set_ylim(0, max(top, 1.1 * tolerance_mm))
+        ax.axhline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
+        ax.annotate(label, (1.0, tolerance_mm), xycoords=("axes fraction", "data"),
+                    xytext=(-4, 4), textcoords="offset points", ha="right", va="bottom", color=BEYOND)
+    else:
+        # far above every merge: named in a band of headroom above the tree, the scale kept
+        ax.set_ylim(0, 1.15 * top)
+        ax.text(0.99, 0.98, f"{label}: above the highest merge, off scale", transform=ax.transAxes,
+                ha="right", va="top", color=BEYOND)
     ax.set_ylabel("complete-linkage height $D_{rms}$ (mm)")
     ax.set_title("Complete-linkage clustering of the rods")
     ax.grid(axis="y", alpha=0.3)
