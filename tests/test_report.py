@@ -261,3 +261,62 @@ def test_dendrogram_tolerance_above_the_highest_merge(tmp_path, monkeypatch, tol
     for text in ax.texts:
         box = text.get_window_extent(renderer)
         assert ax.bbox.x0 <= box.x0 and box.x1 <= ax.bbox.x1 and ax.bbox.y0 <= box.y0 and box.y1 <= ax.bbox.y1
+
+
+def _assert_laid_out(fig, name: str) -> None:
+    """Everything drawn lies inside the figure (nothing clipped), and no text of one axes (tick
+    labels, axis labels, title) overlaps another axes or its texts, the suptitle or a figure
+    legend."""
+    def shown(axis):  # the tick labels drawn: those of ticks inside the view interval
+        lo, hi = sorted(axis.get_view_interval())
+        return [t for loc, t in zip(axis.get_majorticklocs(), axis.get_majorticklabels())
+                if lo - 1e-9 * (hi - lo) <= loc <= hi + 1e-9 * (hi - lo)]
+
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    whole = fig.get_tightbbox(renderer).transformed(fig.dpi_scale_trans)  # inches -> pixels
+    assert whole.x0 >= -0.5 and whole.y0 >= -0.5, (name, whole)
+    assert whole.x1 <= fig.bbox.x1 + 0.5 and whole.y1 <= fig.bbox.y1 + 0.5, (name, whole)
+    groups = []  # per axes: its box and its texts; then the figure's own texts
+    for ax in fig.axes:
+        texts = shown(ax.xaxis) + shown(ax.yaxis) + [ax.xaxis.label, ax.yaxis.label, ax.title]
+        groups.append([ax.bbox] + [t.get_window_extent(renderer) for t in texts if t.get_text()])
+    groups += [[legend.get_window_extent(renderer)] for legend in fig.legends]
+    if fig._suptitle is not None:
+        groups.append([fig._suptitle.get_window_extent(renderer)])
+    for i, mine in enumerate(groups):
+        for theirs in groups[i + 1:]:
+            for a in mine:
+                for b in theirs:
+                    overlap = min(a.x1, b.x1) - max(a.x0, b.x0), min(a.y1, b.y1) - max(a.y0, b.y0)
+                    assert min(overlap) <= 0.5, (name, a, b)
+
+
+def test_figures_fit_inside_and_do_not_overlap(demo, tmp_path, monkeypatch):
+    """Every figure of the demo's report: labels inside the figure, axes and titles apart (the
+    figures are laid out by measuring their labels, not by constrained layout)."""
+    out = tmp_path / "copy"
+    shutil.copytree(demo.out, out)
+    saved = _captured(monkeypatch)
+    write_report(out, json.loads((out / "summary.json").read_text()))
+    assert len(saved) == len(STUDY_FIGURES) + 2 * len(demo.summary["standard_rods"])
+    for fig in saved:
+        _assert_laid_out(fig, fig.axes[0].get_title() or fig._suptitle.get_text())
+
+
+@pytest.mark.parametrize("scale", [1e-4, 0.01, 0.4])
+def test_curvature_labels_fit_at_any_scale(tmp_path, monkeypatch, scale):
+    """Curvature figures of a nearly straight rod (kappa ~ 1e-4 /mm: tick labels of 7 characters),
+    of the demo's (0.01 /mm) and of a tight bend (0.4 /mm): the left margin follows the labels."""
+    import numpy as np
+
+    from prebent_cad.report import figures
+
+    saved = _captured(monkeypatch)
+    s = np.linspace(0.0, 300.0, 200)
+    kappa = scale * (1.2 + np.sin(s / 40.0))
+    figures.curvature("S1", s, kappa, tmp_path / "c.png", min_bend_radius_mm=None, min_bend_position_mm=None,
+                      limit_radius_mm=2.75, limit_label="rod radius")
+    figures.die_curvature("S1", s, kappa, 1.3 * kappa, kappa, tmp_path / "d.png")
+    for fig in saved:
+        _assert_laid_out(fig, f"curvature at {scale}")
