@@ -33,129 +33,21 @@ def cluster_colour(number: int) -> str:
     return to_hex(palette[(number - 1) % len(palette)])
 
 
-def _figure(width_in: float, height_in: float, *, constrained: bool = False) -> Figure:
-    """A figure of the given size (inches). Without ``constrained`` it has no layout engine: the
-    figure function places its axes (``_fit_axes``, ``_fit_row``), which costs a fraction of
-    matplotlib's constrained layout (that measures every artist twice)."""
-    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained" if constrained else None)
+def _figure(width_in: float, height_in: float) -> Figure:
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
 
 def _save(fig: Figure, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    engine = fig.get_layout_engine()
-    if engine is not None:
-        # Lay the figure out once, then freeze it: with a layout engine set, savefig draws the
-        # figure twice (a layout pass without rendering, then the rendering pass, which lays it
-        # out again); the PNGs are byte-identical either way.
-        engine.execute(fig)
-        fig.set_layout_engine(None)
+    # Lay the figure out once, then freeze it: with a layout engine set, savefig draws the
+    # figure twice (a layout pass without rendering, then the rendering pass, which lays it
+    # out again); the PNGs are byte-identical either way.
+    fig.get_layout_engine().execute(fig)
+    fig.set_layout_engine(None)
     fig.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
     return path
-
-
-#: Space (points) between the figure's edge and the text nearest to it, and between an axes'
-#: decorations and its neighbour's: constrained layout's default pad (3/72 inch).
-PAD_PT = 3.0
-#: Extra space (points) between two panels of a row: about what constrained layout's default
-#: wspace added between the three panels of the cluster views.
-PANEL_GAP_PT = 3.0
-
-
-def _points_to_px(fig: Figure, points: float) -> float:
-    """A length in points (1/72 inch) in the figure's pixels."""
-    return points / 72.0 * fig.dpi
-
-
-def _shown_tick_labels(axis) -> list:
-    """The axis's major tick labels (Text) that a draw would show: those of ticks within its view
-    interval, with their text and position brought up to date. The ticks made here are the ones
-    the draw uses."""
-    lo, hi = sorted(axis.get_view_interval())
-    tol = 1e-10 * (hi - lo)
-    return [label for loc, label in zip(axis.get_majorticklocs(), axis.get_majorticklabels())
-            if lo - tol <= loc <= hi + tol and label.get_text()]
-
-
-def _decorations(fig: Figure, ax, renderer) -> tuple[float, float, float, float]:
-    """(left, bottom, right, top): how far (pixels) the axes' tick labels, axis labels and title
-    will reach beyond its box, for the box where it is now.
-
-    The tick labels are measured where they are; the axis labels are placed as matplotlib places
-    them, ``labelpad`` points beyond the tick labels (or the spine), and the title is measured at
-    its place ``axes.titlepad`` above the box. As in constrained layout, the widths of the title
-    and of the x label do not count (they are centred on the box). Not measured: text inside the
-    box (legends, annotations; every figure keeps them inside) and an axis' offset text (none of
-    these figures has one).
-    """
-    ax.apply_aspect()  # limits of an equal-aspect axes follow its box
-    box = ax.bbox
-    x_boxes = [t.get_window_extent(renderer) for t in _shown_tick_labels(ax.xaxis)]
-    y_boxes = [t.get_window_extent(renderer) for t in _shown_tick_labels(ax.yaxis)]
-    left = max([box.x0 - b.x0 for b in y_boxes], default=0.0)
-    below = max([box.y0 - b.y0 for b in x_boxes], default=0.0)
-    if ax.yaxis.label.get_text():
-        left += _points_to_px(fig, ax.yaxis.labelpad) + ax.yaxis.label.get_window_extent(renderer).width
-    if ax.xaxis.label.get_text():
-        below += _points_to_px(fig, ax.xaxis.labelpad) + ax.xaxis.label.get_window_extent(renderer).height
-    # tick labels past the box's other edges: the first and last x labels, the top and bottom y labels
-    left = max([left] + [box.x0 - b.x0 for b in x_boxes])
-    below = max([below] + [box.y0 - b.y0 for b in y_boxes])
-    right = max([0.0] + [b.x1 - box.x1 for b in x_boxes])
-    above = max([0.0] + [b.y1 - box.y1 for b in y_boxes])
-    if ax.get_title():
-        above = max(above, ax.title.get_window_extent(renderer).y1 - box.y1)
-    return max(left, 0.0), max(below, 0.0), right, above
-
-
-def _fit_axes(fig: Figure, ax) -> None:
-    """Place the figure's one axes so that its title, tick labels and axis labels just fit inside
-    the figure, PAD_PT from its edges: what constrained layout gives one axes, measured instead
-    of solved (constrained layout measures every artist of the figure, twice).
-
-    The heights above and below the box (title, x tick labels and label) do not depend on the
-    box's size, so they are measured first; the widths beside it depend on the y tick labels,
-    which follow the box's height, so they are measured once the height is final.
-    """
-    renderer = fig.canvas.get_renderer()
-    width, height = fig.bbox.width, fig.bbox.height  # pixels
-    pad = _points_to_px(fig, PAD_PT)
-    fig.subplots_adjust(right=1.0 - pad / width)
-    _left, below, _right, above = _decorations(fig, ax, renderer)
-    fig.subplots_adjust(bottom=(below + pad) / height, top=1.0 - (above + pad) / height)
-    left, _below, right, _above = _decorations(fig, ax, renderer)
-    fig.subplots_adjust(left=(left + pad) / width, right=1.0 - (right + pad) / width)
-
-
-def _fit_row(fig: Figure, axes: Sequence, ratios: Sequence[float], *, top_px: float, bottom_px: float) -> None:
-    """Place a row of axes side by side, box widths in proportion to ``ratios``, their
-    decorations PAD_PT from each other (plus PANEL_GAP_PT) and from the figure's edges;
-    ``top_px`` / ``bottom_px`` (pixels) are kept free above and below the row (a suptitle, a
-    legend).
-
-    Measured twice, like constrained layout: an axes with an equal aspect on its data limits has
-    its limits, and so its tick labels, follow its box, so the boxes are placed once from the
-    first measurement and then again from a second one.
-    """
-    renderer = fig.canvas.get_renderer()
-    width, height = fig.bbox.width, fig.bbox.height  # pixels
-    pad = _points_to_px(fig, PAD_PT)
-    gap = _points_to_px(fig, PANEL_GAP_PT)
-    for _ in range(2):
-        decorations = [_decorations(fig, ax, renderer) for ax in axes]
-        below = max(d[1] for d in decorations)
-        above = max(d[3] for d in decorations)
-        y0 = bottom_px + below + pad
-        box_height = height - top_px - above - pad - y0
-        # left to right: pad, [left decoration, box, right decoration], gap + pad, [...], pad
-        outside = sum(d[0] + d[2] for d in decorations) + 2 * pad + (len(axes) - 1) * (gap + pad)
-        unit = (width - outside) / sum(ratios)
-        x = pad
-        for ax, (left, _b, right, _t), ratio in zip(axes, decorations, ratios):
-            x += left
-            ax.set_position((x / width, y0 / height, ratio * unit / width, box_height / height))
-            x += ratio * unit + right + gap + pad
 
 
 def planarity_boxplot(distances: dict[str, np.ndarray], labels: dict[str, int], path: Path, *,
@@ -177,7 +69,6 @@ def planarity_boxplot(distances: dict[str, np.ndarray], labels: dict[str, int], 
     ax.set_title("Planarity of each rod's centre points" + (" (whole rod)" if whole_rod else " in $I_e$"))
     ax.grid(axis="y", alpha=0.3)
     ax.set_ylim(bottom=0)
-    _fit_axes(fig, ax)
     return _save(fig, path)
 
 
@@ -228,7 +119,6 @@ def dendrogram(z: np.ndarray, ids: Sequence[str], labels: dict[str, int], tolera
     ax.set_ylabel("complete-linkage height $D_{rms}$ (mm)")
     ax.set_title("Complete-linkage clustering of the rods")
     ax.grid(axis="y", alpha=0.3)
-    _fit_axes(fig, ax)
     _save(fig, path)
     return [int(i) for i in d["leaves"]]
 
@@ -246,8 +136,7 @@ def heatmap(matrix: np.ndarray, ids: Sequence[str], order: Sequence[int], labels
     names = [ids[i] for i in order]
     labelled = len(names) <= HEATMAP_LABELLED_RODS
     size = max(5.0, 0.24 * len(ids) + 2.0) if labelled else 12.0
-    # constrained layout places the square image and its colorbar (their sizes depend on each other)
-    fig = _figure(size + 1.0, size, constrained=True)
+    fig = _figure(size + 1.0, size)
     ax = fig.add_subplot()
     im = ax.imshow(m, cmap="viridis", interpolation="nearest")
     fig.colorbar(im, ax=ax, label="$D_{rms}$ (mm)", shrink=0.85)
@@ -286,7 +175,7 @@ def rods_vs_tolerance(rows: Sequence[dict], tolerance_mm: float, path: Path) -> 
         at = int(rods[np.searchsorted(tol, tolerance_mm, side="right") - 1]) if tolerance_mm >= tol[0] else int(rods[0])
         ax.axvline(tolerance_mm, color=BEYOND, linestyle="--", linewidth=1.2)
         ax.plot([tolerance_mm], [at], "o", color=BEYOND)
-        # the label on the side of the point with room for it (it is not measured by _fit_axes)
+        # the label on the side of the point with room for it
         on_left = tolerance_mm > 0.55 * right
         ax.annotate(f"{tolerance_mm:g} mm → {at} standard rod{'s' if at != 1 else ''}", (tolerance_mm, at),
                     xytext=(-6 if on_left else 6, 8), textcoords="offset points", color=BEYOND,
@@ -298,7 +187,6 @@ def rods_vs_tolerance(rows: Sequence[dict], tolerance_mm: float, path: Path) -> 
     ax.set_ylabel("count")
     ax.set_title("Number of standard rods needed vs tolerance")
     ax.grid(alpha=0.3)
-    _fit_axes(fig, ax)
     return _save(fig, path)
 
 
@@ -337,14 +225,8 @@ def cluster_views(name: str, aligned: dict[str, np.ndarray], curve_points: np.nd
                Line2D([], [], color=CURVE, linewidth=2.0, label=f"standard curve {name}")]
     if beyond:
         handles.append(Line2D([], [], color=BEYOND, label="beyond tolerance"))
-    legend = fig.legend(handles=handles, loc="lower center", ncols=len(handles), frameon=False)
-    pad = _points_to_px(fig, PAD_PT)
-    title = fig.suptitle(f"{name}: aligned members and the standard curve (rod frame)",
-                         y=1.0 - pad / fig.bbox.height, va="top")
-    renderer = fig.canvas.get_renderer()
-    # the suptitle PAD_PT from the top edge and from the panels' decorations below it
-    _fit_row(fig, axes, ratios, top_px=2 * pad + title.get_window_extent(renderer).height,
-             bottom_px=legend.get_window_extent(renderer).y1)
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    fig.suptitle(f"{name}: aligned members and the standard curve (rod frame)")
     return _save(fig, path)
 
 
@@ -382,7 +264,6 @@ def curvature(name: str, s_mm: np.ndarray, kappa: np.ndarray, path: Path, *, min
     ax.set_ylabel("curvature κ (1/mm)")
     ax.set_title(f"{name}: curvature along the arc length")
     ax.grid(alpha=0.3)
-    _fit_axes(fig, ax)
     return _save(fig, path)
 
 
@@ -402,7 +283,6 @@ def die_curvature(name: str, s_mm: np.ndarray, standard: np.ndarray, die: np.nda
     ax.set_title(f"{name}: springback-compensated die curve")
     ax.legend(loc="upper right", fontsize="small")
     ax.grid(alpha=0.3)
-    _fit_axes(fig, ax)
     return _save(fig, path)
 
 
@@ -435,7 +315,6 @@ def coverage_vs_tolerance(linkage_rows: Sequence[dict], cover_rows: Sequence[dic
     ax.set_ylabel("standard rods")
     ax.set_title("Standard rods needed vs tolerance: linkage and cover")
     ax.grid(alpha=0.3)
-    _fit_axes(fig, ax)
     return _save(fig, path)
 
 
@@ -460,5 +339,4 @@ def member_distances(methods: dict[str, dict[str, float]], tolerance_mm: float, 
     ax.set_title("Members' distance to their standard curve")
     ax.legend(loc="upper right", frameon=False)
     ax.grid(alpha=0.3, axis="y")
-    _fit_axes(fig, ax)
     return _save(fig, path)
