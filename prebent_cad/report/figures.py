@@ -18,7 +18,6 @@ from matplotlib.patches import Rectangle
 from scipy.cluster.hierarchy import dendrogram as _dendrogram
 
 DPI = 110
-STYLE = {"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "svg.hashsalt": "prebent"}
 BEYOND = "#c0392b"
 CURVE = "#111111"
 GREY = "#9a9a9a"
