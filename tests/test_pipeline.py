@@ -111,6 +111,11 @@ def test_cut_is_inclusive_and_numbering_by_size():
 
 
 @pytest.mark.slow
+# loky ends a worker whose resident memory grew by 300 MB since its first task and starts a
+# new one, with this warning if tasks were waiting. In the suite the workers are reused from
+# the runs of earlier tests, so they reach that here; alone (and in a real `prebent run`)
+# this test's run gives no warning. The results do not depend on which worker runs a task.
+@pytest.mark.filterwarnings("ignore:A worker stopped while some jobs were given to the executor:UserWarning")
 def test_prebent_run_without_argument_runs_the_mesh_demo_to_the_same_rods(demo_out, tmp_path, monkeypatch, capsys):
     """The default demo lists CT-like meshes: extraction gives the clusters and standard rods
     of the same cohort given as centre-point CSVs."""
