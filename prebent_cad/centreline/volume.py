@@ -6,6 +6,7 @@ Physical coordinates are patient LPS in millimetres, as DICOM and SimpleITK use 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,25 +145,27 @@ def read_volume(path: str | Path, *, field: str | None = None) -> sitk.Image:
     StudyError for unreadable files and broken DICOM series.
     """
     path = Path(path)
-    warn = sitk.ProcessObject.GetGlobalWarningDisplay()
-    sitk.ProcessObject.SetGlobalWarningDisplay(False)
     try:
-        if path.is_dir():
-            files = dicom_series_files(path, field=field)
-            reader = sitk.ImageSeriesReader()
-            reader.SetFileNames(files)
-            reader.SetOutputPixelType(sitk.sitkFloat32)
-            image = reader.Execute()
-        else:
-            _check_regular_file(path, field)
-            _check_nifti_size(path, field)
-            image = sitk.ReadImage(str(path), sitk.sitkFloat32)
+        with _sitk_quiet():
+            image = _read(path, field)
     except RuntimeError as exc:
         raise _unreadable(path, field, exc) from None
-    finally:
-        sitk.ProcessObject.SetGlobalWarningDisplay(warn)
     _check_dimension(path, field, image.GetDimension())
     return image
+
+
+def _read(path: Path, field: str | None) -> sitk.Image:
+    """The volume of a DICOM folder or an image file, float32 (SimpleITK's RuntimeError when
+    it cannot read it)."""
+    if path.is_dir():
+        files = dicom_series_files(path, field=field)
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames(files)
+        reader.SetOutputPixelType(sitk.sitkFloat32)
+        return reader.Execute()
+    _check_regular_file(path, field)
+    _check_nifti_size(path, field)
+    return sitk.ReadImage(str(path), sitk.sitkFloat32)
 
 
 def probe_volume(path: str | Path, *, field: str | None = None) -> None:
@@ -177,21 +180,29 @@ def probe_volume(path: str | Path, *, field: str | None = None) -> None:
     StudyError as :func:`read_volume` would.
     """
     path = Path(path)
+    try:
+        with _sitk_quiet():
+            if path.is_dir():
+                _series_id(path, field)
+                return
+            _check_regular_file(path, field)
+            reader = sitk.ImageFileReader()
+            reader.SetFileName(str(path))
+            reader.ReadImageInformation()
+    except RuntimeError as exc:
+        raise _unreadable(path, field, exc) from None
+    _check_dimension(path, field, reader.GetDimension())
+
+
+@contextmanager
+def _sitk_quiet():
+    """SimpleITK's (ITK's) console warnings off for the block: its errors become StudyErrors."""
     warn = sitk.ProcessObject.GetGlobalWarningDisplay()
     sitk.ProcessObject.SetGlobalWarningDisplay(False)
     try:
-        if path.is_dir():
-            _series_id(path, field)
-            return
-        _check_regular_file(path, field)
-        reader = sitk.ImageFileReader()
-        reader.SetFileName(str(path))
-        reader.ReadImageInformation()
-    except RuntimeError as exc:
-        raise _unreadable(path, field, exc) from None
+        yield
     finally:
         sitk.ProcessObject.SetGlobalWarningDisplay(warn)
-    _check_dimension(path, field, reader.GetDimension())
 
 
 def _check_regular_file(path: Path, field: str | None) -> None:
