@@ -30,9 +30,7 @@ from scipy.spatial import cKDTree
 from prebent_cad import phantoms as ph
 from prebent_cad.phantoms import axis_errors, end_axis_distances
 from prebent_cad.centreline import centreline_from_mesh
-from prebent_cad.centreline.contraction import initial_axis
 from prebent_cad.centreline.mesh import remesh_isotropic, split_components
-from prebent_cad.centreline.refine import refine_axis, resample_curve
 from prebent_cad.synthetic import make_cohort
 
 
@@ -76,8 +74,7 @@ def pair_rods(seed: int, patient: int, tilt_deg: float) -> list[tuple[str, objec
 def checked_remesh_centreline(mesh) -> tuple[np.ndarray, float]:
     """The baseline: this package's centre line as it was before 2026-12-16, its re-meshing
     with pymeshlab's surface-distance check at 0.5 mm (the rest is the same)."""
-    refined = refine_axis(mesh, initial_axis(remesh_isotropic(mesh, target_edge_mm=1.0, max_surface_distance_mm=0.5)))
-    return resample_curve(refined.points, 0.5), refined.diameter_mm
+    return centreline_from_mesh(mesh, max_surface_distance_mm=0.5)
 
 
 def skeletor_centreline(mesh) -> tuple[np.ndarray, float]:

@@ -167,6 +167,14 @@ def _unknown(table: dict, allowed: set[str], file: Path, where: str) -> None:
                          f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
+def require_regular_file(path: Path, field: str | None) -> None:
+    """StudyError unless ``path`` is a regular file: a FIFO or device would block a reader or
+    never end (checked again where a source file is opened: it may have changed since the
+    study was loaded)."""
+    if not path.is_file():
+        raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+
+
 def _source_path(file: Path, name: str, rel: str, kind: str) -> Path:
     """The absolute path of a rod's file: a regular file (a folder for a DICOM series), not a
     FIFO or device, which would block or never end."""

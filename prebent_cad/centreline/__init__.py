@@ -43,14 +43,15 @@ class ExtractedCentreline:
     source_sha256: str  #: hash of the mesh file or CT volume (all files of a DICOM folder)
 
 
-def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float) -> RefinedAxis:
+def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float,
+                max_surface_distance_mm: float | None = None) -> RefinedAxis:
     """Re-mesh, contract, refine: the unresampled centre line of one rod surface."""
-    remeshed = remesh_isotropic(mesh, target_edge_mm=target_edge_mm)
+    remeshed = remesh_isotropic(mesh, target_edge_mm=target_edge_mm, max_surface_distance_mm=max_surface_distance_mm)
     return refine_axis(mesh, initial_axis(remeshed))
 
 
-def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
-                         target_edge_mm: float = 1.0) -> tuple[np.ndarray, float]:
+def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM, target_edge_mm: float = 1.0,
+                         max_surface_distance_mm: float | None = None) -> tuple[np.ndarray, float]:
     """Centre line and diameter of one rod surface.
 
     Parameters
@@ -59,6 +60,8 @@ def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
         split by ``mesh.split_components``), vertices (V, 3) mm.
     step_mm : arc-length spacing of the returned points, mm.
     target_edge_mm : edge length of the isotropic re-meshing used for contraction, mm.
+    max_surface_distance_mm : the re-meshing's surface-distance check (see
+        :func:`mesh.remesh_isotropic`; off by default, the benchmark's baseline has it).
 
     Returns
     -------
@@ -77,7 +80,7 @@ def centreline_from_mesh(mesh: trimesh.Trimesh, *, step_mm: float = STEP_MM,
     if mesh.volume < 0:  # inward normals: cut the outward-oriented copy
         mesh = mesh.copy()
         mesh.invert()
-    refined = _centreline(mesh, target_edge_mm=target_edge_mm)
+    refined = _centreline(mesh, target_edge_mm=target_edge_mm, max_surface_distance_mm=max_surface_distance_mm)
     return resample_curve(refined.points, step_mm), refined.diameter_mm
 
 
@@ -196,11 +199,10 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         # would run one file after another before the workers start). What can be checked
         # without reading the data is checked here first, so that a wrong file is reported
         # before minutes of extraction, not when its turn comes.
+        units = []
         for (kind, source), entries in groups.items():
-            probe = probe_mesh if kind == "mesh" else probe_volume
-            probe(source, field=_fields(entries))
-        units = [(entries, delayed(_extract_source)(study, kind, source, entries))
-                 for (kind, source), entries in groups.items()]
+            (probe_mesh if kind == "mesh" else probe_volume)(source, field=_fields(entries))
+            units.append((entries, delayed(_extract_source)(study, kind, source, entries)))
     else:
         # In this process, or fewer files than workers (a patient's scan holding both rods):
         # the files are read here, and the rods shared by the workers.

@@ -15,7 +15,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..errors import StudyError
-from ..study import UNITS_TO_MM, RodEntry
+from ..study import UNITS_TO_MM, RodEntry, require_regular_file
 
 __all__ = ["read_mesh", "Component", "split_components", "assign_components", "remesh_isotropic"]
 
@@ -33,8 +33,7 @@ def probe_mesh(path: str | Path, *, field: str | None = None) -> None:
     path = Path(path)
     if path.suffix.lower() not in _MESH_SUFFIXES:
         raise StudyError(path, field, f"unsupported mesh format {path.suffix!r} (use STL, PLY, OBJ or OFF)")
-    if not path.is_file():
-        raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
+    require_regular_file(path, field)
     if path.stat().st_size == 0:
         raise StudyError(path, field, "no triangles found: the file is empty")
 

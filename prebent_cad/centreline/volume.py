@@ -16,6 +16,7 @@ import trimesh
 from skimage.measure import marching_cubes
 
 from ..errors import StudyError
+from ..study import require_regular_file
 
 __all__ = ["read_volume", "dicom_series_files", "volume_surface", "ScanBox"]
 
@@ -163,7 +164,7 @@ def _read(path: Path, field: str | None) -> sitk.Image:
         reader.SetFileNames(files)
         reader.SetOutputPixelType(sitk.sitkFloat32)
         return reader.Execute()
-    _check_regular_file(path, field)
+    require_regular_file(path, field)
     _check_nifti_size(path, field)
     return sitk.ReadImage(str(path), sitk.sitkFloat32)
 
@@ -185,7 +186,7 @@ def probe_volume(path: str | Path, *, field: str | None = None) -> None:
             if path.is_dir():
                 _series_id(path, field)
                 return
-            _check_regular_file(path, field)
+            require_regular_file(path, field)
             reader = sitk.ImageFileReader()
             reader.SetFileName(str(path))
             reader.ReadImageInformation()
@@ -203,11 +204,6 @@ def _sitk_quiet():
         yield
     finally:
         sitk.ProcessObject.SetGlobalWarningDisplay(warn)
-
-
-def _check_regular_file(path: Path, field: str | None) -> None:
-    if not path.is_file():
-        raise StudyError(path, field, "not a regular file (a FIFO, socket or device)")
 
 
 def _check_dimension(path: Path, field: str | None, dimension: int) -> None:
