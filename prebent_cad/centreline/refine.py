@@ -69,15 +69,19 @@ class SectionCutter:
         spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) if m > 1 else 1.0
         k = int(np.ceil(self.reach_mm / max(spacing, 1e-6)))
         nearest = cKDTree(centres).query(self.centres, workers=1)[1]
-        offsets = np.arange(-k, k + 1)
-        station = (nearest[:, None] + offsets[None, :]).ravel()
-        face = np.repeat(np.arange(len(nearest)), len(offsets))
-        valid = (station >= 0) & (station < m)
-        station, face = station[valid], face[valid]
-        # Only faces whose centroid is within their own size of the plane can be cut.
-        gap = np.einsum("pj,pj->p", self.centres[face] - centres[station], normals[station])
-        near = np.abs(gap) <= self.face_extent[face]
-        station, face = station[near], face[near]
+        # Only faces whose centroid is within their own size of the plane can be cut. The
+        # test runs one offset at a time on (F,) arrays: a (F * (2k + 1),) list of pairs
+        # first, nearly all of them discarded here, took twice as long.
+        plane_mm = np.einsum("mj,mj->m", centres, normals)  # (M,) each plane's offset n . c
+        near = np.zeros((len(nearest), 2 * k + 1), dtype=bool)
+        for column, offset in enumerate(range(-k, k + 1)):
+            at = nearest + offset
+            inside = (at >= 0) & (at < m)
+            at = np.clip(at, 0, m - 1)
+            gap = np.einsum("fj,fj->f", self.centres, normals[at]) - plane_mm[at]
+            near[:, column] = inside & (np.abs(gap) <= self.face_extent)
+        face, column = np.nonzero(near)  # face by face, as the crossing faces are summed
+        station = nearest[face] + column - k
         tri = self.triangles[face] - centres[station][:, None, :]  # (P, 3, 3), relative to the station
         n = normals[station]
         d = np.einsum("pkj,pj->pk", tri, n)
