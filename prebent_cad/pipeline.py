@@ -257,7 +257,9 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
         standard[name] = {k: data[k] for k in ("cluster", "members", "fit_rms_mm", "fit_iterations",
                                                 "fit_converged", "members_fit", "length_mm",
                                                 "members_beyond_tolerance")}
-        standard[name]["checks_passed"] = None if checks.get(name) is None else bool(checks[name]["passed"])
+        rep = checks.get(name)
+        standard[name]["checks_passed"] = None if rep is None else bool(rep["passed"])
+        standard[name]["failed_checks"] = None if rep is None else [c["name"] for c in rep["checks"] if c["passed"] is False]
 
     flatness = {r.entry.id: planarity(r.interval) for r in rods}
     summary = {

@@ -146,6 +146,7 @@ def test_failed_cad_check_exits_1_after_writing_everything(tmp_path, capsys):
         checks = json.loads((out / "standard_rods" / f"{name}.json").read_text())["checks"]
         failed = [c["name"] for c in checks["checks"] if c["passed"] is False]
         assert failed == ["min_bend_radius"]
+        assert rod["failed_checks"] == failed  # summary.json names the check too (README, exit code 1)
         assert (out / "standard_rods" / f"{name}.step").is_file()
     assert (out / "report.html").is_file()
 
