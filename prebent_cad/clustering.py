@@ -117,13 +117,22 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
     return matrix
 
 
+def require_dask() -> None:
+    """A Dask scheduler needs the optional 'dask' extra: without it, bad input (StudyError),
+    which ``prebent run`` checks before the heavy work."""
+    from .errors import StudyError
+
+    try:
+        import distributed  # noqa: F401
+    except ImportError:  # the optional extra is missing: say which one
+        raise StudyError(None, "--scheduler", "a Dask scheduler needs the 'dask' extra: pip install 'prebent-cad[dask]'") from None
+
+
 @contextlib.contextmanager
 def _dask_backend(address: str):
     """joblib's Dask backend on the cluster of the scheduler at ``address``."""
-    try:
-        from distributed import Client
-    except ImportError as exc:  # the optional extra is missing: say which one
-        raise ImportError("a Dask scheduler needs the 'dask' extra: pip install 'prebent-cad[dask]'") from exc
+    require_dask()
+    from distributed import Client
     import joblib
 
     from .errors import StudyError

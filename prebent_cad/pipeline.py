@@ -17,7 +17,7 @@ import numpy as np
 from . import __version__
 from ._warmup import background_for, compile_missing
 from .bspline import curve_json_fields
-from .clustering import Clustering, cluster, dissimilarity_matrix, rods_vs_tolerance
+from .clustering import Clustering, cluster, dissimilarity_matrix, require_dask, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from . import selection as sel
 from .errors import StageFailed, StudyError
@@ -453,6 +453,9 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         study = study.with_tolerance(tolerance_mm)
     study = sel.with_select(study, method, leave_one_out)
     epoch = source_date_epoch(study)
+    scheduler = scheduler or os.environ.get("PREBENT_SCHEDULER") or None
+    if scheduler:
+        require_dask()
     folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods])
     tmp = folder.tmp
     timings: dict[str, float] = {}
@@ -475,7 +478,6 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)
         on_disk = tmp / "dissimilarity.npy" if n > MEMMAP_RODS else None
-        scheduler = scheduler or os.environ.get("PREBENT_SCHEDULER") or None
         work_jobs = jobs if n >= PROCESSES_FROM_RODS or scheduler else 1
         matrix_stats: dict[str, float] = {}
         matrix = dissimilarity_matrix([r.interval for r in rods], jobs=work_jobs, progress=progress.advance,

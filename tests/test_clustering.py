@@ -63,3 +63,24 @@ def test_prebent_run_with_an_unreachable_scheduler_exits_2_with_one_line(study_d
     assert code == 2
     assert any("scheduler" in line and "127.0.0.1:9" in line for line in err)
     assert not (tmp_path / "out").exists()
+
+
+def test_prebent_run_with_a_scheduler_but_no_dask_extra_exits_2_before_the_heavy_work(study_dir, tmp_path, capsys, monkeypatch):
+    """Without the 'dask' extra, --scheduler is bad input: one line and exit 2, checked before the
+    centre lines (it was a traceback and exit 1 after them)."""
+    import sys
+
+    from prebent_cad import pipeline
+    from prebent_cad.cli import main
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed raises ImportError
+
+    def no_heavy_work(*args, **kwargs):
+        raise AssertionError("the centre lines ran before the option was checked")
+
+    monkeypatch.setattr(pipeline, "load_rods", no_heavy_work)
+    code = main(["run", str(study_dir), "-o", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and "--scheduler" in err[0] and "prebent-cad[dask]" in err[0]
+    assert not (tmp_path / "out").exists()
