@@ -128,6 +128,36 @@ def require_dask() -> None:
         raise StudyError(None, "--scheduler", "a Dask scheduler needs the 'dask' extra: pip install 'prebent-cad[dask]'") from None
 
 
+#: Seconds to connect to a Dask scheduler and exchange its handshake.
+SCHEDULER_TIMEOUT_S = 20.0
+
+
+def check_scheduler(address: str) -> None:
+    """StudyError unless a Dask scheduler answers at ``address`` within SCHEDULER_TIMEOUT_S,
+    which ``prebent run`` checks before the heavy work. distributed waits for the handshake
+    without a deadline: a server that accepts the connection but never answers (an HTTP
+    server) hung the run, and one answering other bytes raised whatever they made."""
+    require_dask()
+    import asyncio
+
+    from distributed.comm import connect
+
+    from .errors import StudyError
+
+    async def handshake() -> None:
+        comm = await asyncio.wait_for(connect(address, timeout=SCHEDULER_TIMEOUT_S), SCHEDULER_TIMEOUT_S)
+        await comm.close()
+
+    try:
+        asyncio.run(handshake())
+    except TimeoutError:
+        raise StudyError(None, "scheduler", f"no Dask scheduler answered at {address!r} "
+                         f"within {SCHEDULER_TIMEOUT_S:g} s") from None
+    except Exception as exc:  # a bad address, TLS without its settings, a reply that is not Dask's
+        raise StudyError(None, "scheduler", f"cannot reach the Dask scheduler at {address!r} "
+                         f"({type(exc).__name__}: {exc})") from None
+
+
 @contextlib.contextmanager
 def _dask_backend(address: str):
     """joblib's Dask backend on the cluster of the scheduler at ``address``."""

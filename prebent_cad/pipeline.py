@@ -17,7 +17,7 @@ import numpy as np
 from . import __version__
 from ._warmup import background_for, compile_missing
 from .bspline import curve_json_fields
-from .clustering import Clustering, cluster, dissimilarity_matrix, require_dask, rods_vs_tolerance
+from .clustering import Clustering, check_scheduler, cluster, dissimilarity_matrix, rods_vs_tolerance
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from . import selection as sel
 from .errors import StageFailed, StudyError
@@ -455,7 +455,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     epoch = source_date_epoch(study)
     scheduler = scheduler or os.environ.get("PREBENT_SCHEDULER") or None
     if scheduler:
-        require_dask()
+        check_scheduler(scheduler)
     folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods])
     tmp = folder.tmp
     timings: dict[str, float] = {}

@@ -84,3 +84,55 @@ def test_prebent_run_with_a_scheduler_but_no_dask_extra_exits_2_before_the_heavy
     assert code == 2
     assert len(err) == 1 and "--scheduler" in err[0] and "prebent-cad[dask]" in err[0]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(params=["silent", "garbage"])
+def not_a_scheduler(request):
+    """A TCP server that accepts connections but is no Dask scheduler: it never answers
+    (as an HTTP server does to Dask's handshake) or answers with bytes that are not Dask's."""
+    import socket
+    import threading
+
+    server = socket.create_server(("127.0.0.1", 0))
+    reply = b"" if request.param == "silent" else b"\xff" * 64
+    accepted = []
+
+    def serve():
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                return
+            accepted.append(conn)
+            if reply:
+                conn.sendall(reply)
+
+    threading.Thread(target=serve, daemon=True).start()
+    yield f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    server.close()
+    for conn in accepted:
+        conn.close()
+
+
+def test_prebent_run_with_a_server_that_is_not_a_scheduler_exits_2_quickly_before_the_heavy_work(
+        study_dir, tmp_path, capsys, monkeypatch, not_a_scheduler):
+    """The handshake has a deadline and is checked before the centre lines: a server that never
+    answered hung the run for ever (distributed waits for the handshake without a timeout), and
+    one answering garbage gave a traceback (a MemoryError from its 'frame length')."""
+    pytest.importorskip("distributed")
+    import time
+
+    from prebent_cad import clustering, pipeline
+    from prebent_cad.cli import main
+
+    def no_heavy_work(*args, **kwargs):
+        raise AssertionError("the centre lines ran before the scheduler was checked")
+
+    monkeypatch.setattr(pipeline, "load_rods", no_heavy_work)
+    monkeypatch.setattr(clustering, "SCHEDULER_TIMEOUT_S", 2.0)
+    start = time.monotonic()
+    code = main(["run", str(study_dir), "-o", str(tmp_path / "out"), "--scheduler", not_a_scheduler, "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and time.monotonic() - start < 15
+    assert len(err) == 1 and "scheduler" in err[0] and not_a_scheduler in err[0], err
+    assert not (tmp_path / "out").exists()
