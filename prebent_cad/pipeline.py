@@ -99,6 +99,9 @@ class RunResult:
 #: Largest centre-line CSV read (a rod's centre line at 0.01 mm steps is a few MB).
 MAX_CSV_BYTES = 256 * 2**20
 
+#: Largest coordinate of a centre point (1 km): beyond it squared distances lose all precision.
+MAX_COORDINATE_MM = 1.0e6
+
 
 def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -> np.ndarray:
     """Centre points (N, 3) mm from a CSV with header x,y,z (any order of rows; UTF-8, with or
@@ -116,18 +119,23 @@ def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -
     rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows or [c.strip().lower() for c in rows[0]] != ["x", "y", "z"]:
         raise StudyError(path, "header", "must be exactly x,y,z")
+    for number, row in enumerate(rows[1:], start=1):
+        if len(row) != 3:
+            raise StudyError(path, "x,y,z", f"data row {number} has {len(row)} values, needs 3")
     try:
-        pts = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float)
+        pts = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float).reshape(-1, 3)
     except ValueError as exc:
         raise StudyError(path, "x,y,z", f"not a number: {exc}") from None
-    if pts.ndim != 2 or pts.shape[1:] != (3,):
-        raise StudyError(path, "x,y,z", "every row needs three values")
     bad = ~np.all(np.isfinite(pts), axis=1)
     if bad.any():
         raise StudyError(path, "x,y,z", f"NaN or infinite coordinate in data row {int(np.argmax(bad)) + 1}")
     if len(pts) < 4:
         raise StudyError(path, "x,y,z", f"needs at least 4 centre points, got {len(pts)}")
-    return pts * scale_to_mm
+    pts_mm = pts * scale_to_mm
+    far = np.any(np.abs(pts_mm) > MAX_COORDINATE_MM, axis=1)
+    if far.any():
+        raise StudyError(path, "x,y,z", f"coordinate beyond {MAX_COORDINATE_MM:g} mm in data row {int(np.argmax(far)) + 1}")
+    return pts_mm
 
 
 def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path) -> tuple[np.ndarray, np.ndarray]:

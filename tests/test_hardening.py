@@ -474,6 +474,18 @@ def test_huge_centre_line_csv_refused_before_reading(tmp_path, monkeypatch):
         read_centreline_csv(path, "centreline")
 
 
+@pytest.mark.parametrize("row,reason", [
+    ("1e200,0,0", "beyond"),  # squared distances overflowed: a scipy traceback ordering the points
+    ("1,2", "data row 3 has 2 values"),  # was numpy's "inhomogeneous shape after 1 dimensions"
+])
+def test_centre_line_row_that_cannot_be_a_point_names_the_row(tmp_path, row, reason):
+    path = tmp_path / "rod.csv"
+    path.write_text("x,y,z\n0,0,0\n0,0,1\n" + row + "\n" + "".join(f"0,0,{z}\n" for z in range(2, 20)))
+    with pytest.raises(StudyError, match=reason) as info:
+        read_centreline_csv(path, "centreline")
+    assert info.value.file == str(path) and info.value.field == "x,y,z"
+
+
 def test_jobs_beyond_the_cores_are_capped_and_said(capsys):
     from prebent_cad.cli import _cap_jobs
 
