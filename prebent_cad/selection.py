@@ -233,6 +233,9 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
     r = len(rods)
     if r == 0:
         return Cover((), {}, (), 0.0)
+    # Any minimum size above the rods is the same problem (no group); HiGHS refuses the
+    # coefficient of a huge one ("Model error" at study.min_cluster_size = 2**63 - 1).
+    min_group_size = min(min_group_size, r + 1)
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
     if not tie_break and not forbidden:
         plain = _plain_cover(sub, tolerance_mm, min_group_size)

@@ -146,6 +146,16 @@ def test_set_cover_without_tie_break_equals_brute_force(seed):
         assert min((list(c.assignment.values()).count(b) for b in c.centres), default=size) >= size
 
 
+@pytest.mark.parametrize("tie_break", [True, False])
+def test_set_cover_with_a_minimum_size_above_the_rods_assigns_none(tie_break):
+    """study.min_cluster_size = 9223372036854775807 failed the selection stage ("HiGHS Status 2:
+    Model error": a constraint coefficient of 9e18); any size above the rods is no group at all."""
+    m = _metric_matrix(np.random.default_rng(7), 8)
+    for size in (9, 2**63 - 1):
+        c = selection.set_cover(m, 50.0, min_group_size=size, tie_break=tie_break)
+        assert (c.centres, c.assignment, len(c.unassigned)) == ((), {}, 8)
+
+
 def test_set_cover_equals_brute_force_on_rods(small):
     ids, _, m = small
     for tol in (2.0, 6.0, 9.0):
