@@ -34,6 +34,17 @@ MAX_SOURCE_DATE_EPOCH = 253402300799
 #: Highest threshold that makes sense: metal is clipped at 3071 HU in 12-bit CT.
 MAX_CT_THRESHOLD_HU = 3071.0
 
+#: Largest tolerance: the cover count is given at 0.5 mm steps to twice it (400 of them at
+#: 100 mm), and two spinal rods 100 mm RMS apart have nothing in common.
+MAX_TOLERANCE_MM = 100.0
+
+#: Rod diameters a CAD rod is made in (spinal rods are 3.5 to 6.35 mm).
+MIN_ROD_DIAMETER_MM = 1.0
+MAX_ROD_DIAMETER_MM = 20.0
+
+#: Longest straight extension of the CAD rod beyond T10 (a whole spine is about 700 mm).
+MAX_PROXIMAL_EXTENSION_MM = 500.0
+
 _STUDY_KEYS = {
     "name", "units", "rod_diameter_mm", "tolerance_mm", "min_cluster_size",
     "landmark_tolerance_mm", "min_interval_points",
@@ -110,7 +121,7 @@ class Study:
 
     def with_tolerance(self, tolerance_mm: float) -> "Study":
         """The same study cut at another tolerance (the ``--tolerance`` option)."""
-        _check_positive(self.path, "--tolerance", tolerance_mm)
+        _check_tolerance(self.path, "--tolerance", tolerance_mm)
         from dataclasses import replace
 
         return replace(self, tolerance_mm=float(tolerance_mm))
@@ -136,6 +147,13 @@ def _check_positive(file: Path, name: str, value: float) -> float:
     if not math.isfinite(value) or value <= 0:
         raise StudyError(file, name, f"must be a positive number, got {value!r}")
     return float(value)
+
+
+def _check_tolerance(file: Path, name: str, value: float) -> float:
+    value = _check_positive(file, name, value)
+    if value > MAX_TOLERANCE_MM:
+        raise StudyError(file, name, f"must be at most {MAX_TOLERANCE_MM:g} mm, got {value:g}")
+    return value
 
 
 def _get(table: dict, key: str, kind: type | tuple, default: Any, file: Path, name: str) -> Any:
@@ -240,7 +258,10 @@ def load_study(path: str | Path) -> Study:
         return None if value is None else _check_positive(file, f"study.{key}", value)
 
     rod_diameter_mm = positive("rod_diameter_mm", 5.5)
-    tolerance_mm = positive("tolerance_mm", 6.0)
+    if not MIN_ROD_DIAMETER_MM <= rod_diameter_mm <= MAX_ROD_DIAMETER_MM:
+        raise StudyError(file, "study.rod_diameter_mm", f"must be between {MIN_ROD_DIAMETER_MM:g} and "
+                         f"{MAX_ROD_DIAMETER_MM:g} mm, got {rod_diameter_mm:g}")
+    tolerance_mm = _check_tolerance(file, "study.tolerance_mm", positive("tolerance_mm", 6.0))
     landmark_tolerance_mm = positive("landmark_tolerance_mm", 5.0)
     min_bend_radius_mm = positive("min_bend_radius_mm", None)
     ct_threshold_hu = _get(st, "ct_threshold_hu", (int, float), 1500.0, file, "study.ct_threshold_hu")
@@ -248,8 +269,9 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, "study.ct_threshold_hu",
                          f"must be at most {MAX_CT_THRESHOLD_HU:g} HU (metal is clipped there in 12-bit CT), got {ct_threshold_hu!r}")
     proximal_extension_mm = _get(st, "proximal_extension_mm", (int, float), 0.0, file, "study.proximal_extension_mm")
-    if not math.isfinite(proximal_extension_mm) or proximal_extension_mm < 0:
-        raise StudyError(file, "study.proximal_extension_mm", f"must be zero or positive, got {proximal_extension_mm!r}")
+    if not math.isfinite(proximal_extension_mm) or not 0 <= proximal_extension_mm <= MAX_PROXIMAL_EXTENSION_MM:
+        raise StudyError(file, "study.proximal_extension_mm",
+                         f"must be from 0 to {MAX_PROXIMAL_EXTENSION_MM:g} mm, got {proximal_extension_mm!r}")
     min_cluster_size = _get(st, "min_cluster_size", int, 2, file, "study.min_cluster_size")
     if min_cluster_size < 1:
         raise StudyError(file, "study.min_cluster_size", f"must be at least 1, got {min_cluster_size}")

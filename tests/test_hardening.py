@@ -415,6 +415,31 @@ def test_fit_control_points_2000_refused_up_front(study, tmp_path, capsys):
     assert "fit.control_points" in _one_line(capsys.readouterr().err)
 
 
+@pytest.mark.parametrize("line", [
+    "tolerance_mm = 1e9",  # the cover-vs-tolerance grid of 4e9 tolerances: a MemoryError at leave-one-out (1e4: hours)
+    "rod_diameter_mm = 1e6",  # the CAD stage never ended
+    "rod_diameter_mm = 1e-9",  # the CAD stage failed: pipe-shell sweep failed
+    "proximal_extension_mm = 1e5",  # the CAD stage never ended
+])
+def test_study_figures_out_of_range_refused_up_front(study, tmp_path, capsys, monkeypatch, line):
+    from prebent_cad import pipeline
+
+    key = line.split(" = ")[0]
+    toml = study / "study.toml"
+    kept = [old for old in toml.read_text().splitlines() if not old.startswith(f"{key} = ")]
+    toml.write_text("\n".join(kept).replace("[study]", f"[study]\n{line}", 1))
+    monkeypatch.setattr(pipeline, "load_rods", lambda *a, **k: pytest.fail("heavy work started"))
+    assert main(["run", str(study), "-o", str(tmp_path / "out"), "--quiet"]) == 2
+    assert f"study.{key}" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_tolerance_option_out_of_range_refused(study, tmp_path, capsys):
+    assert main(["run", str(study), "-o", str(tmp_path / "out"), "--tolerance", "1e9", "--quiet"]) == 2
+    assert "--tolerance" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("rod_id", ["$x^2$", "x" * 300, "a,b", "a\\nb", "a b", "..", "-x"])
 def test_rod_ids_the_pipeline_cannot_use_are_refused(study, tmp_path, capsys, rod_id):
     _edit(study, 'id = "P01-L"', f'id = "{rod_id}"')
