@@ -45,6 +45,10 @@ MAX_ROD_DIAMETER_MM = 20.0
 #: Longest straight extension of the CAD rod beyond T10 (a whole spine is about 700 mm).
 MAX_PROXIMAL_EXTENSION_MM = 500.0
 
+#: Largest yield strain (yield strength over Young's modulus) of a rod material: implant
+#: alloys yield below 1 % (Ti-6Al-4V: 0.7 %).
+MAX_YIELD_STRAIN = 0.02
+
 _STUDY_KEYS = {
     "name", "units", "rod_diameter_mm", "tolerance_mm", "min_cluster_size",
     "landmark_tolerance_mm", "min_interval_points",
@@ -369,7 +373,7 @@ _DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_
 @dataclass(frozen=True)
 class DieConfig:
     """The [die] table: the rod material (a preset or explicit figures), the press direction
-    ("auto": normal of the die curve's best-fit plane, or a vector in the rod frame) and the
+    ("auto": normal of the die curve's best-fit plane, or a unit vector in the rod frame) and the
     smallest draft angle between the die curve's tangent and the press direction (degrees); the
     die pair's groove clearance over the rod radius and the block's margin around the die curve (mm)."""
 
@@ -409,6 +413,10 @@ def _load_die(table: Any, file: Path) -> DieConfig:
         name, source = "custom", "study.toml"
     if not figures["hardening_modulus_gpa"] < figures["youngs_modulus_gpa"]:
         raise StudyError(file, "die.hardening_modulus_gpa", "must be below youngs_modulus_gpa")
+    if figures["yield_strength_mpa"] > MAX_YIELD_STRAIN * 1000.0 * figures["youngs_modulus_gpa"]:
+        raise StudyError(file, "die.yield_strength_mpa",
+                         f"{figures['yield_strength_mpa']:g} MPa over youngs_modulus_gpa {figures['youngs_modulus_gpa']:g}: "
+                         f"a yield strain above {MAX_YIELD_STRAIN:.0%} (implant alloys yield below 1 %)")
     material = Material(name, float(figures["youngs_modulus_gpa"]), float(figures["yield_strength_mpa"]),
                         float(figures["hardening_modulus_gpa"]), source)
     press = table.get("press_direction", "auto")
@@ -416,7 +424,8 @@ def _load_die(table: Any, file: Path) -> DieConfig:
         if not (isinstance(press, list) and len(press) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in press)
                 and all(math.isfinite(v) for v in press) and math.hypot(*press) > 0):
             raise StudyError(file, "die.press_direction", f'must be "auto" or a non-zero vector [x, y, z], got {press!r}')
-        press = tuple(float(v) for v in press)
+        length = math.hypot(*press)  # without underflow or overflow, as np.linalg.norm has
+        press = tuple(float(v) / length for v in press)
     draft = _get(table, "min_draft_deg", (int, float), 5.0, file, "die.min_draft_deg")
     if not (math.isfinite(draft) and 0 <= draft < 90):
         raise StudyError(file, "die.min_draft_deg", f"must be at least 0 and below 90 degrees, got {draft!r}")

@@ -38,6 +38,11 @@ def test_die_presets_and_explicit_figures(tmp_path):
     die = load_study(study_with(tmp_path, '[die]\nyoungs_modulus_gpa = 105\nyield_strength_mpa = 900\nhardening_modulus_gpa = 1.5\npress_direction = [0, 1, 0]\n')).die
     assert (die.material.youngs_modulus_gpa, die.material.yield_strength_mpa, die.material.hardening_modulus_gpa) == (105.0, 900.0, 1.5)
     assert die.press_direction == (0.0, 1.0, 0.0)
+    # a unit vector from any length: [1e-300, 0, 0] made NaN in the die stage (its norm underflowed)
+    for given in ("[1e-300, 0, 0]", "[0, 0, 1e300]", "[0, 3, 4]"):
+        die = load_study(study_with(tmp_path, f'[die]\nmaterial = "CoCr"\npress_direction = {given}\n')).die
+        assert np.linalg.norm(die.press_direction) == pytest.approx(1.0), given
+    assert die.press_direction == pytest.approx((0.0, 0.6, 0.8))
     die = load_study(study_with(tmp_path, '[die]\nmaterial = "Ti-6Al-4V"\nyield_strength_mpa = 880\n')).die
     assert die.material.yield_strength_mpa == 880.0 and "overridden" in die.material.source
 
@@ -50,6 +55,9 @@ def test_die_presets_and_explicit_figures(tmp_path):
     ('[die]\nmaterial = "316L"\npress_direction = [0, 0, 0]\n', "die.press_direction"),
     ('[die]\nmaterial = "316L"\npress_direction = "up"\n', "die.press_direction"),
     ('[die]\nmaterial = "316L"\nmin_draft_deg = 95\n', "die.min_draft_deg"),
+    # a yield strain of 180 % (yield 200 GPa over E 110 GPa) failed the dies stage in OCCT
+    ('[die]\nyoungs_modulus_gpa = 110\nyield_strength_mpa = 200000\n', "die.yield_strength_mpa"),
+    ('[die]\nmaterial = "Ti-6Al-4V"\nyield_strength_mpa = 20000\n', "die.yield_strength_mpa"),
     ('[die]\nmaterial = "316L"\nclearance = 0.1\n', "die.clearance"),
     ('[[die]]\nmaterial = "CoCr"\n', "die"),
     ('[die]\nmaterial = "316L"\nclearance_mm = 0\n', "die.clearance_mm"),
