@@ -163,12 +163,16 @@ def init(
     target = folder / "study.toml"
     if target.exists() and not force:
         raise StudyError(target, None, "already exists; use --force to overwrite it")
-    if folder.exists() and not folder.is_dir():
-        raise StudyError(folder, None, "exists and is not a folder")
+    for path, is_folder in ((folder, True), (folder / "rods", True), (target, False)):
+        if path.exists() and path.is_dir() != is_folder:
+            raise StudyError(path, None, "exists and is not a folder" if is_folder else "is a folder")
     template = resources.study_template().read_text(encoding="utf-8")  # before creating anything
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "rods").mkdir(exist_ok=True)
-    target.write_text(template, encoding="utf-8")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "rods").mkdir(exist_ok=True)
+        target.write_text(template, encoding="utf-8")
+    except OSError as exc:  # a file in place of a parent folder, a read-only disk
+        raise StudyError(folder, None, f"cannot write the study here: {exc.strerror or exc}") from None
     out.print(f"wrote {target}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under {folder / 'rods'}")
 
 

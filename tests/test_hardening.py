@@ -558,6 +558,22 @@ def test_byte_order_mark_in_study_toml_and_csv_accepted(study):
     assert read_centreline_csv(csv, "centreline").shape[1] == 3
 
 
+@pytest.mark.parametrize("case", ["parent is a file", "study.toml is a folder", "rods is a file"])
+def test_init_where_a_file_or_folder_is_in_the_way_is_one_line(tmp_path, capsys, case):
+    """Each was an OSError traceback (NotADirectoryError, IsADirectoryError, FileExistsError)."""
+    (tmp_path / "f").write_text("mine")
+    (tmp_path / "s" / "study.toml").mkdir(parents=True)
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "rods").write_text("mine")
+    folder, args = {"parent is a file": (tmp_path / "f" / "sub", []),
+                    "study.toml is a folder": (tmp_path / "s", ["--force"]),
+                    "rods is a file": (tmp_path / "r", [])}[case]
+    before = _files(tmp_path)
+    assert main(["init", str(folder), *args]) == 2
+    assert str(folder) in _one_line(capsys.readouterr().err)
+    assert _files(tmp_path) == before
+
+
 def test_version_option(capsys):
     from prebent_cad import __version__
 
