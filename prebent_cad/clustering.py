@@ -139,6 +139,7 @@ def check_scheduler(address: str) -> None:
     server) hung the run, and one answering other bytes raised whatever they made."""
     require_dask()
     import asyncio
+    import concurrent.futures
 
     from distributed.comm import connect
 
@@ -149,7 +150,10 @@ def check_scheduler(address: str) -> None:
         await comm.close()
 
     try:
-        asyncio.run(handshake())
+        # In a thread of its own: asyncio.run refuses to start where an event loop is running
+        # (a Jupyter notebook's main thread).
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            pool.submit(asyncio.run, handshake()).result()
     except TimeoutError:
         raise StudyError(None, "scheduler", f"no Dask scheduler answered at {address!r} "
                          f"within {SCHEDULER_TIMEOUT_S:g} s") from None

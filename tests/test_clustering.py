@@ -1,7 +1,9 @@
+import asyncio
+
 import numpy as np
 import pytest
 
-from prebent_cad import cluster, dissimilarity_matrix
+from prebent_cad import cluster, clustering, dissimilarity_matrix
 from prebent_cad.curves import cut_interval, order_points
 from prebent_cad.errors import StudyError
 
@@ -20,6 +22,14 @@ def test_matrix_on_a_local_dask_cluster_is_identical(intervals):
         done = []
         remote = dissimilarity_matrix(intervals, jobs=-1, scheduler=cluster_.scheduler_address,
                                       progress=done.append)
+        # The handshake check prebent run makes first passes, also where an event loop runs (a
+        # notebook): asyncio.run there raised, and the scheduler was reported unreachable.
+        clustering.check_scheduler(cluster_.scheduler_address)
+
+        async def in_a_notebook():
+            clustering.check_scheduler(cluster_.scheduler_address)
+
+        asyncio.run(in_a_notebook())
     assert np.array_equal(remote, local)
     assert sum(done) == len(intervals) * (len(intervals) - 1) // 2
 
