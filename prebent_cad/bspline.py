@@ -11,6 +11,7 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .errors import StudyError
+from .study import MAX_COORDINATE_MM
 
 KnotMode = Literal["uniform", "clamped"]
 
@@ -103,6 +104,8 @@ class StandardCurve:
             raise StudyError(file, "knots", f"must have {len(cp) + degree + 1} values for {len(cp)} control points of degree {degree}")
         if not (np.all(np.isfinite(knots)) and np.all(np.isfinite(cp))):
             raise StudyError(file, "control_points", "NaN or infinite values")
+        if np.any(np.abs(cp) > MAX_COORDINATE_MM):
+            raise StudyError(file, "control_points", f"a coordinate beyond {MAX_COORDINATE_MM:g} mm")
         if np.any(np.diff(knots) < 0):
             raise StudyError(file, "knots", "must be non-decreasing")
         t0, t1 = float(domain[0]), float(domain[1])

@@ -23,7 +23,7 @@ from . import selection as sel
 from .errors import StageFailed, StudyError
 from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
 from .standard import StandardFit
-from .study import MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
+from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
 
 
 class Progress:
@@ -99,8 +99,6 @@ class RunResult:
 #: Largest centre-line CSV read (a rod's centre line at 0.01 mm steps is a few MB).
 MAX_CSV_BYTES = 256 * 2**20
 
-#: Largest coordinate of a centre point (1 km): beyond it squared distances lose all precision.
-MAX_COORDINATE_MM = 1.0e6
 
 
 def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -> np.ndarray:

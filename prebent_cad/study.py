@@ -34,6 +34,10 @@ MAX_SOURCE_DATE_EPOCH = 253402300799
 #: Highest threshold that makes sense: metal is clipped at 3071 HU in 12-bit CT.
 MAX_CT_THRESHOLD_HU = 3071.0
 
+#: Largest coordinate of a centre point or control point (1 km): beyond it squared distances
+#: lose all precision (and overflow near 1e154).
+MAX_COORDINATE_MM = 1.0e6
+
 #: Largest tolerance: the cover count is given at 0.5 mm steps to twice it (400 of them at
 #: 100 mm), and two spinal rods 100 mm RMS apart have nothing in common.
 MAX_TOLERANCE_MM = 100.0

@@ -79,3 +79,24 @@ def test_match_bad_inputs_exit_2_with_one_line(finished, tmp_path, capsys):
     assert len(lines) == 4 and all(line.startswith("error: ") for line in lines)
     assert "no standard rods" in lines[1] and "summary.json" in lines[1]
     assert not any((tmp_path / x).exists() for x in "abcd")
+
+
+@pytest.mark.parametrize("form", ["top", "method_form"])
+def test_match_standard_rod_with_a_huge_control_point_is_one_line(finished, tmp_path, capsys, recwarn, form):
+    """A control point of 1e300 mm overflowed numpy's norms: two RuntimeWarning lines on stderr
+    before the error (pytest captures warnings, hence recwarn)."""
+    import shutil
+
+    root, out, new = finished
+    against = tmp_path / "against"
+    shutil.copytree(out, against)
+    rod = sorted((against / "standard_rods").glob("*.json"))[0]
+    data = json.loads(rod.read_text())
+    (data if form == "top" else data["method_form"])["control_points"][2][1] = 1e300
+    rod.write_text(json.dumps(data))
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(against), "-o", str(tmp_path / "m")]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and rod.name in lines[0] and "control_points" in lines[0], lines
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    assert not (tmp_path / "m").exists()
