@@ -33,6 +33,8 @@ MAX_SOURCE_DATE_EPOCH = 253402300799
 
 #: Highest threshold that makes sense: metal is clipped at 3071 HU in 12-bit CT.
 MAX_CT_THRESHOLD_HU = 3071.0
+#: The bottom of the CT scale (air is -1000 HU): a threshold there selects every voxel.
+MIN_CT_HU = -1024.0
 
 #: Largest coordinate of a centre point or control point (1 km): beyond it squared distances
 #: lose all precision (and overflow near 1e154).
@@ -276,6 +278,9 @@ def load_study(path: str | Path) -> Study:
     if not math.isfinite(ct_threshold_hu) or ct_threshold_hu > MAX_CT_THRESHOLD_HU:
         raise StudyError(file, "study.ct_threshold_hu",
                          f"must be at most {MAX_CT_THRESHOLD_HU:g} HU (metal is clipped there in 12-bit CT), got {ct_threshold_hu!r}")
+    if ct_threshold_hu <= MIN_CT_HU:
+        raise StudyError(file, "study.ct_threshold_hu",
+                         f"must be above {MIN_CT_HU:g} HU (the bottom of the CT scale: every voxel is above it), got {ct_threshold_hu!r}")
     proximal_extension_mm = _get(st, "proximal_extension_mm", (int, float), 0.0, file, "study.proximal_extension_mm")
     if not math.isfinite(proximal_extension_mm) or not 0 <= proximal_extension_mm <= MAX_PROXIMAL_EXTENSION_MM:
         raise StudyError(file, "study.proximal_extension_mm",
