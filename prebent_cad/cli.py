@@ -29,8 +29,10 @@ app = typer.Typer(
          "Example: prebent run                  (the bundled demo study)\n\n"
          "Example: prebent run my-study/ -o out/ --tolerance 5",
 )
-err = Console(stderr=True)
-out = Console()
+# soft_wrap: a line is never broken at the console's width (80 columns when the output is not
+# a terminal): scripts read the ``results:`` line and the error line whole.
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 _state = {"quiet": False}
 
 # The demo study and the study template ship inside the package (prebent_cad.resources).

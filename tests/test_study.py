@@ -109,3 +109,13 @@ def test_init_writes_a_template_that_loads(tmp_path, capsys):
     with pytest.raises(StudyError, match="centreline: file not found"):
         load_study(tmp_path / "new")
     assert main(["init", str(tmp_path / "new")]) == 2  # refuses to overwrite
+
+
+def test_cli_lines_are_not_wrapped_for_scripts(tmp_path, capsys):
+    """Output that is not a terminal got rich's 80 columns: a long path broke the line that
+    scripts read (``results: OUT``) in two."""
+    folder = tmp_path / ("a-folder-name-long-enough-to-pass-eighty-columns-" * 2) / "study"
+    capsys.readouterr()
+    assert main(["init", str(folder)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("wrote ") and str(folder / "rods") in lines[0], lines
