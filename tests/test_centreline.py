@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -402,3 +403,32 @@ def test_open_end_face_is_named(tmp_path, short_mesh, other_mesh):
     other_mesh.export(tmp_path / "ok.stl")
     err = expect_error(tmp_path, short_pair("mesh", "open.ply", "ok.stl"), "rods[id=A]", "end face")
     assert "open" in err.reason
+
+
+def test_surface_torn_into_strips_is_named(tmp_path, short_mesh, other_mesh):
+    """Every triangle facing along z removed (the end caps and the voxel steps of the side):
+    the contracted axis broke apart, and a ValueError from scipy ('data must be finite') and
+    a RuntimeWarning came out as a traceback."""
+    torn = short_mesh.copy()
+    torn.update_faces(np.abs(torn.face_normals[:, 2]) < 0.9)
+    torn.remove_unreferenced_vertices()
+    torn.export(tmp_path / "torn.ply")
+    other_mesh.export(tmp_path / "ok.stl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        err = expect_error(tmp_path, short_pair("mesh", "torn.ply", "ok.stl"), "rods[id=A]", "surface")
+    assert err.file.endswith("torn.ply") and "near (" in err.reason
+
+
+def test_degenerate_triangles_are_ignored_quietly(tmp_path, short_mesh, other_mesh):
+    """Zero-area triangles (repeated vertex indices, as some exporters write) are a zero-volume
+    piece of the surface: its centre of mass printed numpy's 'invalid value encountered in
+    divide' RuntimeWarning on stderr in the middle of prebent run's output."""
+    faces = np.vstack([short_mesh.faces, [[0, 0, 1], [2, 2, 2], [5, 6, 5]]])
+    trimesh.Trimesh(short_mesh.vertices, faces, process=False).export(tmp_path / "degenerate.stl")
+    other_mesh.export(tmp_path / "ok.stl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = run(tmp_path, short_pair("mesh", "degenerate.stl", "ok.stl"))
+    mean, largest, end = axis_errors(result["A"].points, SHORT)
+    assert mean <= 0.03 and largest <= 0.10 and end <= 0.3

@@ -23,6 +23,7 @@ import trimesh
 from scipy.sparse.linalg import splu
 
 from ..curves import arc_length, longest_shortest_path
+from .refine import SectionError
 
 __all__ = ["contract", "longest_path", "initial_axis"]
 
@@ -122,6 +123,11 @@ def initial_axis(mesh: trimesh.Trimesh, *, station_mm: float = 1.0, smooth_mm: f
     -------
     (M, 3) array, mm: points about ``station_mm`` apart from one end of the contracted
     axis to the other (the ends are short of the rod's end faces by about a radius).
+
+    Raises
+    ------
+    refine.SectionError when the contracted axis breaks off (a gap over 2 ``smooth_mm``):
+    a torn surface does not contract to one axis.
     """
     contracted = contract(mesh)
     path = contracted[longest_path(mesh, contracted)]
@@ -130,5 +136,10 @@ def initial_axis(mesh: trimesh.Trimesh, *, station_mm: float = 1.0, smooth_mm: f
     q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / station_mm)) + 1))
     lo = np.searchsorted(s, q - smooth_mm)
     hi = np.searchsorted(s, q + smooth_mm, side="right")
+    if np.any(hi == lo):
+        k = int(np.argmax(np.diff(s)))
+        where = ", ".join(f"{v:.1f}" for v in path[k])
+        raise SectionError(f"the surface does not enclose one rod: its contracted axis breaks off over "
+                           f"{s[k + 1] - s[k]:.1f} mm near ({where}) mm (a torn surface, or missing end faces?)")
     csum = np.vstack([np.zeros(3), np.cumsum(path, axis=0)])
     return (csum[hi] - csum[lo]) / (hi - lo)[:, None]

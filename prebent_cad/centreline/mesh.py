@@ -96,13 +96,19 @@ class Component:
 
 
 def split_components(mesh: trimesh.Trimesh) -> list[Component]:
-    """Connected components of ``mesh``, outward oriented, by decreasing volume."""
+    """Connected components of ``mesh``, outward oriented, by decreasing volume.
+
+    Zero-area triangles (a repeated vertex index) share no edge with the surface and are
+    pieces of their own, of zero volume: specks.
+    """
     parts = mesh.split(only_watertight=False)
     comps = []
     for part in parts:
-        if part.volume < 0:
+        with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's centre of mass of a zero-volume piece
+            volume_mm3 = float(part.volume)
+        if volume_mm3 < 0:
             part.invert()
-        comps.append(Component(part, float(abs(part.volume)), float(part.area), bool(part.is_watertight)))
+        comps.append(Component(part, abs(volume_mm3), float(part.area), bool(part.is_watertight)))
     comps.sort(key=lambda c: -c.volume_mm3)
     return comps
 
