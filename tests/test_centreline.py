@@ -279,6 +279,59 @@ def test_broken_dicom_series(tmp_path, short_image, broken, words):
     expect_error(tmp_path, short_pair("ct", "ct"), "rods[id=A]", words)
 
 
+def _retag(path: Path, tags: dict[str, str], pixels: np.ndarray | None = None) -> None:
+    """Rewrite one DICOM slice with some tags changed (and other pixels, same tags)."""
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(str(path))
+    image = reader.Execute()
+    if pixels is not None:
+        new = sitk.GetImageFromArray(pixels[None])
+        new.SetSpacing(image.GetSpacing())
+        new.SetOrigin(image.GetOrigin())
+        for key in image.GetMetaDataKeys():
+            new.SetMetaData(key, image.GetMetaData(key))
+        image = new
+    for key, value in tags.items():
+        image.SetMetaData(key, value)
+    if "0028|0030" in tags:  # the writer takes Pixel Spacing from the image
+        row_mm, column_mm = (float(v) for v in tags["0028|0030"].split("\\"))
+        image.SetSpacing((column_mm, row_mm, image.GetSpacing()[2]))
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    writer.SetFileName(str(path))
+    writer.Execute(image)
+
+
+def _tilted(paths: list[Path]) -> None:
+    """Gantry tilt: each slice 0.2 mm further along y than the one before (axial orientation kept)."""
+    for k, path in enumerate(paths):
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(str(path))
+        reader.ReadImageInformation()
+        x, y, z = (float(v) for v in reader.GetMetaData("0020|0032").split("\\"))
+        _retag(path, {"0020|0032": f"{x:.6f}\\{y + 0.2 * k:.6f}\\{z:.6f}", "0018|1120": "11.3"})
+
+
+def _one_slice_smaller(paths: list[Path]) -> None:
+    pixels = sitk.GetArrayFromImage(sitk.ReadImage(str(paths[30])))[0]
+    _retag(paths[30], {"0028|0011": str(pixels.shape[1] - 4)}, pixels[:, :-4].copy())
+
+
+@pytest.mark.parametrize("break_series, words", [
+    (_tilted, "gantry tilt"),
+    (lambda paths: _retag(paths[30], {"0020|0037": "1\\0\\0\\0\\0.9998\\0.02"}), "slice_0030.dcm has another Image Orientation"),
+    (lambda paths: _retag(paths[30], {"0028|0030": "0.5\\0.5"}), "slice_0030.dcm has another Pixel Spacing"),
+    (_one_slice_smaller, "slice_0030.dcm has 67 x 21 pixels"),
+])
+def test_dicom_slices_that_do_not_stack(tmp_path, short_image, break_series, words):
+    """SimpleITK stacks the slices with the first one's orientation, pixel spacing and normal:
+    a sheared stack (gantry tilt, 1.4 mm off at the rod ends) and a slice of another
+    orientation or pixel spacing gave wrong centre lines without a word; a slice of another
+    size was 'cannot read CT volume (truncated or corrupt?): Size: [67, 21, 1]'."""
+    break_series(ph.write_dicom_series(short_image, tmp_path / "ct"))
+    expect_error(tmp_path, short_pair("ct", "ct"), "rods[id=A]", words)
+
+
 def test_mesh_in_metres_suggests_units(tmp_path, short_mesh):
     metres = short_mesh.copy()
     metres.apply_scale(1e-3)

@@ -38,20 +38,23 @@ def _series_id(folder: Path, field: str | None) -> str:
 def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     """The files of the one DICOM series in ``folder``, sorted along the slice normal.
 
-    Checks that the folder holds exactly one series and that its slices are evenly
-    spaced with none missing. Only geometry tags (Image Position and Orientation) are
-    read; no patient attribute is looked at or kept.
+    Checks that the folder holds exactly one series, that its slices have one orientation,
+    pixel spacing and size, that they stack along their normal (no gantry tilt: SimpleITK
+    would place them so) and that they are evenly spaced with none missing. Only geometry
+    tags (Image Position and Orientation, Pixel Spacing, Rows, Columns) are read; no patient
+    attribute is looked at or kept.
 
     Raises
     ------
-    StudyError (file = folder) for no series, several series, duplicate, missing or
-    unevenly spaced slices.
+    StudyError (file = folder) for no series, several series, slices that differ in
+    orientation, pixel spacing or size, a sheared stack, duplicate, missing or unevenly
+    spaced slices.
     """
     folder = Path(folder)
     files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), _series_id(folder, field)))
     if len(files) < 2:
         raise StudyError(folder, field, "the DICOM series has fewer than 2 slices")
-    positions, normal = [], None
+    positions_mm, normal, first = [], None, None
     reader = sitk.ImageFileReader()
     for name in files:
         reader.SetFileName(name)
@@ -62,12 +65,35 @@ def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
         except (RuntimeError, ValueError):
             raise StudyError(folder, field, f"slice {Path(name).name} has no readable "
                              "Image Position/Orientation (Patient)") from None
-        if normal is None:
+        pixel_mm = reader.GetSpacing()[:2]
+        size = reader.GetSize()[:2]
+        if first is None:
             normal = np.cross(ori[:3], ori[3:6])
-        positions.append(float(pos @ normal))
-    order = np.argsort(positions)
-    z = np.asarray(positions)[order]
+            first = (Path(name).name, ori, pixel_mm, size)
+        elif np.abs(ori - first[1]).max() > 1e-4:
+            raise StudyError(folder, field, f"slice {Path(name).name} has another Image Orientation (Patient) "
+                             f"than {first[0]}: the slices do not form one volume")
+        elif np.abs(np.subtract(pixel_mm, first[2])).max() > 1e-4 * max(first[2]):
+            raise StudyError(folder, field, f"slice {Path(name).name} has another Pixel Spacing "
+                             f"({pixel_mm[0]:g} x {pixel_mm[1]:g} mm) than {first[0]} "
+                             f"({first[2][0]:g} x {first[2][1]:g} mm): the slices do not form one volume")
+        elif size != first[3]:
+            raise StudyError(folder, field, f"slice {Path(name).name} has {size[0]} x {size[1]} pixels, "
+                             f"{first[0]} {first[3][0]} x {first[3][1]}: the slices do not form one volume")
+        positions_mm.append(pos)
+    along = np.asarray(positions_mm) @ normal
+    order = np.argsort(along)
+    z = along[order]
     names = [Path(files[i]).name for i in order]
+    # SimpleITK stacks the slices along the normal from the first: a slice beside that line
+    # (a sheared stack, from gantry tilt) would be placed where it was not scanned.
+    stacked = np.asarray(positions_mm)[order]
+    beside_mm = np.linalg.norm((stacked - stacked[0]) - np.outer(z - z[0], normal), axis=1)
+    if beside_mm.max() > 0.1 * min(first[2]):
+        k = int(np.argmax(beside_mm))
+        raise StudyError(folder, field, f"the slices do not stack along their normal (gantry tilt?): {names[k]} lies "
+                         f"{beside_mm[k]:.2f} mm beside the normal through {names[0]}; resample the series to "
+                         "an orthogonal grid first (e.g. dcm2niix corrects gantry tilt)")
     gaps = np.diff(z)
     if np.any(gaps < 1e-3):
         k = int(np.argmin(gaps))
