@@ -485,3 +485,26 @@ def test_degenerate_triangles_are_ignored_quietly(tmp_path, short_mesh, other_me
         result = run(tmp_path, short_pair("mesh", "degenerate.stl", "ok.stl"))
     mean, largest, end = axis_errors(result["A"].points, SHORT)
     assert mean <= 0.03 and largest <= 0.10 and end <= 0.3
+
+
+@pytest.fixture(scope="module")
+def far_scan(tmp_path_factory):
+    """The short pair 350 mm down and 40 mm to the left, where RAS and LPS differ by far."""
+    folder = tmp_path_factory.mktemp("far")
+    image = ph.rod_volume([SHORT + FAR_MM, SHORT_B + FAR_MM], diameter_mm=DIAMETER_MM, specks=0, seed=6)
+    ph.write_nifti(image, folder / "far.nii.gz")
+    return folder
+
+
+FAR_MM = np.array([-30.0, 40.0, -350.0])
+
+
+@pytest.mark.parametrize("given, words", [(lambda p: p * [-1.0, -1.0, 1.0], "x and y negated"),
+                                          (lambda p: p / 10.0, "× 10")])
+def test_landmarks_in_ras_or_other_units_say_so(far_scan, given, words):
+    """sacral_point read off a viewer in RAS (3D Slicer) or in cm: the message said only that
+    it is far from every rod; it now says what would put it on one."""
+    rods = [dict(id=rod_id, ct="far.nii.gz", sacral_point=given(arc[0] + FAR_MM), t10_point=arc[-1] + FAR_MM)
+            for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
+    err = expect_error(far_scan, rods, "rods[id=A].sacral_point", words)
+    assert "from the nearest rod surface" in err.reason

@@ -121,6 +121,23 @@ def _units_hint(diameter_mm: float, rod_diameter_mm: float) -> str:
     return ""
 
 
+def _landmark_hint(point_mm: np.ndarray, trees: Sequence[cKDTree], limit_mm: float) -> str:
+    """What would put a landmark ((3,) mm) that is far from every component on one: x and y
+    negated (RAS given for LPS), or a factor of the units (cm or m given for mm, ...)."""
+    ras_mm = np.asarray(point_mm, dtype=float) * [-1.0, -1.0, 1.0]
+    for k, tree in enumerate(trees):
+        if tree.query(ras_mm)[0] <= limit_mm:
+            return (f"; with x and y negated it lies on component {k}: the landmarks look like RAS "
+                    "coordinates (as 3D Slicer shows them), negate their x and y")
+    factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
+    for factor in factors:
+        for k, tree in enumerate(trees):
+            if tree.query(np.asarray(point_mm) * factor)[0] <= limit_mm:
+                return (f"; × {factor:g} it lies on component {k}: the landmarks look like they are "
+                        "in other units than the file")
+    return ""
+
+
 def check_diameter(diameter_mm: float, rod_diameter_mm: float, scale_to_mm: float, *,
                    file: str | Path, field: str | None, what: str) -> None:
     """StudyError when a measured diameter is far from the study's (wrong part or wrong units)."""
@@ -181,7 +198,8 @@ def assign_components(components: Sequence[Component], rods: Sequence[RodEntry],
         if dist > limit_mm:
             raise StudyError(file, f"{rod.field_prefix}.sacral_point",
                              f"{dist:.1f} mm from the nearest rod surface (component {k}); "
-                             "landmarks must be in the file's coordinates (LPS mm for CT)")
+                             "landmarks must be in the file's coordinates (LPS mm for CT)"
+                             + _landmark_hint(rod.sacral_point, trees, limit_mm))
         if k in taken:
             raise StudyError(file, rod.field_prefix, f"takes component {k}, already taken by {taken[k]}: "
                              "move sacral_point onto its own rod or give `component = N` (if the rods touch "
