@@ -508,3 +508,14 @@ def test_landmarks_in_ras_or_other_units_say_so(far_scan, given, words):
             for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
     err = expect_error(far_scan, rods, "rods[id=A].sacral_point", words)
     assert "from the nearest rod surface" in err.reason
+
+
+def test_volume_without_its_rescale_intercept_is_flagged(tmp_path, short_image):
+    """An unsigned 16-bit volume of raw scanner values 0..4095 (HU + 1024, the intercept not
+    applied): the threshold cut 1024 HU lower, the rods came out 6.4 mm thick, and the only
+    word was a diameter warning blaming screw heads or units."""
+    raw = sitk.Cast(sitk.Clamp(short_image + 1024, sitk.sitkInt16, 0, 4095), sitk.sitkUInt16)
+    ph.write_nifti(raw, tmp_path / "raw.nii.gz")
+    result = run(tmp_path, short_pair("ct", "raw.nii.gz"))
+    for rod in result.values():
+        assert any("rescale intercept" in w and "below 0 HU" in w for w in rod.warnings), rod.warnings

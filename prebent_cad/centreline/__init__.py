@@ -22,7 +22,7 @@ from .contraction import initial_axis
 from .mesh import (Component, assign_components, check_diameter, probe_mesh, read_mesh, remesh_isotropic,
                    split_components)
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
-from .volume import ScanBox, probe_volume, read_volume, volume_surface
+from .volume import ScanBox, probe_volume, read_volume, value_warnings, volume_surface
 
 __all__ = ["ExtractedCentreline", "extract_rods", "centreline_from_mesh", "STEP_MM",
            "DIAMETER_WARNING_MM"]
@@ -90,11 +90,12 @@ class _Task:
     component: Component
     sha256: str
     scan: ScanBox | None = None  #: the CT volume's geometry, for edge checks
+    scan_warnings: tuple[str, ...] = ()  #: about the CT volume's values, for each of its rods
 
 
 def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> ExtractedCentreline:
     rod, comp = task.rod, task.component
-    warnings: list[str] = []
+    warnings: list[str] = list(task.scan_warnings)
     try:
         refined = _centreline(comp.mesh, target_edge_mm=1.0)
     except SectionError as exc:
@@ -121,15 +122,17 @@ def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> Ext
     return ExtractedCentreline(points, float(refined.diameter_mm), tuple(warnings), task.sha256)
 
 
-def _read_surface(study: Study, kind: str, source: Path, field: str) -> tuple[trimesh.Trimesh, ScanBox | None]:
-    """The whole surface of one source file, mm, and for CT the scan's geometry."""
+def _read_surface(study: Study, kind: str, source: Path,
+                  field: str) -> tuple[trimesh.Trimesh, ScanBox | None, tuple[str, ...]]:
+    """The whole surface of one source file, mm, and for CT the scan's geometry and the
+    warnings about its values."""
     if kind == "mesh":
-        return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field), None
+        return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field), None, ()
     image = read_volume(source, field=field)
     mesh = volume_surface(image, study.ct_threshold_hu, file=source, field=field)
     if study.scale_to_mm != 1.0:
         mesh.apply_scale(study.scale_to_mm)
-    return mesh, ScanBox.of(image)
+    return mesh, ScanBox.of(image), value_warnings(image)
 
 
 def _fields(entries: list[RodEntry]) -> str:
@@ -139,13 +142,13 @@ def _fields(entries: list[RodEntry]) -> str:
 
 def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[_Task]:
     """Read one source file, split its surface and give each of its entries its component."""
-    surface, scan = _read_surface(study, kind, source, _fields(entries))
+    surface, scan, scan_warnings = _read_surface(study, kind, source, _fields(entries))
     components = split_components(surface)
     chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
                                scale_to_mm=study.scale_to_mm,
                                landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
     digest = file_sha256(source)
-    return [_Task(rod, components[chosen[rod.id]], digest, scan) for rod in entries]
+    return [_Task(rod, components[chosen[rod.id]], digest, scan, scan_warnings) for rod in entries]
 
 
 def _extract_tasks(tasks: list[_Task], rod_diameter_mm: float, scale_to_mm: float) -> list[ExtractedCentreline]:

@@ -18,7 +18,7 @@ from skimage.measure import marching_cubes
 from ..errors import StudyError
 from ..study import require_regular_file
 
-__all__ = ["read_volume", "dicom_series_files", "volume_surface", "ScanBox"]
+__all__ = ["read_volume", "dicom_series_files", "volume_surface", "value_warnings", "ScanBox"]
 
 #: Relative deviation of a slice gap from the median gap that counts as uneven.
 _SLICE_GAP_TOLERANCE = 0.05
@@ -283,6 +283,21 @@ def volume_surface(image: sitk.Image, threshold_hu: float, *, file: str | Path |
     if mesh.volume < 0:  # orientation depends on the handedness of the index frame
         mesh.invert()
     return mesh
+
+
+def value_warnings(image: sitk.Image) -> tuple[str, ...]:
+    """Warnings about the voxel values (HU) of a volume read by :func:`read_volume`.
+
+    Air is about -1000 HU in CT, and even a rod scanned in water has noise below 0 HU: a
+    volume with no value below 0 most likely holds raw stored values without the rescale
+    intercept (0..4095 for -1024..3071 HU), and ``ct_threshold_hu`` then cuts 1024 HU lower.
+    """
+    lowest_hu = float(np.nanmin(sitk.GetArrayViewFromImage(image)))
+    if lowest_hu >= 0.0:
+        return (f"the scan has no value below 0 HU (minimum {lowest_hu:g} HU) where air is -1000 HU: "
+                "its values look stored without the rescale intercept (0..4095 for -1024..3071 HU); "
+                "convert it to HU or raise ct_threshold_hu by 1024",)
+    return ()
 
 
 @dataclass(frozen=True)
