@@ -306,7 +306,7 @@ class ScanBox:
 
     origin: tuple[float, float, float]
     spacing: tuple[float, float, float]
-    direction: tuple[float, ...]  #: 9 numbers, row-major; columns are the grid axes in LPS
+    direction: tuple[float, ...]  #: 9 numbers, row-major; columns are the grid axes in LPS (unit, maybe not orthogonal)
     size: tuple[int, int, int]
 
     @classmethod
@@ -322,6 +322,7 @@ class ScanBox:
         """
         spacing = np.asarray(self.spacing)
         direction = np.asarray(self.direction).reshape(3, 3)
-        ijk = ((np.atleast_2d(points_mm) - np.asarray(self.origin)) @ direction) / spacing
+        # The inverse, not the transpose: a sheared grid's direction is not orthonormal.
+        ijk = np.linalg.solve(direction, (np.atleast_2d(points_mm) - np.asarray(self.origin)).T).T / spacing
         gap_vox = np.minimum(ijk, (np.asarray(self.size) - 1) - ijk)
         return (gap_vox * spacing).min(axis=1)
