@@ -12,7 +12,7 @@ import numpy as np
 from ._warmup import background_for, compile_missing
 from .bspline import StandardCurve
 from .errors import StudyError
-from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
+from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve_out
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, distances_to_curve
@@ -106,6 +106,8 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
         new_study = load_study(new_study)
     if tolerance_mm is not None:
         _check_positive(new_study.path, "--tolerance", tolerance_mm)  # one line, exit 2
+    if _inside(resolve_out(out), resolve_out(against)):  # OUT itself (--force) or a folder in it
+        raise StudyError(Path(out).absolute(), None, f"is the output folder of the run {against} or inside it; choose another folder")
     folder = OutputFolder(out, force=force, inputs=[new_study.path] + [e.source for e in new_study.rods],
                           manifest="matches.json")
     try:

@@ -100,3 +100,22 @@ def test_match_standard_rod_with_a_huge_control_point_is_one_line(finished, tmp_
     assert len(lines) == 1 and rod.name in lines[0] and "control_points" in lines[0], lines
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("where", ["out", "inside"])
+def test_match_out_equal_to_or_inside_the_run_is_refused(finished, tmp_path, capsys, where):
+    """-o OUT --force wrote matches.csv, matches.json and figures/ into the run's folder;
+    -o OUT/sub wrote a folder inside it."""
+    import shutil
+
+    root, out, new = finished
+    against = tmp_path / "against"
+    shutil.copytree(out, against)
+    before = {p: p.read_bytes() for p in against.rglob("*") if p.is_file()}
+    target = against if where == "out" else against / "sub"
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(against), "-o", str(target), "--force"]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(target) in lines[0], lines
+    assert {p: p.read_bytes() for p in against.rglob("*") if p.is_file()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
