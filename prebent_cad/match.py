@@ -16,7 +16,7 @@ from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, distances_to_curve
-from .study import Study, _check_positive, load_study
+from .study import Study, _check_tolerance, load_study
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     if not isinstance(new_study, Study):
         new_study = load_study(new_study)
     if tolerance_mm is not None:
-        _check_positive(new_study.path, "--tolerance", tolerance_mm)  # one line, exit 2
+        _check_tolerance(new_study.path, "--tolerance", tolerance_mm)  # one line, exit 2, as `prebent run`
     if _inside(resolve_out(out), resolve_out(against)):  # OUT itself (--force) or a folder in it
         raise StudyError(Path(out).absolute(), None, f"is the output folder of the run {against} or inside it; choose another folder")
     folder = OutputFolder(out, force=force, inputs=[new_study.path] + [e.source for e in new_study.rods],

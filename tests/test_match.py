@@ -61,7 +61,7 @@ def test_match_equals_dissimilarity_to_every_standard_curve(finished, capsys):
 
 def test_match_tolerance_option(finished):
     root, out, new = finished
-    assert main(["match", str(new), "--against", str(out), "-o", str(root / "m2"), "--tolerance", "500"]) == 0
+    assert main(["match", str(new), "--against", str(out), "-o", str(root / "m2"), "--tolerance", "100"]) == 0
     assert main(["match", str(new), "--against", str(out), "-o", str(root / "m2")]) == 2  # exists, no --force
 
 
@@ -119,3 +119,14 @@ def test_match_out_equal_to_or_inside_the_run_is_refused(finished, tmp_path, cap
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(target) in lines[0], lines
     assert {p: p.read_bytes() for p in against.rglob("*") if p.is_file()} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "1e308", "101"])
+def test_match_tolerance_out_of_range_is_one_line(finished, tmp_path, capsys, value):
+    """As `prebent run --tolerance`: positive, finite, at most 100 mm (1e308 called every rod within)."""
+    root, out, new = finished
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "m"), f"--tolerance={value}"]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "--tolerance" in lines[0], lines
+    assert not (tmp_path / "m").exists()
