@@ -47,8 +47,9 @@ class MatchResult:
         return 0 if all(self.within) else 1
 
 
-def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float]:
-    """The standard curves of a finished run (its summary.json's ``standard_rods``) and its tolerance mm."""
+def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float, float | None]:
+    """The standard curves of a finished run (its summary.json's ``standard_rods``), its tolerance
+    mm and its rod diameter mm (None when the summary does not say)."""
     run_out = Path(run_out)
     summary_path = run_out / "summary.json"
     if not run_out.is_dir():
@@ -59,6 +60,8 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float]:
         summary = json.loads(summary_path.read_text(encoding="utf-8"))
         tolerance = float(summary["parameters"]["tolerance_mm"])
         names = sorted(summary["standard_rods"])
+        diameter = summary["parameters"].get("rod_diameter_mm")
+        diameter = None if diameter is None else float(diameter)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise StudyError(summary_path, None, f"not valid JSON: {exc}") from None
     except (KeyError, TypeError, ValueError, AttributeError):
@@ -66,7 +69,7 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float]:
     if not names:
         raise StudyError(summary_path, "standard_rods", "the run has no standard rods to match against")
     curves = {name: StandardCurve.load(run_out / "standard_rods" / f"{name}.json") for name in names}
-    return curves, tolerance
+    return curves, tolerance, diameter
 
 
 def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve]) -> list[RodMatch]:
@@ -100,10 +103,14 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     placing the chosen standard rod on the rod) and ``figures/<rod_id>.png`` (three views of the
     rod over its standard rod), atomically. The tolerance is the run's unless given.
     """
-    curves, run_tolerance = load_standard_rods(Path(against))
+    curves, run_tolerance, diameter = load_standard_rods(Path(against))
     tolerance = run_tolerance if tolerance_mm is None else float(tolerance_mm)
     if not isinstance(new_study, Study):
         new_study = load_study(new_study)
+    if diameter is not None and abs(new_study.rod_diameter_mm - diameter) > 1e-9:
+        raise StudyError(new_study.path, "study.rod_diameter_mm",
+                         f"{new_study.rod_diameter_mm:g} mm, but the standard rods of {against} are "
+                         f"{diameter:g} mm (its summary.json parameters.rod_diameter_mm)")
     if tolerance_mm is not None:
         _check_tolerance(new_study.path, "--tolerance", tolerance_mm)  # one line, exit 2, as `prebent run`
     if _inside(resolve_out(out), resolve_out(against)):  # OUT itself (--force) or a folder in it
