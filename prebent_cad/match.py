@@ -140,14 +140,20 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
         for m, ok in zip(result.matches, result.within):
             fh.write(f"{m.rod_id},{m.standard_rod},{m.d_rms_mm[m.standard_rod]:.6f},"
                      f"{m.max_mm[m.standard_rod]:.6f},{'true' if ok else 'false'}\n")
+    samples = {n: c.sample(CURVE_SAMPLES) for n, c in curves.items()}
     data: dict[str, Any] = {
         "against": against.absolute().as_posix(),
         "tolerance_mm": _f(result.tolerance_mm),
+        "d_rms": "start-anchored D_rms as members_fit d_rms_mm: the rod's I_e is the source, the standard curve "
+                 f"({CURVE_SAMPLES} points) the target, whichever is longer; a rod longer than its standard rod "
+                 "counts its part beyond the rod's end, a shorter one is measured on the standard rod's first part",
         "placement": "x_rod = rotation @ x_standard + translation: the chosen standard rod (its frame, "
                      "standard_rods/<name>.json) placed on the rod (the frame of the rod's file), mm",
         "rods": {
             m.rod_id: {"standard_rod": m.standard_rod, "d_rms_mm": _f(m.d_rms_mm[m.standard_rod]),
                        "max_mm": _f(m.max_mm[m.standard_rod]), "within_tolerance": bool(ok),
+                       "interval_length_mm": _f(_length(m.placed)),
+                       "standard_rod_length_mm": _f(_length(samples[m.standard_rod])),
                        "d_rms_mm_to": {n: _f(v) for n, v in m.d_rms_mm.items()},
                        "rotation": [[_f(v) for v in row] for row in m.rotation],
                        "translation": [_f(v) for v in m.translation]}
@@ -165,3 +171,7 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
     data["files"] = sorted(set(hashes) | {"matches.json"})
     data["file_sha256"] = hashes
     _write_json(tmp / "matches.json", data)
+
+
+def _length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())

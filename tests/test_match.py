@@ -142,3 +142,19 @@ def test_match_rod_diameter_other_than_the_runs_is_one_line(finished, tmp_path, 
     assert len(lines) == 1 and "study.toml" in lines[0] and "rod_diameter_mm" in lines[0], lines
     assert "6.35" in lines[0] and "5.5" in lines[0]
     assert not (tmp_path / "m").exists()
+
+
+def test_match_json_says_what_d_is_and_both_lengths(finished, tmp_path):
+    """A rod much shorter (a short fusion) or longer than the standard rods: D is the rod's I_e
+    (source) on the standard curve (target) either way; the output did not say so, nor the lengths."""
+    root, out, new = finished
+    main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "m")])
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert "target" in data["d_rms"] and "source" in data["d_rms"]
+    rods = {r.entry.id: r for r in load_rods(load_study(new))}
+    for rod_id, entry in data["rods"].items():
+        iv = rods[rod_id].interval
+        curve = StandardCurve.load(out / "standard_rods" / f"{entry['standard_rod']}.json").sample(2001)
+        length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        assert entry["interval_length_mm"] == pytest.approx(length(iv), abs=1e-3)
+        assert entry["standard_rod_length_mm"] == pytest.approx(length(curve), abs=1e-3)
