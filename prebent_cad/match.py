@@ -165,7 +165,7 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
     for m in result.matches:
         cluster_views(m.standard_rod, {m.rod_id: m.placed},
                       curves[m.standard_rod].sample(400), [] if m.d_rms_mm[m.standard_rod] <= result.tolerance_mm
-                      else [m.rod_id], figures / f"{m.rod_id}.png")
+                      else [m.rod_id], figures / f"{m.rod_id}.png", new_rod=True)
     hashes = file_sha256_map(tmp)
     hashes.pop(TMP_MARK, None)
     data["files"] = sorted(set(hashes) | {"matches.json"})

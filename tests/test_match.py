@@ -158,3 +158,29 @@ def test_match_json_says_what_d_is_and_both_lengths(finished, tmp_path):
         length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
         assert entry["interval_length_mm"] == pytest.approx(length(iv), abs=1e-3)
         assert entry["standard_rod_length_mm"] == pytest.approx(length(curve), abs=1e-3)
+
+
+def test_match_figure_names_the_rod_and_draws_it_over_the_standard_rod(finished, tmp_path, monkeypatch):
+    """The match figure was the run's cluster figure: "aligned members", "members (1)", and the
+    rod drawn under the standard curve's thick black line."""
+    from prebent_cad.report import figures
+
+    seen = {}
+    save = figures._save
+
+    def spy(fig, path):
+        ax = fig.axes[0]
+        seen[path.stem] = (fig._suptitle.get_text(), [t.get_text() for t in fig.legends[0].get_texts()],
+                           [(line.get_zorder(), line.get_linewidth()) for line in ax.get_lines()])
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", spy)
+    root, out, new = finished
+    main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "m")])
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert set(seen) == set(data["rods"])
+    for rod_id, (title, labels, lines) in seen.items():
+        assert "members" not in title and rod_id in title and data["rods"][rod_id]["standard_rod"] in title
+        assert any(rod_id in label for label in labels) and not any("members" in label for label in labels)
+        (rod_z, _), (curve_z, _) = lines
+        assert rod_z > curve_z  # the rod over its standard rod

@@ -196,11 +196,12 @@ AXIS = "xyz"
 
 
 def cluster_views(name: str, aligned: dict[str, np.ndarray], curve_points: np.ndarray,
-                  beyond: Sequence[str], path: Path) -> Path:
+                  beyond: Sequence[str], path: Path, *, new_rod: bool = False) -> Path:
     """Aligned member centre lines and the standard curve in three views (figure 15).
 
     ``aligned``: member id -> (K, 3) mm in the rod frame; ``curve_points``: (M, 3) mm samples
-    of the standard curve; members in ``beyond`` are drawn in red.
+    of the standard curve; members in ``beyond`` are drawn in red. ``new_rod``: the one rod of
+    ``aligned`` is a new patient's (`prebent match`), named and drawn over the curve.
     """
     every = np.vstack([curve_points, *aligned.values()])
     extent = np.maximum(np.ptp(every, axis=0), 1.0)
@@ -213,19 +214,21 @@ def cluster_views(name: str, aligned: dict[str, np.ndarray], curve_points: np.nd
         for rid, pts in aligned.items():
             bad = rid in beyond
             ax.plot(pts[:, i], pts[:, j], color=BEYOND if bad else "#5b8cc0", linewidth=1.4 if bad else 0.9,
-                    alpha=0.9 if bad else 0.7)
+                    alpha=0.9 if bad else 0.7, zorder=3 if new_rod else None)
         ax.plot(curve_points[:, i], curve_points[:, j], color=CURVE, linewidth=2.0)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"{view} ({AXIS[i]}–{AXIS[j]})")
         ax.set_xlabel(f"{AXIS[i]} (mm)")
         ax.set_ylabel(f"{AXIS[j]} (mm)")
         ax.grid(alpha=0.3)
-    handles = [Line2D([], [], color="#5b8cc0", label=f"members ({len(aligned)})"),
+    rods = f"rod {', '.join(aligned)}" if new_rod else f"members ({len(aligned)})"
+    handles = [Line2D([], [], color=BEYOND if new_rod and beyond else "#5b8cc0", label=rods),
                Line2D([], [], color=CURVE, linewidth=2.0, label=f"standard curve {name}")]
     if beyond:
         handles.append(Line2D([], [], color=BEYOND, label="beyond tolerance"))
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-    fig.suptitle(f"{name}: aligned members and the standard curve (rod frame)")
+    fig.suptitle(f"{rods} aligned onto standard rod {name} (its frame)" if new_rod
+                 else f"{name}: aligned members and the standard curve (rod frame)")
     return _save(fig, path)
 
 
