@@ -16,7 +16,7 @@ from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, distances_to_curve
-from .study import Study, _check_tolerance, load_study
+from .study import UNITS_TO_MM, Study, _check_tolerance, load_study
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,7 @@ class MatchResult:
     out: Path
     tolerance_mm: float
     matches: list[RodMatch]
+    units: str = "mm"  #: the new study's units (its files' coordinates); the output is mm
 
     @property
     def within(self) -> list[bool]:
@@ -121,7 +122,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
         rods = load_rods(new_study, progress, jobs)
         compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
         matches = match_rods({r.entry.id: r.interval for r in rods}, curves)
-        result = MatchResult(folder.given, tolerance, matches)
+        result = MatchResult(folder.given, tolerance, matches, new_study.units)
         try:
             _write_match(folder.tmp, result, curves, Path(against))
         except OSError as exc:
@@ -147,8 +148,11 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
         "d_rms": "start-anchored D_rms as members_fit d_rms_mm: the rod's I_e is the source, the standard curve "
                  f"({CURVE_SAMPLES} points) the target, whichever is longer; a rod longer than its standard rod "
                  "counts its part beyond the rod's end, a shorter one is measured on the standard rod's first part",
+        "units": result.units,
         "placement": "x_rod = rotation @ x_standard + translation: the chosen standard rod (its frame, "
-                     "standard_rods/<name>.json) placed on the rod (the frame of the rod's file), mm",
+                     "standard_rods/<name>.json) placed on the rod (the frame of the rod's file), mm"
+                     + ("" if result.units == "mm" else f" (the rod's file is in {result.units}: its coordinates "
+                        f"times {UNITS_TO_MM[result.units]:g})"),
         "rods": {
             m.rod_id: {"standard_rod": m.standard_rod, "d_rms_mm": _f(m.d_rms_mm[m.standard_rod]),
                        "max_mm": _f(m.max_mm[m.standard_rod]), "within_tolerance": bool(ok),

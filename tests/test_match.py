@@ -184,3 +184,29 @@ def test_match_figure_names_the_rod_and_draws_it_over_the_standard_rod(finished,
         assert any(rod_id in label for label in labels) and not any("members" in label for label in labels)
         (rod_z, _), (curve_z, _) = lines
         assert rod_z > curve_z  # the rod over its standard rod
+
+
+def test_match_placement_of_a_study_in_cm_says_the_translation_is_mm(finished, tmp_path):
+    """The study's files in cm: the translation is mm (x_rod = R x_standard + t is rigid only in
+    mm), and matches.json said "the frame of the rod's file" without saying its coordinates are / 10."""
+    import re
+
+    root, out, new = finished
+    new = new if new.is_dir() else new.parent
+    text = (new / "study.toml").read_text().replace('units = "mm"', 'units = "cm"')
+    text = re.sub(r"-?\d+\.\d+", lambda m: f"{float(m.group()) / 10:.7f}", text.split("[[rods]]", 1)[1])
+    cm = tmp_path / "cm"
+    (cm / "rods").mkdir(parents=True)
+    head = (new / "study.toml").read_text().split("[[rods]]", 1)[0].replace('units = "mm"', 'units = "cm"')
+    (cm / "study.toml").write_text(head + "[[rods]]" + text)
+    for f in (new / "rods").iterdir():
+        pts = np.loadtxt(f, delimiter=",", skiprows=1) / 10
+        np.savetxt(cm / "rods" / f.name, pts, delimiter=",", header="x,y,z", comments="", fmt="%.7f")
+    assert main(["match", str(cm), "--against", str(out), "-o", str(tmp_path / "m"), "--tolerance", "100"]) == 0
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert data["units"] == "cm" and "10" in data["placement"]
+    rods = {r.entry.id: r for r in load_rods(load_study(cm))}
+    for rod_id, entry in data["rods"].items():
+        r, t = np.array(entry["rotation"]), np.array(entry["translation"])
+        start = StandardCurve.load(out / "standard_rods" / f"{entry['standard_rod']}.json").sample(2)[0]
+        assert np.linalg.norm((r @ start + t) - rods[rod_id].interval[0]) < 1e-3  # mm
