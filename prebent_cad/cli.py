@@ -17,6 +17,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
 
 from . import __version__, resources
@@ -232,6 +233,9 @@ def match(
 
     result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
                        progress=_RichProgress(enabled=not _state["quiet"]))
+    for m in result.matches:
+        for w in m.warnings:
+            err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
     if not _state["quiet"]:
         for m, ok in zip(result.matches, result.within):
             out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "

@@ -30,6 +30,7 @@ class RodMatch:
     rotation: np.ndarray  #: (3, 3) x_rod = R x_standard + t places the chosen standard rod on the rod
     translation: np.ndarray  #: (3,) mm, in the frame of the rod's file
     placed: np.ndarray  #: (K, 3) mm the rod's I_e moved onto the chosen standard curve (its frame)
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -73,13 +74,18 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float, 
     return curves, tolerance, diameter
 
 
-def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve]) -> list[RodMatch]:
-    """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run)."""
+def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve], where: str = "rods"
+               ) -> list[RodMatch]:
+    """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run);
+    ``where`` starts the rods' warnings (the study file)."""
     ids = list(intervals)
     prepared = [prepare_curve(intervals[i]) for i in ids]
     names = list(curves)
     samples = {n: curves[n].sample(CURVE_SAMPLES) for n in names}
     results = {n: distances_to_curve(samples[n], prepared) for n in names}
+    # landmarks swapped: I_e from T10 to the sacrum; reversed, it would be much nearer a standard rod
+    backwards = [prepare_curve(intervals[i][::-1]) for i in ids]
+    reversed_d = np.min([distances_to_curve(samples[n], backwards)[0] for n in names], axis=0)
     out = []
     for j, rod_id in enumerate(ids):
         d = {n: float(results[n][0][j]) for n in names}
@@ -89,8 +95,12 @@ def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve
         c0 = samples[best][0]
         placed = (intervals[rod_id] - start) @ r.T + c0
         rotation = r.T  # curve -> rod: y -> R^T (y - c_start) + p_rod
+        warnings = ()
+        if reversed_d[j] < d[best] / 2:
+            warnings = (f"{where}: rods[id={rod_id}]: its I_e reversed is {reversed_d[j]:.2f} mm from a standard rod, "
+                        f"{d[best]:.2f} mm as given: are sacral_point and t10_point swapped?",)
         out.append(RodMatch(rod_id, d, {n: float(results[n][1][j]) for n in names}, best,
-                            rotation, start - rotation @ c0, placed))
+                            rotation, start - rotation @ c0, placed, warnings))
     return out
 
 
@@ -121,7 +131,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     try:
         rods = load_rods(new_study, progress, jobs)
         compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
-        matches = match_rods({r.entry.id: r.interval for r in rods}, curves)
+        matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path))
         result = MatchResult(folder.given, tolerance, matches, new_study.units)
         try:
             _write_match(folder.tmp, result, curves, Path(against))
@@ -160,7 +170,7 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
                        "standard_rod_length_mm": _f(_length(samples[m.standard_rod])),
                        "d_rms_mm_to": {n: _f(v) for n, v in m.d_rms_mm.items()},
                        "rotation": [[_f(v) for v in row] for row in m.rotation],
-                       "translation": [_f(v) for v in m.translation]}
+                       "translation": [_f(v) for v in m.translation], "warnings": list(m.warnings)}
             for m, ok in zip(result.matches, result.within)
         },
     }

@@ -210,3 +210,25 @@ def test_match_placement_of_a_study_in_cm_says_the_translation_is_mm(finished, t
         r, t = np.array(entry["rotation"]), np.array(entry["translation"])
         start = StandardCurve.load(out / "standard_rods" / f"{entry['standard_rod']}.json").sample(2)[0]
         assert np.linalg.norm((r @ start + t) - rods[rod_id].interval[0]) < 1e-3  # mm
+
+
+def test_match_swapped_landmarks_get_a_warning(finished, tmp_path, capsys):
+    """sacral_point and t10_point swapped: I_e runs from T10 to the sacrum and was matched
+    without a word (the demo's rods at 3.3-5.8 mm, within 6 mm, instead of 0.3-1.1 mm)."""
+    import re
+    import shutil
+
+    root, out, new = finished
+    new = new if new.is_dir() else new.parent
+    swapped = tmp_path / "swapped"
+    shutil.copytree(new, swapped)
+    text = (swapped / "study.toml").read_text()
+    text = re.sub(r'(id = "N01-L"(?:.|\n)*?)sacral_point = (\[.*?\])\nt10_point = (\[.*?\])',
+                  r"\1sacral_point = \3\nt10_point = \2", text, count=1)
+    (swapped / "study.toml").write_text(text)
+    capsys.readouterr()
+    main(["match", str(swapped), "--against", str(out), "-o", str(tmp_path / "m"), "--tolerance", "100"])
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and "N01-L" in err[0] and "swapped" in err[0], err
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert len(data["rods"]["N01-L"]["warnings"]) == 1 and not data["rods"]["N01-R"]["warnings"]
