@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +132,8 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
         rods = load_rods(new_study, progress, jobs)
         compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
         matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path))
+        matches = [replace(m, warnings=tuple(f"{r.entry.id}: {w}" for w in r.warnings) + m.warnings)
+                   for m, r in zip(matches, rods)]  # the centre lines' warnings, as `prebent run` gives them
         result = MatchResult(folder.given, tolerance, matches, new_study.units)
         try:
             _write_match(folder.tmp, result, curves, Path(against))

@@ -232,3 +232,26 @@ def test_match_swapped_landmarks_get_a_warning(finished, tmp_path, capsys):
     assert len(err) == 1 and "N01-L" in err[0] and "swapped" in err[0], err
     data = json.loads((tmp_path / "m" / "matches.json").read_text())
     assert len(data["rods"]["N01-L"]["warnings"]) == 1 and not data["rods"]["N01-R"]["warnings"]
+
+
+def test_match_passes_on_the_rods_warnings(finished, tmp_path, capsys, monkeypatch):
+    """A CT or mesh rod's extraction warnings (raw stored values, diameter) are printed by
+    `prebent run`; `prebent match` dropped them."""
+    from dataclasses import replace
+
+    import prebent_cad.match as match_module
+
+    real = match_module.load_rods
+
+    def with_warning(study, progress=None, jobs=None):
+        rods = real(study, progress, jobs)
+        return [replace(r, warnings=("no value below 0 HU",)) if r.entry.id == "N01-R" else r for r in rods]
+
+    monkeypatch.setattr(match_module, "load_rods", with_warning)
+    root, out, new = finished
+    capsys.readouterr()
+    main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "m")])
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and "N01-R" in err[0] and "no value below 0 HU" in err[0], err
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert data["rods"]["N01-R"]["warnings"] == ["N01-R: no value below 0 HU"]
