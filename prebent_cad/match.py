@@ -16,7 +16,7 @@ from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, distances_to_curve
-from .study import UNITS_TO_MM, Study, _check_tolerance, load_study
+from .study import UNITS_TO_MM, Study, _check_positive, _check_tolerance, load_study
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,7 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float, 
         raise StudyError(summary_path, None, f"not valid JSON: {exc}") from None
     except (KeyError, TypeError, ValueError, AttributeError):
         raise StudyError(summary_path, "parameters.tolerance_mm/standard_rods", "missing or malformed") from None
+    _check_positive(summary_path, "parameters.tolerance_mm", tolerance)  # NaN in the JSON is taken by json
     if not names:
         raise StudyError(summary_path, "standard_rods", "the run has no standard rods to match against")
     curves = {name: StandardCurve.load(run_out / "standard_rods" / f"{name}.json") for name in names}

@@ -255,3 +255,21 @@ def test_match_passes_on_the_rods_warnings(finished, tmp_path, capsys, monkeypat
     assert len(err) == 1 and "N01-R" in err[0] and "no value below 0 HU" in err[0], err
     data = json.loads((tmp_path / "m" / "matches.json").read_text())
     assert data["rods"]["N01-R"]["warnings"] == ["N01-R: no value below 0 HU"]
+
+
+@pytest.mark.parametrize("value", [float("nan"), 0.0, -6.0])
+def test_match_run_tolerance_not_positive_is_one_line(finished, tmp_path, capsys, value):
+    """An OUT whose summary.json says tolerance_mm NaN was taken: every rod "BEYOND nan mm"."""
+    import shutil
+
+    root, out, new = finished
+    against = tmp_path / "against"
+    shutil.copytree(out, against)
+    summary = json.loads((against / "summary.json").read_text())
+    summary["parameters"]["tolerance_mm"] = value
+    (against / "summary.json").write_text(json.dumps(summary))
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(against), "-o", str(tmp_path / "m")]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "summary.json" in lines[0] and "parameters.tolerance_mm" in lines[0], lines
+    assert not (tmp_path / "m").exists()
