@@ -273,3 +273,34 @@ def test_match_run_tolerance_not_positive_is_one_line(finished, tmp_path, capsys
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and "summary.json" in lines[0] and "parameters.tolerance_mm" in lines[0], lines
     assert not (tmp_path / "m").exists()
+
+
+def test_match_of_the_runs_own_rods_equals_members_fit_in_any_frame(finished, tmp_path):
+    """Guard (right before this audit): a member matched again gets its members_fit d_rms_mm,
+    and a study moved to another frame (rotated, translated) the same D."""
+    import re
+    import shutil
+
+    from conftest import random_rotation
+
+    root, out, new = finished
+    study = root / "study"
+    moved = tmp_path / "moved"
+    shutil.copytree(study, moved)
+    rot, shift = random_rotation(np.random.default_rng(2)), np.array([250.0, -900.0, 40.0])
+    for f in (moved / "rods").glob("*.csv"):
+        pts = np.loadtxt(f, delimiter=",", skiprows=1) @ rot.T + shift
+        np.savetxt(f, pts, delimiter=",", header="x,y,z", comments="", fmt="%.6f")
+    move = lambda m: "[" + ", ".join(f"{v:.6f}" for v in rot @ np.array(json.loads(m.group(1))) + shift) + "]"
+    text = (moved / "study.toml").read_text()
+    (moved / "study.toml").write_text(re.sub(r"(\[-?\d[^\]]*\])", lambda m: move(m), text))
+    members = {}
+    for f in (out / "standard_rods").glob("*.json"):
+        for rod_id, fit in json.loads(f.read_text())["members_fit"].items():
+            members[rod_id] = (f.stem, fit["d_rms_mm"])
+    for folder, name in ((study, "a"), (moved, "b")):
+        main(["match", str(folder), "--against", str(out), "-o", str(tmp_path / name), "--tolerance", "100"])
+    a, b = (json.loads((tmp_path / n / "matches.json").read_text())["rods"] for n in "ab")
+    for rod_id, (standard, d) in members.items():
+        assert a[rod_id]["standard_rod"] == standard and a[rod_id]["d_rms_mm"] == pytest.approx(d, abs=0.01)
+        assert b[rod_id]["d_rms_mm_to"] == pytest.approx(a[rod_id]["d_rms_mm_to"], abs=1e-3)
