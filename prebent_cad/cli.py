@@ -233,9 +233,8 @@ def match(
 
     result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
                        progress=_RichProgress(enabled=not _state["quiet"]))
-    for m in result.matches:
-        for w in m.warnings:
-            err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
+    for w in result.warnings + tuple(w for m in result.matches for w in m.warnings):
+        err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
     if not _state["quiet"]:
         for m, ok in zip(result.matches, result.within):
             out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "

@@ -39,6 +39,7 @@ class MatchResult:
     tolerance_mm: float
     matches: list[RodMatch]
     units: str = "mm"  #: the new study's units (its files' coordinates); the output is mm
+    warnings: tuple[str, ...] = ()  #: about the whole match (the rods' own are on each RodMatch)
 
     @property
     def within(self) -> list[bool]:
@@ -119,10 +120,11 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     tolerance = run_tolerance if tolerance_mm is None else float(tolerance_mm)
     if not isinstance(new_study, Study):
         new_study = load_study(new_study)
-    if diameter is not None and abs(new_study.rod_diameter_mm - diameter) > 1e-9:
-        raise StudyError(new_study.path, "study.rod_diameter_mm",
-                         f"{new_study.rod_diameter_mm:g} mm, but the standard rods of {against} are "
-                         f"{diameter:g} mm (its summary.json parameters.rod_diameter_mm)")
+    # The shapes compare whatever the diameters, but a die makes one diameter: say so.
+    warnings = () if diameter is None or abs(new_study.rod_diameter_mm - diameter) <= 1e-9 else (
+        f"{new_study.path}: study.rod_diameter_mm is {new_study.rod_diameter_mm:g} mm, but the standard rods of "
+        f"{against} are {diameter:g} mm (its summary.json parameters.rod_diameter_mm): the shapes are matched, "
+        "the rods are made in the run's diameter",)
     if tolerance_mm is not None:
         _check_tolerance(new_study.path, "--tolerance", tolerance_mm)  # one line, exit 2, as `prebent run`
     if _inside(resolve_out(out), resolve_out(against)):  # OUT itself (--force) or a folder in it
@@ -135,7 +137,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
         matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path))
         matches = [replace(m, warnings=tuple(f"{r.entry.id}: {w}" for w in r.warnings) + m.warnings)
                    for m, r in zip(matches, rods)]  # the centre lines' warnings, as `prebent run` gives them
-        result = MatchResult(folder.given, tolerance, matches, new_study.units)
+        result = MatchResult(folder.given, tolerance, matches, new_study.units, warnings)
         try:
             _write_match(folder.tmp, result, curves, Path(against))
         except OSError as exc:
@@ -159,9 +161,11 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
         "against": against.absolute().as_posix(),
         "tolerance_mm": _f(result.tolerance_mm),
         "d_rms": "start-anchored D_rms as members_fit d_rms_mm: the rod's I_e is the source, the standard curve "
-                 f"({CURVE_SAMPLES} points) the target, whichever is longer; a rod longer than its standard rod "
-                 "counts its part beyond the rod's end, a shorter one is measured on the standard rod's first part",
+                 f"({CURVE_SAMPLES} points) the target, also where the rod is the longer (not the matrix's "
+                 "longer-chord rule); a rod longer than its standard rod counts its part beyond the standard "
+                 "rod's end, a shorter one is measured on the standard rod's first part",
         "units": result.units,
+        "warnings": list(result.warnings),
         "placement": "x_rod = rotation @ x_standard + translation: the chosen standard rod (its frame, "
                      "standard_rods/<name>.json) placed on the rod (the frame of the rod's file), mm"
                      + ("" if result.units == "mm" else f" (the rod's file is in {result.units}: its coordinates "

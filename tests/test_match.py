@@ -132,16 +132,20 @@ def test_match_tolerance_out_of_range_is_one_line(finished, tmp_path, capsys, va
     assert not (tmp_path / "m").exists()
 
 
-def test_match_rod_diameter_other_than_the_runs_is_one_line(finished, tmp_path, capsys):
-    """A 6.35 mm study against 5.5 mm standard rods was matched without a word."""
+def test_match_rod_diameter_other_than_the_runs_is_a_warning(finished, tmp_path, capsys):
+    """A 6.35 mm study against 5.5 mm standard rods was matched without a word. The shapes
+    compare whatever the diameter, so it is matched, with one warning (stderr and matches.json)."""
     root, out, new = finished
     other = small_study(tmp_path / "new635", patients=(("N01", 0, 0),), seed=11, rod_diameter_mm=6.35)
     capsys.readouterr()
-    assert main(["match", str(other), "--against", str(out), "-o", str(tmp_path / "m")]) == 2
-    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(lines) == 1 and "study.toml" in lines[0] and "rod_diameter_mm" in lines[0], lines
+    assert main(["match", str(other), "--against", str(out), "-o", str(tmp_path / "m")]) in (0, 1)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning")]
+    assert len(lines) == 1 and "study.rod_diameter_mm" in lines[0], lines
     assert "6.35" in lines[0] and "5.5" in lines[0]
-    assert not (tmp_path / "m").exists()
+    data = json.loads((tmp_path / "m" / "matches.json").read_text())
+    assert len(data["warnings"]) == 1 and "6.35" in data["warnings"][0]
+    assert main(["match", str(new), "--against", str(out), "-o", str(tmp_path / "same")]) in (0, 1)
+    assert json.loads((tmp_path / "same" / "matches.json").read_text())["warnings"] == []
 
 
 def test_match_json_says_what_d_is_and_both_lengths(finished, tmp_path):
