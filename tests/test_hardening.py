@@ -625,3 +625,50 @@ def test_bad_input_found_in_a_worker_process_is_one_line_and_exit_2(tmp_path, ca
     line = _one_line(capsys.readouterr().err)
     assert "holed.ply" in line and "rods[id=A]" in line and "hole" in line, line
     assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------
+# `prebent check` on STEP files that did not come straight from the tool
+
+
+def _scaled_rod_step(rod_step: Path, path: Path, factor: float, offset=(0.0, 0.0, 0.0)) -> Path:
+    """The rod's solid and centre curve scaled by ``factor`` (the curve also moved by ``offset``)."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Pnt, gp_Trsf
+
+    from prebent_cad.cad import kernel
+
+    contents = kernel.read_step(rod_step)
+    trsf = gp_Trsf()
+    trsf.SetScale(gp_Pnt(0, 0, 0), factor)
+    shapes = [BRepBuilderAPI_Transform(s, trsf, True).Shape() for s in contents.shapes]
+    parts = [kernel.StepPart(n, s, offset if n.endswith("_centre_curve") else (0.0, 0.0, 0.0))
+             for n, s in zip(contents.names, shapes)]
+    kernel.write_step(path, parts, kernel.StepHeader("S1", "1970-01-01T00:00:00", "cad", "cad", "cad", "cad", "scaled"))
+    return path
+
+
+@pytest.mark.parametrize("factor", [1 / 25.4, 25.4, 1000.0])
+def test_check_step_of_a_rod_in_other_units_than_it_declares_fails_its_diameter(rod_step, tmp_path, capfd, factor):
+    """Numbers in inches (or metres) labelled mm: a 0.2 mm 'rod' passed every check, and one
+    25.4 or 1000 times too large took minutes and all the memory to tessellate."""
+    path = _scaled_rod_step(rod_step, tmp_path / "S1.step", factor)
+    before = path.read_bytes()
+    t0 = time.perf_counter()
+    assert main(["check", str(path), "--json"]) == 1
+    assert time.perf_counter() - t0 < 20
+    report = json.loads(capfd.readouterr().out)
+    assert report["passed"] is False
+    assert [c["name"] for c in report["checks"] if c["passed"] is False] == ["diameter"]
+    assert path.read_bytes() == before
+
+
+def test_check_step_whose_centre_curve_is_not_on_the_solid_is_one_line(rod_step, tmp_path, capfd):
+    """A centre curve moved off the solid (the solid moved in a CAD program, not its curve):
+    a ZeroDivisionError traceback."""
+    path = _scaled_rod_step(rod_step, tmp_path / "moved.step", 1.0, offset=(50.0, 0.0, 0.0))
+    assert main(["check", str(path), "--json"]) == 2
+    captured = capfd.readouterr()
+    assert captured.out == ""
+    line = _one_line(captured.err)
+    assert "moved.step" in line and "centre curve" in line, line

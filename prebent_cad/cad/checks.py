@@ -462,6 +462,23 @@ def sweep_failure_report(name: str, centre: Centre, reason: str, *, min_bend_rad
     return CheckReport(name, tuple(checks), bend_r, bend_pos, None)
 
 
+#: Names of the checks :func:`run_checks` makes, in report order (``min_bend_radius`` only with a minimum).
+ROD_CHECK_NAMES = ("brep_valid", "self_intersection", "one_closed_solid", "volume", "curvature", "global_radius",
+                   "min_bend_radius", "mesh_manifold", "mesh_overlap")
+
+
+def size_failure_report(name: str, diameter_mm: float, low_mm: float, high_mm: float, *, min_bend_radius_mm: float | None = None) -> CheckReport:
+    """Report for a solid whose end caps are not ``low_mm`` to ``high_mm`` across: a failed
+    ``diameter`` check and the other checks skipped (a rod 25.4 or 1000 times too large, a file
+    in other units than it declares, would take minutes and all the memory to tessellate)."""
+    d = diameter_mm
+    checks = [Check("diameter", False, f"end caps {d:.4g} mm across, not {low_mm:g} to {high_mm:g} mm: a file in other units than it declares? "
+                                       f"(x 25.4: {d * 25.4:.4g} mm, / 25.4: {d / 25.4:.4g} mm, / 1000: {d / 1000:.4g} mm)", d)]
+    checks += [Check(n, None, "skipped: the end caps are not a rod's diameter") for n in ROD_CHECK_NAMES
+               if n != "min_bend_radius" or min_bend_radius_mm is not None]
+    return CheckReport(name, tuple(checks))
+
+
 def check_rod(rod: RodGeometry, *, min_bend_radius_mm: float | None = None, margin_mm: float = DEFAULT_MARGIN_MM, tessellation=None, timings=None) -> CheckReport:
     """All checks of a rod built by :func:`prebent_cad.cad.rod.build_rod`."""
     centre = Centre(rod.curve, rod.proximal_extension_mm, rod.diameter_mm)

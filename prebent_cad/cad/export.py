@@ -316,7 +316,8 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
     may save it) is reported as skipped, and a skipped check fails the report.
     """
-    from .checks import cap_diameter_mm
+    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM
+    from .checks import _require_same_frame, cap_diameter_mm, size_failure_report
 
     _positive_option("--diameter", diameter_mm)
     _positive_option("--min-bend-radius", min_bend_radius_mm)
@@ -347,9 +348,17 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     if len(solid_items) > 1:
         raise StudyError(path, None, f"{len(solid_items)} solids: check one rod's file, not the assembly")
     name, shape = solid_items[0]
+    measured = cap_diameter_mm(shape)
+    if measured is not None and not MIN_ROD_DIAMETER_MM <= measured <= MAX_ROD_DIAMETER_MM:
+        return size_failure_report(name, measured, MIN_ROD_DIAMETER_MM, MAX_ROD_DIAMETER_MM, min_bend_radius_mm=min_bend_radius_mm)
     if diameter_mm is None:
-        diameter_mm = cap_diameter_mm(shape)
+        diameter_mm = measured
     centre = _centre_from_step(contents.shapes, contents.names, path, diameter_mm) if diameter_mm else None
+    if centre is not None:
+        try:
+            _require_same_frame(shape, centre.curve)
+        except ValueError as exc:
+            raise StudyError(path, "centre curve", str(exc).replace(": pass the curve in the solid's frame", "")) from None
     return run_checks(name, shape, centre, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
 
 
