@@ -672,3 +672,30 @@ def test_check_step_whose_centre_curve_is_not_on_the_solid_is_one_line(rod_step,
     assert captured.out == ""
     line = _one_line(captured.err)
     assert "moved.step" in line and "centre curve" in line, line
+
+
+@pytest.mark.parametrize("schema", ["AP203", "AP214IS", "AP242DIS"])
+def test_check_step_re_saved_by_build123d_keeps_its_centre_curve(rod_step, tmp_path, capfd, schema):
+    """build123d writes the solid and the centre curve into one product (AP214, AP242: one
+    compound; AP203: two unnamed shapes): the curve was not found (four checks skipped) and
+    BRepAlgoAPI_Check, run on the compound with the edge inside the solid, failed."""
+    import build123d as bd
+    from OCP.Interface import Interface_Static
+
+    from prebent_cad.cad import kernel
+
+    contents = kernel.read_step(rod_step)
+    solid = bd.Solid(kernel.subshapes(contents.shapes[contents.names.index("S1")], "solid")[0])
+    curve = bd.Edge(kernel.subshapes(contents.shapes[contents.names.index("S1_centre_curve")], "edge")[0])
+    solid.label, curve.label = "S1", "S1_centre_curve"
+    both = bd.Compound([solid, curve])
+    both.label = "S1"
+    path = tmp_path / "S1.step"
+    Interface_Static.SetCVal_s("write.step.schema", schema)
+    try:
+        bd.export_step(both, path)
+    finally:
+        Interface_Static.SetCVal_s("write.step.schema", "AP242DIS")
+    assert main(["check", str(path), "--json"]) == 0, capfd.readouterr()
+    report = json.loads(capfd.readouterr().out)
+    assert report["passed"] and report["min_bend_radius_mm"] is not None

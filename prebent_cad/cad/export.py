@@ -248,11 +248,13 @@ def export_assembly(
 def _centre_from_step(shapes: list, names: list[str], file: Path, diameter_mm: float) -> Centre | None:
     """The centre curve stored beside the solid: its B-spline edge (+ the straight extension)."""
     wires = [s for s, n in zip(shapes, names) if n.endswith(CURVE_SUFFIX)]
-    if not wires:
+    edges = kernel.subshapes(wires[0], "edge") if wires else _loose_edges(shapes)
+    if not edges:
         return None
-    edges = kernel.subshapes(wires[0], "edge")
     curves = [(e, kernel.edge_bspline(e)) for e in edges]
     splines = [(e, g) for e, g in curves if g is not None]
+    if not wires and not splines:  # loose straight edges only: no centre curve
+        return None
     if len(splines) != 1:
         raise StudyError(file, "centre curve", f"expected one B-spline edge, found {len(splines)}")
     edge, g = splines[0]
@@ -260,6 +262,13 @@ def _centre_from_step(shapes: list, names: list[str], file: Path, diameter_mm: f
     curve = StandardCurve(g.Degree(), kernel.curve_knot_vector(g), kernel.curve_poles_mm(g), (t0, t1), names[0])
     extension = sum(kernel.length_mm(e) for e, gg in curves if gg is None)
     return Centre(curve, extension, diameter_mm)
+
+
+def _loose_edges(shapes: list) -> list:
+    """Edges that bound no face: the centre curve as a CAD program re-saves it, unnamed or in
+    the solid's own product (build123d: one compound in AP214/AP242, unnamed shapes in AP203)."""
+    bounding = [e for s in shapes for f in kernel.subshapes(s, "face") for e in kernel.subshapes(f, "edge")]
+    return [e for s in shapes for e in kernel.subshapes(s, "edge") if not any(e.IsSame(b) for b in bounding)]
 
 
 #: Highest B-spline degree accepted in a standard rod's JSON.
@@ -348,6 +357,9 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     if len(solid_items) > 1:
         raise StudyError(path, None, f"{len(solid_items)} solids: check one rod's file, not the assembly")
     name, shape = solid_items[0]
+    solids = kernel.subshapes(shape, "solid")
+    if len(solids) == 1:  # the solid alone, without a curve or point saved in its product
+        shape = solids[0]
     measured = cap_diameter_mm(shape)
     if measured is not None and not MIN_ROD_DIAMETER_MM <= measured <= MAX_ROD_DIAMETER_MM:
         return size_failure_report(name, measured, MIN_ROD_DIAMETER_MM, MAX_ROD_DIAMETER_MM, min_bend_radius_mm=min_bend_radius_mm)
