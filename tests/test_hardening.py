@@ -699,3 +699,18 @@ def test_check_step_re_saved_by_build123d_keeps_its_centre_curve(rod_step, tmp_p
     assert main(["check", str(path), "--json"]) == 0, capfd.readouterr()
     report = json.loads(capfd.readouterr().out)
     assert report["passed"] and report["min_bend_radius_mm"] is not None
+
+
+@pytest.mark.parametrize("checked", ["dies/S1-upper.step", "standard_rods/S1-die.json"])
+@pytest.mark.parametrize("text", ['{"press_direction": ', "[1, 2]", "\xff\xfe"])
+def test_check_die_file_whose_die_json_is_not_json_is_one_line(tmp_path, capfd, checked, text):
+    """A die half or die curve whose die JSON is broken: a JSONDecodeError traceback."""
+    (tmp_path / "dies").mkdir()
+    (tmp_path / "standard_rods").mkdir()
+    (tmp_path / "dies" / "S1-upper.step").write_text("ISO-10303-21;\n")
+    die_json = tmp_path / "standard_rods" / "S1-die.json"
+    die_json.write_bytes(text.encode("latin-1"))
+    assert main(["check", str(tmp_path / checked), "--json"]) == 2
+    captured = capfd.readouterr()
+    assert captured.out == ""
+    assert "S1-die.json" in _one_line(captured.err)

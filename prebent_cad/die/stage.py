@@ -257,7 +257,10 @@ def check_die_half_file(path: Path) -> Any:
     json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
     if not json_path.is_file():
         raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
-    data = json.loads(json_path.read_text(encoding="utf-8"))
+    try:
+        data = json.loads(json_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StudyError(json_path, None, f"not a readable JSON file: {exc}") from None
     try:
         press = np.asarray(data["press_direction"], dtype=float).reshape(3)
         radius = 0.5 * float(data["rod_diameter_mm"])
