@@ -714,3 +714,32 @@ def test_check_die_file_whose_die_json_is_not_json_is_one_line(tmp_path, capfd, 
     captured = capfd.readouterr()
     assert captured.out == ""
     assert "S1-die.json" in _one_line(captured.err)
+
+
+@pytest.mark.parametrize("keep", ["shell", "faces"])
+def test_check_step_of_a_rod_without_one_end_cap_fails_one_closed_solid(rod_step, tmp_path, capfd, keep):
+    """A readable shape that is not a solid (an end cap removed: an open shell, or loose faces)
+    was bad input (exit 2, 'no solid'); it is a rod that fails one_closed_solid (exit 1)."""
+    from OCP.BRep import BRep_Builder
+    from OCP.TopoDS import TopoDS_Compound, TopoDS_Shell
+
+    from prebent_cad.cad import kernel
+
+    contents = kernel.read_step(rod_step)
+    faces = kernel.subshapes(contents.shapes[contents.names.index("S1")], "face")
+    cap = [f for f in faces if kernel.is_planar(f)][0]
+    builder = BRep_Builder()
+    if keep == "shell":
+        shape = TopoDS_Shell()
+        builder.MakeShell(shape)
+    else:
+        shape = TopoDS_Compound()
+        builder.MakeCompound(shape)
+    for f in faces:
+        if not f.IsSame(cap):
+            builder.Add(shape, f)
+    path = tmp_path / "open.step"
+    kernel.write_step(path, [kernel.StepPart("S1", shape)], kernel.StepHeader("S1", "1970-01-01T00:00:00", "c", "c", "c", "c", "open"))
+    assert main(["check", str(path), "--json"]) == 1
+    report = json.loads(capfd.readouterr().out)
+    assert [c["name"] for c in report["checks"] if c["passed"] is False] == ["one_closed_solid"]

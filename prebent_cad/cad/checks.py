@@ -472,10 +472,18 @@ def size_failure_report(name: str, diameter_mm: float, low_mm: float, high_mm: f
     ``diameter`` check and the other checks skipped (a rod 25.4 or 1000 times too large, a file
     in other units than it declares, would take minutes and all the memory to tessellate)."""
     d = diameter_mm
-    checks = [Check("diameter", False, f"end caps {d:.4g} mm across, not {low_mm:g} to {high_mm:g} mm: a file in other units than it declares? "
-                                       f"(x 25.4: {d * 25.4:.4g} mm, / 25.4: {d / 25.4:.4g} mm, / 1000: {d / 1000:.4g} mm)", d)]
-    checks += [Check(n, None, "skipped: the end caps are not a rod's diameter") for n in ROD_CHECK_NAMES
-               if n != "min_bend_radius" or min_bend_radius_mm is not None]
+    failed = Check("diameter", False, f"end caps {d:.4g} mm across, not {low_mm:g} to {high_mm:g} mm: a file in other units than it declares? "
+                                      f"(x 25.4: {d * 25.4:.4g} mm, / 25.4: {d / 25.4:.4g} mm, / 1000: {d / 1000:.4g} mm)", d)
+    return gate_failure_report(name, failed, "the end caps are not a rod's diameter", min_bend_radius_mm=min_bend_radius_mm)
+
+
+def gate_failure_report(name: str, failed: Check, reason: str, *, min_bend_radius_mm: float | None = None) -> CheckReport:
+    """Report of a shape that fails ``failed`` before the other checks can run: ``failed``
+    (in its place in the report order, else first) and every other rod check skipped for ``reason``."""
+    checks = [failed if n == failed.name else Check(n, None, f"skipped: {reason}") for n in ROD_CHECK_NAMES
+              if n != "min_bend_radius" or min_bend_radius_mm is not None]
+    if failed.name not in ROD_CHECK_NAMES:
+        checks.insert(0, failed)
     return CheckReport(name, tuple(checks))
 
 

@@ -326,7 +326,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     may save it) is reported as skipped, and a skipped check fails the report.
     """
     from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM
-    from .checks import _require_same_frame, cap_diameter_mm, size_failure_report
+    from .checks import Check, _require_same_frame, cap_diameter_mm, gate_failure_report, size_failure_report
 
     _positive_option("--diameter", diameter_mm)
     _positive_option("--min-bend-radius", min_bend_radius_mm)
@@ -353,7 +353,12 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     contents = read_step_file(path)
     solid_items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
     if not solid_items:
-        raise StudyError(path, None, "no solid in the STEP file")
+        faces = [f for s in contents.shapes for f in kernel.subshapes(s, "face")]
+        if not faces:
+            raise StudyError(path, None, "no solid in the STEP file")
+        shells = sum(len(kernel.subshapes(s, "shell")) for s in contents.shapes)
+        failed = Check("one_closed_solid", False, f"0 solid(s): {len(faces)} face(s) in {shells} shell(s), not closed into a solid (an end cap missing?)", 0.0)
+        return gate_failure_report(contents.names[0], failed, "no solid", min_bend_radius_mm=min_bend_radius_mm)
     if len(solid_items) > 1:
         raise StudyError(path, None, f"{len(solid_items)} solids: check one rod's file, not the assembly")
     name, shape = solid_items[0]
