@@ -164,3 +164,17 @@ def test_report_shows_each_die_pair_in_a_3d_view(demo_die):
         assert errors == []
     finally:
         browser.close()
+
+
+def test_prebent_check_takes_die_halves_saved_as_stp(demo_die, tmp_path):
+    """Halves copied as S1-upper.STP / S1-lower.STP (the other half was looked for as .step)."""
+    import shutil
+
+    from prebent_cad.cli import main
+
+    out, _ = demo_die
+    shutil.copytree(out / "standard_rods", tmp_path / "standard_rods")
+    (tmp_path / "dies").mkdir()
+    for half in ("upper", "lower"):
+        shutil.copy(out / "dies" / f"S1-{half}.step", tmp_path / "dies" / f"S1-{half}.STP")
+    assert main(["check", str(tmp_path / "dies" / "S1-lower.STP")]) == 0

@@ -270,7 +270,7 @@ def check_die_half_file(path: Path) -> Any:
         raise StudyError(json_path, "die_pair/press_direction/rod_diameter_mm/clearance_mm", f"missing or invalid: {exc}") from None
     halves = []
     for half in HALVES:
-        file = path.parent / f"{name}-{half}.step"
+        file = path.parent / f"{name}-{half}{path.suffix}"  # the other half saved like this one (.step, .stp, .STEP)
         if not file.is_file():
             raise StudyError(path, None, f"the other die half is needed too, not found: {file}")
         contents = read_step_file(file)
