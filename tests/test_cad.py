@@ -484,3 +484,21 @@ def test_build123d_die_block_minus_rod():
     die = block - rod
     assert die.volume < block.volume
     assert die.volume == pytest.approx(block.volume - (block & rod).volume, rel=1e-6)
+
+
+def test_write_step_puts_occts_step_settings_back(tmp_path):
+    """OCCT's STEP settings are process-wide: a die designer's own build123d export after ours
+    got our schema (AP242) and our product name for its unnamed shapes."""
+    from build123d import Box
+    from OCP.Interface import Interface_Static
+    from OCP.STEPControl import STEPControl_Controller
+
+    STEPControl_Controller.Init_s()  # OCCT's defaults (before it, the settings read as empty)
+    keys_c = ("write.step.schema", "write.step.unit", "write.step.product.name")
+    before = {k: Interface_Static.CVal_s(k) for k in keys_c}, Interface_Static.IVal_s("write.surfacecurve.mode")
+    header = kernel.StepHeader("B", "2026-01-01T00:00:00", "a", "o", "s", "x", "d")
+    kernel.write_step(tmp_path / "b.step", [kernel.StepPart("B", Box(1, 1, 1).wrapped)], header, schema="AP242")
+    after = {k: Interface_Static.CVal_s(k) for k in keys_c}, Interface_Static.IVal_s("write.surfacecurve.mode")
+    assert after == before
+    assert before[0]["write.step.schema"] == "AP214IS" and before[0]["write.step.product.name"] not in ("", "B")
+    assert "AP242" in (tmp_path / "b.step").read_text()[:2000]  # what the file itself asked for

@@ -18,6 +18,7 @@ on a writer's model may report not-done in 7.9 (handled in :func:`write_step`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import sys
@@ -603,6 +604,24 @@ def _location(offset_mm: Sequence[float]) -> TopLoc_Location:
     return TopLoc_Location(trsf)
 
 
+@contextlib.contextmanager
+def _step_statics(values: dict[str, str | int]):
+    """OCCT's process-wide STEP settings (``Interface_Static``) set to ``values`` for the
+    transfer, then put back: a die designer's own ``build123d.export_step`` in the same process
+    got this writer's schema and product name. The STEP controller is initialised first, so
+    that the settings exist and hold OCCT's defaults (before it, they read as empty)."""
+    STEPControl_Controller.Init_s()
+    before = {key: Interface_Static.IVal_s(key) if isinstance(value, int) else Interface_Static.CVal_s(key)
+              for key, value in values.items()}
+    try:
+        for key, value in values.items():
+            (Interface_Static.SetIVal_s if isinstance(value, int) else Interface_Static.SetCVal_s)(key, value)
+        yield
+    finally:
+        for key, value in before.items():
+            (Interface_Static.SetIVal_s if isinstance(value, int) else Interface_Static.SetCVal_s)(key, value)
+
+
 def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, *, schema: StepSchema = "AP242", assembly_name: str | None = None) -> None:
     """Write ``parts`` to a STEP file in millimetres with a fixed header.
 
@@ -634,46 +653,44 @@ def write_step(path: str | Path, parts: Sequence[StepPart], header: StepHeader, 
     if root is not None:
         tool.UpdateAssemblies()
 
-    Interface_Static.SetCVal_s("write.step.schema", _SCHEMA_VALUES[schema])
-    Interface_Static.SetCVal_s("write.step.unit", "MM")
-    Interface_Static.SetIVal_s("write.surfacecurve.mode", 1)
-    Interface_Static.SetCVal_s("write.step.product.name", header.name)
-    writer = STEPCAFControl_Writer(XSControl_WorkSession(), False)
-    writer.SetNameMode(True)
-    writer.SetColorMode(False)
-    writer.SetLayerMode(False)
-    if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
-        raise RuntimeError("STEP transfer failed")
-    model = writer.ChangeWriter().Model()
-    if root is not None:  # only an assembly's components make NEXT_ASSEMBLY_USAGE_OCCURRENCEs
-        _renumber_assembly_occurrences(model)
-    hdr = APIHeaderSection_MakeHeader(model)
-    if not hdr.IsDone():  # OCP 7.9: the model has no header yet
-        hdr = APIHeaderSection_MakeHeader(0)
-    hdr.SetName(TCollection_HAsciiString(header.name))
-    hdr.SetTimeStamp(TCollection_HAsciiString(header.timestamp))
-    hdr.SetAuthorValue(1, TCollection_HAsciiString(header.author))
-    hdr.SetOrganizationValue(1, TCollection_HAsciiString(header.organization))
-    hdr.SetPreprocessorVersion(TCollection_HAsciiString(f"Open CASCADE STEP processor (OCP {OCP_VERSION})"))
-    hdr.SetOriginatingSystem(TCollection_HAsciiString(header.originating_system))
-    hdr.SetAuthorisation(TCollection_HAsciiString(header.authorization))
-    hdr.SetDescriptionValue(1, TCollection_HAsciiString(header.description))
-    hdr.Apply(model)
-    path = Path(path)
-    # OCCT writes through a narrow-char path; write to a plain temp name next to the target.
-    fd, tmp = tempfile.mkstemp(suffix=".step", dir=path.parent)
-    os.close(fd)
-    try:
-        status = writer.Write(tmp)
-        if status != IFSelect_ReturnStatus.IFSelect_RetDone:
-            raise RuntimeError(f"STEP write failed: {status}")
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes it 0600
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with _step_statics({"write.step.schema": _SCHEMA_VALUES[schema], "write.step.unit": "MM",
+                        "write.surfacecurve.mode": 1, "write.step.product.name": header.name}):
+        writer = STEPCAFControl_Writer(XSControl_WorkSession(), False)
+        writer.SetNameMode(True)
+        writer.SetColorMode(False)
+        writer.SetLayerMode(False)
+        if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
+            raise RuntimeError("STEP transfer failed")
+        model = writer.ChangeWriter().Model()
+        if root is not None:  # only an assembly's components make NEXT_ASSEMBLY_USAGE_OCCURRENCEs
+            _renumber_assembly_occurrences(model)
+        hdr = APIHeaderSection_MakeHeader(model)
+        if not hdr.IsDone():  # OCP 7.9: the model has no header yet
+            hdr = APIHeaderSection_MakeHeader(0)
+        hdr.SetName(TCollection_HAsciiString(header.name))
+        hdr.SetTimeStamp(TCollection_HAsciiString(header.timestamp))
+        hdr.SetAuthorValue(1, TCollection_HAsciiString(header.author))
+        hdr.SetOrganizationValue(1, TCollection_HAsciiString(header.organization))
+        hdr.SetPreprocessorVersion(TCollection_HAsciiString(f"Open CASCADE STEP processor (OCP {OCP_VERSION})"))
+        hdr.SetOriginatingSystem(TCollection_HAsciiString(header.originating_system))
+        hdr.SetAuthorisation(TCollection_HAsciiString(header.authorization))
+        hdr.SetDescriptionValue(1, TCollection_HAsciiString(header.description))
+        hdr.Apply(model)
+        path = Path(path)
+        # OCCT writes through a narrow-char path; write to a plain temp name next to the target.
+        fd, tmp = tempfile.mkstemp(suffix=".step", dir=path.parent)
+        os.close(fd)
+        try:
+            status = writer.Write(tmp)
+            if status != IFSelect_ReturnStatus.IFSelect_RetDone:
+                raise RuntimeError(f"STEP write failed: {status}")
+            mask = os.umask(0o022)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes it 0600
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
 
 def _renumber_assembly_occurrences(model) -> None:
