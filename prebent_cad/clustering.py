@@ -13,6 +13,7 @@ from joblib import Parallel, delayed
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import squareform
 
+from .errors import StudyError
 from .registration import PreparedCurve, _prepare, align_prepared, prepare_curve
 
 
@@ -120,7 +121,6 @@ def dissimilarity_matrix(curves: Sequence[np.ndarray], jobs: int | None = None,
 def require_dask() -> None:
     """A Dask scheduler needs the optional 'dask' extra: without it, bad input (StudyError),
     which ``prebent run`` checks before the heavy work."""
-    from .errors import StudyError
 
     try:
         import distributed  # noqa: F401
@@ -143,7 +143,6 @@ def check_scheduler(address: str) -> None:
 
     from distributed.comm import connect
 
-    from .errors import StudyError
 
     async def handshake() -> None:
         comm = await asyncio.wait_for(connect(address, timeout=SCHEDULER_TIMEOUT_S), SCHEDULER_TIMEOUT_S)
@@ -169,7 +168,6 @@ def _dask_backend(address: str):
     from distributed import Client
     import joblib
 
-    from .errors import StudyError
 
     try:
         client = Client(address, timeout="20s")
