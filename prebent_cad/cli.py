@@ -36,6 +36,13 @@ err = Console(stderr=True, soft_wrap=True)
 out = Console(soft_wrap=True)
 _state = {"quiet": False}
 
+
+def _print_warnings(warnings) -> None:
+    """One ``warning:`` line on stderr per message, printed as it is (``rods[id=P01-L]`` is not
+    rich markup)."""
+    for w in warnings:
+        err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
+
 # The demo study and the study template ship inside the package (prebent_cad.resources).
 DEMO_CSV_STUDY = resources.DEMO_CSV_STUDY  # test data, in a source checkout only
 
@@ -130,8 +137,7 @@ def run(
                        jobs=jobs, progress=progress, scheduler=scheduler, method=method,
                        leave_one_out=False if no_loo else None)
     s = result.summary
-    for w in result.warnings:
-        err.print(f"[yellow]warning[/]: {w}")
+    _print_warnings(result.warnings)
     rods = len(s["rods"])
     k = len(s["clusters"])
     n_std = len(s["standard_rods"])
@@ -233,8 +239,7 @@ def match(
 
     result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
                        progress=_RichProgress(enabled=not _state["quiet"]))
-    for w in result.warnings + tuple(w for m in result.matches for w in m.warnings):
-        err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
+    _print_warnings(result.warnings + tuple(w for m in result.matches for w in m.warnings))
     if not _state["quiet"]:
         for m, ok in zip(result.matches, result.within):
             out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "

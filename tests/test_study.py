@@ -119,3 +119,11 @@ def test_cli_lines_are_not_wrapped_for_scripts(tmp_path, capsys):
     assert main(["init", str(folder)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 1 and lines[0].startswith("wrote ") and str(folder / "rods") in lines[0], lines
+
+
+def test_cli_warnings_are_printed_as_they_are(capsys):
+    """prebent run printed its warnings as rich markup: 'rods[id=P01-L]' lost its '[id=P01-L]'."""
+    from prebent_cad import cli
+
+    cli._print_warnings(["study.toml: rods[id=P01-L]: see [b] here"])
+    assert capsys.readouterr().err.strip() == "warning: study.toml: rods[id=P01-L]: see [b] here"
