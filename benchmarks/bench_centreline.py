@@ -27,11 +27,11 @@ import numpy as np
 import SimpleITK as sitk
 from scipy.spatial import cKDTree
 
-from prebent_cad import phantoms as ph
-from prebent_cad.phantoms import axis_errors, end_axis_distances
+from prebent_cad.testing import phantoms as ph
+from prebent_cad.testing.phantoms import axis_errors, end_axis_distances
 from prebent_cad.centreline import centreline_from_mesh
 from prebent_cad.centreline.mesh import remesh_isotropic, split_components
-from prebent_cad.synthetic import make_cohort
+from prebent_cad.testing.synthetic import make_cohort
 
 
 def _oblique(degrees: float) -> np.ndarray:
@@ -51,7 +51,7 @@ CASES = [
 
 #: (seed of the synthetic cohort, patient number, grid tilt from the rods' principal axes in
 #: degrees): both rods of a patient in one scan with 2 specks, the slices across the rods
-#: (tilt 0, as prebent_cad.phantoms.write_scan_study) or tilted against them
+#: (tilt 0, as prebent_cad.testing.phantoms.write_scan_study) or tilted against them
 PAIR_CASES = [(3, 0, 0.0), (3, 1, 35.0), (5, 2, 20.0)]
 
 

@@ -49,7 +49,7 @@ def large_cohort(folder: Path, n_rods: int, seed: int) -> Path:
     """A cohort of n_rods rods from random families in the modelled ranges (as tests/test_selection.py)."""
     import numpy as np
 
-    from prebent_cad import synthetic
+    from prebent_cad.testing import synthetic
 
     rng = np.random.default_rng(seed)
     families = tuple(synthetic.RodShape(lordosis_deg=rng.uniform(20, 70), kyphosis_deg=rng.uniform(0, 45),

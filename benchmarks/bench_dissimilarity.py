@@ -39,7 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import baseline_registration as numpy_baseline  # noqa: E402
 
-from prebent_cad import dissimilarity, dissimilarity_matrix, synthetic  # noqa: E402
+from prebent_cad import dissimilarity, dissimilarity_matrix  # noqa: E402
+from prebent_cad.testing import synthetic  # noqa: E402
 from prebent_cad.curves import cut_interval, order_points, resample  # noqa: E402
 
 

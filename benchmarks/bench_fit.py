@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prebent_cad import synthetic
+from prebent_cad.testing import synthetic
 from prebent_cad.curves import cut_interval, order_points
 from prebent_cad.standard import fit_standard_curve
 

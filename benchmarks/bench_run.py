@@ -70,7 +70,7 @@ def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
 
 def large_study(folder: Path, n_rods: int, seed: int) -> Path:
     """A CSV study of n_rods rods of the demo's 5 families, both rods of a patient alike."""
-    from prebent_cad import synthetic
+    from prebent_cad.testing import synthetic
 
     families = len(synthetic.DEMO_FAMILIES)
     patients = [(f"P{p:03d}", p % families, p % families) for p in range(n_rods // 2)]

@@ -375,7 +375,7 @@ def load_study(path: str | Path) -> Study:
     )
 
 
-_DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa",
+_DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation",
              "press_direction", "min_draft_deg", "clearance_mm", "block_margin_mm"}
 
 
@@ -393,41 +393,52 @@ class DieConfig:
     block_margin_mm: float = 15.0
 
 
-def _load_die(table: Any, file: Path) -> DieConfig:
+def load_material(table: dict, file: Path, where: str) -> Any:
+    """The rod material of a [die] or [bend] table (``where``: the table's name in messages): a
+    preset (``material``), explicit figures, or a preset with some figures overridden. Returns a
+    ``prebent_cad.die.springback.Material``; bad figures raise ``StudyError`` naming the field."""
     from .die.springback import PRESETS, Material
 
-    if not isinstance(table, dict):
-        raise StudyError(file, "die", "must be a table")
-    _unknown(table, _DIE_KEYS, file, "die")
-    explicit = {k: table[k] for k in ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa") if k in table}
+    explicit = {k: table[k] for k in ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation") if k in table}
     for key, value in explicit.items():
         if key == "hardening_modulus_gpa":
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
-                raise StudyError(file, f"die.{key}", f"must be zero or a positive number, got {value!r}")
+                raise StudyError(file, f"{where}.{key}", f"must be zero or a positive number, got {value!r}")
+        elif key == "elongation":
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < 1):
+                raise StudyError(file, f"{where}.{key}", f"must be a fraction between 0 and 1 (0.10 for 10 %), got {value!r}")
         else:
-            _check_positive(file, f"die.{key}", value)
-    name = _get(table, "material", str, None, file, "die.material")
+            _check_positive(file, f"{where}.{key}", value)
+    name = _get(table, "material", str, None, file, f"{where}.material")
     if name is not None:
         if name not in PRESETS:
-            raise StudyError(file, "die.material", f"must be one of {', '.join(PRESETS)}, got {name!r}")
+            raise StudyError(file, f"{where}.material", f"must be one of {', '.join(PRESETS)}, got {name!r}")
         base = PRESETS[name]
         figures = {"youngs_modulus_gpa": base.youngs_modulus_gpa, "yield_strength_mpa": base.yield_strength_mpa,
-                   "hardening_modulus_gpa": base.hardening_modulus_gpa, **explicit}
+                   "hardening_modulus_gpa": base.hardening_modulus_gpa, "elongation": base.elongation, **explicit}
         source = base.source if not explicit else base.source + "; overridden in study.toml: " + ", ".join(sorted(explicit))
     else:
         for key in ("youngs_modulus_gpa", "yield_strength_mpa"):
             if key not in explicit:
-                raise StudyError(file, f"die.{key}", "missing: give die.material or both youngs_modulus_gpa and yield_strength_mpa")
-        figures = {"hardening_modulus_gpa": 0.0, **explicit}
+                raise StudyError(file, f"{where}.{key}", f"missing: give {where}.material or both youngs_modulus_gpa and yield_strength_mpa")
+        figures = {"hardening_modulus_gpa": 0.0, "elongation": None, **explicit}
         name, source = "custom", "study.toml"
     if not figures["hardening_modulus_gpa"] < figures["youngs_modulus_gpa"]:
-        raise StudyError(file, "die.hardening_modulus_gpa", "must be below youngs_modulus_gpa")
+        raise StudyError(file, f"{where}.hardening_modulus_gpa", "must be below youngs_modulus_gpa")
     if figures["yield_strength_mpa"] > MAX_YIELD_STRAIN * 1000.0 * figures["youngs_modulus_gpa"]:
-        raise StudyError(file, "die.yield_strength_mpa",
+        raise StudyError(file, f"{where}.yield_strength_mpa",
                          f"{figures['yield_strength_mpa']:g} MPa over youngs_modulus_gpa {figures['youngs_modulus_gpa']:g}: "
                          f"a yield strain above {MAX_YIELD_STRAIN:.0%} (implant alloys yield below 1 %)")
-    material = Material(name, float(figures["youngs_modulus_gpa"]), float(figures["yield_strength_mpa"]),
-                        float(figures["hardening_modulus_gpa"]), source)
+    elongation = figures["elongation"]
+    return Material(name, float(figures["youngs_modulus_gpa"]), float(figures["yield_strength_mpa"]),
+                    float(figures["hardening_modulus_gpa"]), source, None if elongation is None else float(elongation))
+
+
+def _load_die(table: Any, file: Path) -> DieConfig:
+    if not isinstance(table, dict):
+        raise StudyError(file, "die", "must be a table")
+    _unknown(table, _DIE_KEYS, file, "die")
+    material = load_material(table, file, "die")
     press = table.get("press_direction", "auto")
     if press != "auto":
         if not (isinstance(press, list) and len(press) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in press)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prebent_cad import synthetic
+from prebent_cad.testing import synthetic
 
 
 @pytest.fixture(scope="session")

@@ -11,8 +11,8 @@ import SimpleITK as sitk
 import trimesh
 from scipy.spatial import cKDTree
 
-from prebent_cad import phantoms as ph
-from prebent_cad.phantoms import axis_errors
+from prebent_cad.testing import phantoms as ph
+from prebent_cad.testing.phantoms import axis_errors
 from prebent_cad.centreline import ExtractedCentreline, centreline_from_mesh, extract_rods
 from prebent_cad.centreline.volume import volume_surface
 from prebent_cad.errors import StudyError

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from prebent_cad import phantoms as ph
+from prebent_cad.testing import phantoms as ph
 from prebent_cad.pipeline import run_study
-from prebent_cad.synthetic import DEMO_FAMILIES, make_cohort, write_study
+from prebent_cad.testing.synthetic import DEMO_FAMILIES, make_cohort, write_study
 
 pytestmark = pytest.mark.slow
 

@@ -137,7 +137,7 @@ def test_cad_stage_failure_keeps_the_matrix_and_curves(study, tmp_path, monkeypa
 def test_sigterm_removes_the_temporary_folder_and_the_workers(tmp_path):
     import psutil
 
-    from prebent_cad import synthetic
+    from prebent_cad.testing import synthetic
     from prebent_cad.pipeline import PROCESSES_FROM_RODS
 
     # enough rods that the run uses its worker processes (smaller studies stay in one process)
@@ -602,7 +602,7 @@ def test_bad_input_found_in_a_worker_process_is_one_line_and_exit_2(tmp_path, ca
     """Centre lines are extracted on every core: a rod surface with a hole, found in a worker
     process, gave "BrokenProcessPool: A result has failed to un-serialize" (a StudyError could
     not be rebuilt from its pickle) instead of the one-line error naming the file and the rod."""
-    from prebent_cad import phantoms as ph
+    from prebent_cad.testing import phantoms as ph
 
     arc_a, arc_b = ph.planar_arc(60.0, 120.0), ph.planar_arc(60.0, 120.0, start_mm=(30.0, 0.0, 0.0))
     holed = ph.rod_mesh(arc_a, diameter_mm=5.5, seed=5)

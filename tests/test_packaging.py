@@ -62,3 +62,23 @@ def test_no_lookup_through_the_repository_root():
             continue
         for needle in ('"templates"', '"fixtures"', "parent.parent.parent"):
             assert needle not in text, f"{path.relative_to(ROOT)} looks up {needle} itself"
+
+
+def test_the_pipeline_never_imports_the_test_data():
+    """prebent_cad.testing (synthetic cohorts, phantoms) is for users' and our tests only: no
+    module outside it imports it (as numpy.testing or skimage.data)."""
+    import ast
+
+    for path in (ROOT / "prebent_cad").rglob("*.py"):
+        if "testing" in path.relative_to(ROOT / "prebent_cad").parts:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.ImportFrom):
+                names = [("." * node.level) + (node.module or "")] + [a.name for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            for name in names:
+                assert "testing" not in name.split(".") and name not in ("synthetic", "phantoms"), \
+                    f"{path.relative_to(ROOT)} imports {name}"

@@ -7,7 +7,7 @@ import pytest
 import SimpleITK as sitk
 from scipy.spatial import cKDTree
 
-from prebent_cad import phantoms as ph
+from prebent_cad.testing import phantoms as ph
 from prebent_cad.centreline.volume import read_volume, volume_surface
 
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prebent_cad import cluster, dissimilarity_matrix, run_study, synthetic
+from prebent_cad import cluster, dissimilarity_matrix, run_study
+from prebent_cad.testing import synthetic
 from prebent_cad.cli import DEMO_CSV_STUDY, main
 from prebent_cad.curves import cut_interval, order_points
 

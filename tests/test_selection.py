@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from prebent_cad import selection, synthetic
+from prebent_cad import selection
+from prebent_cad.testing import synthetic
 from prebent_cad.clustering import dissimilarity_matrix
 from prebent_cad.curves import arc_length, chord_length, cut_interval, order_points, point_at_arc_length
 from prebent_cad.registration import align_prepared, prepare_curve

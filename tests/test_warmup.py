@@ -61,7 +61,8 @@ def test_background_compiles_what_the_alignment_loads_and_nothing_the_foreground
     out = python(textwrap.dedent(STATS) + textwrap.dedent("""
         import json
         import numpy as np
-        from prebent_cad import _warmup, synthetic
+        from prebent_cad import _warmup
+        from prebent_cad.testing import synthetic
         from prebent_cad.bspline import fit_bspline, project_to_curve
         from prebent_cad.registration import align_prepared, prepare_curve
         for module, name, sig in _warmup.FOREGROUND:

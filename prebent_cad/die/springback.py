@@ -38,6 +38,8 @@ from scipy.optimize import elementwise
 class Material:
     """Elastic-plastic rod material. ``youngs_modulus_gpa`` E, ``yield_strength_mpa`` sigma_y,
     ``hardening_modulus_gpa`` H (slope of stress over strain beyond yield; 0: perfectly plastic).
+    ``elongation``: the minimum elongation at break as a fraction (0.10 for 10 %), the limit of
+    forming strain checks; None when not known (a custom material without it).
     ``source``: where the figures come from (shown in the README and the die JSON)."""
 
     name: str
@@ -45,12 +47,15 @@ class Material:
     yield_strength_mpa: float
     hardening_modulus_gpa: float = 0.0
     source: str = ""
+    elongation: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.youngs_modulus_gpa > 0 and self.yield_strength_mpa > 0):
             raise ValueError("youngs_modulus_gpa and yield_strength_mpa must be positive")
         if not (0 <= self.hardening_modulus_gpa < self.youngs_modulus_gpa):
             raise ValueError("hardening_modulus_gpa must be zero or positive and below youngs_modulus_gpa")
+        if self.elongation is not None and not (0 < self.elongation < 1):
+            raise ValueError("elongation must be a fraction between 0 and 1 (0.10 for 10 %)")
 
     @property
     def e_mpa(self) -> float:
@@ -66,27 +71,35 @@ class Material:
 
     def to_dict(self) -> dict:
         return {"name": self.name, "youngs_modulus_gpa": self.youngs_modulus_gpa,
-                "yield_strength_mpa": self.yield_strength_mpa, "hardening_modulus_gpa": self.hardening_modulus_gpa}
+                "yield_strength_mpa": self.yield_strength_mpa, "hardening_modulus_gpa": self.hardening_modulus_gpa,
+                "elongation": self.elongation, "source": self.source}
 
 
-#: Material presets. Yield strengths are the standards' specified minima (0.2 % offset) for bar;
-#: the standards do not specify a modulus, so E is a typical published figure. Presets are
-#: elastic-perfectly plastic (H = 0): give ``hardening_modulus_gpa`` in [die] for hardening.
+#: Material presets. Yield strengths and elongations are the standards' specified minima for bar
+#: (0.2 % offset yield; elongation at break in 4D gauge length); the standards do not specify a
+#: modulus, so E is a typical published figure. Presets are elastic-perfectly plastic (H = 0):
+#: give ``hardening_modulus_gpa`` in [die] or [bend] for hardening.
 PRESETS: dict[str, Material] = {
     "Ti-6Al-4V": Material(
         "Ti-6Al-4V", 110.0, 795.0, 0.0,
         "yield: ASTM F136 (Ti-6Al-4V ELI, annealed bar 4.75-44.45 mm) minimum 795 MPa; "
+        "elongation: ASTM F136 minimum 10 %; "
         "E: typical 105-114 GPa in mill data sheets, 110 GPa taken (not specified by F136)",
+        0.10,
     ),
     "CoCr": Material(
         "CoCr", 230.0, 827.0, 0.0,
         "yield: ASTM F1537 (CoCr-Mo, warm-worked bar) minimum 827 MPa; "
+        "elongation: ASTM F1537 warm-worked minimum 12 %; "
         "E: typical 210-240 GPa, 230 GPa taken (not specified by F1537)",
+        0.12,
     ),
     "316L": Material(
         "316L", 193.0, 690.0, 0.0,
         "yield: ASTM F138 (316LVM, cold-worked bar) minimum 690 MPa; "
+        "elongation: ASTM F138 cold-worked minimum 12 %; "
         "E: typical 193 GPa (not specified by F138)",
+        0.12,
     ),
 }
 

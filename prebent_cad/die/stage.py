@@ -49,8 +49,7 @@ def die_json(die: DieCurve, standard_name: str, press_direction: np.ndarray, che
         "units": "mm",
         "rod_diameter_mm": _f(2 * die.radius_mm),
         "length_mm": _f(c.length_mm()),
-        "material": {"name": m.name, "youngs_modulus_gpa": m.youngs_modulus_gpa, "yield_strength_mpa": m.yield_strength_mpa,
-                     "hardening_modulus_gpa": m.hardening_modulus_gpa, "source": m.source},
+        "material": m.to_dict(),
         "springback": figures,
         "press_direction": [_f(v) for v in press_direction],
         "curvature_profile": {  # every 20th sample: arc length, standard, die and released curvature
@@ -223,8 +222,10 @@ def check_die_file(path: Path) -> Any:
     data = json.loads(json_path.read_text(encoding="utf-8"))
     try:
         m = data["material"]
+        elongation = m.get("elongation")
         material = Material(str(m["name"]), float(m["youngs_modulus_gpa"]), float(m["yield_strength_mpa"]),
-                            float(m["hardening_modulus_gpa"]), str(m.get("source", "")))
+                            float(m["hardening_modulus_gpa"]), str(m.get("source", "")),
+                            None if elongation is None else float(elongation))
         press = np.asarray(data["press_direction"], dtype=float).reshape(3)
         diameter = float(data["rod_diameter_mm"])
         standard_name = str(data["standard_rod"])
