@@ -143,7 +143,8 @@ def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path
     for name, distance in (("sacral_point", iv.sacral_distance_mm), ("t10_point", iv.t10_distance_mm)):
         if distance > limit:
             raise StudyError(study.path, f"{entry.field_prefix}.{name}",
-                             f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)")
+                             f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)"
+                             + entry.landmark_origin(name))
     if iv.end_s_mm < iv.start_s_mm:
         raise StudyError(study.path, f"{entry.field_prefix}.t10_point",
                          "lies nearer the sacral end of the rod than sacral_point")
@@ -286,6 +287,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
                 "patient": r.entry.patient, "side": r.entry.side,
                 "source": os.path.relpath(r.entry.source, study.folder).replace(os.sep, "/"),
                 "source_kind": r.entry.source_kind, "sha256": r.sha256,
+                **({"landmarks": r.entry.landmark_sources} if r.entry.landmark_sources else {}),
                 "points": int(len(r.points)), "interval_points": int(len(r.interval)),
                 "interval_length_mm": _f(r.interval_length_mm), "chord_mm": _f(r.chord_mm),
                 "planarity_mm": {"max": _f(flatness[r.entry.id].max()),

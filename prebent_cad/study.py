@@ -100,6 +100,15 @@ class RodEntry:
     t10_point: np.ndarray  #: (3,) mm, fixation point at T10: end of I_e
     component: int | None = None  #: explicit connected component of a mesh or CT surface
     field_prefix: str = ""  #: how error messages name this entry, e.g. ``rods[id=P01-L]``
+    #: where a landmark came from when not typed as numbers: {"sacral_point": {"markups": path
+    #: relative to the study file, "label": ..., "coordinate_system": "RAS" or "LPS", "sha256": ...}}
+    landmark_sources: dict = field(default_factory=dict)
+
+    def landmark_origin(self, name: str) -> str:
+        """`` (markups FILE, label 'L', RAS)`` for a landmark read from a markups file, else ``""``:
+        appended to messages about the landmark so that the user knows which file to fix."""
+        src = self.landmark_sources.get(name)
+        return "" if src is None else f" (markups {src['markups']}, label {src['label']!r}, {src['coordinate_system']})"
 
 
 @dataclass(frozen=True)
@@ -186,6 +195,27 @@ def _point(value: Any, file: Path, name: str, scale: float) -> np.ndarray:
     if not np.all(np.isfinite(p)):
         raise StudyError(file, name, f"must be finite, got {value!r}")
     return p * scale
+
+
+def _landmark(value: Any, file: Path, name: str, scale: float) -> tuple[np.ndarray, dict | None]:
+    """A landmark: three numbers in the study's units and frame, or a point of a 3D Slicer
+    markups file, ``{ markups = "landmarks/P01.mrk.json", label = "S1-L" }`` (the path relative
+    to the study file; the point converted from the file's frame and unit to LPS mm, whatever
+    ``units`` says). Returns the point in mm and, for a markups point, its record."""
+    if not isinstance(value, dict):
+        return _point(value, file, name, scale), None
+    from .landmarks import read_markups_point
+
+    _unknown(value, {"markups", "label"}, file, name)
+    rel = _get(value, "markups", str, None, file, f"{name}.markups")
+    label = _get(value, "label", str, None, file, f"{name}.label")
+    if not rel or label is None or not label:
+        raise StudyError(file, name, 'a markups landmark needs both markups = "FILE" and label = "LABEL"')
+    path = file.parent / rel
+    point = read_markups_point(path, label, field=name)
+    record = {"markups": Path(rel).as_posix(), "label": label, "coordinate_system": point.coordinate_system,
+              "coordinate_units": point.coordinate_units, "sha256": file_sha256(path)}
+    return point.lps_mm, record
 
 
 def _unknown(table: dict, allowed: set[str], file: Path, where: str) -> None:
@@ -357,11 +387,12 @@ def load_study(path: str | Path) -> Study:
         for key in ("sacral_point", "t10_point"):
             if key not in rod:
                 raise StudyError(file, f"{where}.{key}", "missing landmark")
-        sacral = _point(rod["sacral_point"], file, f"{where}.sacral_point", scale)
-        t10 = _point(rod["t10_point"], file, f"{where}.t10_point", scale)
+        sacral, sacral_source = _landmark(rod["sacral_point"], file, f"{where}.sacral_point", scale)
+        t10, t10_source = _landmark(rod["t10_point"], file, f"{where}.t10_point", scale)
         if np.linalg.norm(t10 - sacral) < 10.0:
             raise StudyError(file, f"{where}.t10_point", "less than 10 mm from sacral_point: the evaluation interval is empty")
-        rods.append(RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where))
+        sources = {k: v for k, v in (("sacral_point", sacral_source), ("t10_point", t10_source)) if v is not None}
+        rods.append(RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where, sources))
 
     return Study(
         path=file, name=name, units=units, scale_to_mm=scale,
