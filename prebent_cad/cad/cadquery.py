@@ -2,7 +2,9 @@
 
 CadQuery (OCP 7.9) and build123d (OCP 8) cannot share one environment, so this module never
 imports build123d: it wraps the raw kernel solid of :func:`prebent_cad.cad.rod.build_rod` in a
-``cadquery.Solid``. Install with the ``cadquery`` extra in an environment without build123d.
+``cadquery.Solid``. It needs an environment with CadQuery and without build123d:
+``make cadquery-env`` builds one (``.venv-cq``: CadQuery 2.8, then this project with
+``--no-deps``, then its dependencies except build123d).
 """
 
 from __future__ import annotations
