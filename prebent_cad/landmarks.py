@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import StudyError
 
-__all__ = ["MarkupsPoint", "read_markups_point"]
+__all__ = ["MarkupsPoint", "read_markups_point", "markups_labels"]
 
 #: Largest markups file read (a landmarks file is a few kB; Slicer curves with 10^5 points ~ 50 MB).
 MAX_MARKUPS_BYTES = 64 * 1024 * 1024
@@ -67,28 +67,10 @@ def read_markups_point(path: str | Path, label: str, *, field: str | None = None
     """
     path = Path(path)
     where = f"{field} (label {label!r})" if field else f"label {label!r}"
-    try:
-        size = path.stat().st_size
-        if not path.is_file():
-            raise StudyError(path, where, "not a regular file")
-        if size > MAX_MARKUPS_BYTES:
-            raise StudyError(path, where, f"{size} bytes: larger than a markups file ({MAX_MARKUPS_BYTES >> 20} MB at most)")
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise StudyError(path, where, "markups file not found") from None
-    except OSError as exc:
-        raise StudyError(path, where, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise StudyError(path, where, "not a UTF-8 text file: not a Slicer markups file") from None
-    if path.suffix.lower() == ".fcsv":
-        points, system, units = _fcsv_points(text, path, where)
-    else:
-        points, system, units = _json_points(text, path, where)
+    points, system, units = _parse(path, where)
     found = [p for p in points if p[0] == label]
     if not found:
-        labels = sorted({p[0] for p in points})
+        labels = sorted({p[0] for p in points if isinstance(p[0], str)})
         shown = ", ".join(repr(x) for x in labels[:12]) + (", ..." if len(labels) > 12 else "")
         raise StudyError(path, where, f"no control point labelled {label!r} (labels in the file: {shown or 'none'})")
     if len(found) > 1:
@@ -105,7 +87,37 @@ def read_markups_point(path: str | Path, label: str, *, field: str | None = None
     return MarkupsPoint(p, path, label, system, units)
 
 
-def _json_points(text: str, path: Path, where: str) -> tuple[list[tuple[str, object, str | None]], str, str]:
+def markups_labels(path: str | Path) -> list[str]:
+    """The labels of the defined control points of a markups file, in file order (for
+    ``prebent init --scans``). Raises StudyError for a file that is not markups."""
+    points, _, _ = _parse(Path(path), None)
+    return [p[0] for p in points if isinstance(p[0], str) and p[2] in ("defined", None)]
+
+
+def _parse(path: Path, where: str | None) -> tuple[list[tuple[object, object, object]], str, str]:
+    """(label, position, positionStatus) of every control point of a markups file, and the
+    file's frame and unit."""
+    try:
+        size = path.stat().st_size
+        if not path.is_file():
+            raise StudyError(path, where, "not a regular file")
+        if size > MAX_MARKUPS_BYTES:
+            raise StudyError(path, where, f"{size} bytes: larger than a markups file ({MAX_MARKUPS_BYTES >> 20} MB at most)")
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise StudyError(path, where, "markups file not found") from None
+    except OSError as exc:
+        raise StudyError(path, where, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise StudyError(path, where, "not a UTF-8 text file: not a Slicer markups file") from None
+    if path.suffix.lower() == ".fcsv":
+        return _fcsv_points(text, path, where)
+    return _json_points(text, path, where)
+
+
+def _json_points(text: str, path: Path, where: str | None) -> tuple[list[tuple[str, object, str | None]], str, str]:
     """(label, position, positionStatus) of every control point of every markup in a markups
     JSON file, and the file's frame and unit (one for the file: differing markups are refused)."""
     try:
@@ -132,7 +144,7 @@ def _json_points(text: str, path: Path, where: str) -> tuple[list[tuple[str, obj
     return points, systems.pop(), units.pop()
 
 
-def _units(value: object, path: Path, where: str) -> str:
+def _units(value: object, path: Path, where: str | None) -> str:
     """The unit code of ``coordinateUnits``: a string ("mm"), or a coded entry as Slicer may
     write it (an object with a "code value"/"CodeValue", or a list [value, scheme, meaning])."""
     code = value
@@ -145,7 +157,7 @@ def _units(value: object, path: Path, where: str) -> str:
     return code
 
 
-def _fcsv_points(text: str, path: Path, where: str) -> tuple[list[tuple[str, object, None]], str, str]:
+def _fcsv_points(text: str, path: Path, where: str | None) -> tuple[list[tuple[str, object, None]], str, str]:
     """Control points of a legacy Slicer fiducial file (.fcsv): ``# CoordinateSystem`` (0/RAS
     or 1/LPS; RAS when absent) and ``# columns`` (default id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,...)."""
     lines = text.splitlines()

@@ -1,0 +1,178 @@
+"""The [[rods]] tables of a new study from a folder of scans and 3D Slicer markups files.
+
+``prebent init STUDY --scans FOLDER`` pairs every scan under FOLDER with the markups file of
+the same name (``P01.nii.gz`` with ``P01.mrk.json`` or ``P01.fcsv``, anywhere under FOLDER) and
+writes one rod per side whose two landmarks are labelled in it: ``S1-L`` and ``T10-L`` for the
+left rod, ``S1-R`` and ``T10-R`` for the right (case does not matter; ``-``, ``_``, a space or
+nothing between; ``LEFT``/``RIGHT`` for ``L``/``R``; ``SACRAL`` or ``SACRUM`` for ``S1``).
+Scans without such a pair are listed, not guessed.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import StudyError
+from .landmarks import markups_labels
+from .study import SAFE_ID
+
+__all__ = ["ScaffoldRod", "find_rods", "rods_toml", "study_toml"]
+
+_VOLUME_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
+_MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
+_MARKUPS_SUFFIXES = (".mrk.json", ".fcsv", ".json")
+_LABEL = re.compile(r"^(?P<level>S1|SACRAL|SACRUM|T10)[-_ ]?(?P<side>L|R|LEFT|RIGHT)$", re.IGNORECASE)
+
+
+@dataclass(frozen=True)
+class ScaffoldRod:
+    """One rod found: its id, patient, side, source kind and path, and the markups file and
+    labels of its two landmarks (paths absolute)."""
+
+    id: str
+    patient: str
+    side: str
+    kind: str  #: "ct" or "mesh"
+    source: Path
+    markups: Path
+    sacral_label: str
+    t10_label: str
+
+
+def _stem(path: Path, suffixes: tuple[str, ...]) -> str | None:
+    name = path.name
+    for suffix in suffixes:
+        if name.lower().endswith(suffix) and len(name) > len(suffix):
+            return name[: -len(suffix)]
+    return None
+
+
+def _is_dicom_folder(path: Path) -> bool:
+    """A folder holding at least one DICOM file (the 'DICM' marker at byte 128) and no subfolder scan."""
+    for child in sorted(path.iterdir()):
+        if child.is_file():
+            try:
+                with open(child, "rb") as fh:
+                    head = fh.read(132)
+            except OSError:
+                continue
+            if head[128:132] == b"DICM":
+                return True
+    return False
+
+
+def _scans(folder: Path) -> list[tuple[str, str, Path]]:
+    """(stem, kind, path) of every scan under ``folder``: volume and mesh files, and DICOM
+    series folders (named by the folder), sorted by path."""
+    found = []
+    for root, dirs, files in os.walk(folder):
+        dirs.sort()
+        root_path = Path(root)
+        if root_path != folder and _is_dicom_folder(root_path):
+            found.append((root_path.name, "ct", root_path))
+            dirs[:] = []
+            continue
+        for name in sorted(files):
+            path = root_path / name
+            for kind, suffixes in (("ct", _VOLUME_SUFFIXES), ("mesh", _MESH_SUFFIXES)):
+                stem = _stem(path, suffixes)
+                if stem is not None:
+                    found.append((stem, kind, path))
+                    break
+    return sorted(found, key=lambda t: str(t[2]))
+
+
+def _markups_files(folder: Path) -> dict[str, list[Path]]:
+    out: dict[str, list[Path]] = {}
+    for path in sorted(folder.rglob("*")):
+        if path.is_file():
+            stem = _stem(path, _MARKUPS_SUFFIXES)
+            if stem is not None:
+                out.setdefault(stem, []).append(path)
+    return out
+
+
+def find_rods(folder: str | Path) -> tuple[list[ScaffoldRod], list[str]]:
+    """The rods of the scans under ``folder`` whose markups name both landmarks of a side.
+
+    Returns the rods (sorted by patient, then side) and one note per scan left out (no markups
+    file of its name, or no complete pair of labels). A markups file that is not markups, or a
+    label there twice, raises StudyError naming it.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise StudyError(folder, "--scans", "not a folder")
+    markups = _markups_files(folder)
+    rods, notes = [], []
+    for stem, kind, path in _scans(folder):
+        candidates = markups.get(stem, [])
+        if not candidates:
+            notes.append(f"{path}: no markups file named {stem}.mrk.json or {stem}.fcsv")
+            continue
+        if len(candidates) > 1:
+            notes.append(f"{path}: {len(candidates)} markups files named {stem}: " + ", ".join(str(c) for c in candidates))
+            continue
+        labels: dict[tuple[str, str], list[str]] = {}
+        for label in markups_labels(candidates[0]):
+            m = _LABEL.match(label.strip())
+            if m:
+                level = "t10" if m["level"].upper() == "T10" else "s1"
+                side = "left" if m["side"].upper() in ("L", "LEFT") else "right"
+                labels.setdefault((level, side), []).append(label)
+        sides = 0
+        for side in ("left", "right"):
+            s1, t10 = labels.get(("s1", side), []), labels.get(("t10", side), [])
+            if len(s1) > 1 or len(t10) > 1:
+                raise StudyError(candidates[0], None, f"more than one {side} landmark label: {', '.join(s1 + t10)}")
+            if s1 and t10 and not SAFE_ID.fullmatch(f"{stem}-{side[0].upper()}"):
+                notes.append(f"{path}: {stem!r} does not make a rod id (letters, digits, '_', '.', '+', '-'): rename the scan")
+                break
+            if s1 and t10:
+                rods.append(ScaffoldRod(f"{stem}-{side[0].upper()}", stem, side, kind, path, candidates[0], s1[0], t10[0]))
+                sides += 1
+        if not sides:
+            notes.append(f"{path}: {candidates[0].name} has no S1-L/T10-L or S1-R/T10-R pair of labels")
+    ids = [r.id for r in rods]
+    for rod_id in sorted({i for i in ids if ids.count(i) > 1}):
+        raise StudyError(folder, "--scans", f"two scans give the rod id {rod_id!r}: rename one of them")
+    return sorted(rods, key=lambda r: (r.patient, r.side)), notes
+
+
+def rods_toml(rods: list[ScaffoldRod], study_folder: str | Path) -> str:
+    """The [[rods]] tables of ``rods``, paths relative to ``study_folder`` (POSIX separators)."""
+    study_folder = Path(study_folder).resolve()
+
+    def rel(path: Path) -> str:
+        return Path(os.path.relpath(path.resolve(), study_folder)).as_posix()
+
+    def quoted(text: str) -> str:
+        return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+    blocks = []
+    for r in rods:
+        source = rel(r.source) + ("/" if r.source.is_dir() else "")
+        blocks.append("\n".join([
+            "[[rods]]",
+            f"id = {quoted(r.id)}",
+            f"patient = {quoted(r.patient)}",
+            f"side = {quoted(r.side)}",
+            f"{r.kind} = {quoted(source)}",
+            f"sacral_point = {{ markups = {quoted(rel(r.markups))}, label = {quoted(r.sacral_label)} }}",
+            f"t10_point = {{ markups = {quoted(rel(r.markups))}, label = {quoted(r.t10_label)} }}",
+            "",
+        ]))
+    return "\n".join(blocks)
+
+
+def study_toml(template: str, rods: list[ScaffoldRod], study_folder: str | Path) -> str:
+    """The study template with its example [[rods]] tables replaced by ``rods``' tables: the
+    template's text before its ``# One [[rods]] table`` comment, the rods, then the template's
+    text from its first ``# Optional`` comment after the examples (the commented [die] table)."""
+    lines = template.splitlines(keepends=True)
+    start = next(i for i, line in enumerate(lines) if line.startswith("# One [[rods]] table"))
+    tail = next((i for i in range(start, len(lines)) if lines[i].startswith("# Optional")), len(lines))
+    head = "".join(lines[:start]) + "# One [[rods]] table per rod, found by prebent init --scans.\n"
+    return head + rods_toml(rods, study_folder) + "\n" + "".join(lines[tail:])

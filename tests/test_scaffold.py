@@ -1,0 +1,93 @@
+"""prebent init --scans: the [[rods]] tables of a folder of scans and Slicer markups files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prebent_cad import resources
+from prebent_cad.scaffold import find_rods, study_toml
+from prebent_cad.study import StudyError, load_study
+
+DEMO = Path(__file__).resolve().parent.parent / "fixtures" / "demo"
+
+
+def _markups(points: dict[str, np.ndarray], system: str = "RAS") -> str:
+    flip = np.array([-1.0, -1.0, 1.0]) if system == "RAS" else np.ones(3)
+    cps = [{"label": k, "position": [float(v) for v in p * flip], "positionStatus": "defined"} for k, p in points.items()]
+    return json.dumps({"@schema": "markups-schema-v1.0.3.json#",
+                       "markups": [{"type": "Fiducial", "coordinateSystem": system, "controlPoints": cps}]})
+
+
+@pytest.fixture()
+def scan_folder(tmp_path):
+    """The demo's 13 scans under data/scans, their landmarks as Slicer markups under data/landmarks
+    (label spellings varied), P13 without markups."""
+    demo = load_study(DEMO)
+    data = tmp_path / "data"
+    shutil.copytree(DEMO / "scans", data / "scans")
+    (data / "landmarks").mkdir()
+    spellings = [("S1-L", "T10-L", "S1-R", "T10-R"), ("s1_left", "t10_left", "S1 right", "T10 RIGHT"),
+                 ("SACRAL-L", "T10L", "sacrum-r", "t10-r")]
+    for n, patient in enumerate(sorted({r.patient for r in demo.rods})):
+        if patient == "P13":
+            continue
+        s1l, t10l, s1r, t10r = spellings[n % len(spellings)]
+        rods = {r.side: r for r in demo.rods if r.patient == patient}
+        points = {s1l: rods["left"].sacral_point, t10l: rods["left"].t10_point,
+                  s1r: rods["right"].sacral_point, t10r: rods["right"].t10_point, "cross-link": np.zeros(3)}
+        system = "RAS" if n % 2 else "LPS"
+        (data / "landmarks" / f"{patient}.mrk.json").write_text(_markups(points, system), encoding="utf-8")
+    return data
+
+
+def test_init_scans_finds_every_rod_with_its_landmarks(scan_folder, tmp_path):
+    """24 rods of 12 patients, labels spelt three ways, markups in LPS and RAS: the study made
+    from them has the demo's landmarks (typed as LPS numbers) to 1e-9 mm."""
+    demo = load_study(DEMO)
+    rods, notes = find_rods(scan_folder)
+    assert [r.id for r in rods] == [r.id for r in demo.rods if r.patient != "P13"]
+    assert len(notes) == 1 and "P13.ply" in notes[0] and "no markups file" in notes[0]
+    study_dir = tmp_path / "study"
+    study_dir.mkdir()
+    text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, study_dir)
+    (study_dir / "study.toml").write_text(text, encoding="utf-8")
+    study = load_study(study_dir)
+    typed = {r.id: r for r in demo.rods}
+    assert len(study.rods) == 24
+    for rod in study.rods:
+        assert rod.side == typed[rod.id].side and rod.patient == typed[rod.id].patient
+        assert rod.source.name == typed[rod.id].source.name and rod.source.is_relative_to(scan_folder.resolve())
+        np.testing.assert_allclose(rod.sacral_point, typed[rod.id].sacral_point, atol=1e-9)
+        np.testing.assert_allclose(rod.t10_point, typed[rod.id].t10_point, atol=1e-9)
+    assert "[[rods]]\nid = \"P01-L\"" in text and "# [die]" in text
+
+
+def test_init_scans_leaves_out_a_side_without_both_labels(scan_folder):
+    path = scan_folder / "landmarks" / "P02.mrk.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data["markups"][0]["controlPoints"] = [c for c in data["markups"][0]["controlPoints"] if "t10" not in c["label"].lower()
+                                           or "left" in c["label"].lower()]
+    path.write_text(json.dumps(data), encoding="utf-8")
+    rods, _ = find_rods(scan_folder)
+    ids = [r.id for r in rods]
+    assert "P02-L" in ids and "P02-R" not in ids
+
+
+def test_init_scans_refuses_a_doubled_side_label(scan_folder):
+    path = scan_folder / "landmarks" / "P01.mrk.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data["markups"][0]["controlPoints"].append({"label": "s1_L", "position": [0, 0, 0]})
+    path.write_text(json.dumps(data), encoding="utf-8")
+    with pytest.raises(StudyError, match="more than one left landmark label"):
+        find_rods(scan_folder)
+
+
+def test_init_scans_refuses_a_markups_file_that_is_not_markups(scan_folder):
+    (scan_folder / "landmarks" / "P01.mrk.json").write_text("{}", encoding="utf-8")
+    with pytest.raises(StudyError, match="P01.mrk.json.*not a Slicer markups file"):
+        find_rods(scan_folder)
