@@ -8,17 +8,38 @@ The public API (all lengths in millimetres):
 - ``dissimilarity_matrix(curves, jobs=None) -> (n, n) array``
 - ``fit_standard_curve(curves, degree=3, control_points=5, knots="uniform") -> StandardFit``
 - ``rod_solid(curve, diameter_mm)`` and ``check_solid(solid)``: the CAD layer (build123d)
+
+The names are imported on first use (PEP 562), not with the package: ``prebent`` then checks its
+environment (``SOURCE_DATE_EPOCH``, which numpy's f2py reads when scipy is imported) before
+scipy is imported, and ``prebent --version`` imports nothing heavy.
 """
+
+import importlib
 
 __version__ = "0.1.0"
 
-from .bspline import StandardCurve  # noqa: E402
-from .clustering import cluster, dissimilarity_matrix, rods_vs_tolerance  # noqa: E402
-from .errors import StudyError  # noqa: E402
-from .pipeline import run_study  # noqa: E402
-from .registration import Dissimilarity, dissimilarity  # noqa: E402
-from .standard import StandardFit, fit_standard_curve  # noqa: E402
-from .study import Study, load_study  # noqa: E402
+#: public name -> the module that defines it
+_LAZY = {
+    "StandardCurve": "bspline", "cluster": "clustering", "dissimilarity_matrix": "clustering",
+    "rods_vs_tolerance": "clustering", "StudyError": "errors", "run_study": "pipeline",
+    "Dissimilarity": "registration", "dissimilarity": "registration", "StandardFit": "standard",
+    "fit_standard_curve": "standard", "Study": "study", "load_study": "study",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    try:  # a submodule (``prebent_cad.pipeline``), as after the former eager imports
+        return importlib.import_module(f".{name}", __name__)
+    except ModuleNotFoundError:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def rod_solid(curve, diameter_mm, **kwargs):

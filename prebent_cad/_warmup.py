@@ -152,13 +152,18 @@ def background_for(jobs: int | None) -> bool:
     return jobs != 1 and (os.cpu_count() or 1) > 1
 
 
-def compile_missing(*, background: bool = True) -> dict[str, float]:
+#: The progress bar's label while the kernels compile: the bar would otherwise stand still.
+COMPILE_STAGE = "compiling kernels (first run only)"
+
+
+def compile_missing(*, background: bool = True, progress=None) -> dict[str, float]:
     """Compile the run's kernels missing from numba's cache, on two cores (see the module
     docstring; ``background=False``: all in this process, on one). Returns {} when nothing
     was missing, else the seconds spent here
     (``"compile_s"``) and the background process's exit status (``"background_status"``:
     0 done, -1 none started, anything else failed or ended; then align_batch's compile here
-    compiled the background's share too)."""
+    compiled the background's share too). ``progress`` (the pipeline's Progress hooks) shows
+    a COMPILE_STAGE bar, one step per function compiled here."""
     missing = missing_entry_points()
     if not missing:
         return {}
@@ -173,10 +178,17 @@ def compile_missing(*, background: bool = True) -> dict[str, float]:
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError:
             process = None
+    if progress is not None:
+        progress.start(COMPILE_STAGE, len(FOREGROUND) + 1)
     try:
         for module, name, sig in FOREGROUND:
             _compile(module, name, sig)
+            if progress is not None:
+                progress.advance(1)
     finally:
         status = _finish(process)
     _compile(_kernels, "align_batch", ALIGN_BATCH)
+    if progress is not None:
+        progress.advance(1)
+        progress.end()
     return {"compile_s": time.perf_counter() - start, "background_status": float(status)}

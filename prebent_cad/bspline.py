@@ -11,9 +11,12 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .errors import StudyError
-from .study import MAX_COORDINATE_MM
+from .study import MAX_COORDINATE_MM, read_json
 
 KnotMode = Literal["uniform", "clamped"]
+
+#: Highest degree of a curve read from a JSON file (the method fits degree 1 to 5).
+MAX_DEGREE = 10
 
 
 def knot_vector(degree: int, control_points: int, mode: KnotMode = "uniform") -> np.ndarray:
@@ -89,15 +92,18 @@ class StandardCurve:
             return _from_json_with_method_form(data, file)
         try:
             degree = data["degree"]
+            if not isinstance(degree, int) or isinstance(degree, bool) or not 1 <= degree <= MAX_DEGREE:
+                raise StudyError(file, "degree", f"must be an integer from 1 to {MAX_DEGREE}, got {degree!r}")
             knots = np.asarray(data["knots"], dtype=float)
             cp = np.asarray(data["control_points"], dtype=float)
             domain = data.get("domain", [knots[degree], knots[len(knots) - degree - 1]])
         except KeyError as exc:
             raise StudyError(file, exc.args[0], "missing") from None
-        except (TypeError, ValueError) as exc:
-            raise StudyError(file, "knots/control_points", f"not numeric: {exc}") from None
-        if not isinstance(degree, int) or degree < 1:
-            raise StudyError(file, "degree", f"must be a positive integer, got {degree!r}")
+        except (TypeError, ValueError, IndexError) as exc:
+            raise StudyError(file, "knots/control_points", f"not numeric or too few: {exc}") from None
+        if not (isinstance(domain, (list, tuple, np.ndarray)) and len(domain) == 2
+                and all(isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) and np.isfinite(v) for v in domain)):
+            raise StudyError(file, "domain", f"must be two numbers [t0, t1], got {domain!r}")
         if cp.ndim != 2 or cp.shape[1] != 3 or len(cp) <= degree:
             raise StudyError(file, "control_points", f"must be a list of more than {degree} [x, y, z] points")
         if knots.ndim != 1 or len(knots) != len(cp) + degree + 1:
@@ -118,12 +124,7 @@ class StandardCurve:
     @staticmethod
     def load(path: str | Path) -> "StandardCurve":
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise StudyError(path, None, "file not found") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise StudyError(path, None, f"not valid JSON: {exc}") from None
+        data = read_json(path)
         if not isinstance(data, dict):
             raise StudyError(path, None, "must hold a JSON object")
         return StandardCurve.from_json_dict(data, path)

@@ -1,9 +1,12 @@
 """The `prebent` command line: parsing, progress, exit codes. No geometry here.
 
-Exit status: 0 success; 1 a CAD check failed (everything else was written); 2 bad input
-(or an output folder that cannot be written); 3 a stage after the dissimilarity matrix failed
-(the results computed before it are in OUT, summary.json's failed_stage says which and why);
-130 interrupted (Ctrl-C), 143 terminated (SIGTERM): nothing is written to OUT.
+Exit status (docs/guide/exit-codes.md): 0 success; 1 a CAD check failed (everything else was
+written); 2 bad input, a damaged output folder read back, or a fault of the environment (a full
+or read-only disk, a deleted current folder, memory; an output folder that cannot be written);
+3 a stage after the dissimilarity matrix failed (the results computed before it are in OUT,
+summary.json's failed_stage says which and why); 4 a bug in prebent-cad (the traceback is
+printed, with a line asking to report it); 130 interrupted (Ctrl-C), 143 terminated (SIGTERM):
+nothing is written to OUT.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from .errors import StageFailed, StudyError
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    rich_markup_mode=None,  # click's plain help: no "<bool>" beside a flag that takes no value
     help="Standardized pre-bent spinal rods from the centre lines of rods used in surgery.\n\n"
          "Example: prebent run                  (the bundled demo study)\n\n"
          "Example: prebent run my-study/ -o out/ --tolerance 5",
@@ -41,7 +45,17 @@ def _print_warnings(warnings) -> None:
     """One ``warning:`` line on stderr per message, printed as it is (``rods[id=P01-L]`` is not
     rich markup)."""
     for w in warnings:
-        err.print(f"[yellow]warning[/]: {escape(w)}", highlight=False)
+        err.print(f"[yellow]warning[/]: {escape(printable(w))}", highlight=False)
+
+
+def printable(text: str) -> str:
+    """``text`` on one line as it is, but with every character that is not printable (a newline
+    or another control character, a bidirectional override such as U+202E, a zero-width
+    character) written as its Python escape (``\\n``, ``\\u202e``): a path holding one can
+    neither split the ``results:`` or ``error:`` line nor reorder what a terminal shows."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
 
 # The demo study and the study template ship inside the package (prebent_cad.resources).
 DEMO_CSV_STUDY = resources.DEMO_CSV_STUDY  # test data, in a source checkout only
@@ -100,10 +114,18 @@ def _cap_jobs(jobs: int) -> int:
     return jobs
 
 
+def _quiet_option():
+    return typer.Option(False, "--quiet", "-q", help="Print only errors and the final result line.")
+
+
+def _verbose_option():
+    return typer.Option(False, "--verbose", "-v", help="Add the traceback to an error.")
+
+
 @app.callback()
 def _global(
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only errors and the final result line."),
-    verbose: bool = typer.Option(False, "--verbose", "-v", help="Add the traceback to an error (read by main())."),
+    quiet: bool = _quiet_option(),
+    verbose: bool = _verbose_option(),  # read by main()
     version: bool = typer.Option(False, "--version", help="Print the version and exit."),
 ) -> None:
     if version:
@@ -124,6 +146,8 @@ def run(
                                                  "matrix runs on that cluster (needs the 'dask' extra)."),
     method: Optional[str] = typer.Option(None, "--method", help="linkage or cover: override select.method."),
     no_loo: bool = typer.Option(False, "--no-leave-one-out", help="Skip the leave-one-out coverage (select.leave_one_out = false)."),
+    quiet: bool = _quiet_option(),  # listed for --help: main() moves -q and -v to _global,
+    verbose: bool = _verbose_option(),  # wherever they stand on the line
 ) -> None:
     """Run the method on a study: centre lines, dissimilarity, clusters, standard rods, CAD, report.
 
@@ -156,7 +180,7 @@ def run(
         out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
                   f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
                   f"{len(sel['uncovered'])} rod(s) uncovered")
-    out.print(f"results: {result.out}")
+    out.print(f"results: {printable(str(result.out))}", markup=False, highlight=False)
     raise typer.Exit(result.exit_code)
 
 
@@ -170,6 +194,8 @@ def init(
     Example: prebent init my-study
     """
     target = folder / "study.toml"
+    if target.is_symlink():  # --force or not: writing through it would change its target, elsewhere
+        raise StudyError(target, None, "is a symbolic link; init writes no file through one: remove it, or choose another folder")
     if target.exists() and not force:
         raise StudyError(target, None, "already exists; use --force to overwrite it")
     for path, is_folder in ((folder, True), (folder / "rods", True), (target, False)):
@@ -179,10 +205,14 @@ def init(
     try:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "rods").mkdir(exist_ok=True)
-        target.write_text(template, encoding="utf-8")
+        # O_NOFOLLOW: a link put there since the test above is refused, not followed
+        fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)
+        with open(fd, "w", encoding="utf-8") as fh:
+            fh.write(template)
     except OSError as exc:  # a file in place of a parent folder, a read-only disk
         raise StudyError(folder, None, f"cannot write the study here: {exc.strerror or exc}") from None
-    out.print(f"wrote {target}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under {folder / 'rods'}")
+    out.print(f"wrote {printable(str(target))}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under "
+              f"{printable(str(folder / 'rods'))}", markup=False, highlight=False)
 
 
 @app.command()
@@ -218,7 +248,7 @@ def report(
     from .report import rebuild_report
 
     path = rebuild_report(output)
-    out.print(f"report: {path}")
+    out.print(f"report: {printable(str(path))}", markup=False, highlight=False)
 
 
 @app.command()
@@ -228,7 +258,9 @@ def match(
     output: Path = typer.Option(Path("prebent-match"), "--output", "-o", help="Output folder."),
     tolerance: Optional[float] = typer.Option(None, "--tolerance", help="Tolerance mm (default: the run's)."),
     force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
-    jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers for centre-line extraction."),
+    jobs: int = typer.Option(-1, "--jobs", "-j", help="Parallel workers for centre-line extraction (default -1: all cores)."),
+    quiet: bool = _quiet_option(),  # for --help, as in `run`
+    verbose: bool = _verbose_option(),
 ) -> None:
     """Pick the nearest standard rod of a finished run for each rod of a new study.
 
@@ -237,14 +269,15 @@ def match(
     """
     from .match import run_match
 
-    result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=jobs,
+    result = run_match(new_study, against, output, tolerance_mm=tolerance, force=force, jobs=_cap_jobs(jobs),
                        progress=_RichProgress(enabled=not _state["quiet"]))
     _print_warnings(result.warnings + tuple(w for m in result.matches for w in m.warnings))
     if not _state["quiet"]:
         for m, ok in zip(result.matches, result.within):
             out.print(f"{m.rod_id}: {m.standard_rod} at {m.d_rms_mm[m.standard_rod]:.2f} mm "
                       f"({'within' if ok else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
-    out.print(f"{sum(result.within)} of {len(result.matches)} rods within the tolerance; results: {result.out}")
+    out.print(f"{sum(result.within)} of {len(result.matches)} rods within the tolerance; results: "
+              f"{printable(str(result.out))}", markup=False, highlight=False)
     raise typer.Exit(result.exit_code)
 
 
@@ -263,18 +296,81 @@ def _terminate(signum, frame) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one clear line and exit 2 for bad input; --verbose adds the traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv in (["--version"], ["-V"]):
-        out.print(f"prebent-cad {__version__}", markup=False, highlight=False)
-        return 0
+    _tolerant_streams()
+    problem = environment_problem()  # before anything imports scipy (numpy's f2py reads it)
+    if problem is not None:
+        return _error_line(problem, 2)
     import threading
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    stdout = sys.stdout
+    sys.stdout = _GuardedStdout(stdout)  # rich, click and `check --json` all write through it
     try:
         return _main(argv)
     finally:
+        sys.stdout = stdout
         if main_thread and previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+class StdoutFailed(Exception):
+    """Standard output cannot be written (a closed pipe, ``> /dev/full``): told apart from a
+    disk that fills while OUT is written, which raises the same OSError."""
+
+    def __init__(self, error: OSError):
+        self.error = error
+        super().__init__(error.strerror or str(error))
+
+
+class _GuardedStdout:
+    """sys.stdout as it is, but an OSError of write or flush becomes StdoutFailed."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except OSError as exc:
+            raise StdoutFailed(exc) from None
+
+    def flush(self):
+        try:
+            return self._stream.flush()
+        except OSError as exc:
+            raise StdoutFailed(exc) from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def environment_problem() -> StudyError | None:
+    """What in the environment stops every command before it starts: a ``SOURCE_DATE_EPOCH``
+    that is not an integer (numpy's f2py, imported with scipy, reads it with ``int()`` and
+    raises), or a current folder that no longer exists (relative paths mean nothing)."""
+    env = os.environ.get("SOURCE_DATE_EPOCH")
+    if env is not None:
+        try:
+            int(env)
+        except ValueError:
+            return StudyError("SOURCE_DATE_EPOCH", None, f"must be an integer Unix time (seconds since 1970), got {env!r}")
+    try:
+        os.getcwd()
+    except FileNotFoundError:
+        return StudyError(None, "current folder", "no longer exists (deleted after this shell entered it): cd to a folder that exists")
+    return None
+
+
+def _tolerant_streams() -> None:
+    """stdout and stderr that never raise on a character their encoding lacks (``LC_ALL=C``
+    with an id in Greek): it is written as an escape instead."""
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None and hasattr(stream, "reconfigure"):
+            try:
+                stream.reconfigure(errors="backslashreplace")
+            except (ValueError, OSError):  # a stream that cannot be reconfigured: leave it
+                pass
 
 
 def _main(argv: list[str]) -> int:
@@ -283,18 +379,29 @@ def _main(argv: list[str]) -> int:
     argv = flags + [a for a in argv if a not in _GLOBAL_FLAGS]
     verbose = "--verbose" in argv or "-v" in argv
     try:
+        if argv in (["--version"], ["-V"]):
+            out.print(f"prebent-cad {__version__}", markup=False, highlight=False)
+            sys.stdout.flush()
+            return 0
         code = app(args=argv, standalone_mode=False)
         if code == 130:  # typer turns Ctrl-C (and our SIGTERM) into a returned 130
             return _interrupted()
-        return int(code or 0)
+        code = int(code or 0)
+        sys.stdout.flush()  # a full stdout (/dev/full) raises here, not at exit
+        return code
     except (StudyError, StageFailed) as exc:
         _stop_bars()
         if verbose:
             traceback.print_exc()
-        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
-        return 2 if isinstance(exc, StudyError) else 3
+        return _error_line(exc, 2 if isinstance(exc, StudyError) else 3)
     except typer.Exit as exc:
+        try:
+            sys.stdout.flush()
+        except StdoutFailed as failed:
+            return _stdout_failed(failed)
         return exc.exit_code
+    except StdoutFailed as exc:
+        return _stdout_failed(exc)
     except (typer.Abort, KeyboardInterrupt):
         return _interrupted()
     except typer.TyperException as exc:  # usage errors: print typer's own message
@@ -304,18 +411,73 @@ def _main(argv: list[str]) -> int:
         else:
             err.print(f"error: {exc}", markup=False)
         return int(getattr(exc, "exit_code", 2) or 2)
+    except (OSError, MemoryError, RecursionError, UnicodeEncodeError) as exc:
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            return _interrupted()
+        return _environment_fault(exc, verbose)
     except Exception as exc:
-        interrupt = exc.__context__
-        if not isinstance(interrupt, KeyboardInterrupt):
-            raise
-        return _interrupted()  # Ctrl-C or SIGTERM while a library was starting its workers
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            return _interrupted()  # Ctrl-C or SIGTERM while a library was starting its workers
+        return _bug(exc)
+
+
+def _error_line(exc: BaseException, code: int) -> int:
+    """``error: ...`` on stderr, one line (control characters escaped); returns ``code``."""
+    try:
+        err.print(f"error: {printable(str(exc))}", markup=False, highlight=False, soft_wrap=True)
+    except OSError:  # stderr itself is gone: the status still says it
+        pass
+    return code
+
+
+def _stdout_failed(exc: StdoutFailed) -> int:
+    """Exit 2 with one line on stderr; what stays buffered for stdout is dropped (it would raise
+    again when Python exits). The command's files, if it writes any, were written before."""
+    _stop_bars()
+    stream = getattr(sys.stdout, "_stream", sys.stdout)
+    if stream is sys.__stdout__:  # the process's own stdout (not a test's capture)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+        except (OSError, ValueError):
+            pass
+    return _error_line(f"cannot write to standard output: {exc}", 2)
+
+
+def _environment_fault(exc: BaseException, verbose: bool) -> int:
+    """A fault of the machine, not of the input or the tool, as one line with exit 2: a full or
+    read-only disk, a file that is a folder, a permission, memory, standard output closed or
+    full (:class:`StdoutFailed`). Every command writes OUT through a temporary folder, so nothing half-written stays."""
+    _stop_bars()
+    if verbose:
+        traceback.print_exc()
+    if isinstance(exc, MemoryError):
+        return _error_line("out of memory: try fewer --jobs, or a machine with more memory", 2)
+    if isinstance(exc, UnicodeEncodeError):  # a name in a script the locale cannot spell (LC_ALL=C)
+        return _error_line(f"{exc.object[exc.start:exc.end]!r} cannot be encoded in this locale's encoding "
+                           f"({exc.encoding}): use a UTF-8 locale (LC_ALL=C.UTF-8) or set PYTHONUTF8=1", 2)
+    if isinstance(exc, RecursionError):
+        return _error_line("an input is nested too deeply to read (maximum recursion depth exceeded)", 2)
+    if isinstance(exc, TimeoutError) and not exc.filename:
+        return _error_line(f"timed out: {exc}", 2)
+    where = exc.filename if exc.filename is not None else None
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    return _error_line(StudyError(where, None, reason), 2)
+
+
+def _bug(exc: BaseException) -> int:
+    """Exit 4: an error the tool does not expect is a bug: the traceback, then one line."""
+    _stop_bars()
+    traceback.print_exc()
+    return _error_line(f"internal error ({type(exc).__name__}): this is a bug in prebent-cad {__version__}; "
+                       "please report it with the command and the traceback above", 4)
 
 
 def _interrupted() -> int:
     """Ctrl-C (exit 130) or SIGTERM (exit 143): the bar stopped, one line."""
     _stop_bars()
     terminated = _state.pop("terminated", False)
-    err.print("terminated (SIGTERM)" if terminated else "aborted", markup=False)
+    what = "terminated (SIGTERM)" if terminated else "aborted (Ctrl-C)"
+    err.print(f"{what}: nothing was written to the output folder", markup=False)
     return 143 if terminated else 130
 
 

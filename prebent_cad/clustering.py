@@ -173,6 +173,12 @@ def _dask_backend(address: str):
         client = Client(address, timeout="20s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise StudyError(None, "scheduler", f"cannot reach the Dask scheduler at {address!r} ({exc})") from None
+    try:  # joblib's Dask backend waits for a worker without a word, then times out
+        client.wait_for_workers(1, timeout=SCHEDULER_TIMEOUT_S)
+    except (OSError, TimeoutError) as exc:
+        client.close()
+        raise StudyError(None, "scheduler", f"the Dask scheduler at {address!r} has no workers "
+                         f"(none joined within {SCHEDULER_TIMEOUT_S:g} s: {type(exc).__name__})") from None
     with client, joblib.parallel_config(backend="dask"):
         yield client
 

@@ -16,7 +16,7 @@ from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, distances_to_curve
-from .study import UNITS_TO_MM, Study, _check_positive, _check_tolerance, load_study
+from .study import UNITS_TO_MM, Study, _check_positive, _check_tolerance, is_safe_id, load_study, read_json
 
 
 @dataclass(frozen=True)
@@ -59,17 +59,20 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float, 
         raise StudyError(run_out, None, "output folder of `prebent run` not found")
     if not summary_path.is_file():
         raise StudyError(summary_path, None, "not found: not an output folder of `prebent run`")
-    try:
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
-        tolerance = float(summary["parameters"]["tolerance_mm"])
-        names = sorted(summary["standard_rods"])
-        diameter = summary["parameters"].get("rod_diameter_mm")
-        diameter = None if diameter is None else float(diameter)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise StudyError(summary_path, None, f"not valid JSON: {exc}") from None
-    except (KeyError, TypeError, ValueError, AttributeError):
-        raise StudyError(summary_path, "parameters.tolerance_mm/standard_rods", "missing or malformed") from None
-    _check_positive(summary_path, "parameters.tolerance_mm", tolerance)  # NaN in the JSON is taken by json
+    summary = read_json(summary_path)
+    if not isinstance(summary, dict) or not isinstance(summary.get("parameters"), dict):
+        raise StudyError(summary_path, "parameters", "missing or not a JSON object")
+    if not isinstance(summary.get("standard_rods"), dict):
+        raise StudyError(summary_path, "standard_rods", "missing or not a JSON object")
+    # the values as JSON holds them: a string "6" is not a tolerance (float() would take it)
+    tolerance = _check_tolerance(summary_path, "parameters.tolerance_mm", summary["parameters"].get("tolerance_mm"))
+    diameter = summary["parameters"].get("rod_diameter_mm")
+    if diameter is not None:
+        diameter = _check_positive(summary_path, "parameters.rod_diameter_mm", diameter)
+    names = sorted(summary["standard_rods"])
+    for name in names:  # names become file paths: standard_rods/<name>.json, matches.csv cells
+        if not is_safe_id(name):
+            raise StudyError(summary_path, "standard_rods", f"{name!r} is not a standard rod name the tool writes")
     if not names:
         raise StudyError(summary_path, "standard_rods", "the run has no standard rods to match against")
     curves = {name: StandardCurve.load(run_out / "standard_rods" / f"{name}.json") for name in names}
@@ -133,7 +136,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
                           manifest="matches.json")
     try:
         rods = load_rods(new_study, progress, jobs)
-        compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
+        compile_missing(background=background_for(jobs), progress=progress)  # a cold numba cache: as `prebent run`
         matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path))
         matches = [replace(m, warnings=tuple(f"{r.entry.id}: {w}" for w in r.warnings) + m.warnings)
                    for m, r in zip(matches, rods)]  # the centre lines' warnings, as `prebent run` gives them

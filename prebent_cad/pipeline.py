@@ -23,7 +23,7 @@ from . import selection as sel
 from .errors import StageFailed, StudyError
 from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
 from .standard import StandardFit
-from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
+from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, RodEntry, Study, csv_number, file_sha256, load_study
 
 
 class Progress:
@@ -121,7 +121,7 @@ def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -
         if len(row) != 3:
             raise StudyError(path, "x,y,z", f"data row {number} has {len(row)} values, needs 3")
     try:
-        pts = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float).reshape(-1, 3)
+        pts = np.array([[csv_number(c) for c in r] for r in rows[1:]], dtype=float).reshape(-1, 3)
     except ValueError as exc:
         raise StudyError(path, "x,y,z", f"not a number: {exc}") from None
     bad = ~np.all(np.isfinite(pts), axis=1)
@@ -336,10 +336,14 @@ def _file_list(folder: Path) -> list[str]:
 
 
 def source_date_epoch(study: Study) -> int:
-    """The STEP header time: study.source_date_epoch, else $SOURCE_DATE_EPOCH, else 0 (validated)."""
+    """The STEP header time: study.source_date_epoch, else $SOURCE_DATE_EPOCH, else the newest
+    modification time of the inputs (the study file and the rods' files: the same inputs give
+    the same time, so reruns stay byte-identical; STEP files are no longer dated 1970)."""
     if study.source_date_epoch is not None:
         return study.source_date_epoch
-    env = os.environ.get("SOURCE_DATE_EPOCH", "0").strip() or "0"
+    env = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if not env:
+        return inputs_mtime(study)
     try:
         epoch = int(env)
     except ValueError:
@@ -347,6 +351,15 @@ def source_date_epoch(study: Study) -> int:
     if not 0 <= epoch <= MAX_SOURCE_DATE_EPOCH:
         raise StudyError("SOURCE_DATE_EPOCH", None, f"must be between 0 and {MAX_SOURCE_DATE_EPOCH} (year 9999), got {epoch}")
     return epoch
+
+
+def inputs_mtime(study: Study) -> int:
+    """Newest modification time (Unix seconds) of the study file and the rods' files (every file
+    of a DICOM folder), within 0 .. MAX_SOURCE_DATE_EPOCH."""
+    paths = [study.path] + [e.source for e in study.rods]
+    files = [f for p in paths for f in (sorted(p.rglob("*")) if p.is_dir() else [p])]
+    newest = max((int(f.stat().st_mtime) for f in files if f.is_file()), default=0)
+    return min(max(newest, 0), MAX_SOURCE_DATE_EPOCH)
 
 
 def _check_fit_samples(study: Study, rods: list[RodData]) -> None:
@@ -479,7 +492,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         _check_fit_samples(study, rods)
         lap("centre lines")
         # a cold numba cache (the first run after an install): compile on two cores
-        if compile_missing(background=background_for(jobs)):
+        if compile_missing(background=background_for(jobs), progress=progress):
             lap("compiling kernels")
         n = len(rods)
         progress.start("dissimilarity", n * (n - 1) // 2)

@@ -842,7 +842,7 @@ def run_selection(study, matrix: np.ndarray, intervals: Sequence[np.ndarray], id
                           "knots": study.fit.knots, "max_iterations": study.fit.max_iterations})
     ids = list(ids)
     if progress:
-        progress.start("standard curves", len(METHODS))
+        progress.start("selections", len(METHODS))  # linkage, cover: the bar counts them
     selections = {}
     for method in METHODS:
         selections[method] = select(method, matrix, fitter, ids, min_group_size=study.min_cluster_size)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import re
@@ -24,6 +25,12 @@ UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 #: Rod ids: they name files, CSV columns and figure labels. A letter, digit or underscore,
 #: then up to 63 more of those or ``.``, ``+``, ``-`` (no spaces, commas, ``$``, path separators).
 SAFE_ID = re.compile(r"\w[\w.+-]{0,63}")
+#: Longest id in bytes (UTF-8): an id names files (``intervals/<id>.csv``, ``figures/<id>.png``),
+#: and a file name holds at most 255 bytes; 64 letters of a 4-byte script would need 256.
+MAX_ID_BYTES = 100
+
+#: The values of a rod's ``side`` (optional: omitted, it is empty).
+SIDES = ("left", "right")
 
 #: Most control points of a standard curve (the method uses 5).
 MAX_CONTROL_POINTS = 50
@@ -151,6 +158,53 @@ def file_sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
+def is_safe_id(text: object) -> bool:
+    """Whether ``text`` is an id the tool writes: SAFE_ID, at most MAX_ID_BYTES bytes in UTF-8."""
+    return isinstance(text, str) and SAFE_ID.fullmatch(text) is not None and len(text.encode("utf-8")) <= MAX_ID_BYTES
+
+
+#: Largest JSON file the tool reads back (a summary.json of 10,000 rods is some 20 MB): a larger
+#: file is not one the tool wrote, and parsing it whole takes several times its size in memory.
+MAX_JSON_BYTES = 64 * 2**20
+
+
+def read_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """The content of a JSON file the tool wrote (summary.json, a standard rod or die JSON);
+    anything that stops it being read (missing, a folder, too large, not UTF-8, not JSON, nested
+    too deeply) raises StudyError naming the file. The fields are the caller's to check."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            raise StudyError(path, None, "is a folder, not a file")
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise StudyError(path, None, f"{size} bytes, more than the {max_bytes // 2**20} MiB such a file can be")
+        return json.loads(path.read_text(encoding="utf-8-sig"))
+    except FileNotFoundError:
+        raise StudyError(path, None, "file not found") from None
+    except OSError as exc:
+        raise StudyError(path, None, f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise StudyError(path, None, "not a UTF-8 text file") from None
+    except json.JSONDecodeError as exc:
+        raise StudyError(path, None, f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise StudyError(path, None, "JSON nested too deeply to read") from None
+
+
+#: A number as a CSV cell holds it: ASCII digits, an optional sign, decimal point and exponent
+#: (nan and inf too: the callers refuse them with their own message). Python's float() would
+#: also take ``1_000`` and digits of other scripts.
+_CSV_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*(e[+-]?\d+)?|\.\d+(e[+-]?\d+)?|nan|inf|infinity)\s*", re.IGNORECASE | re.ASCII)
+
+
+def csv_number(text: str) -> float:
+    """float(text) for a CSV cell; ValueError (naming the text) for anything but a plain decimal number."""
+    if not _CSV_NUMBER.fullmatch(text):
+        raise ValueError(f"could not convert string to float: {text!r}")
+    return float(text)
+
+
 def _check_positive(file: Path, name: str, value: float) -> float:
     if not (isinstance(value, (int, float)) and not isinstance(value, bool)):
         raise StudyError(file, name, f"must be a number, got {value!r}")
@@ -247,6 +301,8 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, None, f"TOML syntax error: {exc}") from None
     except UnicodeDecodeError:
         raise StudyError(file, None, "not a UTF-8 text file") from None
+    except RecursionError:  # tomllib reads nested arrays recursively
+        raise StudyError(file, None, "TOML nested too deeply to read") from None
     file = file.resolve()
 
     _unknown(data, {"study", "fit", "rods", "die", "select"}, file, "")
@@ -335,6 +391,9 @@ def load_study(path: str | Path) -> Study:
         if not SAFE_ID.fullmatch(rod_id):
             raise StudyError(file, f"{where}.id", f"{rod_id!r}: an id is 1 to 64 letters, digits, '_', '.', '+' or '-', "
                              "starting with a letter, digit or '_'")
+        if not is_safe_id(rod_id):
+            raise StudyError(file, f"{where}.id", f"{rod_id!r} is {len(rod_id.encode('utf-8'))} bytes in UTF-8: an id "
+                             f"names files, at most {MAX_ID_BYTES} bytes")
         where = f"rods[id={rod_id}]"
         if rod_id in seen:
             raise StudyError(file, f"{where}.id", f"duplicate id (also rods[{seen[rod_id]}])")
@@ -342,6 +401,8 @@ def load_study(path: str | Path) -> Study:
         _unknown(rod, _ROD_KEYS, file, where)
         patient = _get(rod, "patient", str, rod_id, file, f"{where}.patient")
         side = _get(rod, "side", str, "", file, f"{where}.side")
+        if "side" in rod and side not in SIDES:
+            raise StudyError(file, f"{where}.side", f"must be {' or '.join(repr(s) for s in SIDES)}, got {side!r}")
         given = [k for k in _SOURCE_KEYS if k in rod]
         if len(given) != 1:
             raise StudyError(file, where, f"needs exactly one of {', '.join(_SOURCE_KEYS)}, got {len(given) or 'none'}")

@@ -71,6 +71,7 @@ class CheckReport:
     min_bend_position_mm: float | None = None
     clearance_mm: float | None = None
     meta: dict[str, Any] = field(default_factory=dict, compare=False)
+    kind: str = field(default="rod", compare=False)  #: what was checked, for the table's title: rod, die curve, die pair
 
     @property
     def passed(self) -> bool:
@@ -107,7 +108,7 @@ class CheckReport:
     def format_table(self) -> str:
         """Plain-text table: one line per check."""
         width = max(len(c.name) for c in self.checks)
-        lines = [f"rod {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}"]
+        lines = [f"{self.kind} {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}"]
         for c in self.checks:
             mark = {True: "pass", False: "FAIL", None: "skip"}[c.passed]
             lines.append(f"  {c.name:<{width}}  {mark}  {c.detail}")
@@ -117,7 +118,7 @@ class CheckReport:
         """The same as a ``rich.table.Table``."""
         from rich.table import Table
 
-        table = Table(title=f"rod {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}")
+        table = Table(title=f"{self.kind} {self.name or '?'}: {'PASS' if self.passed else 'FAIL'}")
         table.add_column("check")
         table.add_column("result")
         table.add_column("detail")
@@ -608,7 +609,7 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
     text = ("none" if not runs else ", ".join(f"{a:.1f}-{b:.1f} mm" for a, b in runs))
     checks.append(Check("die_straight", True, f"stretches where the standard curve bends at more than {STRAIGHT_RADIUS_MM:g} mm and the die stays straight: {text}",
                         float(sum(b - a for a, b in runs))))
-    return CheckReport(name, tuple(checks), bend_r, bend_pos, None)
+    return CheckReport(name, tuple(checks), bend_r, bend_pos, None, kind="die curve")
 
 
 # --------------------------------------------------------------------------------------------
@@ -721,7 +722,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
     wall, face = thinnest_wall_mm(samples, pair.lo_mm, pair.hi_mm, pair.exits)
     checks.append(Check("wall_thickness", wall >= min_wall_mm, f"thinnest wall {wall:.2f} mm to the {face} (needs >= {min_wall_mm:g} mm)", wall))
-    return CheckReport(name, tuple(checks))
+    return CheckReport(name, tuple(checks), kind="die pair")
 
 
 def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:

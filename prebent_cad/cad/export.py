@@ -9,7 +9,6 @@ timestamp from ``SOURCE_DATE_EPOCH`` (or the study's epoch, or 0).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import struct
@@ -280,12 +279,21 @@ def _positive_option(name: str, value: float | None) -> None:
         raise StudyError(None, name, f"must be a positive number of millimetres, got {value!r}")
 
 
+def _diameter_in_range(file: Path | None, name: str, value: float) -> None:
+    """A rod diameter the CAD rod is made in, as study.rod_diameter_mm (1 to 20 mm): a 500 mm rod
+    sweeps for minutes, a 0.001 mm one cannot be swept."""
+    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM
+
+    if not MIN_ROD_DIAMETER_MM <= value <= MAX_ROD_DIAMETER_MM:
+        raise StudyError(file, name, f"must be between {MIN_ROD_DIAMETER_MM:g} and {MAX_ROD_DIAMETER_MM:g} mm "
+                         f"(spinal rods are 3.5 to 6.35 mm), got {value:g}")
+
+
 def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
     """The fields of a standard rod JSON that `prebent check` uses, each named with the file."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8-sig"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StudyError(path, None, f"not a readable JSON file: {exc}") from None
+    from ..study import MAX_PROXIMAL_EXTENSION_MM, read_json
+
+    data = read_json(path)  # at most MAX_JSON_BYTES: a rod's JSON is a few kB
     if not isinstance(data, dict):
         raise StudyError(path, None, "must hold a JSON object")
 
@@ -301,8 +309,14 @@ def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
     if "domain" in data and not (isinstance(data["domain"], list) and len(data["domain"]) == 2
                                  and all(number(v) for v in data["domain"])):
         raise StudyError(path, "domain", f"must be two numbers [t0, t1], got {data['domain']!r}")
-    if diameter_mm is None and not (number(data.get("rod_diameter_mm")) and data["rod_diameter_mm"] > 0):
-        raise StudyError(path, "rod_diameter_mm", f"must be a positive number (or give --diameter), got {data.get('rod_diameter_mm')!r}")
+    if diameter_mm is None:
+        if not (number(data.get("rod_diameter_mm")) and data["rod_diameter_mm"] > 0):
+            raise StudyError(path, "rod_diameter_mm", f"must be a positive number (or give --diameter), got {data.get('rod_diameter_mm')!r}")
+        _diameter_in_range(path, "rod_diameter_mm", data["rod_diameter_mm"])
+    extension = data.get("proximal_extension_mm", 0.0)
+    if not (number(extension) and 0 <= extension <= MAX_PROXIMAL_EXTENSION_MM):
+        raise StudyError(path, "proximal_extension_mm", f"must be from 0 to {MAX_PROXIMAL_EXTENSION_MM:g} mm "
+                         f"(as study.proximal_extension_mm), got {extension!r}")
     if not isinstance(data.get("name", ""), str):
         raise StudyError(path, "name", "must be a string")
 
@@ -329,6 +343,8 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     from .checks import Check, _require_same_frame, cap_diameter_mm, gate_failure_report, size_failure_report
 
     _positive_option("--diameter", diameter_mm)
+    if diameter_mm is not None:
+        _diameter_in_range(None, "--diameter", diameter_mm)
     _positive_option("--min-bend-radius", min_bend_radius_mm)
     path = Path(path)
     if not path.exists():
@@ -398,14 +414,10 @@ class _stdout_to_stderr:
 
 
 def _json_extension(path: Path) -> float:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        value = float(data.get("proximal_extension_mm", 0.0))
-    except (TypeError, ValueError, AttributeError):
-        raise StudyError(path, "proximal_extension_mm", "must be a number") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise StudyError(path, "proximal_extension_mm", f"must be zero or positive, got {value!r}")
-    return value
+    """A rod JSON's proximal_extension_mm (checked by :func:`_check_rod_json`)."""
+    from ..study import read_json
+
+    return float(read_json(path).get("proximal_extension_mm", 0.0))
 
 
 def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> int:

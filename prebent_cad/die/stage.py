@@ -12,6 +12,7 @@ halves ``dies/<name>-upper.step`` / ``dies/<name>-lower.step`` (products ``<name
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from ..bspline import StandardCurve
 from .curve import DieCurve, best_fit_normal, compensate, verify
+from .springback import Material
 
 HALVES = ("upper", "lower")
 
@@ -203,7 +205,6 @@ def check_die_file(path: Path) -> Any:
     from ..cad.checks import check_die_curve
     from ..cad.export import read_step_file
     from ..errors import StudyError
-    from .springback import Material
 
     path = Path(path)
     if path.suffix.lower() in (".step", ".stp"):
@@ -219,18 +220,8 @@ def check_die_file(path: Path) -> Any:
     else:
         json_path, step_points = path, None
     die_curve = StandardCurve.load(json_path)
-    data = json.loads(json_path.read_text(encoding="utf-8"))
-    try:
-        m = data["material"]
-        elongation = m.get("elongation")
-        material = Material(str(m["name"]), float(m["youngs_modulus_gpa"]), float(m["yield_strength_mpa"]),
-                            float(m["hardening_modulus_gpa"]), str(m.get("source", "")),
-                            None if elongation is None else float(elongation))
-        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
-        diameter = float(data["rod_diameter_mm"])
-        standard_name = str(data["standard_rod"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(json_path, "material/press_direction/rod_diameter_mm/standard_rod", f"missing or invalid: {exc}") from None
+    data, config, diameter, standard_name = read_die_settings(json_path)
+    material, press = config.material, np.asarray(config.press_direction)
     if step_points is not None:
         ts = np.linspace(*die_curve.domain, 200)
         gap = float(np.linalg.norm(step_points - die_curve(ts), axis=1).max())
@@ -238,7 +229,7 @@ def check_die_file(path: Path) -> Any:
             raise StudyError(path, None, f"the STEP curve differs from {json_path.name} by {gap:.3g} mm")
     standard = StandardCurve.load(json_path.parent / f"{standard_name}.json")
     die = verify(die_curve, standard, material, 0.5 * diameter)
-    return check_die_curve(die_curve.name, die, press, min_draft_deg=float(data.get("min_draft_deg", 5.0)))
+    return check_die_curve(die_curve.name, die, press, min_draft_deg=config.min_draft_deg)
 
 
 def check_die_half_file(path: Path) -> Any:
@@ -258,17 +249,15 @@ def check_die_half_file(path: Path) -> Any:
     json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
     if not json_path.is_file():
         raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
+    data, config, diameter, _ = read_die_settings(json_path)
+    press, radius = np.asarray(config.press_direction), 0.5 * diameter
+    clearance, margin = config.clearance_mm, config.block_margin_mm
     try:
-        data = json.loads(json_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StudyError(json_path, None, f"not a readable JSON file: {exc}") from None
-    try:
-        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
-        radius = 0.5 * float(data["rod_diameter_mm"])
-        clearance, margin = float(data["clearance_mm"]), float(data["block_margin_mm"])
-        block = np.asarray([data["die_pair"]["block_min_mm"], data["die_pair"]["block_max_mm"]], dtype=float)
+        block = np.asarray([data["die_pair"]["block_min_mm"], data["die_pair"]["block_max_mm"]], dtype=float).reshape(2, 3)
     except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(json_path, "die_pair/press_direction/rod_diameter_mm/clearance_mm", f"missing or invalid: {exc}") from None
+        raise StudyError(json_path, "die_pair.block_min_mm/block_max_mm", f"missing or invalid: {exc}") from None
+    if not np.all(np.isfinite(block)):
+        raise StudyError(json_path, "die_pair.block_min_mm/block_max_mm", "NaN or infinite values")
     halves = []
     for half in HALVES:
         file = path.parent / f"{name}-{half}{path.suffix}"  # the other half saved like this one (.step, .stp, .STEP)
@@ -283,4 +272,53 @@ def check_die_half_file(path: Path) -> Any:
     gap = float(np.abs(np.stack([pair.lo_mm, pair.hi_mm]) - block).max())
     if gap > 1e-3:
         raise StudyError(json_path, "die_pair.block_min_mm", f"the block rebuilt from the die curve differs from the file's by {gap:.3g} mm")
-    return check_die_pair(name, halves[0], halves[1], pair, min_draft_deg=float(data.get("min_draft_deg", 5.0)))
+    return check_die_pair(name, halves[0], halves[1], pair, min_draft_deg=config.min_draft_deg)
+
+
+#: The die JSON's fields that hold a [die] table's settings: JSON field -> [die] key.
+_DIE_TABLE_FIELDS = {"press_direction": "press_direction", "min_draft_deg": "min_draft_deg",
+                     "clearance_mm": "clearance_mm", "block_margin_mm": "block_margin_mm"}
+_MATERIAL_FIGURES = ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation")
+
+
+def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
+    """A die JSON read back for ``prebent check``, validated with the rules of a study's [die]
+    table (``study.load_material`` and the press direction, draft, clearance and margin), the rod
+    diameter as a study's, and the standard rod's name as an id: (the JSON, a ``DieConfig``, the
+    rod diameter mm, the standard rod's name). StudyError names the JSON's field."""
+    from ..errors import StudyError
+    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM, _check_positive, _load_die, is_safe_id, read_json
+
+    data = read_json(json_path)
+    if not isinstance(data, dict):
+        raise StudyError(json_path, None, "must hold a JSON object")
+    material = data.get("material")
+    if not isinstance(material, dict):
+        raise StudyError(json_path, "material", "missing or not a JSON object")
+    for key in ("youngs_modulus_gpa", "yield_strength_mpa"):
+        if key not in material:
+            raise StudyError(json_path, f"material.{key}", "missing")
+    table = {key: material[key] for key in _MATERIAL_FIGURES if key in material and material[key] is not None}
+    table.update({key: data[field] for field, key in _DIE_TABLE_FIELDS.items() if field in data})
+    if not isinstance(table.get("press_direction"), list):  # the file holds the direction used, never "auto"
+        raise StudyError(json_path, "press_direction", f"must be a non-zero vector [x, y, z], got {table.get('press_direction')!r}")
+    try:
+        config = _load_die(table, json_path)
+    except StudyError as exc:  # "die.clearance_mm" -> "clearance_mm", "die.yield_strength_mpa" -> "material.yield_strength_mpa"
+        key = (exc.field or "").removeprefix("die.")
+        field = f"material.{key}" if key in _MATERIAL_FIGURES else key
+        raise StudyError(json_path, field, exc.reason) from None
+    if not isinstance(material.get("name", ""), str):
+        raise StudyError(json_path, "material.name", "must be a string")
+    named = Material(material.get("name", config.material.name), config.material.youngs_modulus_gpa,
+                     config.material.yield_strength_mpa, config.material.hardening_modulus_gpa,
+                     str(material.get("source", "")), config.material.elongation)
+    config = replace(config, material=named)
+    diameter = _check_positive(json_path, "rod_diameter_mm", data.get("rod_diameter_mm"))
+    if not MIN_ROD_DIAMETER_MM <= diameter <= MAX_ROD_DIAMETER_MM:
+        raise StudyError(json_path, "rod_diameter_mm", f"must be between {MIN_ROD_DIAMETER_MM:g} and "
+                         f"{MAX_ROD_DIAMETER_MM:g} mm, got {diameter:g}")
+    standard_name = data.get("standard_rod")
+    if not is_safe_id(standard_name):  # it names a file beside the die JSON
+        raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, S2, ...), got {standard_name!r}")
+    return data, config, diameter, standard_name

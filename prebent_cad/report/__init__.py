@@ -20,7 +20,7 @@ import numpy as np
 
 from . import figures, html
 from ..errors import StudyError
-from .inputs import ReportInputs, curvature_profile, load_inputs, read_mesh, read_summary
+from .inputs import ReportInputs, curvature_profile, load_inputs, read_die_json, read_mesh, read_summary
 
 __all__ = ["write_report", "rebuild_report"]
 
@@ -217,15 +217,10 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
     path = out_dir / "standard_rods" / f"{name}-die.json"
     if not path.is_file():
         return None
-    from ..errors import StudyError
-
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        profile = data["curvature_profile"]
-        arrays = [np.asarray(profile[k], dtype=float) for k in ("s_mm", "standard_per_mm", "die_per_mm", "released_per_mm")]
-        springback, checks, material = data["springback"], data["checks"], data["material"]
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise StudyError(path, None, f"not a die curve file: {exc}") from None
+    data = read_die_json(path)  # every field used here and in the page checked
+    profile = data["curvature_profile"]
+    arrays = [np.asarray(profile[k], dtype=float) for k in ("s_mm", "standard_per_mm", "die_per_mm", "released_per_mm")]
+    springback, checks, material = data["springback"], data["checks"], data["material"]
     curv = figures.die_curvature(name, *arrays, fig_dir / f"{name}_die_curvature.png")
     downloads = [{"label": label, "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024}
                  for label, rel in (("die curve STEP", f"dies/{name}-die.step"), ("die curve JSON", f"standard_rods/{name}-die.json"))

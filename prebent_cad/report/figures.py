@@ -38,14 +38,38 @@ def _figure(width_in: float, height_in: float) -> Figure:
     return fig
 
 
+#: Fonts shipped with matplotlib, tried in turn for each character (matplotlib's font fallback):
+#: DejaVu Sans (Latin, Greek, Cyrillic, the default look), STIX (mathematical letters such as
+#: U+1D400), and Last Resort, whose glyph names the Unicode block of a character no other font
+#: has (CJK, Devanagari): an id in any script is drawn without a "Glyph missing" warning, and
+#: only matplotlib's own fonts are used, so the PNGs do not depend on the machine's fonts.
+FONT_FALLBACK = ("DejaVu Sans", "STIXGeneral", "Last Resort High-Efficiency")
+
+
+def _font_family() -> list[str]:
+    from matplotlib import font_manager
+
+    present = {f.name for f in font_manager.fontManager.ttflist}
+    return [name for name in FONT_FALLBACK if name in present] or ["sans-serif"]
+
+
 def _save(fig: Figure, path: Path) -> Path:
+    from matplotlib import rc_context
+    from matplotlib.text import Text
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Lay the figure out once, then freeze it: with a layout engine set, savefig draws the
-    # figure twice (a layout pass without rendering, then the rendering pass, which lays it
-    # out again); the PNGs are byte-identical either way.
-    fig.get_layout_engine().execute(fig)
-    fig.set_layout_engine(None)
-    fig.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
+    family = _font_family()
+    # the texts made so far get the fallback fonts; those made while drawing (tick labels) get
+    # them from the context
+    with rc_context({"font.family": family}):
+        for text in fig.findobj(Text):
+            text.set_fontfamily(family)
+        # Lay the figure out once, then freeze it: with a layout engine set, savefig draws the
+        # figure twice (a layout pass without rendering, then the rendering pass, which lays it
+        # out again); the PNGs are byte-identical either way.
+        fig.get_layout_engine().execute(fig)
+        fig.set_layout_engine(None)
+        fig.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
     return path
 
 

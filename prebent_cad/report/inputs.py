@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,7 +13,7 @@ import numpy as np
 from ..bspline import StandardCurve
 from ..curves import planarity
 from ..errors import StudyError
-from ..study import SAFE_ID
+from ..study import csv_number, is_safe_id, read_json
 
 
 def read_summary(out_dir: Path) -> dict[str, Any]:
@@ -21,12 +21,9 @@ def read_summary(out_dir: Path) -> dict[str, Any]:
     path = out_dir / "summary.json"
     if not out_dir.is_dir():
         raise StudyError(out_dir, None, "output folder not found")
-    try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise StudyError(path, None, "file not found (is this a prebent output folder?)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StudyError(path, None, f"not valid JSON: {exc}") from None
+    if not path.exists():
+        raise StudyError(path, None, "file not found (is this a prebent output folder?)")
+    summary = read_json(path)
     check_summary(summary, path)
     return summary
 
@@ -42,8 +39,9 @@ def check_summary(summary: Any, path: Path) -> None:
             raise StudyError(path, key, "missing")
         if not isinstance(summary[key], kind):
             raise StudyError(path, key, f"must be a JSON {'object' if kind is dict else 'array'}")
-    if not isinstance(summary["parameters"].get("tolerance_mm"), (int, float)):
-        raise StudyError(path, "parameters.tolerance_mm", "missing or not a number")
+    tolerance = summary["parameters"].get("tolerance_mm")
+    if not (_is_finite(tolerance) and tolerance > 0):
+        raise StudyError(path, "parameters.tolerance_mm", f"missing or not a positive number, got {tolerance!r}")
     for i, c in enumerate(summary["clusters"]):
         if not (isinstance(c, dict) and isinstance(c.get("members"), list) and _is_int(c.get("cluster"))):
             raise StudyError(path, f"clusters[{i}]", "needs an integer 'cluster' and a 'members' list")
@@ -58,7 +56,7 @@ def check_summary(summary: Any, path: Path) -> None:
             raise StudyError(path, f"study.{key}", "must be a string")
     for rid, rod in summary["rods"].items():
         where = f"rods.{rid}"
-        if not SAFE_ID.fullmatch(rid):
+        if not is_safe_id(rid):
             raise StudyError(path, "rods", f"{rid!r} is not a rod id the tool writes")
         if not isinstance(rod, dict) or not _is_int(rod.get("cluster")):
             raise StudyError(path, f"{where}.cluster", "missing or not an integer")
@@ -77,12 +75,12 @@ def check_summary(summary: Any, path: Path) -> None:
         if not (isinstance(row, dict) and all(_is_number(row.get(k)) for k in ("tolerance_mm", "clusters", "standard_rods"))):
             raise StudyError(path, f"rods_vs_tolerance[{i}]", "needs numbers tolerance_mm, clusters, standard_rods")
     for name, rod in summary["standard_rods"].items():
-        if not SAFE_ID.fullmatch(name):
+        if not is_safe_id(name):
             raise StudyError(path, "standard_rods", f"{name!r} is not a standard rod name the tool writes")
         where = f"standard_rods.{name}"
         if not isinstance(rod, dict) or not isinstance(rod.get("members_fit"), dict):
             raise StudyError(path, f"{where}.members_fit", "missing or not an object")
-        if not isinstance(rod.get("members", []), list) or not all(isinstance(m, str) and SAFE_ID.fullmatch(m) for m in rod.get("members", [])):
+        if not isinstance(rod.get("members", []), list) or not all(is_safe_id(m) for m in rod.get("members", [])):
             raise StudyError(path, f"{where}.members", "must be a list of rod ids")
         if not _is_int(rod.get("cluster", 1)):
             raise StudyError(path, f"{where}.cluster", "must be an integer")
@@ -92,10 +90,142 @@ def check_summary(summary: Any, path: Path) -> None:
         for rid, m in rod["members_fit"].items():
             if not (isinstance(m, dict) and all(m.get(k) is None or _is_number(m.get(k)) for k in ("rms_mm", "max_mm"))):
                 raise StudyError(path, f"{where}.members_fit.{rid}", "needs numbers rms_mm and max_mm")
+    _check_selection(summary, path)
+
+
+def _check_selection(summary: dict, path: Path) -> None:
+    """The optional ``selection``, ``leave_one_out`` and ``cover_vs_tolerance`` entries, as the
+    report's coverage section reads them (an OUT of an older version has none of them)."""
+    sel = summary.get("selection")
+    if sel is None or (isinstance(sel, dict) and "methods" not in sel):
+        return
+    if not isinstance(sel, dict) or not isinstance(sel["methods"], dict):
+        raise StudyError(path, "selection.methods", "must be a JSON object")
+    for method, m in sel["methods"].items():
+        where = f"selection.methods.{method}"
+        if not isinstance(m, dict):
+            raise StudyError(path, where, "must be a JSON object")
+        if not _is_number(m.get("standard_rods")):
+            raise StudyError(path, f"{where}.standard_rods", "missing or not a number")
+        for key in ("uncovered", "outliers"):
+            if not (isinstance(m.get(key), list) and all(isinstance(r, str) for r in m[key])):
+                raise StudyError(path, f"{where}.{key}", "missing or not a list of rod ids")
+        d = m.get("members_d_rms_mm")
+        if not (isinstance(d, dict) and all(_is_number(v) for v in d.values())):
+            raise StudyError(path, f"{where}.members_d_rms_mm", "missing or not an object of numbers")
+    loo = summary.get("leave_one_out") or {}
+    if not isinstance(loo, dict):
+        raise StudyError(path, "leave_one_out", "must be a JSON object")
+    for method, entry in loo.items():
+        where = f"leave_one_out.{method}"
+        if not isinstance(entry, dict):
+            raise StudyError(path, where, "must be a JSON object")
+        for key in ("fraction_covered", "covered", "rods_left_out"):
+            if not _is_number(entry.get(key)):
+                raise StudyError(path, f"{where}.{key}", "missing or not a number")
+        w = entry.get("wilson_95")
+        if not (isinstance(w, list) and len(w) == 2 and all(_is_number(v) for v in w)):
+            raise StudyError(path, f"{where}.wilson_95", "missing or not two numbers [low, high]")
+    rows = summary.get("cover_vs_tolerance", [])
+    if not isinstance(rows, list):
+        raise StudyError(path, "cover_vs_tolerance", "must be a JSON array")
+    for i, row in enumerate(rows):
+        if not (isinstance(row, dict) and all(_is_number(row.get(k)) for k in ("tolerance_mm", "cover_standard_rods", "lower_bound"))):
+            raise StudyError(path, f"cover_vs_tolerance[{i}]", "needs numbers tolerance_mm, cover_standard_rods, lower_bound")
+
+
+def check_checks(checks: Any, path: Path, field: str) -> None:
+    """A ``checks`` entry (a CheckReport's dict, or null) as the report reads it."""
+    if checks is None:
+        return
+    if not (isinstance(checks, dict) and isinstance(checks.get("passed"), bool) and isinstance(checks.get("checks"), list)):
+        raise StudyError(path, field, "must be null or an object with 'passed' (true/false) and a 'checks' list")
+    for i, c in enumerate(checks["checks"]):
+        if not (isinstance(c, dict) and isinstance(c.get("name"), str) and c.get("passed") in (True, False, None)):
+            raise StudyError(path, f"{field}.checks[{i}]", "needs a 'name' and 'passed' (true, false or null)")
+    for key in ("min_bend_radius_mm", "min_bend_position_mm", "clearance_mm"):
+        if not (checks.get(key) is None or _is_number(checks[key])):
+            raise StudyError(path, f"{field}.{key}", "must be a number or null")
+
+
+#: The figures of a die JSON's ``springback`` that the report shows (numbers, or null).
+_SPRINGBACK_FIELDS = ("max_springback_per_mm", "max_springback_position_mm", "max_springback_die_radius_mm",
+                      "max_springback_released_radius_mm", "min_standard_radius_mm", "min_die_radius_mm")
+_PROFILE_FIELDS = ("s_mm", "standard_per_mm", "die_per_mm", "released_per_mm")
+
+
+def read_die_json(path: Path) -> dict[str, Any]:
+    """``standard_rods/<name>-die.json`` as the report reads it: every field it shows checked
+    (the curvature profile's four arrays finite and of one length, the springback figures, the
+    material, the checks, the die pair); StudyError names the first bad field."""
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise StudyError(path, None, "must hold a JSON object")
+    profile = data.get("curvature_profile")
+    if not isinstance(profile, dict):
+        raise StudyError(path, "curvature_profile", "missing or not a JSON object")
+    lengths = set()
+    for key in _PROFILE_FIELDS:
+        values = profile.get(key)
+        if not (isinstance(values, list) and len(values) >= 2 and all(_is_finite(v) for v in values)):
+            raise StudyError(path, f"curvature_profile.{key}", "missing or not a list of at least 2 finite numbers")
+        lengths.add(len(values))
+    if len(lengths) != 1:
+        raise StudyError(path, "curvature_profile", f"the arrays {', '.join(_PROFILE_FIELDS)} differ in length")
+    springback = data.get("springback")
+    if not isinstance(springback, dict):
+        raise StudyError(path, "springback", "missing or not a JSON object")
+    for key in _SPRINGBACK_FIELDS:
+        if not (springback.get(key) is None or _is_number(springback[key])):
+            raise StudyError(path, f"springback.{key}", "must be a number or null")
+    intervals = springback.get("straight_intervals_mm", [])
+    if not (isinstance(intervals, list) and all(isinstance(a, list) and len(a) == 2 and all(_is_number(v) for v in a) for a in intervals)):
+        raise StudyError(path, "springback.straight_intervals_mm", "must be a list of [start, end] numbers")
+    springback.setdefault("straight_intervals_mm", [])
+    for key in _SPRINGBACK_FIELDS:
+        springback.setdefault(key, None)
+    material = data.get("material")
+    if not (isinstance(material, dict) and isinstance(material.get("name"), str)):
+        raise StudyError(path, "material", "missing, or without a name")
+    for key in ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa"):
+        if not _is_finite(material.get(key)):
+            raise StudyError(path, f"material.{key}", "missing or not a number")
+    if "checks" not in data:
+        raise StudyError(path, "checks", "missing")
+    check_checks(data["checks"], path, "checks")
+    if data["checks"] is None:
+        raise StudyError(path, "checks", "must be the die checks, not null")
+    press = data.get("press_direction")
+    if not (press is None or (isinstance(press, list) and len(press) == 3 and all(_is_finite(v) for v in press))):
+        raise StudyError(path, "press_direction", "must be three numbers [x, y, z]")
+    pair = data.get("die_pair")
+    if pair is not None:
+        _check_die_pair(pair, path)
+    return data
+
+
+def _check_die_pair(pair: Any, path: Path) -> None:
+    if not isinstance(pair, dict):
+        raise StudyError(path, "die_pair", "must be a JSON object")
+    rows, origin = pair.get("press_frame_rows"), pair.get("press_frame_origin_mm")
+    if not (isinstance(rows, list) and len(rows) == 3 and all(isinstance(r, list) and len(r) == 3 and all(_is_finite(v) for v in r) for r in rows)):
+        raise StudyError(path, "die_pair.press_frame_rows", "missing or not three rows of three numbers")
+    if not (isinstance(origin, list) and len(origin) == 3 and all(_is_finite(v) for v in origin)):
+        raise StudyError(path, "die_pair.press_frame_origin_mm", "missing or not three numbers")
+    for key in ("block_margin_mm", "clearance_mm", "groove_radius_mm"):
+        if not _is_finite(pair.get(key)):
+            raise StudyError(path, f"die_pair.{key}", "missing or not a number")
+    volumes = pair.get("volumes_mm3")
+    if not (isinstance(volumes, dict) and all(_is_finite(volumes.get(k)) for k in ("block", "upper", "lower", "groove_expected"))):
+        raise StudyError(path, "die_pair.volumes_mm3", "needs numbers block, upper, lower, groove_expected")
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_finite(value: Any) -> bool:
+    return _is_number(value) and math.isfinite(value)
 
 
 def _is_int(value: Any) -> bool:
@@ -154,7 +284,7 @@ def _numbers(path: Path, rows: list[list[str]], width: int) -> np.ndarray:
         if len(r) != width:
             raise StudyError(path, None, f"data row {i} has {len(r)} values, needs {width}")
     try:
-        arr = np.array([[float(c) for c in r] for r in rows], dtype=float).reshape(len(rows), width)
+        arr = np.array([[csv_number(c) for c in r] for r in rows], dtype=float).reshape(len(rows), width)
     except ValueError as exc:
         raise StudyError(path, None, f"not a number: {exc}") from None
     if not np.all(np.isfinite(arr)):
@@ -201,6 +331,7 @@ def load_inputs(out_dir: Path, summary: dict[str, Any]) -> ReportInputs:
         json_path = folder / f"{name}.json"
         curve = StandardCurve.load(json_path)
         data = dict(curve.meta)
+        check_checks(data.get("checks"), json_path, "checks")
         members = summary["standard_rods"][name].get("members", [])
         aligned = {}
         for rid in members:
@@ -232,8 +363,30 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (V, 3) float32 mm and triangles (T, 3) int of an STL, shared vertices merged."""
     import trimesh
 
+    _check_stl_size(path)
     try:
         mesh = trimesh.load(path, file_type="stl", force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types on corrupt files
         raise StudyError(path, None, f"cannot read the mesh: {exc}") from None
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def _check_stl_size(path: Path) -> None:
+    """StudyError unless ``path`` is a whole STL file: a binary STL is 84 bytes plus 50 per
+    triangle, as its header counts them (trimesh reads a truncated one without a word); an ASCII
+    one ends with ``endsolid``."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(84)
+            fh.seek(max(size - 256, 0))
+            tail = fh.read()
+    except OSError as exc:
+        raise StudyError(path, None, f"cannot read the mesh: {exc.strerror or exc}") from None
+    if len(head) == 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+        return
+    if head.lstrip().startswith(b"solid") and b"endsolid" in tail:
+        return
+    count = int.from_bytes(head[80:84], "little") if len(head) == 84 else 0
+    raise StudyError(path, None, f"truncated or not an STL file: {size} bytes, where a binary STL of {count} "
+                     f"triangles is {84 + 50 * count}")
