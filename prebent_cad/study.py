@@ -168,11 +168,13 @@ def is_safe_id(text: object) -> bool:
 MAX_JSON_BYTES = 64 * 2**20
 
 
-def read_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES) -> Any:
+def read_json(path: str | Path, max_bytes: int | None = None) -> Any:
     """The content of a JSON file the tool wrote (summary.json, a standard rod or die JSON);
-    anything that stops it being read (missing, a folder, too large, not UTF-8, not JSON, nested
-    too deeply) raises StudyError naming the file. The fields are the caller's to check."""
+    anything that stops it being read (missing, a folder, larger than ``max_bytes``, default
+    MAX_JSON_BYTES, not UTF-8, not JSON, nested too deeply) raises StudyError naming the file.
+    The fields are the caller's to check."""
     path = Path(path)
+    max_bytes = MAX_JSON_BYTES if max_bytes is None else max_bytes
     try:
         if path.is_dir():
             raise StudyError(path, None, "is a folder, not a file")

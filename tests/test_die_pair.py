@@ -83,6 +83,8 @@ def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
     out, _ = demo_die
     report = check_path(out / "dies" / "S1-upper.step")
     assert report.passed and [c.name for c in report.checks] == PAIR_CHECKS
+    assert report.rich_table().title == "die pair S1: PASS"  # not "rod S1" (issue 19)
+    assert check_path(out / "standard_rods" / "S1-die.json").rich_table().title.startswith("die curve S1-die: ")
     assert all("with self-intersection test: 0 fault(s)" in c.detail for c in report.checks[:2])
     # a half that is not the one the die JSON describes: the lower half of another rod
     copy = tmp_path / "run"

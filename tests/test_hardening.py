@@ -594,7 +594,7 @@ def test_ctrl_c_stops_the_progress_bar_before_its_message(study, tmp_path, capsy
     assert main(["run", str(study), "-o", str(tmp_path / "out")]) == 130
     assert seen["bars"] and all(bar is not None for bar in seen["bars"])  # a bar was running
     assert not cli._active and all(not bar.live.is_started for bar in seen["bars"])
-    assert capsys.readouterr().err.strip().splitlines()[-1] == "aborted"
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "aborted (Ctrl-C): nothing was written to the output folder"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
 
 
