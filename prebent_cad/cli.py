@@ -188,16 +188,17 @@ def init(
 @app.command()
 def check(
     path: Path = typer.Argument(..., help="A standard rod's .step or .json file, a die curve (dies/S1-die.step, "
-                                          "standard_rods/S1-die.json) or a die half (dies/S1-upper.step)."),
+                                          "standard_rods/S1-die.json), a die half (dies/S1-upper.step) or a bend program (standard_rods/S1-bend.csv)."),
     as_json: bool = typer.Option(False, "--json", help="Print the checks as JSON."),
     diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (default: a .json's rod_diameter_mm, a .step's from the area of its two end caps)."),
     min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),
 ) -> None:
-    """Check a standard rod's solid, a die curve or a die pair.
+    """Check a standard rod's solid, a die curve, a die pair or a bend program.
 
     A rod: validity, self-intersection, thickness, mesh overlap.
     A die curve: release, fit, curvature, draft.
     A die pair (both halves): validity, groove volume, overlap, rod clearance, undercut, wall.
+    A bend program (its CSV): springback per bend, formed rod vs standard curve, strain, machine limits.
 
     Exit 0 when every check passes, 1 when one fails, 2 on bad input.
     Example: prebent check prebent-out/standard_rods/S1.step --json

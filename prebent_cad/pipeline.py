@@ -414,7 +414,7 @@ def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     """After a stage failed: drop what it half wrote, write what is complete, record the failure."""
     stage = failure["stage"]
     try:
-        if stage in ("CAD", "dies", "report"):
+        if stage in ("CAD", "dies", "bend programs", "report"):
             _remove_new_files(tmp, before)
         elif stage in ("selection", "leave-one-out", "outputs"):
             _remove_new_files(tmp, {TMP_MARK})
@@ -522,10 +522,26 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                                            progress=progress.advance, jobs=jobs)
                 progress.end()
                 lap("dies")
+            stage = "bend programs"
+            before = set(_file_list(tmp))
+            bends: dict[str, Any] = {}
+            if study.bend is not None and fits:
+                from .bend.stage import add_bend_checks, run_bend_stage
+
+                progress.start("bend programs", len(fits))
+                bends = run_bend_stage(_named_curves(fits), study.bend, diameter_mm=study.rod_diameter_mm,
+                                       proximal_extension_mm=study.proximal_extension_mm, out_dir=tmp, progress=progress.advance)
+                progress.end()
+                add_bend_checks(checks, bends)
+                lap("bend programs")
             stage = "outputs"
             summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch, linkage, d_rms, selection)
             if study.die is not None:
                 _add_die_summary(summary, study, die_checks)
+            if study.bend is not None:
+                from .bend.stage import add_bend_summary
+
+                add_bend_summary(summary, study.bend, bends)
             lap("outputs")
             stage = "report"
             before = set(_file_list(tmp))

@@ -124,6 +124,7 @@ class Study:
     rods: tuple[RodEntry, ...] = field(default_factory=tuple)
     die: "DieConfig | None" = None  #: the [die] table; None: no die stage
     select: SelectSettings = field(default_factory=SelectSettings)
+    bend: "BendConfig | None" = None  #: the [bend] table; None: no bend programs
 
     @property
     def folder(self) -> Path:
@@ -249,7 +250,7 @@ def load_study(path: str | Path) -> Study:
         raise StudyError(file, None, "not a UTF-8 text file") from None
     file = file.resolve()
 
-    _unknown(data, {"study", "fit", "rods", "die", "select"}, file, "")
+    _unknown(data, {"study", "fit", "rods", "die", "select", "bend"}, file, "")
     if "study" not in data or not isinstance(data["study"], dict):
         raise StudyError(file, "study", "missing [study] table")
     st = data["study"]
@@ -363,6 +364,7 @@ def load_study(path: str | Path) -> Study:
             raise StudyError(file, f"{where}.t10_point", "less than 10 mm from sacral_point: the evaluation interval is empty")
         rods.append(RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where))
 
+    die = _load_die(data["die"], file) if "die" in data else None
     return Study(
         path=file, name=name, units=units, scale_to_mm=scale,
         rod_diameter_mm=rod_diameter_mm, tolerance_mm=tolerance_mm,
@@ -371,7 +373,7 @@ def load_study(path: str | Path) -> Study:
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
         source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods), select=select,
-        die=_load_die(data["die"], file) if "die" in data else None,
+        die=die, bend=_load_bend(data["bend"], file, die, rod_diameter_mm) if "bend" in data else None,
     )
 
 
@@ -471,3 +473,75 @@ def _select_settings(table: Any, file: Path) -> SelectSettings:
         max_dev = _check_positive(file, "select.max_deviation_mm", max_dev)
     loo = _get(table, "leave_one_out", bool, True, file, "select.leave_one_out")
     return SelectSettings(method, max_dev, loo)
+
+
+_BEND_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation",
+              "die_radius_mm", "pitch_mm", "min_feed_mm", "max_bend_deg", "grip_mm"}
+_MATERIAL_KEYS = ("material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation")
+
+
+@dataclass(frozen=True)
+class BendConfig:
+    """The [bend] table: CNC bend programs of the standard rods. The rod material (a preset or
+    explicit figures; [die]'s when [bend] gives none: ``material_from`` says which table), the bend
+    die's centreline radius (mm), the largest arc length between bends (mm) and the machine's
+    limits: the shortest feed before a bend (mm), the largest bend angle (degrees), and the
+    stock the collet holds beyond the rod (mm)."""
+
+    material: Any  #: prebent_cad.die.springback.Material
+    die_radius_mm: float
+    pitch_mm: float = 5.0
+    min_feed_mm: float = 0.0
+    max_bend_deg: float = 180.0
+    grip_mm: float = 0.0
+    material_from: Literal["bend", "die"] = "bend"
+
+
+def _bend_number(table: dict, key: str, default: float, file: Path, low: float, high: float, *, low_open: bool = False) -> float:
+    """A [bend] number in [low, high] (or (low, high] with ``low_open``)."""
+    value = _get(table, key, (int, float), default, file, f"bend.{key}")
+    if not (math.isfinite(value) and (value > low if low_open else value >= low) and value <= high):
+        raise StudyError(file, f"bend.{key}", f"must be {'above' if low_open else 'at least'} {low:g} and at most {high:g}, got {value!r}")
+    return float(value)
+
+
+def _figures(material: Any) -> tuple:
+    return (material.youngs_modulus_gpa, material.yield_strength_mpa, material.hardening_modulus_gpa, material.elongation)
+
+
+def _load_bend(table: Any, file: Path, die: DieConfig | None, rod_diameter_mm: float) -> BendConfig:
+    from .bend.program import default_die_radius_mm, released_radius_mm
+
+    if not isinstance(table, dict):
+        raise StudyError(file, "bend", "must be a table")
+    _unknown(table, _BEND_KEYS, file, "bend")
+    if any(k in table for k in _MATERIAL_KEYS):
+        material, source = load_material(table, file, "bend"), "bend"
+        if die is not None and _figures(material) != _figures(die.material):
+            def figures(m: Any) -> str:
+                return (f"{m.name}: E {m.youngs_modulus_gpa:g} GPa, yield {m.yield_strength_mpa:g} MPa, hardening "
+                        f"{m.hardening_modulus_gpa:g} GPa, elongation {m.elongation}")
+            raise StudyError(file, "bend.material", f"{figures(material)} differs from [die]'s {figures(die.material)}; the dies and "
+                             "the bend programs are for one rod alloy: give the same figures or leave them out of [bend] (it then takes [die]'s)")
+    elif die is not None:
+        material, source = die.material, "die"
+    else:
+        raise StudyError(file, "bend.material", "missing: give a preset or youngs_modulus_gpa and yield_strength_mpa "
+                         "(or a [die] table, whose material [bend] then takes)")
+    if material.elongation is None:
+        raise StudyError(file, f"{source}.elongation", "missing: the bend check limits every bend's strain to 0.9 x the "
+                         "alloy's minimum elongation; give it as a fraction (0.10 for 10 %)")
+    rod_radius = 0.5 * rod_diameter_mm
+    if "die_radius_mm" in table:
+        die_radius = _bend_number(table, "die_radius_mm", 0.0, file, rod_radius, 10_000.0, low_open=True)
+        if not math.isfinite(released_radius_mm(material, rod_radius, die_radius)):
+            raise StudyError(file, "bend.die_radius_mm", f"{die_radius:g} mm bends a {rod_diameter_mm:g} mm {material.name} rod "
+                             f"only elastically (strain {100 * rod_radius / die_radius:.2f} % below the yield strain "
+                             f"{100 * material.yield_strain:.2f} %): it springs back straight")
+    else:
+        die_radius = default_die_radius_mm(rod_radius, material)
+    pitch = _bend_number(table, "pitch_mm", 5.0, file, 0.5, 100.0)
+    min_feed = _bend_number(table, "min_feed_mm", 0.0, file, 0.0, 1000.0)
+    max_bend = _bend_number(table, "max_bend_deg", 180.0, file, 0.0, 180.0, low_open=True)
+    grip = _bend_number(table, "grip_mm", 0.0, file, 0.0, 1000.0)
+    return BendConfig(material, die_radius, pitch, min_feed, max_bend, grip, source)

@@ -320,7 +320,8 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
     standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
     A die curve (``<name>-die.json`` / ``.step``) or a die half (``dies/<name>-upper.step`` or
-    ``-lower.step``, checked as a pair with the other half) gets the die checks instead.
+    ``-lower.step``, checked as a pair with the other half) gets the die checks instead, a bend program
+    (``<name>-bend.csv``, with its bend JSON and the standard rod JSON beside it) the bend checks.
 
     A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
     may save it) is reported as skipped, and a skipped check fails the report.
@@ -335,6 +336,10 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
         raise StudyError(path, None, "file not found")
     if not path.is_file():
         raise StudyError(path, None, "not a regular file")
+    if path.stem.endswith("-bend") and path.suffix.lower() in (".csv", ".json"):  # a bend program (standard_rods/<name>-bend.csv)
+        from ..bend.stage import check_bend_file
+
+        return check_bend_file(path)
     if path.stem.endswith("-die"):  # a die curve (standard_rods/<name>-die.json, dies/<name>-die.step)
         from ..die.stage import check_die_file
 
