@@ -178,6 +178,22 @@ def plan(curve: StandardCurve, material: Material, *, rod_radius_mm: float, die_
         raise ValueError(f"a {die_radius_mm:g} mm die bends a {2 * rod_radius_mm:g} mm {material.name} rod only elastically")
     _, length = arc_length_parameters(curve, np.zeros(1))
     count = max(1, math.ceil(length / pitch_mm - 1e-9))
+    while True:  # the formed rod's pieces are a little longer or shorter than the curve's
+        program = _plan(curve, material, r_released, die_radius_mm, length, count, proximal_extension_mm, name)
+        if program.bends < 2 or bend_spacing_mm(program).max() <= pitch_mm or count > 2 * length / pitch_mm:
+            return program
+        count += 1
+
+
+def bend_spacing_mm(program: BendProgram) -> np.ndarray:
+    """(n - 1,) arc length mm along the formed rod between the middles of consecutive bends."""
+    arcs = program.die_radius_mm * np.radians(program.bend_angle_deg[:-1])
+    return program.feed_mm[1:-1] + 0.5 * (arcs[1:] + arcs[:-1])
+
+
+def _plan(curve: StandardCurve, material: Material, r_released: float, die_radius_mm: float, length: float, count: int,
+          proximal_extension_mm: float, name: str) -> BendProgram:
+    """:func:`plan` with ``count`` pieces."""
     t, _ = arc_length_parameters(curve, np.linspace(0.0, length, count + 1))
     points, d1 = curve(t), curve(t, 1)
     tangents = d1 / np.linalg.norm(d1, axis=1, keepdims=True)

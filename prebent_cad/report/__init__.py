@@ -155,6 +155,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
             mesh = html.mesh_payload(name, vertices, triangles, curve_pts, rod.aligned, beyond)
         die = _die_entry(out_dir, name, fig_dir)
         standard.append({
+            "bend": _bend_entry(out_dir, rod.curve, name, fig_dir),
             "die": die,
             "name": name,
             "cluster": entry.get("cluster"),
@@ -184,6 +185,7 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
     written = [_rel(out_dir, p) for p in figs.values()]
     written += [r[k] for r in standard for k in ("views", "curvature")]
     written += [r["die"]["curvature"] for r in standard if r["die"]]
+    written += [r["bend"]["figure"] for r in standard if r["bend"]]
     return {
         "written": sorted(written),
         "title": f"prebent-cad design review: {s['study'].get('name') or s['study'].get('file', '')}",
@@ -238,6 +240,35 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
     return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
             "press_direction": data.get("press_direction"), "downloads": downloads,
             "pair": data.get("die_pair"), "mesh": _die_pair_mesh(out_dir, name, path, data)}
+
+
+def _bend_entry(out_dir: Path, curve: Any, name: str, fig_dir: Path) -> dict[str, Any] | None:
+    """The bend program section of one standard rod (from standard_rods/<name>-bend.json), or None
+    without one; its figure: the formed rod (the JSON's table simulated) over the standard rod."""
+    from ..bend.simulate import COMPARE_STEP_MM, deviation_mm, formed_rod, standard_rod_points
+    from ..curves import arc_length, project_to_polyline, resample
+
+    path = out_dir / "standard_rods" / f"{name}-bend.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        table = np.asarray(data["table"], dtype=float).reshape(-1, 7)
+        start = {"start_tangent": np.asarray(data["start_tangent"], float), "reference": np.asarray(data["zero_reference"], float)}
+        extension, limit = float(data["proximal_extension_mm"]), float(data["deviation_mm"]["limit"])
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise StudyError(path, None, f"not a bend program file: {exc}") from None
+    formed, middles = formed_rod(table[:, 1], table[:, 2], table[:, 4], table[:, 6], start_mm=curve(curve.domain[0]), **start)
+    standard = standard_rod_points(curve, extension)
+    _, _, rotation, translation = deviation_mm(formed, standard)
+    moved = resample(formed @ rotation.T + translation, COMPARE_STEP_MM)
+    distance = project_to_polyline(resample(standard, COMPARE_STEP_MM), moved)[2]
+    figure = figures.bend_program(name, standard, moved, middles @ rotation.T + translation, arc_length(moved), distance,
+                                  limit, fig_dir / f"{name}_bend.png")
+    downloads = [{"label": label, "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024}
+                 for label, rel in (("bend program CSV", f"standard_rods/{name}-bend.csv"), ("bend JSON", f"standard_rods/{name}-bend.json"))
+                 if (out_dir / rel).is_file()]
+    return {"figure": _rel(out_dir, figure), "data": data, "downloads": downloads}
 
 
 #: In the report's 3D view of a die pair the upper half is lifted by this much along the press direction.

@@ -288,6 +288,39 @@ def die_curvature(name: str, s_mm: np.ndarray, standard: np.ndarray, die: np.nda
     return _save(fig, path)
 
 
+def bend_program(name: str, standard: np.ndarray, formed: np.ndarray, bend_points: np.ndarray, s_mm: np.ndarray,
+                 distance_mm: np.ndarray, limit_mm: float, path: Path) -> Path:
+    """The rod a bend program forms over the standard rod: front (x-z) and side (y-z) views of the
+    standard centre line (m, 3) and the formed rod (k, 3) with its bends' middles (n, 3), all mm in
+    the rod frame; and the formed rod's distance (k,) mm from the standard along its arc length s_mm (k,)."""
+    fig = _figure(9.6, 4.2)
+    axes = fig.subplots(1, 3, width_ratios=[1.0, 1.0, 2.0])
+    for ax, (view, i, j) in zip(axes[:2], VIEWS[:2]):
+        ax.plot(standard[:, i], standard[:, j], color=CURVE, linewidth=2.4, alpha=0.45)
+        ax.plot(formed[:, i], formed[:, j], color=BEYOND, linewidth=0.9, linestyle="--")
+        ax.plot(bend_points[:, i], bend_points[:, j], ".", color=BEYOND, markersize=2.5)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{view} ({AXIS[i]}–{AXIS[j]})")
+        ax.set_xlabel(f"{AXIS[i]} (mm)")
+        ax.set_ylabel(f"{AXIS[j]} (mm)")
+        ax.grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot(s_mm, distance_mm, color=BEYOND, linewidth=1.0)
+    ax.axhline(limit_mm, color=CURVE, linestyle="--", linewidth=1.0)
+    ax.annotate(f"limit {limit_mm:g} mm", (0.0, limit_mm), xycoords=("axes fraction", "data"), xytext=(4, 3), textcoords="offset points")
+    ax.set_ylim(0, max(limit_mm, float(distance_mm.max())) * 1.15)
+    ax.set_xlim(s_mm[0], s_mm[-1])
+    ax.set_xlabel("arc length of the formed rod from the sacral end (mm)")
+    ax.set_ylabel("distance from the standard rod (mm)")
+    ax.set_title("formed rod vs standard (best rotation)")
+    ax.grid(alpha=0.3)
+    handles = [Line2D([], [], color=CURVE, linewidth=2.4, alpha=0.45, label="standard rod"),
+               Line2D([], [], color=BEYOND, linewidth=0.9, linestyle="--", marker=".", markersize=4, label="formed rod (bends dotted)")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2, frameon=False)
+    fig.suptitle(f"{name}: the rod the bend program forms (released), {len(bend_points)} bends")
+    return _save(fig, path)
+
+
 def coverage_vs_tolerance(linkage_rows: Sequence[dict], cover_rows: Sequence[dict], tolerance_mm: float,
                           path: Path) -> Path:
     """Standard rods needed against the tolerance by both methods, with the lower bound.
