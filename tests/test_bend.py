@@ -317,6 +317,7 @@ def test_bad_bend_table_is_one_line_exit_2(tmp_path, capsys, table, field):
     assert main(["run", str(study), "-o", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"study.toml: {field}: " in err, err
+    assert "unknown key" not in err or field == "bend.radius", err  # [bend] itself is known
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["study"]
 
 
@@ -409,9 +410,9 @@ def test_prebent_check_on_a_bend_csv(run_out, tmp_path, capsys):
     (lambda p: p.write_text(HEADER + "\n1,2.0,0.0,abc,1.0,25.5,27.0\n2,1.0,0,0,0,0,0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.write_text(HEADER + "\n2,2.0,0.0,1.0,1.0,25.5,27.0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.write_text(HEADER + "\n1,2.0,0.0,1.0,1.0,40.0,47.0\n2,1.0,0,0,0,0,0\n", encoding="utf-8"), "row 1"),
-    (lambda p: p.with_suffix(".json").unlink(), None),
-    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), None),
-    (lambda p: (p.parent / "S1.json").unlink(), None),
+    (lambda p: p.with_suffix(".json").unlink(), "checked with its bend JSON, not found"),
+    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), "S1-bend.json: not a readable JSON file"),
+    (lambda p: (p.parent / "S1.json").unlink(), "S1.json: file not found"),
 ])
 def test_prebent_check_bad_bend_files_one_line_exit_2(run_out, tmp_path, capsys, damage, field):
     csv_path = _copy_rod(run_out, tmp_path)
@@ -419,5 +420,4 @@ def test_prebent_check_bad_bend_files_one_line_exit_2(run_out, tmp_path, capsys,
     assert main(["check", str(csv_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: "), err
-    if field:
-        assert f": {field}: " in err, err
+    assert (f": {field}: " if " " not in field else field) in err, err
