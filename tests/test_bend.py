@@ -421,3 +421,24 @@ def test_prebent_check_bad_bend_files_one_line_exit_2(run_out, tmp_path, capsys,
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: "), err
     assert (f": {field}: " if " " not in field else field) in err, err
+
+
+def test_bend_stage_failure_keeps_the_rest(tmp_path, monkeypatch):
+    """A bend stage that fails for another reason than bad input (a bug) keeps what was complete,
+    drops what it half wrote, and records the stage (exit 3)."""
+    from prebent_cad.bend import stage
+    from prebent_cad.errors import StageFailed
+
+    def broken(curves, config, *, out_dir, **kwargs):
+        (out_dir / "standard_rods").mkdir(parents=True, exist_ok=True)
+        (out_dir / "standard_rods" / "S1-bend.csv").write_text("half", encoding="utf-8")
+        raise RuntimeError("bend crashed")
+
+    monkeypatch.setattr(stage, "run_bend_stage", broken)
+    out = tmp_path / "out"
+    with pytest.raises(StageFailed, match="bend programs"):
+        run_study(small_study(tmp_path / "study", '[bend]\nmaterial = "CoCr"\n'), out, cad=False, report=False,
+                  leave_one_out=False, jobs=1)
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["failed_stage"] == {"stage": "bend programs", "error": "RuntimeError: bend crashed"}
+    assert (out / "standard_rods" / "S1.json").is_file() and not list((out / "standard_rods").glob("*-bend.*"))

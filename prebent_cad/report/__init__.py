@@ -93,7 +93,7 @@ def _refuse_links(out_dir: Path, summary: dict) -> None:
     """Every file the rebuild writes stays inside OUT: no symbolic link on the way to one."""
     names = [REPORT, "summary.json", FIGURES]
     names += [f"{FIGURES}/{n}" for n in ("planarity.png", "dendrogram.png", "dissimilarity.png", "rods_vs_tolerance.png")]
-    names += [f"{FIGURES}/{name}_{kind}.png" for name in summary["standard_rods"] for kind in ("views", "curvature")]
+    names += [f"{FIGURES}/{name}_{kind}.png" for name in summary["standard_rods"] for kind in ("views", "curvature", "bend")]
     for rel in names:
         if (out_dir / rel).is_symlink():
             raise StudyError(out_dir / rel, None, "is a symbolic link; the report writes only inside OUT")
