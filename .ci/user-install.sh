@@ -63,15 +63,15 @@ rm demo-out/report.html
 "$BIN/prebent" report demo-out
 test -s demo-out/report.html
 
-step "prebent match (the demo's own rods against its standard rods)"
-DEMO_STUDY="$("$BIN/python" -c 'from prebent_cad import resources; print(resources.demo_study())')"
+step "prebent init --demo, prebent match (the demo's own rods against its standard rods)"
+"$BIN/prebent" init die-study --demo
+test -s die-study/study.toml
 rc=0
-"$BIN/prebent" match "$DEMO_STUDY" --against demo-out -o match-out || rc=$?
+"$BIN/prebent" match die-study --against demo-out -o match-out || rc=$?
 [ "$rc" -le 1 ] || { echo "user-install: prebent match exited $rc" >&2; exit 1; }  # 1: a rod beyond the tolerance
 test -s match-out/matches.csv
 
 step "prebent run with [die] (the bundled demo, Ti-6Al-4V), prebent check on a die half"
-cp -r "$(dirname "$DEMO_STUDY")" die-study
 printf '\n[die]\nmaterial = "Ti-6Al-4V"\n' >>die-study/study.toml
 "$BIN/prebent" run die-study -o die-out --jobs 2
 test -s die-out/dies/S1-upper.step

@@ -12,6 +12,7 @@ nothing is written to OUT.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
 import traceback
@@ -188,31 +189,69 @@ def run(
 def init(
     folder: Path = typer.Argument(..., help="Folder for the new study (created if missing)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing study.toml."),
+    demo: bool = typer.Option(False, "--demo", help="Copy the bundled demo study (26 rods, 13 scans) to edit and run."),
+    scans: Optional[Path] = typer.Option(None, "--scans", help="A folder of scans and 3D Slicer markups files: "
+                                         "one [[rods]] table per rod whose S1 and T10 landmarks are labelled."),
 ) -> None:
     """Write a commented study.toml template into FOLDER.
 
-    Example: prebent init my-study
+    --scans DIR pairs each scan under DIR (DICOM folder, NIfTI, NRRD, MHA, mesh) with the markups
+    file of its name (P01.nii.gz, P01.mrk.json) and writes a rod per side labelled S1-L/T10-L or
+    S1-R/T10-R. --demo copies the bundled demo study.
+
+    Example: prebent init my-study --scans /data/postop
     """
+    if demo and scans is not None:
+        raise StudyError(None, "--demo", "give --demo or --scans, not both")
     target = folder / "study.toml"
     if target.is_symlink():  # --force or not: writing through it would change its target, elsewhere
         raise StudyError(target, None, "is a symbolic link; init writes no file through one: remove it, or choose another folder")
     if target.exists() and not force:
         raise StudyError(target, None, "already exists; use --force to overwrite it")
-    for path, is_folder in ((folder, True), (folder / "rods", True), (target, False)):
+    extra = folder / ("scans" if demo else "rods")
+    for path, is_folder in ((folder, True), (extra, True), (target, False)):
         if path.exists() and path.is_dir() != is_folder:
             raise StudyError(path, None, "exists and is not a folder" if is_folder else "is a folder")
-    template = resources.study_template().read_text(encoding="utf-8")  # before creating anything
+    if demo and (extra.exists() or extra.is_symlink()):
+        raise StudyError(extra, None, "exists: --demo copies the demo's scans there; choose a new folder")
+    notes: list[str] = []
+    rods = []
+    if demo:
+        text = resources.demo_study().read_text(encoding="utf-8")
+    elif scans is not None:
+        from .scaffold import find_rods, study_toml
+
+        rods, notes = find_rods(scans)
+        if not rods:
+            raise StudyError(scans, "--scans", "no scan with a markups file of its name labelling S1 and T10 of a rod"
+                             + (f" ({len(notes)} scan(s) left out: {notes[0]})" if notes else " (no scan found)"))
+        folder_abs = folder.resolve() if folder.exists() else Path.cwd() / folder
+        text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, folder_abs)
+    else:
+        text = resources.study_template().read_text(encoding="utf-8")  # before creating anything
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "rods").mkdir(exist_ok=True)
+        if demo:
+            shutil.copytree(resources.demo_study().parent / "scans", extra)
+        elif scans is None:
+            extra.mkdir(exist_ok=True)
         # O_NOFOLLOW: a link put there since the test above is refused, not followed
         fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)
         with open(fd, "w", encoding="utf-8") as fh:
-            fh.write(template)
+            fh.write(text)
     except OSError as exc:  # a file in place of a parent folder, a read-only disk
         raise StudyError(folder, None, f"cannot write the study here: {exc.strerror or exc}") from None
-    out.print(f"wrote {printable(str(target))}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under "
-              f"{printable(str(folder / 'rods'))}", markup=False, highlight=False)
+    for note in notes:
+        err.print(f"note: left out {printable(note)}", markup=False, highlight=False)
+    if demo:
+        out.print(f"wrote {printable(str(target))} and the demo's scans in {printable(str(extra))}; "
+                  f"run it with: prebent run {printable(str(folder))}", markup=False, highlight=False)
+    elif scans is not None:
+        out.print(f"wrote {printable(str(target))}: {len(rods)} rods from {printable(str(scans))}"
+                  + (f", {len(notes)} scan(s) left out (above)" if notes else ""), markup=False, highlight=False)
+    else:
+        out.print(f"wrote {printable(str(target))}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under "
+                  f"{printable(str(folder / 'rods'))}", markup=False, highlight=False)
 
 
 @app.command()

@@ -91,3 +91,41 @@ def test_init_scans_refuses_a_markups_file_that_is_not_markups(scan_folder):
     (scan_folder / "landmarks" / "P01.mrk.json").write_text("{}", encoding="utf-8")
     with pytest.raises(StudyError, match="P01.mrk.json.*not a Slicer markups file"):
         find_rods(scan_folder)
+
+
+def test_init_scans_on_the_command_line(scan_folder, tmp_path, capsys):
+    from prebent_cad.cli import main
+
+    study_dir = tmp_path / "new-study"
+    assert main(["init", str(study_dir), "--scans", str(scan_folder)]) == 0
+    captured = capsys.readouterr()
+    assert "24 rods from" in captured.out and "1 scan(s) left out" in captured.out
+    assert "note: left out" in captured.err and "P13.ply" in captured.err
+    assert len(load_study(study_dir).rods) == 24
+    assert not (study_dir / "rods").exists()
+    # again without --force: refused, the study untouched
+    before = (study_dir / "study.toml").read_bytes()
+    assert main(["init", str(study_dir), "--scans", str(scan_folder)]) == 2
+    assert (study_dir / "study.toml").read_bytes() == before
+    # a folder with no usable scan: one line, nothing written
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["init", str(tmp_path / "none"), "--scans", str(empty)]) == 2
+    assert "no scan with a markups file" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
+
+
+def test_init_demo_copies_the_bundled_demo_study(tmp_path, capsys):
+    from prebent_cad.cli import main
+
+    folder = tmp_path / "my-demo"
+    assert main(["init", str(folder), "--demo"]) == 0
+    study = load_study(folder)
+    assert len(study.rods) == 26 and all(r.source.is_relative_to(folder.resolve()) for r in study.rods)
+    assert sorted(p.name for p in (folder / "scans").iterdir()) == sorted(p.name for p in (DEMO / "scans").iterdir())
+    # the scans are there now: a second --demo (even with --force) is refused and changes nothing
+    capsys.readouterr()
+    assert main(["init", str(folder), "--demo", "--force"]) == 2
+    assert "choose a new folder" in capsys.readouterr().err
+    assert main(["init", str(tmp_path / "x"), "--demo", "--scans", str(tmp_path)]) == 2
+    assert not (tmp_path / "x").exists()
