@@ -248,6 +248,43 @@ def match(
     raise typer.Exit(result.exit_code)
 
 
+@app.command()
+def inspect(
+    scans: list[Path] = typer.Argument(..., help="Scans of produced rods: meshes (STL, PLY, OBJ), CT volumes "
+                                                 "(DICOM folder, NIfTI, NRRD, MHA) or centre-line CSVs (x,y,z)."),
+    against: Path = typer.Option(..., "--against", help="The standard rod's JSON (standard_rods/<name>.json of a run)."),
+    output: Path = typer.Option(Path("prebent-inspect"), "--output", "-o", help="Output folder."),
+    tolerance: float = typer.Option(1.0, "--tolerance", help="Profile tolerance on the rod's axis, mm (default 1.0)."),
+    die: Optional[Path] = typer.Option(None, "--die", help="The die JSON (standard_rods/<name>-die.json) that pressed "
+                                                           "these rods: fit the bar lot and write the corrected die."),
+    force: bool = typer.Option(False, "--force", help="Write into an existing output folder."),
+) -> None:
+    """Compare produced rods with their standard rod (best fit, largest deviation both ways).
+
+    The tolerance is a profile tolerance on the axis: every point of the rod's centre line
+    within it of the nominal centre line after a rigid best fit, and back.
+    Exit 0 when every scan is within the tolerance, 1 when some are not, 2 on bad input.
+    Example: prebent inspect rod1.stl rod2.stl --against prebent-out/standard_rods/S1.json
+    """
+    from .inspect import run_inspect
+
+    result = run_inspect(scans, against, output, tolerance_mm=tolerance, die=die, force=force)
+    _print_warnings(result.warnings)
+    if not _state["quiet"]:
+        for s in result.scans:
+            out.print(f"{s.name}: {s.fit.max_deviation_mm:.3f} mm largest deviation, {s.fit.rms_deviation_mm:.3f} mm RMS "
+                      f"({'within' if s.within else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
+        c = result.correction
+        if c is not None:
+            m = c.material
+            out.print(f"die {c.die.path.name}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
+                      f"E {m.youngs_modulus_gpa:g} GPa{'' if c.e_determined else ' (held: the shapes give only yield / E)'}; "
+                      f"residual {c.rms_after_mm:.3f} mm RMS, {c.max_after_mm:.3f} mm max (before {c.max_before_mm:.3f} mm); "
+                      f"corrected die {c.corrected.curve.name}", markup=False)
+    out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: {result.out}")
+    raise typer.Exit(result.exit_code)
+
+
 _GLOBAL_FLAGS = ("--quiet", "-q", "--verbose", "-v")
 
 

@@ -69,6 +69,15 @@ class Material:
     def yield_strain(self) -> float:
         return self.yield_strength_mpa / self.e_mpa
 
+    @staticmethod
+    def from_dict(data: dict) -> "Material":
+        """The material of :meth:`to_dict` (a die JSON's ``material``); KeyError, TypeError or
+        ValueError for a missing or bad figure."""
+        elongation = data.get("elongation")
+        return Material(str(data["name"]), float(data["youngs_modulus_gpa"]), float(data["yield_strength_mpa"]),
+                        float(data["hardening_modulus_gpa"]), str(data.get("source", "")),
+                        None if elongation is None else float(elongation))
+
     def to_dict(self) -> dict:
         return {"name": self.name, "youngs_modulus_gpa": self.youngs_modulus_gpa,
                 "yield_strength_mpa": self.yield_strength_mpa, "hardening_modulus_gpa": self.hardening_modulus_gpa,

@@ -156,6 +156,7 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
     files. Returns the die check report dict."""
     from ..cad.checks import CheckReport, check_die_curve
     from ..cad.export import write_curve_step
+    from .correct import sensitivity
 
     # the die follows the standard curve as published in standard_rods/<name>.json (6 decimals)
     curve = StandardCurve(curve.degree, np.array([_f(k) for k in curve.knots]),
@@ -182,6 +183,7 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
     data["block_margin_mm"] = config.block_margin_mm
     if pair is not None and len(pair.halves) == 2:
         data["die_pair"] = pair_json(pair, config)
+    data["sensitivity"] = sensitivity(rounded, curve, config.material, 0.5 * diameter_mm)
     path = out_dir / "standard_rods" / f"{die.curve.name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")

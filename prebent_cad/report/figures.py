@@ -14,6 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_hex
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.collections import EllipseCollection
 from matplotlib.patches import Rectangle
 from scipy.cluster.hierarchy import dendrogram as _dendrogram
 
@@ -21,6 +22,7 @@ DPI = 110
 BEYOND = "#c0392b"
 CURVE = "#111111"
 GREY = "#9a9a9a"
+TUBE = "#c6dbef"  #: the tolerance tube of `prebent inspect`
 
 
 def cluster_colour(number: int) -> str:
@@ -341,4 +343,53 @@ def member_distances(methods: dict[str, dict[str, float]], tolerance_mm: float, 
     ax.set_title("Members' distance to their standard curve")
     ax.legend(loc="upper right", frameon=False)
     ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def inspection_figure(scan: str, standard: str, s_rod_mm: np.ndarray, rod_to_nominal_mm: np.ndarray,
+                      s_nominal_mm: np.ndarray, nominal_to_rod_mm: np.ndarray, placed: np.ndarray,
+                      nominal: np.ndarray, tolerance_mm: float, path: Path) -> Path:
+    """A produced rod against its nominal (`prebent inspect`): the deviation along the rod
+    against the tolerance, and three views of the placed rod in the nominal's tolerance tube.
+
+    s_rod_mm, rod_to_nominal_mm (N,): the rod's arc length and distance from the nominal;
+    s_nominal_mm, nominal_to_rod_mm (M,): the same from the nominal; placed (N, 3), nominal
+    (M, 3) mm in the standard rod's frame.
+    """
+    fig = _figure(11.0, 7.0)
+    grid = fig.add_gridspec(2, 3, height_ratios=[1.0, 1.5])
+    ax = fig.add_subplot(grid[0, :])
+    bad = max(rod_to_nominal_mm.max(), nominal_to_rod_mm.max()) > tolerance_mm
+    ax.plot(s_rod_mm, rod_to_nominal_mm, color=BEYOND if bad else "#2e7d32", linewidth=1.4, label="rod → nominal")
+    ax.plot(s_nominal_mm, nominal_to_rod_mm, color=GREY, linewidth=1.0, linestyle="--", label="nominal → rod")
+    ax.axhline(tolerance_mm, color=CURVE, linewidth=1.0, linestyle=":", label=f"tolerance {tolerance_mm:g} mm")
+    ax.set_xlabel("arc length from the sacral end (mm)")
+    ax.set_ylabel("deviation (mm)")
+    ax.set_ylim(0, max(1.25 * tolerance_mm, 1.1 * float(max(rod_to_nominal_mm.max(), nominal_to_rod_mm.max()))))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", frameon=False, ncols=3)
+    ax.set_title(f"{scan} against standard rod {standard}: largest deviation "
+                 f"{max(rod_to_nominal_mm.max(), nominal_to_rod_mm.max()):.3f} mm")
+    for k, (view, i, j) in enumerate(VIEWS):
+        ax = fig.add_subplot(grid[1, k])
+        c = nominal[:, [i, j]]
+        # the tube of radius `tolerance_mm` around the nominal projects to the union of these
+        # discs (half a radius apart: the edge is within 3 % of the radius of the true band)
+        step = max(1, int(np.ceil(0.5 * tolerance_mm / max(np.linalg.norm(np.diff(nominal, axis=0), axis=1).max(), 1e-9))))
+        centres = np.vstack([c[::step], c[-1:]])
+        ones = np.full(len(centres), 2.0 * tolerance_mm)
+        ax.add_collection(EllipseCollection(ones, ones, np.zeros(len(centres)), units="xy", offsets=centres,
+                                            offset_transform=ax.transData, facecolors=TUBE, edgecolors="none"))
+        ax.update_datalim(np.vstack([centres - tolerance_mm, centres + tolerance_mm]))
+        ax.plot(c[:, 0], c[:, 1], color=CURVE, linewidth=0.8)
+        ax.plot(placed[:, i], placed[:, j], color=BEYOND if bad else "#2e7d32", linewidth=1.0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{view} ({AXIS[i]}–{AXIS[j]})")
+        ax.set_xlabel(f"{AXIS[i]} (mm)")
+        ax.set_ylabel(f"{AXIS[j]} (mm)")
+        ax.grid(alpha=0.3)
+    handles = [Rectangle((0, 0), 1, 1, color=TUBE, label=f"tolerance tube (radius {tolerance_mm:g} mm)"),
+               Line2D([], [], color=CURVE, linewidth=0.8, label="nominal centre line"),
+               Line2D([], [], color=BEYOND if bad else "#2e7d32", label="produced rod (best fit)")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
     return _save(fig, path)

@@ -1,0 +1,479 @@
+"""Produced rods against their nominal standard rod (`prebent inspect`): scan in, deviation out.
+
+A produced rod is bare: its ends are its cut ends, so the whole centre line is compared (no
+landmarks, no evaluation interval). The nominal is the standard rod's full centre line, the
+standard curve plus its straight proximal extension (the rod the CAD solid holds).
+
+Frames and units: the scan's own frame (LPS for CT) and the standard rod's frame (start at the
+origin, chord along +z), mm. The best fit places the scan on the nominal: x_nominal = R x_scan + t.
+
+The fit is a rigid least-squares best fit of the scan's centre points onto the nominal centre
+line (closest points on the nominal's segments), started from arc-length correspondences
+(both orientations of the scan: a rod scanned end to end reversed is found) and refined by
+Gauss-Newton on point-to-line residuals (ICP). Nothing anchors an end: a rod too long or too
+short shows in the deviation measured both ways (rod -> nominal and nominal -> rod).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .bspline import StandardCurve
+from .curves import arc_length, project_to_polyline, resample
+from .errors import StudyError
+from .registration import _kabsch_rigid
+
+#: Profile tolerance on the axis, mm (default of --tolerance): every point of the produced rod's
+#: centre line within this distance of the nominal centre line after the best fit, and back.
+DEFAULT_TOLERANCE_MM = 1.0
+#: Arc-length step of the nominal centre line, mm (chord error below 1e-4 mm at radii over 10 mm).
+NOMINAL_STEP_MM = 0.1
+#: CT threshold, HU (the study's default ``ct_threshold_hu``).
+CT_THRESHOLD_HU = 1500.0
+#: Points per curve of the arc-length correspondences that start the fit.
+_START_POINTS = 64
+_MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
+_VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".mhd", ".dcm")
+
+
+# ---------------------------------------------------------------------------------------
+# Geometry
+
+
+def nominal_centreline(curve: StandardCurve, proximal_extension_mm: float = 0.0, *,
+                       step_mm: float = NOMINAL_STEP_MM) -> np.ndarray:
+    """The standard rod's full centre line: the curve from the sacral end, then the straight
+    proximal extension along the end tangent (as ``cad.rod.build_rod`` sweeps it).
+
+    Returns (M, 3) mm in the standard rod's frame, about ``step_mm`` apart.
+    """
+    length = curve.length_mm()
+    dense = curve.sample(max(int(np.ceil(length / step_mm)) + 1, 2001))
+    return extend_straight(resample(dense, step_mm), curve(curve.domain[1], 1), proximal_extension_mm, step_mm)
+
+
+def extend_straight(points: np.ndarray, tangent: np.ndarray, length_mm: float, step_mm: float) -> np.ndarray:
+    """``points`` (M, 3) mm followed by a straight piece of ``length_mm`` from the last point
+    along ``tangent`` (3,), ``step_mm`` apart (none for a length of 0)."""
+    if length_mm <= 0:
+        return points
+    tangent = np.asarray(tangent, dtype=float) / np.linalg.norm(tangent)
+    steps = np.linspace(0.0, length_mm, max(int(np.ceil(length_mm / step_mm)), 1) + 1)[1:]
+    return np.vstack([points, points[-1] + steps[:, None] * tangent])
+
+
+@dataclass(frozen=True)
+class BestFit:
+    """A scan's centre line placed on its nominal by the rigid best fit.
+
+    ``rotation`` (3, 3), ``translation`` (3,) mm: x_nominal = rotation @ x_scan + translation.
+    ``reversed``: the scan's points run from the nominal's far (T10) end; ``placed`` is ordered
+    from the nominal's sacral end either way.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    reversed: bool
+    placed: np.ndarray  #: (N, 3) mm the scan's centre points in the nominal's frame, from its sacral end
+    s_rod_mm: np.ndarray  #: (N,) arc length of each placed point along the rod, mm
+    rod_to_nominal_mm: np.ndarray  #: (N,) distance of each placed point from the nominal centre line
+    s_nominal_mm: np.ndarray  #: (M,) arc length along the nominal, mm
+    nominal_to_rod_mm: np.ndarray  #: (M,) distance of each nominal point from the placed centre line
+    iterations: int
+
+    @property
+    def max_deviation_mm(self) -> float:
+        """Largest deviation both ways: a rod too long counts its overhang, one too short the
+        nominal it leaves uncovered."""
+        return float(max(self.rod_to_nominal_mm.max(), self.nominal_to_rod_mm.max()))
+
+    @property
+    def rms_deviation_mm(self) -> float:
+        """RMS of the rod -> nominal distances (the quantity the fit minimises)."""
+        return float(np.sqrt(np.mean(self.rod_to_nominal_mm**2)))
+
+    @property
+    def length_mm(self) -> float:
+        return float(self.s_rod_mm[-1])
+
+
+def _correspondence_starts(points: np.ndarray, nominal: np.ndarray) -> list[tuple[bool, np.ndarray, np.ndarray]]:
+    """(reversed, R, t) from Kabsch on arc-length correspondences: the scan forward and
+    reversed, its arc length mapped onto the nominal's scaled, from the start and from the end."""
+    s_p, s_n = arc_length(points), arc_length(nominal)
+    lp, ln = s_p[-1], s_n[-1]
+    u = np.linspace(0.0, 1.0, _START_POINTS)
+    short = min(lp, ln)
+    maps = [(u * lp, u * ln), (u * short, u * short), (lp - short + u * short, ln - short + u * short)]
+    starts = []
+    for rev in (False, True):
+        src = points[::-1] if rev else points
+        s_src = arc_length(src)
+        for on_rod, on_nominal in maps:
+            a = np.stack([np.interp(on_rod, s_src, src[:, j]) for j in range(3)], axis=1)
+            b = np.stack([np.interp(on_nominal, s_n, nominal[:, j]) for j in range(3)], axis=1)
+            r, t = _kabsch_rigid(a, b)
+            starts.append((rev, r, t))
+    return starts
+
+
+def _icp(points: np.ndarray, nominal: np.ndarray, tree: cKDTree, tangents: np.ndarray, s_nominal: np.ndarray,
+         rotation: np.ndarray, translation: np.ndarray, *, max_iterations: int = 100,
+         tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Gauss-Newton point-to-line ICP of ``points`` (N, 3) onto the ``nominal`` polyline.
+
+    Residuals: each moved point's offset from its foot point on the nominal, projected normal
+    to the nominal's tangent there (point-to-line; the full offset where the foot is an end of
+    the nominal). Each step is a small rotation about the points' centroid plus a translation,
+    halved until the sum of squared closest-point distances decreases. Returns (R, t, mean
+    squared distance mm^2, iterations).
+    """
+    def objective(r, t):
+        moved = points @ r.T + t
+        s, foot, dist = project_to_polyline(nominal, moved, tree)
+        return moved, s, foot, float(np.mean(dist**2))
+
+    moved, s, foot, value = objective(rotation, translation)
+    length = s_nominal[-1]
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        seg = np.clip(np.searchsorted(s_nominal, s, side="right") - 1, 0, len(tangents) - 1)
+        tan = tangents[seg]
+        inner = (s > 1e-9) & (s < length - 1e-9)
+        proj = np.eye(3)[None] - inner[:, None, None] * tan[:, :, None] * tan[:, None, :]  # (N, 3, 3)
+        centre = moved.mean(axis=0)
+        arm = moved - centre
+        cross = np.zeros((len(arm), 3, 3))  # -[arm]x: w x arm = -[arm]x w
+        cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = arm[:, 2], -arm[:, 1], arm[:, 0]
+        cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = -arm[:, 2], arm[:, 1], -arm[:, 0]
+        # d(moved)/d(w, dt) = [-[arm]x, I]; residual e = P (moved - foot)
+        jac = np.concatenate([proj @ cross, proj], axis=2).reshape(-1, 6)
+        res = np.einsum("nij,nj->ni", proj, moved - foot).reshape(-1)
+        step = np.linalg.lstsq(jac.T @ jac, -jac.T @ res, rcond=1e-12)[0]  # normal equations (6 x 6)
+        if np.abs(step).max() < tolerance:
+            break
+        for _ in range(12):
+            turn = Rotation.from_rotvec(step[:3]).as_matrix()
+            r_new = turn @ rotation
+            t_new = turn @ (translation - centre) + centre + step[3:]
+            trial = objective(r_new, t_new)
+            if trial[3] <= value:
+                break
+            step = 0.5 * step
+        else:
+            break
+        gain = value - trial[3]
+        rotation, translation = r_new, t_new
+        moved, s, foot, value = trial
+        if gain <= 1e-12 * max(value, 1e-12):
+            break
+    return rotation, translation, value, iterations
+
+
+def best_fit(points: np.ndarray, nominal: np.ndarray, *, start: tuple[bool, np.ndarray, np.ndarray] | None = None) -> BestFit:
+    """Rigid least-squares best fit of a produced rod's centre line onto its nominal.
+
+    Parameters
+    ----------
+    points : (N, 3) mm, the scan's centre points in order (either end first), any pose.
+    nominal : (M, 3) mm, the nominal centre line (:func:`nominal_centreline`), sampled finely.
+
+    Minimises the sum of squared distances of the scan's points from the nominal polyline
+    over rotations and translations, from six starts (:func:`_correspondence_starts`); the
+    lowest wins; ``start`` (reversed, R, t), e.g. an earlier fit's, replaces the six (a
+    refit on a nominal that changed a little). Returns a :class:`BestFit` with the
+    deviations both ways.
+    """
+    points = np.asarray(points, dtype=float)
+    nominal = np.asarray(nominal, dtype=float)
+    if len(points) < 2 or len(nominal) < 2:
+        raise ValueError("points and nominal need at least 2 points each")
+    tree = cKDTree(nominal)
+    s_nominal = arc_length(nominal)
+    seg = np.diff(nominal, axis=0)
+    tangents = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-300)
+    best = None
+    for rev, r0, t0 in [start] if start is not None else _correspondence_starts(points, nominal):
+        src = points[::-1] if rev else points
+        r, t, value, its = _icp(src, nominal, tree, tangents, s_nominal, r0, t0)
+        if best is None or value < best[3] - 1e-12:
+            best = (rev, r, t, value, its)
+    rev, r, t, _, its = best
+    placed = (points[::-1] if rev else points) @ r.T + t
+    _, _, to_nominal = project_to_polyline(nominal, placed, tree)
+    _, _, to_rod = project_to_polyline(placed, nominal)
+    return BestFit(r, t, rev, placed, arc_length(placed), to_nominal, s_nominal, to_rod, its)
+
+
+# ---------------------------------------------------------------------------------------
+# Scans in
+
+
+@dataclass(frozen=True)
+class ScanCentreline:
+    """One produced rod's centre line from its scan file."""
+
+    path: Path
+    kind: str  #: "mesh", "ct" or "centreline"
+    points: np.ndarray  #: (N, 3) mm, file frame, from one cut end to the other
+    diameter_mm: float | None  #: mean section diameter; None for a centre-line CSV
+    warnings: tuple[str, ...]
+
+
+def scan_kind(path: Path) -> str:
+    """"centreline" (.csv), "mesh" (STL, PLY, OBJ, OFF) or "ct" (a DICOM folder, NIfTI, NRRD,
+    MHA/MHD, a DICOM file); StudyError for a missing file or another suffix."""
+    name = path.name.lower()
+    if not path.exists():
+        raise StudyError(path, None, "scan not found")
+    if path.is_dir():
+        return "ct"
+    if name.endswith(".csv"):
+        return "centreline"
+    if name.endswith(_MESH_SUFFIXES):
+        return "mesh"
+    if name.endswith(_VOLUME_SUFFIXES):
+        return "ct"
+    raise StudyError(path, None, "unsupported scan format: use a mesh (STL, PLY, OBJ, OFF), a CT volume "
+                     "(DICOM folder, NIfTI, NRRD, MHA) or a centre-line CSV (x,y,z)")
+
+
+def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
+    """The centre line of one produced rod, taken as `prebent run` takes it.
+
+    A mesh or a CT volume goes through ``prebent_cad.centreline`` (isosurface at
+    ``CT_THRESHOLD_HU`` for CT, connected components, the largest piece, re-meshing,
+    contraction, section centroids, end faces, 0.5 mm resampling); a CSV is read by
+    ``pipeline.read_centreline_csv`` and ordered along the rod. ``rod_diameter_mm`` (the
+    standard rod's) catches a wrong part or wrong units. StudyError for bad input.
+    """
+    from .centreline import DIAMETER_WARNING_MM, STEP_MM, centreline_from_mesh
+    from .centreline.mesh import MIN_COMPONENT_VOLUME_MM3, check_diameter, read_mesh, split_components
+    from .centreline.refine import SectionError
+    from .curves import order_points
+    from .pipeline import read_centreline_csv
+
+    path = Path(path)
+    kind = scan_kind(path)
+    warnings: list[str] = []
+    if kind == "centreline":
+        raw = read_centreline_csv(path, "x,y,z")
+        ordered = order_points(raw, raw[0])  # as `prebent run` orders a CSV (any order of rows)
+        return ScanCentreline(path, kind, resample(ordered, STEP_MM), None, ("a centre-line CSV holds no diameter",))
+    if kind == "mesh":
+        surface = read_mesh(path)
+    else:
+        from .centreline.volume import read_volume, value_warnings, volume_surface
+
+        image = read_volume(path)
+        surface = volume_surface(image, CT_THRESHOLD_HU, file=path)
+        warnings += value_warnings(image)
+    pieces = [c for c in split_components(surface) if c.volume_mm3 >= MIN_COMPONENT_VOLUME_MM3]
+    if not pieces:
+        raise StudyError(path, None, f"no piece of the surface is larger than {MIN_COMPONENT_VOLUME_MM3:g} mm³: not a rod")
+    if len(pieces) > 1:
+        warnings.append(f"the surface has {len(pieces)} pieces: the largest is taken as the rod")
+    check_diameter(pieces[0].diameter_estimate_mm, rod_diameter_mm, 1.0, file=path, field=None, what="the rod")
+    try:
+        points, diameter = centreline_from_mesh(pieces[0].mesh, step_mm=STEP_MM)
+    except SectionError as exc:
+        raise StudyError(path, None, str(exc)) from None
+    if abs(diameter - rod_diameter_mm) > DIAMETER_WARNING_MM:
+        warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
+                        f"by more than {DIAMETER_WARNING_MM:g} mm")
+    return ScanCentreline(path, kind, points, float(diameter), tuple(warnings))
+
+
+# ---------------------------------------------------------------------------------------
+# The command: scans and a standard rod in, OUT written
+
+
+@dataclass(frozen=True)
+class ScanInspection:
+    """One scan against the nominal."""
+
+    scan: ScanCentreline
+    fit: BestFit
+    within: bool  #: max_deviation_mm <= the tolerance
+
+    @property
+    def name(self) -> str:
+        return self.scan.path.name
+
+
+@dataclass(frozen=True)
+class InspectResult:
+    out: Path
+    tolerance_mm: float
+    standard_rod: str
+    nominal_length_mm: float
+    scans: list[ScanInspection]
+    correction: Any = None  #: prebent_cad.die.correct.Correction with --die, else None
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        return tuple(f"{s.scan.path}: {w}" for s in self.scans for w in s.scan.warnings
+                     if s.scan.diameter_mm is not None)  # a CSV's lack of diameter is in the CSV's row
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if all(s.within for s in self.scans) else 1
+
+
+def load_standard(path: str | Path) -> tuple[StandardCurve, float, float]:
+    """A standard rod's JSON (``standard_rods/<name>.json`` of a run): the curve, its rod
+    diameter mm and its proximal extension mm (0 when the file does not say)."""
+    curve = StandardCurve.load(path)
+    values = []
+    for key, default in (("rod_diameter_mm", None), ("proximal_extension_mm", 0.0)):
+        value = curve.meta.get(key, default)
+        if value is None:
+            raise StudyError(path, key, "missing: not a standard rod file of `prebent run`")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (
+                key == "rod_diameter_mm" and value <= 0):
+            raise StudyError(path, key, f"must be a {'positive' if key == 'rod_diameter_mm' else 'non-negative'} number, got {value!r}")
+        values.append(float(value))
+    return curve, values[0], values[1]
+
+
+def inspect_scans(scans: Sequence[ScanCentreline], nominal: np.ndarray, tolerance_mm: float) -> list[ScanInspection]:
+    """The best fit and verdict of every scan's centre line against the nominal (M, 3) mm."""
+    out = []
+    for scan in scans:
+        fit = best_fit(scan.points, nominal)
+        out.append(ScanInspection(scan, fit, fit.max_deviation_mm <= tolerance_mm))
+    return out
+
+
+def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Path = "prebent-inspect", *,
+                tolerance_mm: float = DEFAULT_TOLERANCE_MM, die: str | Path | None = None,
+                force: bool = False) -> InspectResult:
+    """Inspect produced rods against their standard rod; with ``die``, correct that die. Write OUT.
+
+    Writes ``inspection.csv`` (``scan,max_deviation_mm,rms_deviation_mm,diameter_mm,length_mm,
+    within_tolerance``), ``inspection.json`` (per scan the deviation along the arc length and
+    the transform) and ``figures/<scan>.png``, atomically; with ``die`` (a die JSON of a run,
+    ``standard_rods/<name>-die.json``, whose die pressed the scanned rods) also the fitted bar
+    lot and the corrected die (:mod:`prebent_cad.die.correct`). StudyError for bad input.
+    """
+    from .outfolder import OutputFolder
+    from .study import _check_tolerance
+
+    _check_tolerance(None, "--tolerance", tolerance_mm)
+    tolerance_mm = float(tolerance_mm)
+    scans = [Path(s) for s in scans]
+    if not scans:
+        raise StudyError(None, "SCAN", "give at least one scan of a produced rod")
+    names: dict[str, Path] = {}
+    for path in scans:
+        scan_kind(path)  # missing or unsupported: before any work
+        if path.name in names:
+            raise StudyError(path, None, f"two scans share the file name {path.name} (also {names[path.name]}): "
+                             "the outputs are named after it")
+        names[path.name] = path
+    against = Path(against)
+    curve, diameter_mm, extension_mm = load_standard(against)
+    die_input = None
+    if die is not None:
+        from .die.correct import load_die
+
+        die_input = load_die(Path(die), curve)
+    folder = OutputFolder(out, force=force, inputs=[against, *scans] + ([Path(die)] if die is not None else []),
+                          manifest="inspection.json")
+    try:
+        nominal = nominal_centreline(curve, extension_mm)
+        centrelines = [read_scan(path, diameter_mm) for path in scans]
+        inspections = inspect_scans(centrelines, nominal, tolerance_mm)
+        correction = None
+        if die_input is not None:
+            from .die.correct import correct_die
+
+            correction = correct_die(die_input, [c.points for c in centrelines])
+        result = InspectResult(folder.given, tolerance_mm, curve.name, float(arc_length(nominal)[-1]), inspections,
+                               correction)
+        try:
+            _write_inspection(folder.tmp, result, nominal, against)
+            if correction is not None:
+                from .die.correct import write_correction
+
+                write_correction(folder.tmp, correction)
+            _write_manifest(folder.tmp, result, against, die)
+        except OSError as exc:
+            raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
+        folder.commit()
+    finally:
+        folder.close()
+    return result
+
+
+def _f(value: float) -> float:
+    return float(f"{value:.6f}")
+
+
+def _write_inspection(tmp: Path, result: InspectResult, nominal: np.ndarray, against: Path) -> None:
+    from .report.figures import inspection_figure
+
+    with open(tmp / "inspection.csv", "w", encoding="utf-8", newline="") as fh:
+        fh.write("scan,max_deviation_mm,rms_deviation_mm,diameter_mm,length_mm,within_tolerance\n")
+        for s in result.scans:
+            d = "" if s.scan.diameter_mm is None else f"{s.scan.diameter_mm:.6f}"
+            fh.write(f"{s.name},{s.fit.max_deviation_mm:.6f},{s.fit.rms_deviation_mm:.6f},{d},"
+                     f"{s.fit.length_mm:.6f},{'true' if s.within else 'false'}\n")
+    for s in result.scans:
+        inspection_figure(s.name, result.standard_rod, s.fit.s_rod_mm, s.fit.rod_to_nominal_mm, s.fit.s_nominal_mm,
+                          s.fit.nominal_to_rod_mm, s.fit.placed, nominal, result.tolerance_mm,
+                          tmp / "figures" / f"{s.name}.png")
+
+
+def _write_manifest(tmp: Path, result: InspectResult, against: Path, die: str | Path | None) -> None:
+    from .outfolder import TMP_MARK, file_sha256_map
+    from .pipeline import _write_json
+
+    every = max(int(round(1.0 / NOMINAL_STEP_MM)), 1)  # the nominal -> rod distances every 1 mm
+    data: dict[str, Any] = {
+        "against": against.absolute().as_posix(),
+        "standard_rod": result.standard_rod,
+        "nominal_length_mm": _f(result.nominal_length_mm),
+        "tolerance_mm": _f(result.tolerance_mm),
+        "tolerance": "profile tolerance on the axis: after the best fit every point of the produced rod's centre "
+                     "line lies within tolerance_mm of the nominal centre line (the standard curve and its proximal "
+                     "extension), and every point of the nominal within tolerance_mm of the rod's centre line",
+        "fit": "rigid least-squares best fit of the rod's whole centre line (cut end to cut end) onto the nominal: "
+               "closest points on the nominal, no end anchored, both orientations of the scan tried",
+        "transform": "x_nominal = rotation @ x_scan + translation: the scan (its file's frame, mm; LPS for CT) placed "
+                     "in the standard rod's frame (standard_rods/<name>.json)",
+        "scans": {
+            s.name: {
+                "path": s.scan.path.absolute().as_posix(),
+                "kind": s.scan.kind,
+                "max_deviation_mm": _f(s.fit.max_deviation_mm),
+                "rms_deviation_mm": _f(s.fit.rms_deviation_mm),
+                "diameter_mm": None if s.scan.diameter_mm is None else _f(s.scan.diameter_mm),
+                "length_mm": _f(s.fit.length_mm),
+                "within_tolerance": bool(s.within),
+                "reversed": bool(s.fit.reversed),
+                "rotation": [[_f(v) for v in row] for row in s.fit.rotation],
+                "translation": [_f(v) for v in s.fit.translation],
+                "deviation_along_rod": {"s_mm": [_f(v) for v in s.fit.s_rod_mm],
+                                        "deviation_mm": [_f(v) for v in s.fit.rod_to_nominal_mm]},
+                "nominal_to_rod": {"s_mm": [_f(v) for v in s.fit.s_nominal_mm[::every]],
+                                   "deviation_mm": [_f(v) for v in s.fit.nominal_to_rod_mm[::every]]},
+                "warnings": list(s.scan.warnings),
+            } for s in result.scans
+        },
+    }
+    if result.correction is not None:
+        data["die"] = Path(die).absolute().as_posix()
+        data["die_correction"] = result.correction.summary()
+    hashes = file_sha256_map(tmp)
+    hashes.pop(TMP_MARK, None)
+    data["files"] = sorted(set(hashes) | {"inspection.json"})
+    data["file_sha256"] = hashes
+    _write_json(tmp / "inspection.json", data)
