@@ -255,7 +255,7 @@ def test_outputs_are_deterministic_and_force_rewrites(tmp_path):
     assert main(["inspect", str(scan), "--against", str(std), "-o", str(tmp_path / "o2")]) == 0
     for rel in ("inspection.csv", "inspection.json", "figures/a.csv.png"):
         a, b = (tmp_path / "o1" / rel).read_bytes(), (tmp_path / "o2" / rel).read_bytes()
-        assert a == b or rel == "inspection.json", rel
+        assert a == b, rel
     assert main(["inspect", str(scan), "--against", str(std), "-o", str(tmp_path / "o1")]) == 2  # exists
     assert main(["inspect", str(scan), "--against", str(std), "-o", str(tmp_path / "o1"), "--force"]) == 0
 
@@ -295,3 +295,28 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
         assert len(err) == 1 and err[0].startswith("error: ") and named in err[0], err
         assert not out.exists()
     assert not any(p.name.startswith(".out") for p in tmp_path.iterdir())  # no temporary folder or lock left
+
+
+def test_ct_volume_of_a_produced_rod(tmp_path, capsys):
+    """A CT-like volume (NIfTI, partial volume, blur, noise, metal specks) of a 150 mm rod with a
+    0.5 deg bend error: the deviation as the independent fit's, within 0.1 mm."""
+    from prebent_cad.testing import phantoms as ph
+
+    rng = np.random.default_rng(9)
+    z = np.linspace(0, 150, 30)
+    pts = np.c_[12 * np.sin(z / 150 * np.pi), 4 * np.sin(z / 60), z]
+    sp = make_interp_spline(z, pts, k=3)
+    curve = StandardCurve(3, sp.t, sp.c, (0.0, 150.0), "C1")
+    std = write_standard(tmp_path, curve, extension_mm=0.0)
+    nominal = dense_nominal(curve, 0.0)
+    rod = bend_error(nominal, 60.0, 0.5, rng)
+    placed, r, t = placed_at_random(rod, rng)
+    ref_max, _ = reference_fit(placed, nominal, r.T, -r.T @ t)
+    image = ph.rod_volume([every(placed, 25)], diameter_mm=DIAMETER, specks=2, seed=3)
+    ph.write_nifti(image, tmp_path / "rod.nii.gz")
+    out = tmp_path / "out"
+    assert main(["inspect", str(tmp_path / "rod.nii.gz"), "--against", str(std), "-o", str(out)]) == 0
+    row = rows_of(out)["rod.nii.gz"]
+    assert float(row["max_deviation_mm"]) == pytest.approx(ref_max, abs=0.1)
+    assert float(row["diameter_mm"]) == pytest.approx(DIAMETER, abs=0.3)
+    assert json.loads((out / "inspection.json").read_text())["scans"]["rod.nii.gz"]["kind"] == "ct"
