@@ -280,7 +280,8 @@ def inspect(
             out.print(f"die {c.die.path.name}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
                       f"E {m.youngs_modulus_gpa:g} GPa{'' if c.e_determined else ' (held: the shapes give only yield / E)'}; "
                       f"residual {c.rms_after_mm:.3f} mm RMS, {c.max_after_mm:.3f} mm max (before {c.max_before_mm:.3f} mm); "
-                      f"corrected die {c.corrected.curve.name}", markup=False)
+                      f"corrected die {c.corrected.curve.name}: checks "
+                      f"{'passed' if result.die_checks_passed else 'FAILED (see its JSON)'}", markup=False)
     out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: {result.out}")
     raise typer.Exit(result.exit_code)
 

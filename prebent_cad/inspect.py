@@ -17,7 +17,7 @@ short shows in the deviation measured both ways (rod -> nominal and nominal -> r
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -316,6 +316,7 @@ class InspectResult:
     nominal_length_mm: float
     scans: list[ScanInspection]
     correction: Any = None  #: prebent_cad.die.correct.Correction with --die, else None
+    die_checks_passed: bool | None = None  #: the corrected die's checks (None without --die)
 
     @property
     def warnings(self) -> tuple[str, ...]:
@@ -324,7 +325,8 @@ class InspectResult:
 
     @property
     def exit_code(self) -> int:
-        return 0 if all(s.within for s in self.scans) else 1
+        """0 when every scan is within the tolerance (and the corrected die passes its checks), else 1."""
+        return 0 if all(s.within for s in self.scans) and self.die_checks_passed is not False else 1
 
 
 def load_standard(path: str | Path) -> tuple[StandardCurve, float, float]:
@@ -403,7 +405,7 @@ def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Pat
             if correction is not None:
                 from .die.correct import write_correction
 
-                write_correction(folder.tmp, correction)
+                result = replace(result, die_checks_passed=bool(write_correction(folder.tmp, correction)["passed"]))
             _write_manifest(folder.tmp, result, against, die)
         except OSError as exc:
             raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
@@ -471,9 +473,13 @@ def _write_manifest(tmp: Path, result: InspectResult, against: Path, die: str | 
     }
     if result.correction is not None:
         data["die"] = Path(die).absolute().as_posix()
-        data["die_correction"] = result.correction.summary()
     hashes = file_sha256_map(tmp)
     hashes.pop(TMP_MARK, None)
+    if result.correction is not None:
+        from .die.correct import CORRECTED_SUFFIX
+
+        data["die_correction"] = {**result.correction.summary(), "checks_passed": result.die_checks_passed,
+                                  "files": sorted(f for f in hashes if CORRECTED_SUFFIX in f)}
     data["files"] = sorted(set(hashes) | {"inspection.json"})
     data["file_sha256"] = hashes
     _write_json(tmp / "inspection.json", data)

@@ -140,9 +140,6 @@ class Correction:
             "residual_before_mm": {"rms": _f(self.rms_before_mm), "max": _f(self.max_before_mm)},
             "residual_mm": {"rms": _f(self.rms_after_mm), "max": _f(self.max_after_mm)},
             "corrected_release_max_mm": _f(self.corrected.release_max_mm),
-            "files": [f"{self.die.name}{CORRECTED_SUFFIX}.json", f"{self.die.name}{CORRECTED_SUFFIX}.step"]
-                     + [f"dies/{self.die.name}{CORRECTED_SUFFIX}-{h}.{e}" for h in ("upper", "lower")
-                        for e in ("step", "stl", "glb")],
         }
 
 
@@ -208,11 +205,11 @@ def correct_die(die: DieInput, scans: Sequence[np.ndarray]) -> Correction:
                       corrected, len(scans))
 
 
-def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = True, epoch: int = 0) -> None:
+def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = True, epoch: int = 0) -> dict:
     """``<name>-die-corrected.json`` (the die JSON's schema, ``material`` the fitted lot, plus
     ``correction``), ``<name>-die-corrected.step`` (the die curve) and the corrected die halves
     ``dies/<name>-die-corrected-upper|lower.step|stl|glb`` in ``out_dir``, with the die stage's
-    writers, checks and die pair builder."""
+    writers, checks and die pair builder. Returns the corrected die's check report dict."""
     from ..cad.checks import CheckReport, check_die_curve
     from ..cad.export import write_curve_step
     from ..study import DieConfig
@@ -242,6 +239,7 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     write_curve_step(rounded, out_dir / f"{name}.step", name + "_curve",
                      description=f"try-out corrected die curve of standard rod {d.name}, {correction.material.name}, "
                                  f"rod {2 * d.radius_mm:g} mm", step_schema="AP242", epoch=epoch)
+    return data["checks"]
 
 
 def sensitivity(die_curve: StandardCurve, standard: StandardCurve, material: Material, radius_mm: float) -> dict[str, Any]:
