@@ -415,10 +415,6 @@ def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Pat
     return result
 
 
-def _f(value: float) -> float:
-    return float(f"{value:.6f}")
-
-
 def _write_inspection(tmp: Path, result: InspectResult, nominal: np.ndarray, against: Path) -> None:
     from .report.figures import inspection_figure
 
@@ -436,7 +432,7 @@ def _write_inspection(tmp: Path, result: InspectResult, nominal: np.ndarray, aga
 
 def _write_manifest(tmp: Path, result: InspectResult, against: Path, die: str | Path | None) -> None:
     from .outfolder import TMP_MARK, file_sha256_map
-    from .pipeline import _write_json
+    from .pipeline import _f, _write_json
 
     every = max(int(round(1.0 / NOMINAL_STEP_MM)), 1)  # the nominal -> rod distances every 1 mm
     data: dict[str, Any] = {

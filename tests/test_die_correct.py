@@ -188,3 +188,11 @@ def test_die_json_carries_the_sensitivity_and_it_matches_this_test_model(designe
     worst = sens["worst_corner"]
     assert worst["max_best_fit_mm"] >= max(r["max_best_fit_mm"] for r in sens["one_at_a_time"]) - 1e-6
     assert worst["max_same_arc_length_mm"] > 1.0  # a lot at the range's corner needs a try-out
+
+
+def test_report_die_entry_carries_the_sensitivity(designed):
+    from prebent_cad.report import _die_entry
+
+    root, _, _, die_json = designed
+    entry = _die_entry(root, "S1", root / "figures")
+    assert entry["sensitivity"] == json.loads(die_json.read_text())["sensitivity"]

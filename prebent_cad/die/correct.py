@@ -30,6 +30,7 @@ from ..bspline import StandardCurve
 from ..errors import StudyError
 from .curve import DieCurve, compensate, release
 from .springback import Material
+from .stage import _f
 
 #: E is fitted too when the smaller singular value of the Jacobian over (log sigma_y, log E) is at
 #: least this fraction of the larger (the data tell the two apart).
@@ -141,10 +142,6 @@ class Correction:
             "residual_mm": {"rms": _f(self.rms_after_mm), "max": _f(self.max_after_mm)},
             "corrected_release_max_mm": _f(self.corrected.release_max_mm),
         }
-
-
-def _f(value: float) -> float:
-    return float(f"{value:.6f}")
 
 
 def fit_material(die: DieInput, scans: Sequence[np.ndarray]) -> tuple[Material, tuple[str, ...], float, list, list]:
