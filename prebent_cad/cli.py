@@ -261,8 +261,8 @@ def inspect(
 ) -> None:
     """Compare produced rods with their standard rod (best fit, largest deviation both ways).
 
-    The tolerance is a profile tolerance on the axis: every point of the rod's centre line
-    within it of the nominal centre line after a rigid best fit, and back.
+    The tolerance is a profile tolerance on the axis: every point of the rod's centre line within it of the nominal, and back.
+    With --die: fit the bar lot to the rods and write the corrected die.
     Exit 0 when every scan is within the tolerance, 1 when some are not, 2 on bad input.
     Example: prebent inspect rod1.stl rod2.stl --against prebent-out/standard_rods/S1.json
     """

@@ -39,7 +39,7 @@ def strip_moment(kappa: np.ndarray, e_mpa: float, yield_mpa: float, hardening_mp
     return (sigma * y * width * dy).sum(axis=1)
 
 
-def released_rod(die: StandardCurve, e_gpa: float, yield_mpa: float, samples: int = 2501) -> np.ndarray:
+def released_rod(die: StandardCurve, e_gpa: float, yield_mpa: float, samples: int = 6001) -> np.ndarray:
     """The rod a die curve makes (this test's model): (samples, 3) mm from the die's start."""
     pts = die(np.linspace(*die.domain, samples))
     seg = np.diff(pts, axis=0)
@@ -50,17 +50,18 @@ def released_rod(die: StandardCurve, e_gpa: float, yield_mpa: float, samples: in
     kappa = angle / (0.5 * (ds[:-1] + ds[1:]))
     e = 1e3 * e_gpa
     inertia = np.pi * RADIUS**4 / 4
-    released = kappa - strip_moment(kappa, e, yield_mpa) / (e * inertia)
+    grid = np.linspace(0.0, kappa.max(), 2001)  # M is smooth in kappa: summed on a grid, interpolated
+    released = kappa - np.interp(kappa, grid, strip_moment(grid, e, yield_mpa)) / (e * inertia)
     share = np.where(kappa * RADIUS > yield_mpa / e, np.clip(released / np.maximum(kappa, 1e-300), 0, 1), 0.0)
     unit = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-300)
-    frame = np.eye(3)  # maps the die's directions to the released rod's
-    out = [pts[0], pts[0] + ds[0] * tan[0]]
-    for i in range(len(angle)):
-        die_turn = Rotation.from_rotvec(angle[i] * unit[i]).as_matrix()
-        rod_turn = Rotation.from_rotvec(share[i] * angle[i] * (frame @ unit[i])).as_matrix()
-        frame = rod_turn @ frame @ die_turn.T
-        out.append(out[-1] + ds[i + 1] * (frame @ tan[i + 1]))
-    return np.array(out)
+    # F maps the die's tangents to the rod's: where the die turns by angle about its body axis u,
+    # the rod turns by share * angle about F u, so F_{i+1} = F_i R((share - 1) angle, u)
+    steps = Rotation.from_rotvec(((share - 1.0) * angle)[:, None] * unit).as_matrix()
+    frames = [np.eye(3)]
+    for step in steps:
+        frames.append(frames[-1] @ step)
+    rod_tan = np.einsum("kij,kj->ki", np.array(frames), tan)
+    return np.vstack([pts[0], pts[0] + np.cumsum(ds[:, None] * rod_tan, axis=0)])
 
 
 def same_arc_length_max(rod: np.ndarray, nominal: np.ndarray) -> float:
