@@ -267,14 +267,16 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
         raw = read_centreline_csv(path, "x,y,z")
         ordered = order_points(raw, raw[0])  # as `prebent run` orders a CSV (any order of rows)
         return ScanCentreline(path, kind, resample(ordered, STEP_MM), None, ("a centre-line CSV holds no diameter",))
+    box = None
     if kind == "mesh":
         surface = read_mesh(path)
     else:
-        from .centreline.volume import read_volume, value_warnings, volume_surface
+        from .centreline.volume import ScanBox, read_volume, value_warnings, volume_surface
 
         image = read_volume(path)
         surface = volume_surface(image, CT_THRESHOLD_HU, file=path)
         warnings += value_warnings(image)
+        box = ScanBox.of(image)
     pieces = [c for c in split_components(surface) if c.volume_mm3 >= MIN_COMPONENT_VOLUME_MM3]
     if not pieces:
         raise StudyError(path, None, f"no piece of the surface is larger than {MIN_COMPONENT_VOLUME_MM3:g} mm³: not a rod")
@@ -285,6 +287,9 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
         points, diameter = centreline_from_mesh(pieces[0].mesh, step_mm=STEP_MM)
     except SectionError as exc:
         raise StudyError(path, None, str(exc)) from None
+    if box is not None and box.edge_distance_mm(points[[0, -1]]).min() < 1.5 * max(box.spacing):
+        warnings.append("an end of the rod lies at the edge of the scan: the rod may be cut off there (its length and "
+                        "the deviation at that end are then the scan's, not the rod's)")
     if abs(diameter - rod_diameter_mm) > DIAMETER_WARNING_MM:
         warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
                         f"by more than {DIAMETER_WARNING_MM:g} mm")

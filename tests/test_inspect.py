@@ -319,4 +319,5 @@ def test_ct_volume_of_a_produced_rod(tmp_path, capsys):
     row = rows_of(out)["rod.nii.gz"]
     assert float(row["max_deviation_mm"]) == pytest.approx(ref_max, abs=0.1)
     assert float(row["diameter_mm"]) == pytest.approx(DIAMETER, abs=0.3)
-    assert json.loads((out / "inspection.json").read_text())["scans"]["rod.nii.gz"]["kind"] == "ct"
+    entry = json.loads((out / "inspection.json").read_text())["scans"]["rod.nii.gz"]
+    assert entry["kind"] == "ct" and not any("edge of the scan" in w for w in entry["warnings"])
