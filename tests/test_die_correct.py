@@ -197,3 +197,19 @@ def test_report_die_entry_carries_the_sensitivity(designed):
     root, _, _, die_json = designed
     entry = _die_entry(root, "S1", root / "figures")
     assert entry["sensitivity"] == json.loads(die_json.read_text())["sensitivity"]
+
+
+def test_sensitivity_spans_the_hardening_where_one_is_given(designed):
+    from dataclasses import replace
+
+    from prebent_cad.die.correct import sensitivity
+    from prebent_cad.die.springback import PRESETS
+
+    root, curve, _, die_json = designed
+    material = replace(PRESETS["Ti-6Al-4V"], hardening_modulus_gpa=2.0)
+    sens = sensitivity(StandardCurve.load(die_json), curve, material, RADIUS)
+    assert sens["ranges"]["hardening_modulus_gpa"] == [1.0, 3.0] and len(sens["one_at_a_time"]) == 6
+    assert set(sens["worst_corner"]["figures"]) == {"yield_strength_mpa", "youngs_modulus_gpa", "hardening_modulus_gpa"}
+    # more hardening: a stiffer plastic bend springs back more, so the rod moves away from the design
+    hard = {r["value"]: r["max_same_arc_length_mm"] for r in sens["one_at_a_time"] if r["varied"] == "hardening_modulus_gpa"}
+    assert hard[1.0] > 0 and hard[3.0] > 0

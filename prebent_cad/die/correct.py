@@ -103,9 +103,10 @@ def released_centreline(die_curve: StandardCurve, material: Material, radius_mm:
 
 
 def _with(material: Material, yield_mpa: float, modulus_gpa: float, hardening_gpa: float | None = None) -> Material:
+    """``material`` with other figures (MPa, GPa; the hardening modulus kept unless given)."""
     h = material.hardening_modulus_gpa if hardening_gpa is None else hardening_gpa
     return replace(material, yield_strength_mpa=float(yield_mpa), youngs_modulus_gpa=float(modulus_gpa),
-                   hardening_modulus_gpa=float(min(h, 0.5 * modulus_gpa)))
+                   hardening_modulus_gpa=float(h))
 
 
 @dataclass(frozen=True)
