@@ -210,6 +210,6 @@ def test_sensitivity_spans_the_hardening_where_one_is_given(designed):
     sens = sensitivity(StandardCurve.load(die_json), curve, material, RADIUS)
     assert sens["ranges"]["hardening_modulus_gpa"] == [1.0, 3.0] and len(sens["one_at_a_time"]) == 6
     assert set(sens["worst_corner"]["figures"]) == {"yield_strength_mpa", "youngs_modulus_gpa", "hardening_modulus_gpa"}
-    # more hardening: a stiffer plastic bend springs back more, so the rod moves away from the design
+    # the die was designed for H = 0: released with 1 or 3 GPa of hardening its rod moves off the standard curve
     hard = {r["value"]: r["max_same_arc_length_mm"] for r in sens["one_at_a_time"] if r["varied"] == "hardening_modulus_gpa"}
-    assert hard[1.0] > 0 and hard[3.0] > 0
+    assert min(hard.values()) > 0.1
