@@ -5,13 +5,26 @@ Rules (README, "Reading the results"):
 - OUT is resolved first (symbolic links followed), so that every later step works on the real
   folder: its temporary folder is made beside the real OUT, on the same filesystem.
 - OUT must not hold an input (OUT equal to the study folder, or a folder around it, is refused).
-- One run at a time writes one OUT: a lock file ``.<OUT>.prebent-lock`` in OUT's parent is
-  held with ``fcntl.flock`` for the whole run; a second run gets one line and exit 2.
-- Temporary folders are ``.<OUT>.prebent-tmp-*`` holding a marker file; those left by killed
-  runs are removed by the next run into the same OUT (under the lock, so none is in use).
+- One command at a time writes one OUT (``run``, ``match`` and ``report`` alike): a lock file
+  ``.<OUT>.prebent-lock`` in OUT's parent is held with ``fcntl.flock`` for the whole command; a
+  second one gets one line and exit 2. An OUT name too long to carry the suffixes within 255
+  bytes gets lock and temporary names made of its first bytes and a hash of the whole name.
+- Temporary folders are ``.<OUT>.prebent-tmp-*`` holding a marker file that names OUT; those
+  left by killed runs are removed by the next run into the same OUT (under the lock, so none is
+  in use). The marker decides, not the name: ``.colA.prebent-tmp-foo.prebent-tmp-x1y2z3`` is
+  the live temporary folder of OUT ``colA.prebent-tmp-foo``, never one of ``colA``'s.
 - ``--force`` writes into an existing OUT and removes only files the previous run wrote:
   listed in its summary.json ``file_sha256`` with the same content now (a file edited or
   put there by somebody else is kept), then the folders that this leaves empty.
+- The move into an existing OUT is all or nothing: every obstacle (a file or a link where a
+  folder goes, a folder where a file goes) is found before anything is replaced (and, for the
+  names a run can know up front, before the heavy work: ``planned``); the files replaced or
+  removed are set aside in the temporary folder, and a failure half-way (an error, Ctrl-C,
+  SIGTERM) moves everything back. Only a crash of the machine (or SIGKILL) in the middle of
+  the moves can leave a mix; summary.json is moved last.
+- A full disk (ENOSPC, EDQUOT, EFBIG) or a file system turned read-only (EROFS) while writing
+  is about the output folder: one line naming it (:func:`no_space_error`), exit 2, nothing
+  written to OUT.
 - Folders and files get the modes the umask gives (0777 / 0666 & ~umask), as ``mkdir`` and
   ``open`` would, not the private modes of ``tempfile``.
 """
@@ -29,7 +42,8 @@ from pathlib import Path
 
 from .errors import StudyError
 
-__all__ = ["OutputFolder", "resolve_out", "file_sha256_map", "umask", "apply_umask"]
+__all__ = ["OutputFolder", "resolve_out", "file_sha256_map", "umask", "apply_umask", "obstacles",
+           "out_of_space", "no_space_error"]
 
 LOCK_SUFFIX = ".prebent-lock"
 TMP_INFIX = ".prebent-tmp-"
@@ -37,6 +51,84 @@ TMP_MARK = ".prebent-tmp"  #: marker file inside a temporary folder (removed bef
 _MARK_TEXT = "prebent-cad temporary output folder\n"
 #: Subfolders of OUT the pipeline writes; a symbolic link in their place is refused.
 KNOWN_FOLDERS = ("centrelines", "intervals", "figures", "standard_rods", "standard_rods/aligned")
+#: Longest file name (bytes) on the file systems the tool writes to (ext4, XFS, tmpfs, APFS, NTFS).
+NAME_MAX = 255
+_RANDOM_CHARS = 8  #: characters ``tempfile.mkdtemp`` adds after the prefix
+#: errno values that mean "the output folder's file system cannot take the output".
+NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
+#: Below this many free bytes on OUT's file system a failed stage counts as a full disk, whatever
+#: it raised (a library may turn a failed write into its own exception).
+NEARLY_FULL_BYTES = 1 << 20
+
+
+def lock_stem(name: str) -> str:
+    """The part of the lock and temporary folder names that stands for OUT's name ``name``.
+
+    ``name`` itself when ``.<name>.prebent-tmp-XXXXXXXX`` fits in :data:`NAME_MAX` bytes; else
+    the first bytes of ``name``, ``~`` and 16 hex digits of its SHA-256 (the same for every run
+    into that OUT, different for two OUTs).
+    """
+    raw = os.fsencode(name)
+    if len(raw) + 1 + len(TMP_INFIX) + _RANDOM_CHARS <= NAME_MAX:
+        return name
+    digest = hashlib.sha256(raw).hexdigest()[:16]
+    head = raw[:NAME_MAX - 1 - len(TMP_INFIX) - _RANDOM_CHARS - 1 - len(digest)]
+    return head.decode("utf-8", "ignore") + "~" + digest
+
+
+def obstacles(out: Path, folders, files) -> list[Path]:
+    """What in OUT would stop files from moving in: a file, a link or anything but a folder where
+    one of ``folders`` goes, a folder where one of ``files`` goes (a link there is replaced, not
+    followed). ``folders`` and ``files``: POSIX paths relative to OUT. Only reads."""
+    found = []
+    for rel in sorted(set(folders)):
+        p = out / rel
+        if p.is_symlink() or (p.exists() and not p.is_dir()):
+            found.append(p)
+    for rel in sorted(set(files)):
+        p = out / rel
+        if not p.is_symlink() and p.exists() and not p.is_file():
+            found.append(p)
+    return found
+
+
+def _obstacle_error(found: list[Path], when: str) -> StudyError:
+    more = f" (and {len(found) - 1} more: {', '.join(str(p) for p in found[1:4])}{', ...' if len(found) > 4 else ''})" if len(found) > 1 else ""
+    return StudyError(found[0], None, f"is in the way of an output (a file or link where a folder goes, or a folder where "
+                                      f"a file goes){more}; move it away and run again ({when})")
+
+
+def out_of_space(exc: BaseException, folder: Path | None = None) -> bool:
+    """Whether ``exc`` means the output's file system is full or read-only: an OSError with one of
+    :data:`NO_SPACE_ERRNOS` (also as the cause of another exception), or any exception while
+    ``folder``'s file system has less than :data:`NEARLY_FULL_BYTES` free."""
+    seen = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in NO_SPACE_ERRNOS:
+            return True
+        seen = seen.__cause__ or seen.__context__
+    if folder is not None:
+        try:
+            return shutil.disk_usage(folder).free < NEARLY_FULL_BYTES
+        except OSError:
+            return False
+    return False
+
+
+def no_space_error(out: Path, exc: BaseException, writing: str = "") -> StudyError:
+    """The one line for a full (or read-only) output file system: it names OUT, not an input."""
+    seen, reason = exc, None
+    while seen is not None and reason is None:
+        if isinstance(seen, OSError) and seen.errno in NO_SPACE_ERRNOS:
+            reason = seen.strerror or os.strerror(seen.errno)
+        seen = seen.__cause__ or seen.__context__
+    try:
+        free = f"; {shutil.disk_usage(out if out.exists() else out.parent).free / 2**20:.1f} MB free there now"
+    except OSError:
+        free = ""
+    what = reason or "No space left on device"
+    return StudyError(out, None, f"cannot write the output folder: {what}{f' (writing {writing})' if writing else ''}"
+                                 f"{free}; nothing was written to it (free some space or choose another -o)")
 
 
 def umask() -> int:
@@ -84,6 +176,17 @@ def _inside(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
+def _move(src: Path, dst: Path) -> None:
+    """Rename ``src`` to ``dst``; a copy and delete where they are on two file systems (OUT a
+    mount point of its own)."""
+    try:
+        os.replace(src, dst)
+    except OSError as exc:
+        if exc.errno != errno.EXDEV:
+            raise
+        shutil.move(src, dst)
+
+
 class OutputFolder:
     """The output folder of one run: checked and locked on creation, written through ``tmp``.
 
@@ -100,29 +203,53 @@ class OutputFolder:
     ``force``, would hold an input, is being written by another run, or cannot be written.
     """
 
-    def __init__(self, out: str | Path, *, force: bool, inputs: list[Path] = (), manifest: str = "summary.json"):
+    def __init__(self, out: str | Path, *, force: bool, inputs: list[Path] = (), manifest: str = "summary.json",
+                 planned: tuple = ((), ()), existing: bool = False):
+        """``planned``: (folders, files) relative to OUT that the command may write, checked for
+        obstacles now (before the heavy work) when OUT exists. ``existing``: OUT must be an
+        existing folder that the command updates (``prebent report``), not a new output."""
         self.given = Path(out).absolute()
         self.manifest = manifest  #: the JSON file whose ``file_sha256`` lists what a run wrote
         self.out = resolve_out(out)
         self.tmp: Path | None = None
         self._lock_fd: int | None = None
-        self._lock_path = self.out.parent / f".{self.out.name}{LOCK_SUFFIX}"
-        self._check(force, inputs)
+        self._stem = lock_stem(self.out.name)
+        self._lock_path = self.out.parent / f".{self._stem}{LOCK_SUFFIX}"
+        if existing and not self.out.is_dir():
+            raise StudyError(self.given, None, "output folder not found")
+        if not existing:
+            self._check(force, inputs)
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
             self._lock()
+            if self.out.is_dir():
+                found = obstacles(self.out, *planned)
+                if found:
+                    raise _obstacle_error(found, "found before the run started; nothing was written")
             self._clean_stale()
-            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}{TMP_INFIX}", dir=self.out.parent))
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self._stem}{TMP_INFIX}", dir=self.out.parent))
             apply_umask(self.tmp)
-            (self.tmp / TMP_MARK).write_text(_MARK_TEXT, encoding="utf-8")
+            (self.tmp / TMP_MARK).write_text(self._mark_text(), encoding="utf-8")
         except OSError as exc:
             self.close()
+            if out_of_space(exc):
+                raise no_space_error(self.given, exc) from None
             raise StudyError(self.out.parent, None, f"cannot write the output folder here: {exc.strerror or exc}") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _mark_text(self) -> str:
+        """The marker of this OUT's temporary folders: the tool and OUT's name (JSON-quoted)."""
+        return f"{_MARK_TEXT}out: {json.dumps(self.out.name)}\n"
 
     # -- checks --------------------------------------------------------------------------
 
     def _check(self, force: bool, inputs: list[Path]) -> None:
         out = self.out
+        if len(os.fsencode(out.name)) > NAME_MAX:
+            raise StudyError(self.given, None, f"the output folder's name is {len(os.fsencode(out.name))} bytes long; "
+                                               f"a file name can have at most {NAME_MAX} bytes")
         if out.exists() and not out.is_dir():
             raise StudyError(self.given, None, "output path exists and is not a folder")
         for src in inputs:
@@ -156,73 +283,114 @@ class OutputFolder:
             os.close(fd)
 
     def _clean_stale(self) -> None:
-        """Remove temporary folders of earlier runs into this OUT that were killed (we hold the lock)."""
-        for p in self.out.parent.glob(f".{self.out.name}{TMP_INFIX}*"):
+        """Remove temporary folders of earlier runs into this OUT that were killed (we hold the lock).
+
+        A folder is one of them when its marker names this OUT. (A marker of the versions before
+        it named OUT counts only when the name is this OUT's prefix and mkdtemp's random part,
+        which has no dot: the temporary folder of OUT ``colA.prebent-tmp-foo`` is never colA's.)
+        """
+        prefix = f".{self._stem}{TMP_INFIX}"
+        for p in self.out.parent.iterdir():
+            if not p.name.startswith(prefix):
+                continue
             mark = p / TMP_MARK
             try:
-                ours = (p.is_dir() and not p.is_symlink() and p.stat().st_uid == os.getuid()
-                        and mark.is_file() and not mark.is_symlink()
-                        and mark.read_text(encoding="utf-8") == _MARK_TEXT)
+                text = (mark.read_text(encoding="utf-8") if p.is_dir() and not p.is_symlink() and p.stat().st_uid == os.getuid()
+                        and mark.is_file() and not mark.is_symlink() else None)
             except (OSError, UnicodeDecodeError):
-                ours = False
-            if ours:
+                text = None
+            legacy = text == _MARK_TEXT and "." not in p.name[len(prefix):]
+            if text == self._mark_text() or legacy:
                 shutil.rmtree(p, ignore_errors=True)
 
     # -- the move into place -------------------------------------------------------------
 
-    def commit(self) -> None:
-        """Move the finished run from ``tmp`` into OUT. A new OUT is one rename; an existing
-        one (--force) gets the new files and loses only unchanged files of the previous run."""
+    def commit(self, stale: list[str] | None = None) -> None:
+        """Move the finished work from ``tmp`` into OUT. A new OUT is one rename; an existing one
+        gets the new files and loses only unchanged files of the previous run (``stale``: those of
+        its ``file_sha256`` that this command replaces, default all), all or nothing (see the
+        module's docstring). StudyError, OUT unchanged, when something is in the way."""
         tmp = self.tmp
-        (tmp / TMP_MARK).unlink()
         try:
             apply_umask(tmp)  # tempfile makes 0700 folders and 0600 files
             if not self.out.exists():
+                (tmp / TMP_MARK).unlink()
                 os.replace(tmp, self.out)
             else:
-                self._merge(tmp)
+                self._merge(tmp, stale)
         except OSError as exc:
-            raise StudyError(self.out, None, f"cannot write the output folder: {exc.strerror or exc}") from None
+            if out_of_space(exc):
+                raise no_space_error(self.given, exc, "moving the results into place") from None
+            raise StudyError(self.out, None, f"cannot write the output folder: {exc.strerror or exc}; "
+                                             "it was left as it was") from None
         self.tmp = None
 
-    def _merge(self, tmp: Path) -> None:
+    def _merge(self, tmp: Path, stale_candidates: list[str] | None) -> None:
         out = self.out
-        previous = self._previous_files()
-        new = {p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file()}
-        for rel in sorted(new):
-            target = out / rel
-            for parent in reversed(target.relative_to(out).parents[:-1]):
-                d = out / parent
-                if d.is_symlink() or (d.exists() and not d.is_dir()):
-                    raise StudyError(d, None, "is in the way of an output folder (a symbolic link or a file)")
-                if not d.exists():
+        new = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file() or p.is_symlink())
+        new = [rel for rel in new if rel != TMP_MARK]
+        new.sort(key=lambda rel: rel == self.manifest)  # the manifest last
+        folders = {parent.as_posix() for rel in new for parent in Path(rel).parents if parent != Path(".")}
+        found = obstacles(out, folders, new)
+        if found:
+            raise _obstacle_error(found, "found before anything was replaced; OUT is as it was")
+        stale = self._stale_files(set(new), stale_candidates)
+        aside = Path(tempfile.mkdtemp(prefix="replaced-", dir=tmp))  # what the merge replaces or removes
+        undo: list = []
+        try:
+            for rel in sorted(folders, key=lambda r: r.count("/")):
+                d = out / rel
+                if not d.is_dir():
                     d.mkdir()
                     os.chmod(d, 0o777 & ~umask())
-            try:
-                os.replace(tmp / rel, target)
-            except OSError as exc:
-                if exc.errno != errno.EXDEV:
-                    raise
-                shutil.move(tmp / rel, target)  # OUT is a mount point of its own
-        emptied: set[Path] = set()
-        for rel, sha in previous.items():
-            if rel in new or not isinstance(sha, str) or rel.startswith("/") or ".." in rel.split("/"):
-                continue
-            stale = out / rel
-            try:
-                if stale.is_symlink() or not stale.is_file() or out not in stale.resolve().parents:
-                    continue
-                if _sha256(stale) == sha:
-                    stale.unlink()
-                    emptied.update(p for p in stale.parents if _inside(p, out) and p != out)
-            except OSError:
-                continue
+                    undo.append(d.rmdir)
+            for rel in new:
+                target = out / rel
+                if target.is_symlink() or target.exists():
+                    self._set_aside(target, aside / rel, undo)
+                _move(tmp / rel, target)
+                undo.append(lambda a=target, b=tmp / rel: _move(a, b))
+            for rel in stale:
+                self._set_aside(out / rel, aside / rel, undo)
+        except BaseException:
+            for step in reversed(undo):
+                try:
+                    step()
+                except OSError:
+                    pass
+            raise
+        emptied = {p for rel in stale for p in (out / rel).parents if _inside(p, out) and p != out}
         for d in sorted(emptied, key=lambda p: len(p.parts), reverse=True):
             try:
                 d.rmdir()  # only when empty
             except OSError:
                 pass
         shutil.rmtree(tmp, ignore_errors=True)
+
+    @staticmethod
+    def _set_aside(path: Path, kept: Path, undo: list) -> None:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        _move(path, kept)
+        undo.append(lambda: _move(kept, path))
+
+    def _stale_files(self, new: set[str], candidates: list[str] | None) -> list[str]:
+        """Files of the previous run (its ``file_sha256``) not written again, unchanged, inside OUT."""
+        out = self.out
+        previous = self._previous_files()
+        stale = []
+        for rel in sorted(previous if candidates is None else set(candidates) & set(previous)):
+            sha = previous[rel]
+            if rel in new or not isinstance(sha, str) or rel.startswith("/") or ".." in rel.split("/"):
+                continue
+            path = out / rel
+            try:
+                if path.is_symlink() or not path.is_file() or out not in path.resolve().parents:
+                    continue
+                if _sha256(path) == sha:
+                    stale.append(rel)
+            except OSError:
+                continue
+        return stale
 
     def _previous_files(self) -> dict[str, str]:
         """The previous run's ``file_sha256`` (its files and their content), or {}."""

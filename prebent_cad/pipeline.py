@@ -21,9 +21,9 @@ from .clustering import Clustering, check_scheduler, cluster, dissimilarity_matr
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from . import selection as sel
 from .errors import StageFailed, StudyError
-from .outfolder import TMP_MARK, OutputFolder, file_sha256_map
+from .outfolder import KNOWN_FOLDERS, TMP_MARK, OutputFolder, file_sha256_map, no_space_error, out_of_space
 from .standard import StandardFit
-from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, RodEntry, Study, file_sha256, load_study
+from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, UNITS_TO_MM, RodEntry, Study, file_sha256, load_study
 
 
 class Progress:
@@ -358,6 +358,54 @@ def _check_fit_samples(study: Study, rods: list[RodData]) -> None:
                              f"inside every rod's evaluation interval; {r.entry.id} has {len(r.interval)}")
 
 
+#: The arc lengths (mm) a rod's I_e, sacrum to T10, can have; outside them the study's units are wrong.
+INTERVAL_LENGTH_RANGE_MM = (100.0, 700.0)
+
+
+def check_interval_lengths(study: Study, rods: list[RodData]) -> None:
+    """Every rod's I_e is 100 to 700 mm long after ``study.units``, else StudyError naming
+    ``study.units`` with the lengths the other units would give (a mm study labelled "cm")."""
+    low, high = INTERVAL_LENGTH_RANGE_MM
+    bad = [r for r in rods if not low <= r.interval_length_mm <= high]
+    if not bad:
+        return
+    r = bad[0]
+    raw = r.interval_length_mm / study.scale_to_mm  # in the files' own units
+    others = ", ".join(f"as {u} {raw * f:.4g} mm" for u, f in UNITS_TO_MM.items() if u != study.units)
+    count = f" ({len(bad)} of {len(rods)} rods are outside it)" if len(bad) > 1 else ""
+    raise StudyError(study.path, "study.units",
+                     f"rod {r.entry.id}'s evaluation interval I_e is {r.interval_length_mm:.4g} mm long with units = "
+                     f"{study.units!r}, not {low:g} to {high:g} mm{count}: the files in other units than the study "
+                     f"declares? ({others})")
+
+
+def planned_paths(study: Study) -> tuple[list[str], list[str]]:
+    """The folders and files (POSIX, relative to OUT) a run of ``study`` may write: every rod's
+    CSVs and up to one standard rod per rod (S1, S2, ...) with its files, figures and dies. Checked
+    for obstacles before the heavy work (:class:`~prebent_cad.outfolder.OutputFolder` ``planned``);
+    the move into place checks the files actually written again."""
+    ids = [e.id for e in study.rods]
+    names = [f"S{k}" for k in range(1, len(ids) + 1)]
+    folders = [*KNOWN_FOLDERS, "dies", *(f"standard_rods/aligned/{n}" for n in names)]
+    files = ["summary.json", "report.html", "clusters.csv", "dissimilarity.csv", "dissimilarity.npy", "linkage.csv",
+             "standard_rods.step"]
+    files += [f"figures/{f}.png" for f in ("planarity", "dendrogram", "dissimilarity", "rods_vs_tolerance",
+                                           "coverage_vs_tolerance", "member_distances")]
+    files += [f"{folder}/{i}.csv" for folder in ("centrelines", "intervals") for i in ids]
+    for n in names:
+        files += [f"standard_rods/{n}{end}" for end in (".json", ".step", ".stl", ".glb", "-die.json")]
+        files += [f"figures/{n}_{kind}.png" for kind in ("views", "curvature", "die_curvature")]
+        files += [f"dies/{n}-{part}.{ext}" for part in ("die", "upper", "lower") for ext in ("step", "stl", "glb")]
+    return folders, files
+
+
+def _write_error(out: Path, exc: OSError, writing: str) -> StudyError:
+    """The one line for an output that cannot be written: a full disk names OUT (exit 2)."""
+    if out_of_space(exc):
+        return no_space_error(out, exc, writing)
+    return StudyError(out, None, f"cannot write the output: {exc.strerror or exc}; nothing was written")
+
+
 def _error_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
@@ -427,7 +475,7 @@ def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
             if stage != "report" and (cad or stage == "selection"):
                 summary["checks_passed"] = False  # the checks did not run: nothing is released
     except OSError as exc:
-        raise StudyError(tmp.parent, None, f"cannot write the output: {exc.strerror or exc}") from None
+        raise _write_error(tmp.parent, exc, f"what was complete before the {stage} stage failed") from None
     summary["failed_stage"] = failure
     return summary
 
@@ -462,7 +510,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     scheduler = scheduler or os.environ.get("PREBENT_SCHEDULER") or None
     if scheduler:
         check_scheduler(scheduler)
-    folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods])
+    folder = OutputFolder(out, force=force, inputs=[study.path] + [e.source for e in study.rods],
+                          planned=planned_paths(study))
     tmp = folder.tmp
     timings: dict[str, float] = {}
     clock = time.perf_counter()
@@ -477,6 +526,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     try:
         rods = load_rods(study, progress, jobs)
         _check_fit_samples(study, rods)
+        check_interval_lengths(study, rods)
         lap("centre lines")
         # a cold numba cache (the first run after an install): compile on two cores
         if compile_missing(background=background_for(jobs)):
@@ -538,6 +588,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             raise
         except Exception as exc:
             progress.end()
+            if out_of_space(exc, tmp):  # about the output folder, not the input: nothing is kept
+                raise no_space_error(folder.given, exc, f"the {stage} stage's files") from None
             failure = {"stage": stage, "error": _error_line(exc)}
             summary = _keep_complete(tmp, study, rods, matrix, clusters, fits, summary, failure, epoch,
                                      before, cad=cad, extra=(linkage, d_rms, selection))
@@ -548,7 +600,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             summary["file_sha256"] = hashes
             _write_json(tmp / "summary.json", summary)
         except OSError as exc:
-            raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
+            raise _write_error(folder.given, exc, "summary.json") from None
         folder.commit()
     finally:
         folder.close()

@@ -38,13 +38,16 @@ def write_report(out_dir: Path, summary: dict) -> Path:
     return _write(Path(out_dir), summary)[0]
 
 
-def _write(out_dir: Path, summary: dict) -> tuple[Path, list[str]]:
-    """The page and the figures written (paths relative to OUT)."""
+def _write(out_dir: Path, summary: dict, dest: Path | None = None) -> tuple[Path, list[str]]:
+    """The page and the figures written (paths relative to OUT). The inputs are read from
+    ``out_dir``; the page and figures go to ``dest`` (default ``out_dir``; ``prebent report``
+    gives its temporary folder)."""
+    dest = out_dir if dest is None else dest
     inputs = load_inputs(out_dir, summary)
-    fig_dir = out_dir / FIGURES
+    fig_dir = dest / FIGURES
     fig_dir.mkdir(parents=True, exist_ok=True)
     context = _context(out_dir, inputs, fig_dir)
-    page = out_dir / REPORT
+    page = dest / REPORT
     page.write_text(html.render(context), encoding="utf-8", newline="\n")
     return page, context["written"]
 
@@ -52,37 +55,50 @@ def _write(out_dir: Path, summary: dict) -> tuple[Path, list[str]]:
 def rebuild_report(out_dir: Path) -> Path:
     """Rebuild report.html and figures/ of an existing output folder without recomputing.
 
-    Figures the previous report wrote (listed in summary.json's ``files``) that this one does not
-    are removed; files the tool did not write are kept. The ``files`` list is brought up to date
-    so that ``prebent run --force`` keeps cleaning up. Raises StudyError when OUT or one of its
-    files is missing or malformed.
+    Holds OUT's lock (as ``prebent run`` does) from reading summary.json to the end, writes the
+    page, the figures and summary.json into a temporary folder beside OUT and moves them into
+    place all or nothing (:mod:`prebent_cad.outfolder`): a rebuild that fails leaves OUT as it
+    was. Figures the previous report wrote (listed in summary.json's ``files``) that this one
+    does not are removed when unchanged; files the tool did not write are kept. The ``files``
+    list and ``file_sha256`` are brought up to date so that ``prebent run --force`` keeps
+    cleaning up. Raises StudyError when OUT or one of its files is missing or malformed, when
+    another command is writing OUT, or when OUT cannot be written.
     """
-    out_dir = Path(out_dir)
-    summary = read_summary(out_dir)
-    _refuse_links(out_dir, summary)
-    files = summary.get("files")
-    listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
-    before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
-    page, written = _write(out_dir, summary)
-    after = set(written)
-    hashes = summary.get("file_sha256")
-    hashes = {k: v for k, v in hashes.items() if isinstance(k, str)} if isinstance(hashes, dict) else None
-    for rel in sorted(before - after):
-        stale = out_dir / rel
-        if (stale.is_file() and not stale.is_symlink() and out_dir.resolve() in stale.resolve().parents
-                and hashes is not None and hashes.get(rel) == _sha256(stale)):
-            stale.unlink()
-    new = dict(summary)
-    if isinstance(files, list):
-        new["files"] = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
-    if hashes is not None:
-        kept = {k: v for k, v in hashes.items() if not k.startswith(FIGURES + "/") and k != REPORT}
-        new["file_sha256"] = {**kept, **{rel: _sha256(out_dir / rel) for rel in sorted(after | {REPORT})}}
-    if isinstance(new.get("failed_stage"), dict) and new["failed_stage"].get("stage") == "report":
-        del new["failed_stage"]  # the page now exists
-    if new != summary:
-        (out_dir / "summary.json").write_text(json.dumps(new, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return page
+    from ..outfolder import OutputFolder
+
+    folder = OutputFolder(out_dir, force=True, existing=True)
+    try:
+        out_dir = folder.out
+        summary = read_summary(out_dir)
+        _refuse_links(out_dir, summary)
+        files = summary.get("files")
+        listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
+        before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
+        try:
+            _, written = _write(out_dir, summary, folder.tmp)
+            after = set(written)
+            hashes = summary.get("file_sha256")
+            hashes = {k: v for k, v in hashes.items() if isinstance(k, str)} if isinstance(hashes, dict) else None
+            new = dict(summary)
+            if isinstance(files, list):
+                new["files"] = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
+            if hashes is not None:
+                kept = {k: v for k, v in hashes.items() if not k.startswith(FIGURES + "/") and k != REPORT}
+                new["file_sha256"] = {**kept, **{rel: _sha256(folder.tmp / rel) for rel in sorted(after | {REPORT})}}
+            if isinstance(new.get("failed_stage"), dict) and new["failed_stage"].get("stage") == "report":
+                del new["failed_stage"]  # the page now exists
+            if new != summary:
+                (folder.tmp / "summary.json").write_text(json.dumps(new, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        except OSError as exc:
+            from ..outfolder import no_space_error, out_of_space
+
+            if out_of_space(exc):
+                raise no_space_error(folder.given, exc, "the report") from None
+            raise
+        folder.commit(stale=sorted(before - after))
+    finally:
+        folder.close()
+    return folder.given / REPORT
 
 
 def _sha256(path: Path) -> str:
@@ -100,7 +116,9 @@ def _refuse_links(out_dir: Path, summary: dict) -> None:
 
 
 def _rel(out_dir: Path, path: Path) -> str:
-    return path.relative_to(out_dir).as_posix()
+    """A written figure's path relative to OUT: ``figures/<name>.png`` (also when it was written
+    into the temporary folder of ``prebent report``)."""
+    return f"{path.parent.name}/{path.name}"
 
 
 def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
