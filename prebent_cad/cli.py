@@ -112,6 +112,50 @@ def _global(
     _state["quiet"] = quiet
 
 
+def beyond_tolerance_text(s: dict) -> str:
+    """How many members of the standard rods have a point beyond the tolerance (``members_fit``
+    ``beyond_tolerance``) and the worst largest deviation (``max_mm``), from summary.json."""
+    tol = s["parameters"]["tolerance_mm"]
+    fits = [(m.get("max_mm") or 0.0, rid, name, bool(m.get("beyond_tolerance")))
+            for name, rod in s["standard_rods"].items() for rid, m in rod.get("members_fit", {}).items()]
+    if not fits:
+        return "no member of a standard rod to measure"
+    worst, rid, name, _ = max(fits)
+    beyond = sum(b for *_, b in fits)
+    return (f"{beyond} of {len(fits)} member(s) with a point beyond {tol:g} mm "
+            f"(largest deviation {worst:.1f} mm: {rid} to {name})")
+
+
+def run_verdict(s: dict, checks_passed: bool) -> str:
+    """The end of the run's result line, from summary.json: no standard rod and why, the die
+    pairs made, which checks failed, or that every check passed."""
+    min_size = s["parameters"].get("min_cluster_size")
+    if not s["standard_rods"]:
+        sizes = [len(c["members"]) for c in s["clusters"]]
+        if sizes and min_size and max(sizes) < min_size:
+            why = (f"every cluster has fewer than min_cluster_size = {min_size} rods (the largest has {max(sizes)}); "
+                   "lower min_cluster_size, raise the tolerance or add rods")
+        else:
+            why = "no cluster gave a standard rod (see summary.json's selection)"
+        return f"NO STANDARD ROD released: {why}"
+    failed = [f"{name} ({', '.join(rod.get('failed_checks') or []) or 'see summary.json'})"
+              for name, rod in s["standard_rods"].items() if rod.get("checks_passed") is False]
+    dies = (s.get("die") or {}).get("standard_rods") or {}
+    files = set(s.get("files") or ())
+    made = [n for n in dies if {f"dies/{n}-upper.step", f"dies/{n}-lower.step"} <= files]
+    failed += [f"{name} die ({', '.join(d.get('failed') or []) or 'see summary.json'})"
+               for name, d in dies.items() if not d.get("checks_passed")]
+    die_text = ""
+    if dies:
+        material = (s["die"].get("material") or {}).get("name", "")
+        die_text = f"{len(made)} die pair(s) ({material}): {', '.join(made) or 'none'}; "
+    if failed:
+        return die_text + "CHECKS FAILED: " + "; ".join(failed) + " (see summary.json)"
+    if not checks_passed:
+        return die_text + "CHECKS FAILED (see summary.json)"
+    return die_text + ("all checks passed (rods and die pairs)" if dies else "all checks passed")
+
+
 @app.command()
 def run(
     study: Optional[Path] = typer.Argument(None, help="Study folder or its study.toml (default: the bundled demo study)."),
@@ -149,13 +193,12 @@ def run(
             if memory["workers"] > 0:  # 0: the run used no worker processes
                 timing += f" (largest worker {memory['workers']:.0f} MB)"
         err.print(f"timings: {timing}")
-        verdict = "all checks passed" if result.checks_passed else "[red]CHECKS FAILED[/] (see summary.json)"
         sel = s["selection"]
         out.print(f"{rods} rods -> {k} clusters at {s['parameters']['tolerance_mm']:g} mm -> "
-                  f"{n_std} standard rods; {verdict}")
+                  f"{n_std} standard rods; {escape(run_verdict(s, result.checks_passed))}")
         out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
                   f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
-                  f"{len(sel['uncovered'])} rod(s) uncovered")
+                  f"{len(sel['uncovered'])} rod(s) uncovered; {escape(beyond_tolerance_text(s))}")
     out.print(f"results: {result.out}")
     raise typer.Exit(result.exit_code)
 

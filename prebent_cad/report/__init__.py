@@ -172,6 +172,8 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
             vertices, triangles = read_mesh(rod.mesh_path)
             mesh = html.mesh_payload(name, vertices, triangles, curve_pts, rod.aligned, beyond)
         die = _die_entry(out_dir, name, fig_dir)
+        if die:
+            die["offset"] = die_offset(rod.curve, out_dir / "standard_rods" / f"{name}-die.json")
         standard.append({
             "die": die,
             "name": name,
@@ -226,8 +228,33 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "assembly": assembly,
         "min_cluster_size": params.get("min_cluster_size"),
         "coverage": coverage,
+        "beyond": _beyond(standard),
         "die_view_gap_mm": DIE_VIEW_GAP_MM,
     }
+
+
+def _beyond(standard: list[dict]) -> dict[str, Any]:
+    """Members with a point beyond the tolerance (``members_fit`` ``beyond_tolerance``) over all
+    standard rods, and the member with the largest deviation (``max_mm``)."""
+    rows = [(m.get("max_mm") or 0.0, m["id"], rod["name"]) for rod in standard for m in rod["members"]]
+    worst = max(rows, default=(None, None, None))
+    return {"count": sum(len(rod["beyond"]) for rod in standard), "members": len(rows),
+            "worst_mm": worst[0], "worst_id": worst[1], "worst_rod": worst[2]}
+
+
+def die_offset(standard: Any, die_path: Path, samples: int = 2000) -> dict[str, float]:
+    """How far the die curve departs from the standard curve, both in the standard rod's frame:
+    the largest distance (mm) of a die-curve point from the standard curve (``samples`` points
+    on each, nearest sample), and where: arc length (mm) along the standard curve from its start."""
+    from scipy.spatial import cKDTree
+
+    from ..bspline import StandardCurve
+
+    std = standard.sample(samples)
+    dist, index = cKDTree(std).query(StandardCurve.load(die_path).sample(samples))
+    k = int(np.argmax(dist))
+    s_mm = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(std, axis=0), axis=1))])
+    return {"max_mm": float(dist[k]), "at_mm": float(s_mm[index[k]])}
 
 
 def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None:
@@ -253,7 +280,9 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
             rel = f"dies/{name}-{half}.{ext}"
             if (out_dir / rel).is_file():
                 downloads.append({"label": f"{half} half {label}", "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
+    maker = [rel for rel in (f"dies/{name}-upper.step", f"dies/{name}-lower.step") if (out_dir / rel).is_file()]
     return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
+            "maker_files": maker if len(maker) == 2 else [],
             "press_direction": data.get("press_direction"), "downloads": downloads,
             "pair": data.get("die_pair"), "mesh": _die_pair_mesh(out_dir, name, path, data)}
 
@@ -345,17 +374,37 @@ def _verdict(s: dict, standard: list[dict], clusters: list[dict]) -> dict[str, A
         if rod["beyond"]:
             notes.append(f"{rod['name']}: {len(rod['beyond'])} member(s) deviate beyond the "
                          f"{s['parameters']['tolerance_mm']:g} mm tolerance ({', '.join(rod['beyond'])})")
+    worst = _beyond(standard)
+    if worst["count"]:
+        notes.append(f"{worst['count']} of {worst['members']} member(s) have a point beyond the "
+                     f"{s['parameters']['tolerance_mm']:g} mm tolerance; the largest deviation is "
+                     f"{worst['worst_mm']:.1f} mm ({worst['worst_id']} to {worst['worst_rod']})")
+    pairs = [rod["name"] for rod in standard if rod.get("die") and rod["die"].get("maker_files")]
+    if pairs:
+        files = ", ".join(f for rod in standard if rod.get("die") for f in rod["die"]["maker_files"])
+        notes.append(f"To the die maker: the die halves {files} (press frame); "
+                     "not standard_rods/<name>.step, which is the nominal rod (the shape after springback)")
     lonely = [m for c in clusters if not c["standard_rod"] for m in c["members"]]
     if lonely:
         notes.append(f"{len(lonely)} rod(s) in clusters below the minimum size get no standard rod: {', '.join(lonely)}")
+    dies = [rod for rod in standard if rod.get("die")]
     if not standard:
-        state, headline = "none", "No standard rods: no cluster reached the minimum cluster size"
+        sizes = [len(c["members"]) for c in clusters]
+        size = s["parameters"].get("min_cluster_size")
+        headline = (f"No standard rods: every cluster has fewer than min_cluster_size = {size} rods "
+                    f"(the largest has {max(sizes)})" if sizes and size and max(sizes) < size
+                    else "No standard rods: no cluster gave a standard rod")
+        state = "none"
     elif failed:
         state = "fail"
         headline = (f"CHECKS FAILED for {len(failed)} of {len(standard)} standard rods: "
                     + "; ".join(f"{f['name']} ({', '.join(f['checks']) or 'see table'})" for f in failed))
     elif not_run:
         state, headline = "none", f"CAD checks not run for {', '.join(not_run)}: not released"
+    elif dies:
+        state = "pass"
+        headline = (f"All {len(standard)} standard rods released with {len(pairs)} die pair(s) "
+                    f"({', '.join(pairs) or 'none'}): every CAD and die check passed")
     else:
         state, headline = "pass", f"All {len(standard)} standard rods released: every CAD check passed"
     return {"state": state, "headline": headline, "failed": failed, "not_run": not_run, "notes": notes}
