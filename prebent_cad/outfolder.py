@@ -352,12 +352,18 @@ class OutputFolder:
                 undo.append(lambda a=target, b=tmp / rel: _move(a, b))
             for rel in stale:
                 self._set_aside(out / rel, aside / rel, undo)
-        except BaseException:
+        except BaseException as exc:
+            lost = 0
             for step in reversed(undo):
                 try:
                     step()
                 except OSError:
-                    pass
+                    lost += 1
+            if lost:  # keep what could not be put back: no marker, so no later run removes it
+                (tmp / TMP_MARK).unlink(missing_ok=True)
+                self.tmp = None
+                raise StudyError(out, None, f"the move into the output folder failed ({exc!r}) and {lost} step(s) "
+                                            f"could not be undone; the files it replaced are in {aside}") from None
             raise
         emptied = {p for rel in stale for p in (out / rel).parents if _inside(p, out) and p != out}
         for d in sorted(emptied, key=lambda p: len(p.parts), reverse=True):

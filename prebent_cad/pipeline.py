@@ -142,8 +142,9 @@ def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path
     limit = study.landmark_tolerance_mm
     for name, distance in (("sacral_point", iv.sacral_distance_mm), ("t10_point", iv.t10_distance_mm)):
         if distance > limit:
-            raise StudyError(study.path, f"{entry.field_prefix}.{name}",
-                             f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)")
+            units = _wrong_units(study, entry.id, float(arc_length(iv.points)[-1]))  # they scale the distance too
+            raise units or StudyError(study.path, f"{entry.field_prefix}.{name}",
+                                      f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)")
     if iv.end_s_mm < iv.start_s_mm:
         raise StudyError(study.path, f"{entry.field_prefix}.t10_point",
                          "lies nearer the sacral end of the rod than sacral_point")
@@ -367,16 +368,23 @@ def check_interval_lengths(study: Study, rods: list[RodData]) -> None:
     ``study.units`` with the lengths the other units would give (a mm study labelled "cm")."""
     low, high = INTERVAL_LENGTH_RANGE_MM
     bad = [r for r in rods if not low <= r.interval_length_mm <= high]
-    if not bad:
-        return
-    r = bad[0]
-    raw = r.interval_length_mm / study.scale_to_mm  # in the files' own units
+    if bad:
+        count = f" ({len(bad)} of {len(rods)} rods are outside it)" if len(bad) > 1 else ""
+        raise _wrong_units(study, bad[0].entry.id, bad[0].interval_length_mm, count)
+
+
+def _wrong_units(study: Study, rod_id: str, length_mm: float, count: str = "") -> StudyError | None:
+    """The ``study.units`` error for a rod whose I_e is ``length_mm`` long, or None when that
+    length is a spinal rod's (:data:`INTERVAL_LENGTH_RANGE_MM`)."""
+    low, high = INTERVAL_LENGTH_RANGE_MM
+    if low <= length_mm <= high:
+        return None
+    raw = length_mm / study.scale_to_mm  # in the files' own units
     others = ", ".join(f"as {u} {raw * f:.4g} mm" for u, f in UNITS_TO_MM.items() if u != study.units)
-    count = f" ({len(bad)} of {len(rods)} rods are outside it)" if len(bad) > 1 else ""
-    raise StudyError(study.path, "study.units",
-                     f"rod {r.entry.id}'s evaluation interval I_e is {r.interval_length_mm:.4g} mm long with units = "
-                     f"{study.units!r}, not {low:g} to {high:g} mm{count}: the files in other units than the study "
-                     f"declares? ({others})")
+    return StudyError(study.path, "study.units",
+                      f"rod {rod_id}'s evaluation interval I_e is {length_mm:.4g} mm long with units = "
+                      f"{study.units!r}, not {low:g} to {high:g} mm{count}: the files in other units than the study "
+                      f"declares? ({others})")
 
 
 def planned_paths(study: Study) -> tuple[list[str], list[str]]:

@@ -1,0 +1,598 @@
+"""The output folder under races, obstacles, full disks and long names (issue 23: 1, 2, 4, 8, 9,
+11), and results that do not mislead (issue 19, item 3): one test per case, each from variants
+of our own besides the case the probe found."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from prebent_cad import run_study
+from prebent_cad.cli import main
+from prebent_cad.outfolder import LOCK_SUFFIX, NAME_MAX, TMP_INFIX, TMP_MARK, OutputFolder
+
+from conftest import small_study
+
+TWO_PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
+
+
+def _one_line(text: str) -> str:
+    lines = [line for line in text.splitlines() if line.strip()]
+    assert len(lines) == 1, text
+    assert "Traceback" not in text
+    return lines[0]
+
+
+def _state(folder: Path) -> dict[str, tuple]:
+    """Every entry under ``folder``: kind, content, inode and modification time (a file rewritten
+    with the same bytes still counts as touched)."""
+    state = {}
+    for p in sorted(folder.rglob("*")):
+        st = p.lstat()
+        kind = "link" if p.is_symlink() else "dir" if p.is_dir() else "file"
+        data = p.read_bytes() if kind == "file" else os.readlink(p) if kind == "link" else None
+        state[p.relative_to(folder).as_posix()] = (kind, data, st.st_ino, st.st_mtime_ns)
+    return state
+
+
+def _siblings(path: Path) -> list[str]:
+    return sorted(p.name for p in path.parent.iterdir())
+
+
+@pytest.fixture()
+def study(tmp_path):
+    return small_study(tmp_path / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
+
+
+@pytest.fixture(scope="module")
+def run_out(tmp_path_factory):
+    """A finished run (no CAD) with its report: 2 families, 2 patients, S1 and S2."""
+    root = tmp_path_factory.mktemp("run-out")
+    study = small_study(root / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
+    run_study(study, root / "out", cad=False)
+    return root / "out"
+
+
+@pytest.fixture()
+def out(run_out, tmp_path):
+    """A private copy of ``run_out``."""
+    copy = tmp_path / "out"
+    shutil.copytree(run_out, copy, symlinks=True)
+    return copy
+
+
+# ---------------------------------------------------------------------------------------
+# 1 and 11: `prebent report` holds the lock and writes through a temporary folder
+
+
+def test_report_is_refused_while_a_run_writes_the_out(out, capsys):
+    before = _state(out)
+    holder = OutputFolder(out, force=True)  # `prebent run --force` into OUT, still working
+    try:
+        assert main(["report", str(out)]) == 2
+        assert "another prebent run is writing this output folder" in _one_line(capsys.readouterr().err)
+    finally:
+        holder.close()
+    assert _state(out) == before
+
+
+def test_run_force_is_refused_while_a_report_rebuilds(out, study, monkeypatch, capsys):
+    """The other order: `prebent run --force` started while `prebent report` is drawing."""
+    from prebent_cad.report import figures
+
+    before = _state(out)
+    real = figures.rods_vs_tolerance
+    codes = []
+
+    def drawing_while_a_run_starts(*args, **kwargs):
+        codes.append(main(["run", str(study), "-o", str(out), "--force", "--quiet"]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(figures, "rods_vs_tolerance", drawing_while_a_run_starts)
+    assert main(["report", str(out)]) == 0
+    assert codes == [2]
+    assert "another prebent run is writing this output folder" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(summary["file_sha256"]) == sorted(p.relative_to(out).as_posix() for p in out.rglob("*")
+                                                    if p.is_file() and p.name != "summary.json")
+    assert {k: v[1] for k, v in _state(out).items()} == {k: v[1] for k, v in before.items()}  # same bytes
+    assert _siblings(out) == ["out", "study"]  # no temporary folder, no lock left
+
+
+@pytest.mark.parametrize("failure", ["render", "last figure", "full disk"])
+def test_report_that_fails_leaves_out_untouched(out, monkeypatch, capsys, failure):
+    """A rebuild that fails after it drew figures (the summary edited so that they differ)
+    leaves every file of OUT as it was: same bytes, same inode, same modification time."""
+    from prebent_cad.report import figures, html
+
+    summary = json.loads((out / "summary.json").read_text())
+    summary["parameters"]["tolerance_mm"] = 4.5  # moves the tolerance line in the figures
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    before = _state(out)
+
+    def fail(*args, **kwargs):
+        if failure == "full disk":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        raise RuntimeError("injected")
+
+    if failure == "render":
+        monkeypatch.setattr(html, "render", fail)
+    else:
+        monkeypatch.setattr(figures, "curvature", fail)  # the last figure of each standard rod
+    if failure == "full disk":
+        assert main(["report", str(out)]) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert str(out) in line and "No space left on device" in line and "nothing was written" in line
+    else:
+        from prebent_cad.report import rebuild_report
+
+        with pytest.raises(RuntimeError, match="injected"):
+            rebuild_report(out)
+    assert _state(out) == before
+    assert _siblings(out) == ["out", "study"] if (out.parent / "study").exists() else ["out"]
+
+
+def test_report_rebuild_moves_its_files_in_and_keeps_file_sha256_true(out):
+    from prebent_cad.report import rebuild_report
+
+    (out / "figures" / "S2_views.png").unlink()  # a figure lost
+    (out / "notes.txt").write_text("mine")
+    assert rebuild_report(out) == out / "report.html"
+    summary = json.loads((out / "summary.json").read_text())
+    from prebent_cad.outfolder import file_sha256_map
+
+    now = file_sha256_map(out)
+    assert (out / "figures" / "S2_views.png").is_file()
+    assert {k: now[k] for k in summary["file_sha256"]} == summary["file_sha256"]
+    assert (out / "notes.txt").read_text() == "mine"
+    assert _siblings(out) == ["out"]
+
+
+# ---------------------------------------------------------------------------------------
+# 2: the --force merge: obstacles found first, all or nothing
+
+
+@pytest.mark.parametrize("obstacle", [
+    "standard_rods/aligned/S2",  # a file where a folder goes (the probe's case)
+    "standard_rods/S2.json/",  # a folder where a file goes
+    "centrelines/P02-R.csv/",
+    "figures/S1_views.png/",
+    "dies",  # a file where a folder of [die] goes
+    "standard_rods/aligned/S3",  # a third standard rod cannot be ruled out up front
+])
+def test_force_obstacle_known_up_front_is_found_before_the_heavy_work(out, study, monkeypatch, capsys, obstacle):
+    from prebent_cad import pipeline
+
+    path = out / obstacle.rstrip("/")
+    if path.exists():
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.mkdir() if obstacle.endswith("/") else path.write_text("mine")
+    before = _state(out)
+    monkeypatch.setattr(pipeline, "load_rods", lambda *a, **k: pytest.fail("the heavy work started"))
+    assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(path) in line and "in the way" in line and "nothing was written" in line
+    assert _state(out) == before
+    assert _siblings(out) == ["out", "study"]
+
+
+def test_force_obstacle_found_at_the_move_changes_nothing(out, study, capsys):
+    """An obstacle no name known up front shows (a folder where an aligned member's CSV goes) is
+    found before anything is replaced."""
+    path = out / "standard_rods" / "aligned" / "S1" / "P01-L.csv"
+    path.unlink()
+    path.mkdir()
+    (path / "mine.txt").write_text("mine")
+    (out / "centrelines" / "P01-L.csv").write_text("x,y,z\n")  # an edited file the run would replace
+    before = _state(out)
+    assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(path) in line and "in the way" in line and "OUT is as it was" in line
+    assert _state(out) == before
+    assert _siblings(out) == ["out", "study"]
+
+
+@pytest.mark.parametrize("interrupt", [OSError(errno.EIO, "Input/output error"), KeyboardInterrupt()],
+                         ids=["error", "ctrl-c"])
+@pytest.mark.parametrize("at", [1, 5, -1])
+def test_force_merge_that_fails_half_way_moves_everything_back(run_out, tmp_path, monkeypatch, interrupt, at):
+    """A move into OUT that fails after some files were replaced (the first, the fifth, the
+    last: summary.json) leaves OUT as it was: every old file back, no new one, no new folder."""
+    out = tmp_path / "out"
+    shutil.copytree(run_out, out)
+    study = small_study(tmp_path / "study", patients=TWO_PATIENTS, seed=11,
+                        extra="[select]\nleave_one_out = false").parent  # other rods: other bytes
+    (out / "notes.txt").write_text("mine")
+    shutil.rmtree(out / "figures")  # folders the merge has to make again
+    before = _state(out)
+    real = os.replace
+    calls, failed = [], []
+
+    def flaky(src, dst, *args, **kwargs):
+        into_out = Path(dst).parent != out.parent and out in Path(os.path.abspath(dst)).parents
+        if into_out:
+            calls.append(dst)
+            if (at > 0 and len(calls) == at or at < 0 and Path(dst).name == "summary.json") and not failed:
+                failed.append(dst)
+                raise interrupt
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", flaky)
+    with pytest.raises(type(interrupt) if isinstance(interrupt, KeyboardInterrupt) else Exception):
+        run_study(study, out, cad=False, force=True)
+    monkeypatch.setattr(os, "replace", real)
+    assert failed
+    after = _state(out)
+    assert {k: v[:2] for k, v in after.items()} == {k: v[:2] for k, v in before.items()}
+    assert _siblings(out) == ["out", "study"]
+
+
+# ---------------------------------------------------------------------------------------
+# 4 (and issue 19, "Full disk"): out of space is about OUT: one line, exit 2, nothing written
+
+
+def _full(*args, **kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+@pytest.mark.parametrize("where", ["CAD", "report", "summary", "quota"])
+def test_full_disk_in_a_late_stage_is_one_line_naming_out_and_nothing_written(study, tmp_path, monkeypatch, capsys, where):
+    from prebent_cad import pipeline
+    from prebent_cad.cad import export
+
+    out = tmp_path / "out"
+    if where == "CAD":
+        monkeypatch.setattr(export, "write_stl", _full)  # after the first STEP is written
+    elif where == "report":
+        from prebent_cad.report import figures
+
+        monkeypatch.setattr(figures, "heatmap", _full)
+    elif where == "summary":
+        real = pipeline._write_json
+        monkeypatch.setattr(pipeline, "_write_json", lambda p, d: _full() if p.name == "summary.json" else real(p, d))
+    else:
+        def quota(*args, **kwargs):
+            raise OSError(errno.EDQUOT, "Disk quota exceeded")
+
+        monkeypatch.setattr(export, "write_glb", quota)
+    assert main(["run", str(study), "-o", str(out), "--quiet", "-j", "1"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"error: {out}: cannot write the output folder"), line
+    assert ("Disk quota exceeded" if where == "quota" else "No space left on device") in line
+    assert "nothing was written" in line
+    assert _siblings(out) == ["study"]
+
+
+def test_full_disk_with_force_leaves_the_previous_out_untouched(out, study, monkeypatch, capsys):
+    from prebent_cad.report import figures
+
+    before = _state(out)
+    monkeypatch.setattr(figures, "dendrogram", _full)
+    assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
+    assert "No space left on device" in _one_line(capsys.readouterr().err)
+    assert _state(out) == before
+    assert _siblings(out) == ["out", "study"]
+
+
+def test_a_stage_failing_otherwise_on_a_full_disk_counts_as_full(study, tmp_path, monkeypatch, capsys):
+    """A library that turns a failed write into its own exception: the disk is full, so it is."""
+    import shutil as sh
+
+    from prebent_cad.report import figures
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("savefig failed")
+
+    monkeypatch.setattr(figures, "heatmap", broken)
+    real = sh.disk_usage
+    monkeypatch.setattr(sh, "disk_usage", lambda p: real(p)._replace(free=4096))
+    assert main(["run", str(study), "-o", str(tmp_path / "out"), "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "cannot write the output folder" in line and "nothing was written" in line
+    assert _siblings(tmp_path / "out") == ["study"]
+
+
+@pytest.fixture()
+def small_tmpfs(tmp_path):
+    """A 600 kB tmpfs (root only; skipped where it cannot be mounted)."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a tmpfs needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode(errors='replace').strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)
+
+
+def test_full_tmpfs_is_one_line_exit_2_and_an_empty_mount(study, small_tmpfs, capsys):
+    """The real thing: OUT on a 600 kB file system, filled by the CAD stage's first STL."""
+    out = small_tmpfs / "out"
+    assert main(["run", str(study), "-o", str(out), "--quiet", "-j", "1"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(out) in line and "No space left on device" in line and "nothing was written" in line
+    assert list(small_tmpfs.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------
+# 8 (second half): long OUT names
+
+
+@pytest.mark.parametrize("name", ["o" * 245, "o" * NAME_MAX, "é" * 120 + "o" * 14, "x" * 232])
+def test_long_out_names_get_lock_and_temporary_names_that_fit(study, tmp_path, name):
+    out = tmp_path / name
+    holder = OutputFolder(out, force=False)
+    try:
+        names = [p.name for p in tmp_path.iterdir() if p.name != "study"]
+        assert all(len(os.fsencode(n)) <= NAME_MAX for n in names), names
+        assert any(n.endswith(LOCK_SUFFIX) for n in names) and any(TMP_INFIX in n for n in names)
+        with pytest.raises(Exception, match="another prebent run is writing"):
+            OutputFolder(out, force=False)  # the same lock for the same OUT
+    finally:
+        holder.close()
+    run_study(study, out, cad=False, report=False)
+    assert (out / "summary.json").is_file()
+    assert sorted(os.listdir(tmp_path)) == sorted([name, "study"])
+
+
+def test_two_long_out_names_with_one_beginning_do_not_share_a_lock(tmp_path):
+    a, b = tmp_path / ("o" * 250 + "a"), tmp_path / ("o" * 250 + "b")
+    first = OutputFolder(a, force=False)
+    try:
+        OutputFolder(b, force=False).close()  # not refused: another OUT
+    finally:
+        first.close()
+
+
+def test_out_name_beyond_255_bytes_is_one_line_naming_out(study, tmp_path, capsys):
+    out = tmp_path / ("é" * 128)  # 256 bytes
+    assert main(["run", str(study), "-o", str(out), "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(out) in line and "256 bytes" in line
+    assert _siblings(out) == ["study"]
+
+
+# ---------------------------------------------------------------------------------------
+# 9: stale temporary folders: the marker decides, not the name prefix
+
+
+def test_stale_cleanup_spares_the_live_temporary_folder_of_an_out_with_a_longer_name(tmp_path):
+    live = OutputFolder(tmp_path / "colA.prebent-tmp-foo", force=False)  # a run into that OUT, working
+    try:
+        (live.tmp / "dissimilarity.csv").write_text("in progress")
+        OutputFolder(tmp_path / "colA", force=False).close()  # a run into colA starts and ends
+        OutputFolder(tmp_path / "colA.prebent-tmp", force=False).close()
+        assert (live.tmp / "dissimilarity.csv").read_text() == "in progress"
+        assert (live.tmp / TMP_MARK).is_file()
+    finally:
+        live.close()
+
+
+def test_stale_cleanup_removes_only_this_outs_killed_temporary_folders(tmp_path):
+    killed = OutputFolder(tmp_path / "colA", force=False)
+    kept_tmp = killed.tmp
+    killed.tmp = None  # as if SIGKILLed: its temporary folder stays
+    killed.close()
+    legacy = tmp_path / ".colA.prebent-tmp-ab12cd_9"  # an older version's folder, same OUT
+    legacy.mkdir()
+    (legacy / TMP_MARK).write_text("prebent-cad temporary output folder\n")
+    other = tmp_path / ".colA.prebent-tmp-zz"  # colA's prefix, another OUT's marker
+    other.mkdir()
+    (other / TMP_MARK).write_text('prebent-cad temporary output folder\nout: "colB"\n')
+    OutputFolder(tmp_path / "colA", force=False).close()
+    assert not kept_tmp.exists() and not legacy.exists()
+    assert other.is_dir()
+
+
+# ---------------------------------------------------------------------------------------
+# Issue 19, item 3: results that do not mislead
+
+
+@pytest.mark.parametrize("labelled,factor", [("cm", 1.0), ("m", 1.0), ("in", 1.0), ("mm", 0.1), ("mm", 10.0)],
+                         ids=["mm-as-cm", "mm-as-m", "mm-as-in", "cm-as-mm", "0.1mm-as-mm"])
+def test_wrong_units_is_one_line_naming_study_units_and_nothing_written(tmp_path, capsys, labelled, factor):
+    study = small_study(tmp_path / "study", patients=TWO_PATIENTS).parent
+    toml = study / "study.toml"
+    text = toml.read_text()
+    assert 'units = "mm"' in text
+    toml.write_text(text.replace('units = "mm"', f'units = "{labelled}"'))
+    if factor != 1.0:  # the files in other units than mm: rescale the points and the landmarks
+        import numpy as np
+
+        for csv in sorted((study / "rods").glob("*.csv")):
+            lines = csv.read_text().splitlines()
+            rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]]) * factor
+            csv.write_text(lines[0] + "\n" + "".join(f"{a:.6f},{b:.6f},{c:.6f}\n" for a, b, c in rows))
+        import re
+
+        toml.write_text(re.sub(r"(point = \[)([^\]]*)(\])",
+                               lambda m: m[1] + ", ".join(f"{float(v) * factor:.6f}" for v in m[2].split(",")) + m[3],
+                               toml.read_text()))
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out), "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "study.units" in line and "evaluation interval" in line and "not 100 to 700 mm" in line, line
+    plain_mm = [u for u in ("mm", "cm", "m", "in") if u != labelled]
+    assert all(f"as {u} " in line for u in plain_mm), line
+    assert _siblings(out) == ["study"]
+
+
+def test_interval_lengths_between_100_and_700_mm_pass_in_every_unit(tmp_path):
+    """The same rods written in cm and labelled "cm" run as in mm."""
+    from prebent_cad.pipeline import check_interval_lengths, load_rods
+    from prebent_cad.study import load_study
+
+    study = small_study(tmp_path / "study", patients=TWO_PATIENTS).parent
+    check_interval_lengths(load_study(study), load_rods(load_study(study)))
+
+
+def _run_cli(monkeypatch, capsys, args, **fixed):
+    """`prebent run ARGS` with the pipeline's run_study given ``fixed`` (cad=False: fast)."""
+    from prebent_cad import pipeline
+
+    real = pipeline.run_study
+    monkeypatch.setattr(pipeline, "run_study", lambda *a, **k: real(*a, **{**k, **fixed}))
+    code = main(["run", *args])
+    return code, capsys.readouterr()
+
+
+@pytest.mark.parametrize("patients,min_size", [
+    ((("P01", 0, 0), ("P02", 1, 1), ("P03", 2, 2)), 3),  # 6 rods, 3 families, pairs only
+    ((("P01", 0, 1),), 2),  # 2 rods of two families: the probe's 3-rod case, smaller
+    (TWO_PATIENTS, 5),
+])
+def test_no_standard_rod_says_so_and_why(tmp_path, monkeypatch, capsys, patients, min_size):
+    study = small_study(tmp_path / "study", patients=patients,
+                        extra=f"[select]\nleave_one_out = false").parent
+    toml = study / "study.toml"
+    text = toml.read_text()
+    assert "min_cluster_size = 2" in text
+    toml.write_text(text.replace("min_cluster_size = 2", f"min_cluster_size = {min_size}"))
+    out = tmp_path / "out"
+    code, cap = _run_cli(monkeypatch, capsys, [str(study), "-o", str(out)], cad=False)
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["standard_rods"] == {}
+    line = next(line for line in cap.out.splitlines() if "standard rods;" in line)
+    assert "all checks passed" not in line
+    largest = max(len(c["members"]) for c in summary["clusters"])
+    assert f"NO STANDARD ROD released: every cluster has fewer than min_cluster_size = {min_size} rods " \
+           f"(the largest has {largest})" in line, line
+    page = (out / "report.html").read_text()
+    assert f"No standard rods: every cluster has fewer than min_cluster_size = {min_size} rods" in page
+
+
+@pytest.fixture(scope="module")
+def cover_at_10(tmp_path_factory):
+    """The probe's case: --method cover --tolerance 10 on 12 rods of 3 families: no rod is
+    uncovered, but members of the wide cover have points well beyond 10 mm."""
+    root = tmp_path_factory.mktemp("cover10")
+    study = small_study(root / "study", extra="[select]\nleave_one_out = false").parent
+    out = root / "out"
+    mp = pytest.MonkeyPatch()
+    try:
+        from prebent_cad import pipeline
+
+        real = pipeline.run_study
+        mp.setattr(pipeline, "run_study", lambda *a, **k: real(*a, **{**k, "cad": False}))
+        import io
+
+        from rich.console import Console
+
+        from prebent_cad import cli
+
+        buffer = io.StringIO()
+        mp.setattr(cli, "out", Console(file=buffer, soft_wrap=True))
+        code = main(["run", str(study), "-o", str(out), "--method", "cover", "--tolerance", "10", "--quiet"])
+        quiet = buffer.getvalue()
+        buffer.truncate(0)
+        code_loud = main(["run", str(study), "-o", str(out), "--method", "cover", "--tolerance", "10", "--force"])
+    finally:
+        mp.undo()
+    return out, (code, code_loud), buffer.getvalue(), quiet
+
+
+def test_selection_line_counts_members_beyond_the_tolerance_and_the_worst(cover_at_10):
+    out, codes, stdout, _ = cover_at_10
+    assert codes == (0, 0)
+    summary = json.loads((out / "summary.json").read_text())
+    fits = {(name, rid): m for name, rod in summary["standard_rods"].items() for rid, m in rod["members_fit"].items()}
+    beyond = [k for k, m in fits.items() if m["beyond_tolerance"]]
+    (worst_name, worst_id), worst = max(fits.items(), key=lambda kv: kv[1]["max_mm"])
+    assert summary["selection"]["uncovered"] == [] and beyond  # the misleading case
+    line = next(line for line in stdout.splitlines() if line.startswith("selection:"))
+    assert "0 rod(s) uncovered" in line
+    assert (f"{len(beyond)} of {len(fits)} member(s) with a point beyond 10 mm (largest deviation "
+            f"{worst['max_mm']:.1f} mm: {worst_id} to {worst_name})") in line, line
+
+
+def test_report_counts_members_beyond_the_tolerance_and_the_worst(cover_at_10):
+    import re
+
+    out = cover_at_10[0]
+    summary = json.loads((out / "summary.json").read_text())
+    fits = [m for rod in summary["standard_rods"].values() for m in rod["members_fit"].values()]
+    n = sum(m["beyond_tolerance"] for m in fits)
+    worst = max(m["max_mm"] for m in fits)
+    text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", "", (out / "report.html").read_text()))
+    assert f"{n} of {len(fits)} member(s) have a point beyond the 10 mm tolerance; the largest deviation is {worst:.1f} mm" in text
+    assert re.search(rf"{n} of {len(fits)} member\(s\) of the standard rods have a point beyond 10(\.0)? mm; "
+                     rf"the largest deviation is {worst:.1f} mm", text)
+
+
+def _summary_with_dies(passed: bool = True, pair: bool = True) -> dict:
+    files = ["summary.json"] + ([f"dies/S1-{h}.step" for h in ("upper", "lower")] if pair else [])
+    return {"parameters": {"tolerance_mm": 6.0, "min_cluster_size": 2},
+            "clusters": [{"cluster": 1, "members": ["a", "b"], "standard_rod": "S1"}],
+            "standard_rods": {"S1": {"checks_passed": True, "failed_checks": [],
+                                     "members_fit": {"a": {"max_mm": 2.0, "beyond_tolerance": False}}}},
+            "die": {"material": {"name": "Ti-6Al-4V"},
+                    "standard_rods": {"S1": {"checks_passed": passed,
+                                             "failed": [] if passed else (["undercut"] if pair else ["die_pair"])}}},
+            "files": files}
+
+
+@pytest.mark.parametrize("passed,pair,expected", [
+    (True, True, "1 die pair(s) (Ti-6Al-4V): S1; all checks passed (rods and die pairs)"),
+    (False, True, "1 die pair(s) (Ti-6Al-4V): S1; CHECKS FAILED: S1 die (undercut) (see summary.json)"),
+    (False, False, "0 die pair(s) (Ti-6Al-4V): none; CHECKS FAILED: S1 die (die_pair) (see summary.json)"),
+])
+def test_run_verdict_names_the_die_pairs_and_their_checks(passed, pair, expected):
+    from prebent_cad.cli import run_verdict
+
+    assert run_verdict(_summary_with_dies(passed, pair), passed) == expected
+
+
+@pytest.fixture(scope="module")
+def die_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("die-run")
+    study = small_study(root / "study", patients=(("P01", 0, 0), ("P02", 0, 0)),
+                        extra='[select]\nleave_one_out = false\n[die]\nmaterial = "Ti-6Al-4V"\n').parent
+    import io
+
+    from rich.console import Console
+
+    from prebent_cad import cli
+
+    mp = pytest.MonkeyPatch()
+    buffer = io.StringIO()
+    mp.setattr(cli, "out", Console(file=buffer, soft_wrap=True))
+    try:
+        code = main(["run", str(study), "-o", str(root / "out"), "-j", "1", "--quiet"])
+    finally:
+        mp.undo()
+    return root / "out", code, buffer.getvalue()
+
+
+@pytest.mark.slow
+def test_die_run_line_and_report_name_the_die_pairs_the_files_and_the_die_offset(die_run):
+    import re
+
+    from prebent_cad.bspline import StandardCurve
+    from scipy.spatial import cKDTree
+
+    out, code, stdout = die_run
+    assert code == 0
+    line = next(line for line in stdout.splitlines() if "standard rods;" in line)
+    assert line.endswith("1 standard rods; 1 die pair(s) (Ti-6Al-4V): S1; all checks passed (rods and die pairs)"), line
+    text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", "", (out / "report.html").read_text()))
+    assert "All 1 standard rods released with 1 die pair(s) (S1): every CAD and die check passed" in text
+    assert "To the die maker: the die halves dies/S1-upper.step, dies/S1-lower.step" in text
+    assert "For the die maker: the die halves dies/S1-upper.step and dies/S1-lower.step" in text
+    assert "not standard_rods/S1.step: that is the nominal rod" in text
+    # the die offset, measured independently: densely sampled curves, nearest points both ways
+    std = StandardCurve.load(out / "standard_rods" / "S1.json").sample(20000)
+    die = StandardCurve.load(out / "standard_rods" / "S1-die.json").sample(20000)
+    gap = float(cKDTree(std).query(die)[0].max())
+    found = float(re.search(r"The die curve is up to ([0-9.]+) mm from the standard curve", text)[1])
+    assert found == pytest.approx(gap, abs=0.05) and gap > 1.0
