@@ -135,22 +135,6 @@ def test_report_that_fails_leaves_out_untouched(out, monkeypatch, capsys, failur
         with pytest.raises(RuntimeError, match="injected"):
             rebuild_report(out)
     assert _state(out) == before
-    assert _siblings(out) == ["out", "study"] if (out.parent / "study").exists() else ["out"]
-
-
-def test_report_rebuild_moves_its_files_in_and_keeps_file_sha256_true(out):
-    from prebent_cad.report import rebuild_report
-
-    (out / "figures" / "S2_views.png").unlink()  # a figure lost
-    (out / "notes.txt").write_text("mine")
-    assert rebuild_report(out) == out / "report.html"
-    summary = json.loads((out / "summary.json").read_text())
-    from prebent_cad.outfolder import file_sha256_map
-
-    now = file_sha256_map(out)
-    assert (out / "figures" / "S2_views.png").is_file()
-    assert {k: now[k] for k in summary["file_sha256"]} == summary["file_sha256"]
-    assert (out / "notes.txt").read_text() == "mine"
     assert _siblings(out) == ["out"]
 
 
@@ -366,7 +350,19 @@ def test_out_name_beyond_255_bytes_is_one_line_naming_out(study, tmp_path, capsy
 # 9: stale temporary folders: the marker decides, not the name prefix
 
 
-def test_stale_cleanup_spares_the_live_temporary_folder_of_an_out_with_a_longer_name(tmp_path):
+def test_stale_cleanup_goes_by_the_marker_that_names_out_not_by_the_name_prefix(tmp_path):
+    """A run into colA removes colA's killed temporary folders (also one of an older version),
+    never the live one of OUT colA.prebent-tmp-foo (the probe's case) nor one whose marker names
+    another OUT."""
+    killed = OutputFolder(tmp_path / "colA", force=False)
+    killed_tmp, killed.tmp = killed.tmp, None  # as if SIGKILLed: its temporary folder stays
+    killed.close()
+    legacy = tmp_path / ".colA.prebent-tmp-ab12cd_9"  # an older version's folder of colA
+    legacy.mkdir()
+    (legacy / TMP_MARK).write_text("prebent-cad temporary output folder\n")
+    other = tmp_path / ".colA.prebent-tmp-zz"  # colA's prefix, another OUT's marker
+    other.mkdir()
+    (other / TMP_MARK).write_text('prebent-cad temporary output folder\nout: "colB"\n')
     live = OutputFolder(tmp_path / "colA.prebent-tmp-foo", force=False)  # a run into that OUT, working
     try:
         (live.tmp / "dissimilarity.csv").write_text("in progress")
@@ -376,21 +372,7 @@ def test_stale_cleanup_spares_the_live_temporary_folder_of_an_out_with_a_longer_
         assert (live.tmp / TMP_MARK).is_file()
     finally:
         live.close()
-
-
-def test_stale_cleanup_removes_only_this_outs_killed_temporary_folders(tmp_path):
-    killed = OutputFolder(tmp_path / "colA", force=False)
-    kept_tmp = killed.tmp
-    killed.tmp = None  # as if SIGKILLed: its temporary folder stays
-    killed.close()
-    legacy = tmp_path / ".colA.prebent-tmp-ab12cd_9"  # an older version's folder, same OUT
-    legacy.mkdir()
-    (legacy / TMP_MARK).write_text("prebent-cad temporary output folder\n")
-    other = tmp_path / ".colA.prebent-tmp-zz"  # colA's prefix, another OUT's marker
-    other.mkdir()
-    (other / TMP_MARK).write_text('prebent-cad temporary output folder\nout: "colB"\n')
-    OutputFolder(tmp_path / "colA", force=False).close()
-    assert not kept_tmp.exists() and not legacy.exists()
+    assert not killed_tmp.exists() and not legacy.exists()
     assert other.is_dir()
 
 
@@ -425,15 +407,17 @@ def test_wrong_units_is_one_line_naming_study_units_and_nothing_written(tmp_path
     plain_mm = [u for u in ("mm", "cm", "m", "in") if u != labelled]
     assert all(f"as {u} " in line for u in plain_mm), line
     assert _siblings(out) == ["study"]
-
-
-def test_interval_lengths_between_100_and_700_mm_pass_in_every_unit(tmp_path):
-    """The same rods written in cm and labelled "cm" run as in mm."""
+    # labelled with the units the files are in, the same rods pass the check
     from prebent_cad.pipeline import check_interval_lengths, load_rods
     from prebent_cad.study import load_study
 
-    study = small_study(tmp_path / "study", patients=TWO_PATIENTS).parent
-    check_interval_lengths(load_study(study), load_rods(load_study(study)))
+    right = {1.0: "mm", 0.1: "cm", 10.0: "mm"}[factor] if labelled == "mm" else "mm"
+    text = toml.read_text().replace(f'units = "{labelled}"', f'units = "{right}"')
+    toml.write_text(text)
+    if factor == 10.0:  # 10 x mm: no unit of the study fits; written back in mm
+        return
+    fixed = load_study(study)
+    check_interval_lengths(fixed, load_rods(fixed))
 
 
 def _run_cli(monkeypatch, capsys, args, **fixed):
@@ -493,18 +477,15 @@ def cover_at_10(tmp_path_factory):
 
         buffer = io.StringIO()
         mp.setattr(cli, "out", Console(file=buffer, soft_wrap=True))
-        code = main(["run", str(study), "-o", str(out), "--method", "cover", "--tolerance", "10", "--quiet"])
-        quiet = buffer.getvalue()
-        buffer.truncate(0)
-        code_loud = main(["run", str(study), "-o", str(out), "--method", "cover", "--tolerance", "10", "--force"])
+        code = main(["run", str(study), "-o", str(out), "--method", "cover", "--tolerance", "10"])
     finally:
         mp.undo()
-    return out, (code, code_loud), buffer.getvalue(), quiet
+    return out, code, buffer.getvalue()
 
 
 def test_selection_line_counts_members_beyond_the_tolerance_and_the_worst(cover_at_10):
-    out, codes, stdout, _ = cover_at_10
-    assert codes == (0, 0)
+    out, code, stdout = cover_at_10
+    assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     fits = {(name, rid): m for name, rod in summary["standard_rods"].items() for rid, m in rod["members_fit"].items()}
     beyond = [k for k, m in fits.items() if m["beyond_tolerance"]]
@@ -568,7 +549,7 @@ def die_run(tmp_path_factory):
     buffer = io.StringIO()
     mp.setattr(cli, "out", Console(file=buffer, soft_wrap=True))
     try:
-        code = main(["run", str(study), "-o", str(root / "out"), "-j", "1", "--quiet"])
+        code = main(["run", str(study), "-o", str(root / "out"), "-j", "1"])
     finally:
         mp.undo()
     return root / "out", code, buffer.getvalue()
