@@ -394,7 +394,7 @@ def planned_paths(study: Study) -> tuple[list[str], list[str]]:
     the move into place checks the files actually written again."""
     ids = [e.id for e in study.rods]
     names = [f"S{k}" for k in range(1, len(ids) + 1)]
-    folders = [*KNOWN_FOLDERS, "dies", *(f"standard_rods/aligned/{n}" for n in names)]
+    folders = [*KNOWN_FOLDERS, *(["dies"] if study.die is not None else []), *(f"standard_rods/aligned/{n}" for n in names)]
     files = ["summary.json", "report.html", "clusters.csv", "dissimilarity.csv", "dissimilarity.npy", "linkage.csv",
              "standard_rods.step"]
     files += [f"figures/{f}.png" for f in ("planarity", "dendrogram", "dissimilarity", "rods_vs_tolerance",
@@ -403,7 +403,8 @@ def planned_paths(study: Study) -> tuple[list[str], list[str]]:
     for n in names:
         files += [f"standard_rods/{n}{end}" for end in (".json", ".step", ".stl", ".glb", "-die.json")]
         files += [f"figures/{n}_{kind}.png" for kind in ("views", "curvature", "die_curvature")]
-        files += [f"dies/{n}-{part}.{ext}" for part in ("die", "upper", "lower") for ext in ("step", "stl", "glb")]
+        if study.die is not None:
+            files += [f"dies/{n}-{part}.{ext}" for part in ("die", "upper", "lower") for ext in ("step", "stl", "glb")]
     return folders, files
 
 
@@ -503,6 +504,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
     dies, outputs, report) that fails for another reason keeps the work: OUT gets what was
     complete, summary.json gets ``failed_stage`` = {"stage", "error"}, and
     :class:`~prebent_cad.errors.StageFailed` is raised (the command line's exit status 3).
+    A full disk (or quota, or a file system turned read-only) in any stage is about OUT, not
+    the input: StudyError naming OUT (exit 2), nothing written (:func:`~prebent_cad.outfolder.out_of_space`).
 
     ``scheduler``: a Dask scheduler's address for the dissimilarity matrix (default: the
     PREBENT_SCHEDULER environment variable; unset: local joblib workers). ``method``

@@ -147,7 +147,6 @@ def test_report_that_fails_leaves_out_untouched(out, monkeypatch, capsys, failur
     "standard_rods/S2.json/",  # a folder where a file goes
     "centrelines/P02-R.csv/",
     "figures/S1_views.png/",
-    "dies",  # a file where a folder of [die] goes
     "standard_rods/aligned/S3",  # a third standard rod cannot be ruled out up front
 ])
 def test_force_obstacle_known_up_front_is_found_before_the_heavy_work(out, study, monkeypatch, capsys, obstacle):
@@ -167,7 +166,7 @@ def test_force_obstacle_known_up_front_is_found_before_the_heavy_work(out, study
     assert _siblings(out) == ["out", "study"]
 
 
-def test_force_obstacle_found_at_the_move_changes_nothing(out, study, capsys):
+def test_force_obstacle_found_at_the_move_changes_nothing(out, study, monkeypatch, capsys):
     """An obstacle no name known up front shows (a folder where an aligned member's CSV goes) is
     found before anything is replaced."""
     path = out / "standard_rods" / "aligned" / "S1" / "P01-L.csv"
@@ -176,6 +175,7 @@ def test_force_obstacle_found_at_the_move_changes_nothing(out, study, capsys):
     (path / "mine.txt").write_text("mine")
     (out / "centrelines" / "P01-L.csv").write_text("x,y,z\n")  # an edited file the run would replace
     before = _state(out)
+    _without_cad(monkeypatch)
     assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert str(path) in line and "in the way" in line and "OUT is as it was" in line
@@ -185,16 +185,16 @@ def test_force_obstacle_found_at_the_move_changes_nothing(out, study, capsys):
 
 @pytest.mark.parametrize("interrupt", [OSError(errno.EIO, "Input/output error"), KeyboardInterrupt()],
                          ids=["error", "ctrl-c"])
-@pytest.mark.parametrize("at", [1, 5, -1])
+@pytest.mark.parametrize("at", [2, 5, -1])
 def test_force_merge_that_fails_half_way_moves_everything_back(run_out, tmp_path, monkeypatch, interrupt, at):
-    """A move into OUT that fails after some files were replaced (the first, the fifth, the
+    """A move into OUT that fails after some files were replaced (the second, the fifth, the
     last: summary.json) leaves OUT as it was: every old file back, no new one, no new folder."""
     out = tmp_path / "out"
     shutil.copytree(run_out, out)
     study = small_study(tmp_path / "study", patients=TWO_PATIENTS, seed=11,
                         extra="[select]\nleave_one_out = false").parent  # other rods: other bytes
     (out / "notes.txt").write_text("mine")
-    shutil.rmtree(out / "figures")  # folders the merge has to make again
+    shutil.rmtree(out / "standard_rods" / "aligned")  # folders the merge has to make again
     before = _state(out)
     real = os.replace
     calls, failed = [], []
@@ -210,7 +210,7 @@ def test_force_merge_that_fails_half_way_moves_everything_back(run_out, tmp_path
 
     monkeypatch.setattr(os, "replace", flaky)
     with pytest.raises(type(interrupt) if isinstance(interrupt, KeyboardInterrupt) else Exception):
-        run_study(study, out, cad=False, force=True)
+        run_study(study, out, cad=False, report=False, force=True)
     monkeypatch.setattr(os, "replace", real)
     assert failed
     after = _state(out)
@@ -220,6 +220,14 @@ def test_force_merge_that_fails_half_way_moves_everything_back(run_out, tmp_path
 
 # ---------------------------------------------------------------------------------------
 # 4 (and issue 19, "Full disk"): out of space is about OUT: one line, exit 2, nothing written
+
+
+def _without_cad(monkeypatch):
+    """`prebent run` without the CAD stage (fast) where the case does not need it."""
+    from prebent_cad import pipeline
+
+    real = pipeline.run_study
+    monkeypatch.setattr(pipeline, "run_study", lambda *a, **k: real(*a, **{**k, "cad": False}))
 
 
 def _full(*args, **kwargs):
@@ -237,8 +245,10 @@ def test_full_disk_in_a_late_stage_is_one_line_naming_out_and_nothing_written(st
     elif where == "report":
         from prebent_cad.report import figures
 
+        _without_cad(monkeypatch)
         monkeypatch.setattr(figures, "heatmap", _full)
     elif where == "summary":
+        _without_cad(monkeypatch)
         real = pipeline._write_json
         monkeypatch.setattr(pipeline, "_write_json", lambda p, d: _full() if p.name == "summary.json" else real(p, d))
     else:
@@ -258,6 +268,7 @@ def test_full_disk_with_force_leaves_the_previous_out_untouched(out, study, monk
     from prebent_cad.report import figures
 
     before = _state(out)
+    _without_cad(monkeypatch)
     monkeypatch.setattr(figures, "dendrogram", _full)
     assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
     assert "No space left on device" in _one_line(capsys.readouterr().err)
@@ -274,6 +285,7 @@ def test_a_stage_failing_otherwise_on_a_full_disk_counts_as_full(study, tmp_path
     def broken(*args, **kwargs):
         raise RuntimeError("savefig failed")
 
+    _without_cad(monkeypatch)
     monkeypatch.setattr(figures, "heatmap", broken)
     real = sh.disk_usage
     monkeypatch.setattr(sh, "disk_usage", lambda p: real(p)._replace(free=4096))
@@ -312,7 +324,7 @@ def test_full_tmpfs_is_one_line_exit_2_and_an_empty_mount(study, small_tmpfs, ca
 # 8 (second half): long OUT names
 
 
-@pytest.mark.parametrize("name", ["o" * 245, "o" * NAME_MAX, "é" * 120 + "o" * 14, "x" * 232])
+@pytest.mark.parametrize("name", ["o" * 245, "o" * NAME_MAX, "é" * 120 + "o" * 14, "x" * 234])
 def test_long_out_names_get_lock_and_temporary_names_that_fit(study, tmp_path, name):
     out = tmp_path / name
     holder = OutputFolder(out, force=False)
@@ -577,3 +589,29 @@ def test_die_run_line_and_report_name_the_die_pairs_the_files_and_the_die_offset
     gap = float(cKDTree(std).query(die)[0].max())
     found = float(re.search(r"The die curve is up to ([0-9.]+) mm from the standard curve", text)[1])
     assert found == pytest.approx(gap, abs=0.05) and gap > 1.0
+
+
+def test_force_obstacle_of_the_die_stage_counts_only_with_a_die_table(out, study, monkeypatch, capsys):
+    """A file named ``dies`` in OUT is in the way of a study with [die], found before the heavy
+    work; a study without [die] writes no dies/ and starts."""
+    from prebent_cad import pipeline
+
+    (out / "dies").write_text("mine")
+    before = _state(out)
+    toml = study / "study.toml"
+    plain = toml.read_text()
+    toml.write_text(plain + '\n[die]\nmaterial = "Ti-6Al-4V"\n')
+
+    class Started(Exception):
+        pass
+
+    def started(*args, **kwargs):
+        raise Started
+
+    monkeypatch.setattr(pipeline, "load_rods", started)
+    assert main(["run", str(study), "-o", str(out), "--force", "--quiet"]) == 2
+    assert str(out / "dies") in _one_line(capsys.readouterr().err)
+    assert _state(out) == before
+    toml.write_text(plain)
+    with pytest.raises(Started):
+        run_study(study, out, force=True)
