@@ -47,7 +47,7 @@ __all__ = ["OutputFolder", "resolve_out", "file_sha256_map", "umask", "apply_uma
 
 LOCK_SUFFIX = ".prebent-lock"
 TMP_INFIX = ".prebent-tmp-"
-TMP_MARK = ".prebent-tmp"  #: marker file inside a temporary folder (removed before the move)
+TMP_MARK = ".prebent-tmp"  #: marker file inside a temporary folder (removed before a new OUT's rename)
 _MARK_TEXT = "prebent-cad temporary output folder\n"
 #: Subfolders of OUT the pipeline writes; a symbolic link in their place is refused.
 KNOWN_FOLDERS = ("centrelines", "intervals", "figures", "standard_rods", "standard_rods/aligned")
@@ -98,37 +98,40 @@ def _obstacle_error(found: list[Path], when: str) -> StudyError:
                                       f"a file goes){more}; move it away and run again ({when})")
 
 
+def _no_space_cause(exc: BaseException) -> OSError | None:
+    """The OSError with one of :data:`NO_SPACE_ERRNOS` in ``exc`` or its causes, or None."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def out_of_space(exc: BaseException, folder: Path | None = None) -> bool:
     """Whether ``exc`` means the output's file system is full or read-only: an OSError with one of
     :data:`NO_SPACE_ERRNOS` (also as the cause of another exception), or any exception while
     ``folder``'s file system has less than :data:`NEARLY_FULL_BYTES` free."""
-    seen = exc
-    while seen is not None:
-        if isinstance(seen, OSError) and seen.errno in NO_SPACE_ERRNOS:
-            return True
-        seen = seen.__cause__ or seen.__context__
-    if folder is not None:
-        try:
-            return shutil.disk_usage(folder).free < NEARLY_FULL_BYTES
-        except OSError:
-            return False
-    return False
+    if _no_space_cause(exc) is not None:
+        return True
+    try:
+        return folder is not None and shutil.disk_usage(folder).free < NEARLY_FULL_BYTES
+    except OSError:
+        return False
 
 
 def no_space_error(out: Path, exc: BaseException, writing: str = "") -> StudyError:
     """The one line for a full (or read-only) output file system: it names OUT, not an input."""
-    seen, reason = exc, None
-    while seen is not None and reason is None:
-        if isinstance(seen, OSError) and seen.errno in NO_SPACE_ERRNOS:
-            reason = seen.strerror or os.strerror(seen.errno)
-        seen = seen.__cause__ or seen.__context__
+    cause = _no_space_cause(exc)
+    what = (cause.strerror or os.strerror(cause.errno)) if cause is not None else f"the disk is full ({exc!r})"
     try:
         free = f"; {shutil.disk_usage(out if out.exists() else out.parent).free / 2**20:.1f} MB free there now"
     except OSError:
         free = ""
-    what = reason or "No space left on device"
+    hint = "choose another -o" if cause is not None and cause.errno == errno.EROFS else "free some space or choose another -o"
     return StudyError(out, None, f"cannot write the output folder: {what}{f' (writing {writing})' if writing else ''}"
-                                 f"{free}; nothing was written to it (free some space or choose another -o)")
+                                 f"{free}; nothing was written to it ({hint})")
 
 
 def umask() -> int:
