@@ -3,7 +3,8 @@
 - ``write_report(out_dir, summary) -> Path``: called by run_study on the finished (temporary)
   output folder; draws every figure and writes the page. Works with zero standard rods.
 - ``rebuild_report(out_dir) -> Path``: ``prebent report OUT``; reads OUT/summary.json and the
-  files beside it, rewrites report.html and figures/ without recomputing anything.
+  files beside it, rewrites report.html and figures/ without recomputing anything, under OUT's
+  lock and through a temporary folder (as ``prebent run``).
 
 The page is self-contained and offline: styles, scripts and the 3D meshes are inlined, figures
 are PNG files under figures/ referenced relatively. Same OUT in, byte-identical files out.
