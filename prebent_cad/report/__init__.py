@@ -3,7 +3,8 @@
 - ``write_report(out_dir, summary) -> Path``: called by run_study on the finished (temporary)
   output folder; draws every figure and writes the page. Works with zero standard rods.
 - ``rebuild_report(out_dir) -> Path``: ``prebent report OUT``; reads OUT/summary.json and the
-  files beside it, rewrites report.html and figures/ without recomputing anything.
+  files beside it, rewrites report.html and figures/ without recomputing anything, under OUT's
+  lock and through a temporary folder (as ``prebent run``).
 
 The page is self-contained and offline: styles, scripts and the 3D meshes are inlined, figures
 are PNG files under figures/ referenced relatively. Same OUT in, byte-identical files out.
@@ -38,13 +39,16 @@ def write_report(out_dir: Path, summary: dict) -> Path:
     return _write(Path(out_dir), summary)[0]
 
 
-def _write(out_dir: Path, summary: dict) -> tuple[Path, list[str]]:
-    """The page and the figures written (paths relative to OUT)."""
+def _write(out_dir: Path, summary: dict, dest: Path | None = None) -> tuple[Path, list[str]]:
+    """The page and the figures written (paths relative to OUT). The inputs are read from
+    ``out_dir``; the page and figures go to ``dest`` (default ``out_dir``; ``prebent report``
+    gives its temporary folder)."""
+    dest = out_dir if dest is None else dest
     inputs = load_inputs(out_dir, summary)
-    fig_dir = out_dir / FIGURES
+    fig_dir = dest / FIGURES
     fig_dir.mkdir(parents=True, exist_ok=True)
     context = _context(out_dir, inputs, fig_dir)
-    page = out_dir / REPORT
+    page = dest / REPORT
     page.write_text(html.render(context), encoding="utf-8", newline="\n")
     return page, context["written"]
 
@@ -52,37 +56,50 @@ def _write(out_dir: Path, summary: dict) -> tuple[Path, list[str]]:
 def rebuild_report(out_dir: Path) -> Path:
     """Rebuild report.html and figures/ of an existing output folder without recomputing.
 
-    Figures the previous report wrote (listed in summary.json's ``files``) that this one does not
-    are removed; files the tool did not write are kept. The ``files`` list is brought up to date
-    so that ``prebent run --force`` keeps cleaning up. Raises StudyError when OUT or one of its
-    files is missing or malformed.
+    Holds OUT's lock (as ``prebent run`` does) from reading summary.json to the end, writes the
+    page, the figures and summary.json into a temporary folder beside OUT and moves them into
+    place all or nothing (:mod:`prebent_cad.outfolder`): a rebuild that fails leaves OUT as it
+    was. Figures the previous report wrote (listed in summary.json's ``files``) that this one
+    does not are removed when unchanged; files the tool did not write are kept. The ``files``
+    list and ``file_sha256`` are brought up to date so that ``prebent run --force`` keeps
+    cleaning up. Raises StudyError when OUT or one of its files is missing or malformed, when
+    another command is writing OUT, or when OUT cannot be written.
     """
-    out_dir = Path(out_dir)
-    summary = read_summary(out_dir)
-    _refuse_links(out_dir, summary)
-    files = summary.get("files")
-    listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
-    before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
-    page, written = _write(out_dir, summary)
-    after = set(written)
-    hashes = summary.get("file_sha256")
-    hashes = {k: v for k, v in hashes.items() if isinstance(k, str)} if isinstance(hashes, dict) else None
-    for rel in sorted(before - after):
-        stale = out_dir / rel
-        if (stale.is_file() and not stale.is_symlink() and out_dir.resolve() in stale.resolve().parents
-                and hashes is not None and hashes.get(rel) == _sha256(stale)):
-            stale.unlink()
-    new = dict(summary)
-    if isinstance(files, list):
-        new["files"] = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
-    if hashes is not None:
-        kept = {k: v for k, v in hashes.items() if not k.startswith(FIGURES + "/") and k != REPORT}
-        new["file_sha256"] = {**kept, **{rel: _sha256(out_dir / rel) for rel in sorted(after | {REPORT})}}
-    if isinstance(new.get("failed_stage"), dict) and new["failed_stage"].get("stage") == "report":
-        del new["failed_stage"]  # the page now exists
-    if new != summary:
-        (out_dir / "summary.json").write_text(json.dumps(new, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return page
+    from ..outfolder import OutputFolder
+
+    folder = OutputFolder(out_dir, force=True, existing=True)
+    try:
+        out_dir = folder.out
+        summary = read_summary(out_dir)
+        _refuse_links(out_dir, summary)
+        files = summary.get("files")
+        listed = [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
+        before = {f for f in listed if f.startswith(FIGURES + "/") and f.endswith(".png")}
+        try:
+            _, written = _write(out_dir, summary, folder.tmp)
+            after = set(written)
+            hashes = summary.get("file_sha256")
+            hashes = {k: v for k, v in hashes.items() if isinstance(k, str)} if isinstance(hashes, dict) else None
+            new = dict(summary)
+            if isinstance(files, list):
+                new["files"] = sorted(set(f for f in listed if not f.startswith(FIGURES + "/")) | after | {REPORT})
+            if hashes is not None:
+                kept = {k: v for k, v in hashes.items() if not k.startswith(FIGURES + "/") and k != REPORT}
+                new["file_sha256"] = {**kept, **{rel: _sha256(folder.tmp / rel) for rel in sorted(after | {REPORT})}}
+            if isinstance(new.get("failed_stage"), dict) and new["failed_stage"].get("stage") == "report":
+                del new["failed_stage"]  # the page now exists
+            if new != summary:
+                (folder.tmp / "summary.json").write_text(json.dumps(new, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        except OSError as exc:
+            from ..outfolder import no_space_error, out_of_space
+
+            if out_of_space(exc):
+                raise no_space_error(folder.given, exc, "the report") from None
+            raise
+        folder.commit(stale=sorted(before - after))
+    finally:
+        folder.close()
+    return folder.given / REPORT
 
 
 def _sha256(path: Path) -> str:
@@ -100,7 +117,9 @@ def _refuse_links(out_dir: Path, summary: dict) -> None:
 
 
 def _rel(out_dir: Path, path: Path) -> str:
-    return path.relative_to(out_dir).as_posix()
+    """A written figure's path relative to OUT: ``figures/<name>.png`` (also when it was written
+    into the temporary folder of ``prebent report``)."""
+    return f"{path.parent.name}/{path.name}"
 
 
 def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
@@ -154,6 +173,8 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
             vertices, triangles = read_mesh(rod.mesh_path)
             mesh = html.mesh_payload(name, vertices, triangles, curve_pts, rod.aligned, beyond)
         die = _die_entry(out_dir, name, fig_dir)
+        if die:
+            die["offset"] = die_offset(rod.curve, out_dir / "standard_rods" / f"{name}-die.json")
         standard.append({
             "bend": _bend_entry(out_dir, rod.curve, name, fig_dir),
             "die": die,
@@ -210,8 +231,33 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "assembly": assembly,
         "min_cluster_size": params.get("min_cluster_size"),
         "coverage": coverage,
+        "beyond": _beyond(standard),
         "die_view_gap_mm": DIE_VIEW_GAP_MM,
     }
+
+
+def _beyond(standard: list[dict]) -> dict[str, Any]:
+    """Members with a point beyond the tolerance (``members_fit`` ``beyond_tolerance``) over all
+    standard rods, and the member with the largest deviation (``max_mm``)."""
+    rows = [(m.get("max_mm") or 0.0, m["id"], rod["name"]) for rod in standard for m in rod["members"]]
+    worst = max(rows, default=(None, None, None))
+    return {"count": sum(len(rod["beyond"]) for rod in standard), "members": len(rows),
+            "worst_mm": worst[0], "worst_id": worst[1], "worst_rod": worst[2]}
+
+
+def die_offset(standard: Any, die_path: Path, samples: int = 2000) -> dict[str, float]:
+    """How far the die curve departs from the standard curve, both in the standard rod's frame:
+    the largest distance (mm) of a die-curve point from the standard curve (``samples`` points
+    on each, nearest sample), and where: arc length (mm) along the standard curve from its start."""
+    from scipy.spatial import cKDTree
+
+    from ..bspline import StandardCurve
+
+    std = standard.sample(samples)
+    dist, index = cKDTree(std).query(StandardCurve.load(die_path).sample(samples))
+    k = int(np.argmax(dist))
+    s_mm = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(std, axis=0), axis=1))])
+    return {"max_mm": float(dist[k]), "at_mm": float(s_mm[index[k]])}
 
 
 def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None:
@@ -232,7 +278,9 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
             rel = f"dies/{name}-{half}.{ext}"
             if (out_dir / rel).is_file():
                 downloads.append({"label": f"{half} half {label}", "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
+    maker = [rel for rel in (f"dies/{name}-upper.step", f"dies/{name}-lower.step") if (out_dir / rel).is_file()]
     return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
+            "maker_files": maker if len(maker) == 2 else [],
             "press_direction": data.get("press_direction"), "downloads": downloads, "sensitivity": data.get("sensitivity"),
             "pair": data.get("die_pair"), "mesh": _die_pair_mesh(out_dir, name, path, data)}
 
@@ -353,17 +401,37 @@ def _verdict(s: dict, standard: list[dict], clusters: list[dict]) -> dict[str, A
         if rod["beyond"]:
             notes.append(f"{rod['name']}: {len(rod['beyond'])} member(s) deviate beyond the "
                          f"{s['parameters']['tolerance_mm']:g} mm tolerance ({', '.join(rod['beyond'])})")
+    worst = _beyond(standard)
+    if worst["count"]:
+        notes.append(f"{worst['count']} of {worst['members']} member(s) have a point beyond the "
+                     f"{s['parameters']['tolerance_mm']:g} mm tolerance; the largest deviation is "
+                     f"{worst['worst_mm']:.1f} mm ({worst['worst_id']} to {worst['worst_rod']})")
+    pairs = [rod["name"] for rod in standard if rod.get("die") and rod["die"].get("maker_files")]
+    if pairs:
+        files = ", ".join(f for rod in standard if rod.get("die") for f in rod["die"]["maker_files"])
+        notes.append(f"To the die maker: the die halves {files} (press frame); "
+                     "not standard_rods/<name>.step, which is the nominal rod (the shape after springback)")
     lonely = [m for c in clusters if not c["standard_rod"] for m in c["members"]]
     if lonely:
         notes.append(f"{len(lonely)} rod(s) in clusters below the minimum size get no standard rod: {', '.join(lonely)}")
+    dies = [rod for rod in standard if rod.get("die")]
     if not standard:
-        state, headline = "none", "No standard rods: no cluster reached the minimum cluster size"
+        sizes = [len(c["members"]) for c in clusters]
+        size = s["parameters"].get("min_cluster_size")
+        headline = (f"No standard rods: every cluster has fewer than min_cluster_size = {size} rods "
+                    f"(the largest has {max(sizes)})" if sizes and size and max(sizes) < size
+                    else "No standard rods: no cluster gave a standard rod")
+        state = "none"
     elif failed:
         state = "fail"
         headline = (f"CHECKS FAILED for {len(failed)} of {len(standard)} standard rods: "
                     + "; ".join(f"{f['name']} ({', '.join(f['checks']) or 'see table'})" for f in failed))
     elif not_run:
         state, headline = "none", f"CAD checks not run for {', '.join(not_run)}: not released"
+    elif dies:
+        state = "pass"
+        headline = (f"All {len(standard)} standard rods released with {len(pairs)} die pair(s) "
+                    f"({', '.join(pairs) or 'none'}): every CAD and die check passed")
     else:
         state, headline = "pass", f"All {len(standard)} standard rods released: every CAD check passed"
     return {"state": state, "headline": headline, "failed": failed, "not_run": not_run, "notes": notes}
