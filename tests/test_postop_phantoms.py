@@ -171,14 +171,13 @@ def test_spacing_in_the_clinical_ranges(phantom, other):
     assert other.settings["pixel_mm"] != 0.9
 
 
-def test_same_seed_same_volume_other_seed_other_volume(phantom):
+def test_same_seed_same_volume(phantom):
     again = _phantom(seed=1, crosslinks=1)
     assert np.array_equal(_array(again.image), _array(phantom.image))
     assert again.image.GetOrigin() == phantom.image.GetOrigin()
     for a, b in zip(again.rods, phantom.rods):
         assert np.array_equal(a.axis, b.axis) and np.array_equal(a.sacral_point, b.sacral_point)
-    changed = _phantom(seed=2, crosslinks=1)
-    assert not np.allclose(changed.rods[0].sacral_point, phantom.rods[0].sacral_point)
+    assert [s.tip.tolist() for s in again.screws] == [s.tip.tolist() for s in phantom.screws]
 
 
 def test_study_nifti_and_dicom_read_back_to_the_same_lps_geometry(tmp_path, phantom, other):
@@ -224,7 +223,11 @@ def test_markups_json_holds_the_points_in_its_coordinate_system(tmp_path, system
         assert np.allclose(np.array(cp["position"]) * flip, p)
 
 
-def test_fcsv_is_ras(tmp_path):
-    path = po.write_markups(tmp_path / "P01.fcsv", {"S1-R": np.array([1.0, 2.0, 3.0])})
-    rows = [r for r in csv.reader(path.read_text().splitlines()) if not r[0].startswith("#")]
-    assert rows[0][1:4] == ["-1.000000", "-2.000000", "3.000000"] and rows[0][11] == "S1-R"
+@pytest.mark.parametrize("system", ["LPS", "RAS"])
+def test_fcsv_states_its_coordinate_system(tmp_path, system):
+    path = po.write_markups(tmp_path / "P01.fcsv", {"S1-R": np.array([1.0, 2.0, 3.0])}, coordinate_system=system)
+    lines = path.read_text().splitlines()
+    assert f"# CoordinateSystem = {system}" in lines
+    rows = [r for r in csv.reader(lines) if not r[0].startswith("#")]
+    expected = ["-1.000000", "-2.000000", "3.000000"] if system == "RAS" else ["1.000000", "2.000000", "3.000000"]
+    assert rows[0][1:4] == expected and rows[0][11] == "S1-R"

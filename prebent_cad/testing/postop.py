@@ -189,17 +189,48 @@ def _tube_sdf(samples: np.ndarray, tree: cKDTree, radius: float, p: np.ndarray) 
 
 
 @dataclass
-class _Solid:
-    """A part to voxelise: its signed distance (body-frame points (P, 3) -> (P,) mm) and
-    anchor points (K, 3) such that the part lies within ``reach_mm`` (K,) of them."""
+class _Part:
+    """One piece of a solid: its signed distance (body-frame points (P, 3) -> (P,) mm) and
+    anchor points (K, 3) such that the piece lies within ``reach_mm`` (K,) of them."""
 
     sdf: Callable[[np.ndarray], np.ndarray]
     anchors: np.ndarray
     reach_mm: np.ndarray
 
 
-def _union(*sdfs):
-    return lambda p: np.min(np.stack([f(p) for f in sdfs]), axis=0)
+@dataclass
+class _Solid:
+    """A solid to voxelise: the union of its parts."""
+
+    parts: list[_Part]
+
+    def sdf(self, p: np.ndarray) -> np.ndarray:
+        return np.min(np.stack([part.sdf(p) for part in self.parts]), axis=0)
+
+    @property
+    def anchors(self) -> np.ndarray:
+        return np.concatenate([part.anchors for part in self.parts])
+
+    @property
+    def reach_mm(self) -> np.ndarray:
+        return np.concatenate([part.reach_mm for part in self.parts])
+
+
+def _line_part(sdf, a, b, radius, pad):
+    """A part around the segment a-b (body frame) within ``radius``: anchors along it."""
+    n = int(np.ceil(np.linalg.norm(b - a) / max(radius, 1.0))) + 1
+    lam = np.linspace(0.0, 1.0, n)[:, None]
+    step = np.linalg.norm(b - a) / max(n - 1, 1)
+    return _Part(sdf, a + lam * (b - a), np.full(n, np.hypot(0.5 * step, radius) + pad))
+
+
+def _box_part(sdf, centre, frame, half, pad):
+    """A part inside the box (centre, frame columns, half sizes): anchors on a grid filling it."""
+    n = np.maximum(np.ceil(2.0 * half / 4.0).astype(int), 1)
+    cell = 2.0 * half / n
+    axes = [(np.arange(k) + 0.5) * c - h for k, c, h in zip(n, cell, half)]
+    local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return _Part(sdf, centre + local @ frame.T, np.full(len(local), 0.5 * float(np.linalg.norm(cell)) + pad))
 
 
 def _frame(t: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -208,6 +239,11 @@ def _frame(t: np.ndarray, u: np.ndarray) -> np.ndarray:
     u = u - (u @ t) * t
     u /= np.linalg.norm(u)
     return np.stack([t, u, np.cross(t, u)], axis=1)
+
+
+#: Margins of the parts' anchors, mm: the metal's edge voxels, the bone's blurred edges.
+_METAL_PAD_MM = 1.0
+_BONE_PAD_MM = 2.5
 
 
 # --------------------------------------------------------------------------------------------
@@ -219,10 +255,11 @@ def _tulip_group(c, t, u, r, tulip_radius, head_radius, screw_dir, screw_len, sc
     Returns the metal solid and the head centre and tip (body frame).
     """
     fr = _frame(t, u)  # columns t, u, v
-    tt, uu, vv = fr[:, 0], fr[:, 1], fr[:, 2]
+    uu = fr[:, 1]
     bottom = r + 6.5
     top = r + 6.0
     slot = r + 0.1
+    pad = _METAL_PAD_MM
 
     def tulip(p):
         q = (p - c) @ fr
@@ -237,17 +274,13 @@ def _tulip_group(c, t, u, r, tulip_radius, head_radius, screw_dir, screw_len, sc
 
     head = c - (r + head_radius) * uu
     tip = head + screw_len * screw_dir
-
-    def screw(p):
-        ball = np.linalg.norm(p - head, axis=1) - head_radius
-        shank = _tapered_cylinder_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0)
-        return np.minimum(ball, shank)
-
-    along = np.linspace(0.0, 1.0, int(np.ceil(screw_len / 2.0)) + 1)[:, None]
-    anchors = np.concatenate([[c], head + along * (tip - head)])
-    reach = np.full(len(anchors), screw_radius + 1.5)
-    reach[0] = np.hypot(max(bottom, top), tulip_radius) + 0.5
-    return _Solid(_union(tulip, set_screw, screw), anchors, reach), head, tip
+    parts = [
+        _box_part(tulip, c + 0.5 * (top - bottom) * uu, fr, np.array([tulip_radius, 0.5 * (top + bottom), tulip_radius]), pad),
+        _line_part(set_screw, c + (r - 0.2) * uu, c + top * uu, r + 1.0, pad),
+        _Part(lambda p: np.linalg.norm(p - head, axis=1) - head_radius, head[None], np.array([head_radius + pad])),
+        _line_part(lambda p: _tapered_cylinder_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0), head, tip, screw_radius, pad),
+    ]
+    return _Solid(parts), head, tip
 
 
 def _connector_group(cl, tl, cr, tr, p_dir, r, length, rng):
@@ -255,53 +288,49 @@ def _connector_group(cl, tl, cr, tr, p_dir, r, length, rng):
     posterior of the rods."""
     wall = 2.2
     bar_r = float(rng.uniform(2.0, 2.75))
-    parts, anchors = [], []
-    tops = []
+    parts, tops = [], []
     for c, t in ((cl, tl), (cr, tr)):
         fr = _frame(t, p_dir)
-        tt, uu = fr[:, 0], fr[:, 1]
+        uu = fr[:, 1]
+        block_c = c + 0.5 * (r + 4.5) * uu
+        block_half = np.array([0.5 * length, 0.5 * (r + 4.5), r + wall])
 
-        def clamp(p, c=c, fr=fr, tt=tt):
+        def clamp(p, c=c, fr=fr, block_c=block_c, block_half=block_half):
             q = (p - c) @ fr
             wrap = np.maximum(np.hypot(q[:, 1], q[:, 2]) - (r + wall), np.abs(q[:, 0]) - 0.5 * length)
-            block = _box_sdf(p, c + 0.5 * (r + 4.5) * fr[:, 1], fr, np.array([0.5 * length, 0.5 * (r + 4.5), r + wall]))
-            return np.minimum(wrap, block)
+            return np.minimum(wrap, _box_sdf(p, block_c, fr, block_half))
 
-        parts.append(clamp)
-        anchors.append(c)
+        lo_u, hi_u = -(r + wall), r + 4.5
+        parts.append(_box_part(clamp, c + 0.5 * (lo_u + hi_u) * uu, fr,
+                               np.array([0.5 * length, 0.5 * (hi_u - lo_u), r + wall]), _METAL_PAD_MM))
         tops.append(c + (r + 2.0) * uu)
     mid = 0.5 * (tops[0] + tops[1]) + float(rng.uniform(4.0, 10.0)) * p_dir
     lam = np.linspace(0.0, 1.0, 41)[:, None]
     bar = (1 - lam) ** 2 * tops[0] + 2 * lam * (1 - lam) * mid + lam**2 * tops[1]
     bar_axis = TubeAxis.from_polyline(bar, 2.0 * bar_r)
     bar_tree = cKDTree(bar_axis.samples)
-    parts.append(lambda p: _tube_sdf(bar_axis.samples, bar_tree, bar_r, p))
-    anchors.extend(bar)
-    reach = np.full(len(anchors), bar_r + 2.0)
-    reach[:2] = np.linalg.norm([0.5 * length, r + 4.5, r + wall]) + 0.5
-    return _Solid(_union(*parts), np.array(anchors), reach)
+    parts.append(_Part(lambda p: _tube_sdf(bar_axis.samples, bar_tree, bar_r, p), bar,
+                       np.full(len(bar), bar_r + 1.0 + _METAL_PAD_MM)))
+    return _Solid(parts)
 
 
-def _bone_group(m, fr, a, b, half_h, pedicles, lamina, rng):
+def _bone_group(m, fr, a, b, half_h, pedicles, lamina):
     """Vertebral body (elliptic cylinder), pedicles (cylinders), lamina and a short spinous process.
 
     ``fr`` columns: lateral (+x), posterior, cranial; ``pedicles`` list of (start, dir, length,
     radius); ``lamina`` (centre, half sizes).
     """
-    parts = [lambda p: _elliptic_cylinder_sdf(p, m, fr, a, b, half_h)]
-    anchors, reach = [m], [np.hypot(max(a, b), half_h) + 2.0]
+    pad = _BONE_PAD_MM
+    parts = [_box_part(lambda p: _elliptic_cylinder_sdf(p, m, fr, a, b, half_h), m, fr, np.array([a, b, half_h]), pad)]
     for start, d, length, radius in pedicles:
-        parts.append(lambda p, s=start, d=d, L=length, rr=radius: _cylinder_sdf(p, s, d, L, rr))
-        anchors.append(start + 0.5 * length * d)
-        reach.append(np.hypot(0.5 * length, radius) + 2.0)
+        parts.append(_line_part(lambda p, s=start, d=d, L=length, rr=radius: _cylinder_sdf(p, s, d, L, rr),
+                                start, start + length * d, radius, pad))
     lc, lh = lamina
-    parts.append(lambda p: _box_sdf(p, lc, fr, lh))
+    parts.append(_box_part(lambda p: _box_sdf(p, lc, fr, lh), lc, fr, lh, pad))
     spin_half = np.array([3.0, 5.0, 0.7 * lh[2]])
     spin_c = lc + (lh[1] + spin_half[1]) * fr[:, 1]
-    parts.append(lambda p: _box_sdf(p, spin_c, fr, spin_half))
-    anchors += [lc, spin_c]
-    reach += [float(np.linalg.norm(lh)) + 2.0, float(np.linalg.norm(spin_half)) + 2.0]
-    return _Solid(_union(*parts), np.array(anchors), np.array(reach))
+    parts.append(_box_part(lambda p: _box_sdf(p, spin_c, fr, spin_half), spin_c, fr, spin_half, pad))
+    return _Solid(parts)
 
 
 def _level_positions(s0: float, s1: float, total: float, rng: np.random.Generator,
@@ -353,10 +382,10 @@ class _Grid:
         return ((body_pts @ self.rotation.T + self.offset) - self.origin) / self.spacing
 
 
-def _candidates(grid: _Grid, solid: _Solid) -> np.ndarray:
-    """(P, 3) int voxel indices (x, y, z) within reach of the solid's anchors."""
-    idx = np.rint(grid.index(solid.anchors)).astype(int)
-    span = np.ceil((solid.reach_mm[:, None] + grid.spacing.max()) / grid.spacing).astype(int)
+def _candidates(grid: _Grid, part: _Part) -> np.ndarray:
+    """(P, 3) int voxel indices (x, y, z) within reach of a part's anchors."""
+    idx = np.rint(grid.index(part.anchors)).astype(int)
+    span = np.ceil((part.reach_mm[:, None] + grid.spacing.max()) / grid.spacing).astype(int)
     lo = np.maximum(idx - span, 0)
     hi = np.minimum(idx + span + 1, grid.size)
     keep = np.all(hi > lo, axis=1)
@@ -370,24 +399,41 @@ def _candidates(grid: _Grid, solid: _Solid) -> np.ndarray:
     return np.argwhere(mask) + base
 
 
+def _signed_distance(grid: _Grid, solid: _Solid) -> tuple[np.ndarray, np.ndarray]:
+    """The solid's signed distance at the voxels near it: (P, 3) indices (x, y, z), (P,) mm.
+
+    Each part is evaluated near its own anchors only; the union is the minimum.
+    """
+    found = [(ijk, part.sdf(grid.body(ijk.astype(float)))) for part in solid.parts
+             for ijk in [_candidates(grid, part)] if len(ijk)]
+    if not found:
+        return np.zeros((0, 3), dtype=int), np.zeros(0)
+    every = np.concatenate([ijk for ijk, _ in found])
+    base = every.min(axis=0)
+    shape = every.max(axis=0) - base + 1
+    dense = np.full(int(np.prod(shape)), np.inf)
+    for ijk, d in found:
+        flat = np.ravel_multi_index((ijk - base).T, shape)
+        dense[flat] = np.minimum(dense[flat], d)
+    flat = np.flatnonzero(np.isfinite(dense))
+    return np.stack(np.unravel_index(flat, shape), axis=1) + base, dense[flat]
+
+
 def _metal_fraction(grid: _Grid, solid: _Solid, rng: np.random.Generator, supersample: int):
     """Partial-volume fraction of a solid: (P, 3) voxel indices and (P,) fractions in (0, 1]."""
-    ijk = _candidates(grid, solid)
+    ijk, sdf = _signed_distance(grid, solid)
     if len(ijk) == 0:
         return ijk, np.zeros(0)
-    sdf = solid.sdf(grid.body(ijk.astype(float)))
     half_diag = 0.5 * float(np.linalg.norm(grid.spacing))
     value = (sdf < 0).astype(float)
-    edge = np.abs(sdf) <= half_diag
+    edge = np.flatnonzero(np.abs(sdf) <= half_diag)
     sub = (np.arange(supersample) + 0.5) / supersample - 0.5
     offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3)
-    e_ijk = ijk[edge].astype(float)
-    for start in range(0, len(e_ijk), 20000):
-        chunk = e_ijk[start:start + 20000]
+    for start in range(0, len(edge), 20000):
+        chunk = edge[start:start + 20000]
         jitter = rng.uniform(-0.5, 0.5, (len(chunk), len(offsets), 3)) / supersample
-        pts = (chunk[:, None, :] + offsets[None] + jitter).reshape(-1, 3)
-        inside = solid.sdf(grid.body(pts)) < 0
-        value[np.flatnonzero(edge)[start:start + 20000]] = inside.reshape(len(chunk), -1).mean(axis=1)
+        pts = (ijk[chunk].astype(float)[:, None, :] + offsets[None] + jitter).reshape(-1, 3)
+        value[chunk] = (solid.sdf(grid.body(pts)) < 0).reshape(len(chunk), -1).mean(axis=1)
     keep = value > 0
     return ijk[keep], value[keep]
 
@@ -574,7 +620,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         lam_c = mid - 11.0 * post
         lam_half = np.array([half_sep + 3.0, 3.0, 0.3 * local])
         fr = np.stack([lat, post, t], axis=1)
-        bone_solids.append((_bone_group(body_c, fr, a_lat, b_ap, half_h, pedicles, (lam_c, lam_half), rng),
+        bone_solids.append((_bone_group(body_c, fr, a_lat, b_ap, half_h, pedicles, (lam_c, lam_half)),
                             float(rng.uniform(700.0, 1000.0)), float(rng.uniform(150.0, 320.0)), 1.2))
 
     # Cross-links: at distinct random gaps between neighbouring tulips (not at S1).
@@ -603,8 +649,8 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     for side, curve in (("left", lcurve), ("right", rcurve)):
         ax = TubeAxis.from_polyline(curve, 2.0 * r)
         tree = cKDTree(ax.samples)
-        solid = _Solid(lambda p, a=ax.samples, tr=tree: _tube_sdf(a, tr, r, p), ax.samples[::10],
-                       np.full(len(ax.samples[::10]), r + 1.0))
+        solid = _Solid([_Part(lambda p, a=ax.samples, tr=tree: _tube_sdf(a, tr, r, p), ax.samples[::10],
+                              np.full(len(ax.samples[::10]), r + _METAL_PAD_MM))])
         metal_solids.append((solid, rod_hu))
         rod_axes[side] = ax
 
@@ -650,8 +696,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
 
     # Bone: cortical shell and cancellous core, blurred edges.
     for solid, cortical, cancellous, shell in bone_solids:
-        ijk = _candidates(grid, solid)
-        sdf = solid.sdf(grid.body(ijk.astype(float)))
+        ijk, sdf = _signed_distance(grid, solid)
         f_out = _smooth_fraction(sdf, sigma)
         f_in = _smooth_fraction(sdf + shell, sigma)
         sel = f_out > 1e-3
@@ -777,30 +822,37 @@ def landmark_points(phantom: PostopPhantom) -> dict[str, np.ndarray]:
 
 
 def write_markups(path: str | Path, points: dict[str, np.ndarray], coordinate_system: str = "LPS") -> Path:
-    """Write landmarks as a 3D Slicer markups file: ``.mrk.json`` (in ``coordinate_system``,
-    "LPS" or "RAS") or legacy ``.fcsv`` (always RAS, as Slicer writes it).
+    """Write landmarks as a 3D Slicer markups file.
 
-    ``points`` maps labels to (3,) LPS mm points.
+    Parameters
+    ----------
+    path : ``*.mrk.json`` (Slicer's markups JSON: one "Fiducial" markup, its control points with
+        "label", "position" and "positionStatus") or ``*.fcsv`` (Slicer's legacy CSV, with its
+        ``# CoordinateSystem = RAS`` or ``LPS`` header line).
+    points : labels (e.g. "S1-L") -> (3,) LPS mm points, in the order to write them.
+    coordinate_system : "LPS" or "RAS": the frame the file states and its numbers are in
+        (``write_postop_study`` writes its ``.fcsv`` files in RAS, as older Slicer versions did).
+
+    Returns the path written.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if coordinate_system not in ("LPS", "RAS"):
         raise ValueError(f"coordinate_system must be LPS or RAS, got {coordinate_system!r}")
-    ras = np.array([-1.0, -1.0, 1.0])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    flip = np.array([-1.0, -1.0, 1.0]) if coordinate_system == "RAS" else np.ones(3)
+    values = {lab: [float(v) for v in np.asarray(p, dtype=float) * flip] for lab, p in points.items()}
     if path.name.endswith(".fcsv"):
-        lines = ["# Markups fiducial file version = 4.11", "# CoordinateSystem = 0",
+        lines = ["# Markups fiducial file version = 4.11", f"# CoordinateSystem = {coordinate_system}",
                  "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID"]
-        for n, (lab, p) in enumerate(points.items()):
-            x, y, z = np.asarray(p, dtype=float) * ras
-            lines.append(f"vtkMRMLMarkupsFiducialNode_{n},{x:.6f},{y:.6f},{z:.6f},0,0,0,1,1,1,0,{lab},,")
+        lines += [f"vtkMRMLMarkupsFiducialNode_{n},{x:.6f},{y:.6f},{z:.6f},0,0,0,1,1,1,0,{lab},,"
+                  for n, (lab, (x, y, z)) in enumerate(values.items())]
         path.write_text("\n".join(lines) + "\n", encoding="utf-8")
         return path
-    flip = ras if coordinate_system == "RAS" else np.ones(3)
     control = [{"id": str(n + 1), "label": lab, "description": "", "associatedNodeID": "",
-                "position": [round(float(v), 6) for v in np.asarray(p, dtype=float) * flip],
+                "position": [round(v, 6) for v in p],
                 "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
                 "selected": True, "locked": False, "visibility": True, "positionStatus": "defined"}
-               for n, (lab, p) in enumerate(points.items())]
+               for n, (lab, p) in enumerate(values.items())]
     doc = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#",
            "markups": [{"type": "Fiducial", "coordinateSystem": coordinate_system, "coordinateUnits": "mm",
                         "locked": False, "fixedNumberOfControlPoints": False, "labelFormat": "%N-%d",
