@@ -440,7 +440,10 @@ def _metal_fraction(grid: _Grid, solid: _Solid, rng: np.random.Generator, supers
 
 def _smooth_fraction(sdf: np.ndarray, sigma_mm: float) -> np.ndarray:
     """Inside fraction of a surface blurred by a Gaussian of ``sigma_mm`` (a half-space edge)."""
-    return 0.5 * erfc(sdf / (np.sqrt(2.0) * sigma_mm))
+    out = (sdf < 0).astype(float)
+    band = np.abs(sdf) < 6.0 * sigma_mm  # beyond, erfc is 0 or 2 to 1e-9
+    out[band] = 0.5 * erfc(sdf[band] / (np.sqrt(2.0) * sigma_mm))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -733,22 +736,34 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     band_hu = float(rng.uniform(150.0, 450.0))
     angles = np.concatenate([rng.normal(0.0, 0.25, 3), rng.uniform(0.0, np.pi, 5)])
     amps = rng.uniform(60.0, 160.0, len(angles)) * rng.choice([-1.0, 1.0], len(angles))
+    # Streaks are computed within 80 mm of the metal (beyond, they have faded to a few HU).
+    reach = [int(np.ceil(80.0 / pixel))] * 2
+    win = tuple(slice(max(bx.start - w, 0), min(bx.stop + w, n)) for bx, w, n in zip(box[1:], reach, shape[1:]))
+    metal_area = frac.sum(axis=(1, 2)) * pixel**2  # mm^2 per slice of the metal box
     if streaks:
-        xs = grid.origin[0] + np.arange(size[0]) * pixel
-        ys = grid.origin[1] + np.arange(size[1]) * pixel
+        xs = grid.origin[0] + np.arange(win[1].start, win[1].stop) * pixel
+        ys = grid.origin[1] + np.arange(win[0].start, win[0].stop) * pixel
         X, Y = np.meshgrid(xs, ys, indexing="xy")
-        metal = np.zeros(shape[1:], dtype=np.float32)
+        metal = np.zeros(X.shape, dtype=np.float32)
+        inner = (slice(box[1].start - win[0].start, box[1].stop - win[0].start),
+                 slice(box[2].start - win[1].start, box[2].stop - win[1].start))
         for k in range(box[0].start, box[0].stop):
-            metal[box[1], box[2]] = frac[k - box[0].start]
+            metal[inner] = frac[k - box[0].start]
             streak = _slice_streaks(metal, (X, Y), pixel, band_hu, angles, amps)
             if streak is not None:
-                vol[k] += streak
+                vol[k][win] += streak
 
-    # Noise, slightly correlated in-plane as from a reconstruction kernel.
+    # Noise, slightly correlated in-plane as from a reconstruction kernel, stronger in slices
+    # through much metal (photon starvation): up to 1.8 x in the slices of the tulips.
     noise_rng = np.random.default_rng([seed, 21])
+    delta_img = np.zeros((9, 9))
+    delta_img[4, 4] = 1.0
+    gain = float(np.linalg.norm(gaussian_filter(delta_img, 0.5)))  # std of filtered unit white noise
     for k in range(shape[0]):
+        area = metal_area[k - box[0].start] if box[0].start <= k < box[0].stop else 0.0
+        factor = 1.0 + 0.8 * min(1.0, area / 200.0)
         n = gaussian_filter(noise_rng.standard_normal(shape[1:]).astype(np.float32), 0.5)
-        vol[k] += n * (noise / 0.56)  # 0.56: std of white noise after the 0.5-pixel filter
+        vol[k] += n * (noise * factor / gain)
     top = METAL_HU if hu_scale == "clipped" else EXTENDED_MAX_HU
     hu16 = np.clip(np.rint(vol), AIR_HU, top).astype(np.int16)
     del vol
@@ -868,7 +883,8 @@ def _fmt(p) -> str:
 def write_truth(folder: str | Path, phantom: PostopPhantom) -> list[Path]:
     """Write the known answers of one patient under ``folder``.
 
-    ``<rod id>.csv`` the true axis (x, y, z LPS mm, caudal end first) per rod, and
+    ``<rod id>.csv`` the true axis (x, y, z LPS mm, caudal end first) per rod,
+    ``<rod id>.interval.csv`` its true I_e (the axis from the S1 point to the T10 point), and
     ``<patient>.json`` the landmarks, I_e length, diameter, bridged spans, screws, cross-links
     and scan settings (sorted keys, fixed decimals).
     """
@@ -881,10 +897,11 @@ def write_truth(folder: str | Path, phantom: PostopPhantom) -> list[Path]:
     for rod in phantom.rods:
         path = folder / f"{rod.id}.csv"
         write_centreline_csv(path, rod.axis)
-        paths.append(path)
+        write_centreline_csv(folder / f"{rod.id}.interval.csv", rod.interval)
+        paths += [path, folder / f"{rod.id}.interval.csv"]
         doc["rods"].append({
             "id": rod.id, "side": rod.side, "family": rod.family, "diameter_mm": rod.diameter_mm,
-            "axis_csv": path.name, "sacral_point": r6(rod.sacral_point), "t10_point": r6(rod.t10_point),
+            "axis_csv": path.name, "interval_csv": f"{rod.id}.interval.csv", "sacral_point": r6(rod.sacral_point), "t10_point": r6(rod.t10_point),
             "sacral_s_mm": round(rod.sacral_s_mm, 6), "t10_s_mm": round(rod.t10_s_mm, 6),
             "interval_length_mm": round(float(arc_length(rod.interval)[-1]), 6),
             "length_mm": round(float(arc_length(rod.axis)[-1]), 6),
