@@ -231,3 +231,33 @@ def test_fcsv_states_its_coordinate_system(tmp_path, system):
     rows = [r for r in csv.reader(lines) if not r[0].startswith("#")]
     expected = ["-1.000000", "-2.000000", "3.000000"] if system == "RAS" else ["1.000000", "2.000000", "3.000000"]
     assert rows[0][1:4] == expected and rows[0][11] == "S1-R"
+
+
+def _slice_crossing(rod, z):
+    """(x, y) mm where the rod's axis crosses the axial plane at z."""
+    i = np.searchsorted(rod.axis[:, 2], z)
+    a, b = rod.axis[i - 1], rod.axis[i]
+    return (a + (z - a[2]) / (b[2] - a[2]) * (b - a))[:2]
+
+
+def test_dark_bands_cross_between_the_rods_between_tulips(phantom):
+    """Beam hardening: soft tissue on the line joining the rods is darker than beside it."""
+    hu = _array(phantom.image).astype(float)
+    origin = np.array(phantom.image.GetOrigin())
+    sx, _, sz = phantom.image.GetSpacing()
+    left, right = phantom.rods
+    drops = []
+    for s in _clean_sections(left, 4.0):
+        z = point_at_arc_length(left.axis, np.array([s]))[0][2]
+        k = int(round((z - origin[2]) / sz))
+        zk = origin[2] + k * sz
+        a, b = _slice_crossing(left, zk), _slice_crossing(right, zk)
+        for lam in (0.3, 0.7):  # between the rods, off the midline (spinous process)
+            on = a + lam * (b - a)
+            normal = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
+            beside = [on + 8.0 * normal, on - 8.0 * normal]
+            value = lambda p: np.median(hu[k, int(round((p[1] - origin[1]) / sx)) - 1:int(round((p[1] - origin[1]) / sx)) + 2,  # noqa: E731
+                                          int(round((p[0] - origin[0]) / sx)) - 1:int(round((p[0] - origin[0]) / sx)) + 2])
+            drops.append(min(value(p) for p in beside) - value(on))
+    assert len(drops) >= 6
+    assert np.median(drops) > 100.0  # HU darker on the line joining the rods

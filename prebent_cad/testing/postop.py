@@ -21,7 +21,6 @@ Nothing here is used by the pipeline; it is test data, like :mod:`prebent_cad.te
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
