@@ -4,6 +4,7 @@ screws, tulip spacing, blooming, the clip), files read back to the same LPS geom
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -203,11 +204,22 @@ def test_study_nifti_and_dicom_read_back_to_the_same_lps_geometry(tmp_path, phan
         rows = list(csv.reader(fh))
     assert rows[0] == ["x", "y", "z"]
     assert np.allclose(np.array(rows[1:], dtype=float), other.rods[0].axis, atol=1e-6)
-    doc = json.loads((tmp_path / "st" / "truth" / "P02.json").read_text())
+    doc = po.read_truth(tmp_path / "st" / "truth", "P02")
     assert [s["kind"] for s in doc["rods"][0]["spans"]].count("connector") == 2
+    assert np.allclose(doc["rods"][1]["interval"], other.rods[1].interval, atol=1e-6)
+    assert np.allclose(doc["rods"][1]["t10_point"], other.rods[1].t10_point, atol=1e-6)
     marks = json.loads((tmp_path / "st" / "landmarks" / "P01.mrk.json").read_text())
     labels = [cp["label"] for cp in marks["markups"][0]["controlPoints"]]
     assert labels == ["S1-L", "T10-L", "S1-R", "T10-R"]
+
+
+def test_study_has_one_rod_diameter(tmp_path, phantom):
+    thicker = dataclasses.replace(phantom, patient="P02",
+                                  rods=tuple(dataclasses.replace(r, diameter_mm=6.0) for r in phantom.rods))
+    with pytest.raises(ValueError, match="one rod diameter"):
+        po.write_postop_study(tmp_path / "st", [phantom, thicker])
+    text = po.write_postop_study(tmp_path / "st6", [thicker]).read_text()
+    assert "rod_diameter_mm = 6.0" in text
 
 
 @pytest.mark.parametrize("system", ["LPS", "RAS"])
