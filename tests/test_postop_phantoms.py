@@ -92,7 +92,7 @@ def test_screws_converge_medially_into_metal(name, request):
             head_off = abs((s.head - mid) @ lat)
             tip_off = abs((s.tip - mid) @ lat)
             assert tip_off < head_off - 5.0  # converging
-            assert tip_off >= 3.9
+            assert tip_off >= 2.5
             assert 5.0 <= s.convergence_deg <= 25.0
             assert 40.0 <= s.length_mm <= 50.0
             # the shank is metal in the volume, 3 mm short of the tip

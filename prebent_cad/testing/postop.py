@@ -144,14 +144,24 @@ def _cylinder_sdf(p: np.ndarray, a: np.ndarray, w: np.ndarray, length: float, ra
     return np.hypot(np.maximum(d0, 0.0), np.maximum(d1, 0.0)) + np.minimum(np.maximum(d0, d1), 0.0)
 
 
-def _tapered_cylinder_sdf(p, a, w, length, radius, taper_mm):
-    """Cylinder whose radius falls linearly to 0.3 mm over the last ``taper_mm`` (a screw tip)."""
+def _screw_shank_sdf(p, a, w, length, radius, taper_mm, thread_mm=0.0, pitch_mm=2.8):
+    """A screw's shank from ``a`` along unit ``w``: outer radius ``radius`` with a single
+    helical thread ``thread_mm`` deep (triangular profile, ``pitch_mm``), its radius falling
+    linearly to 0.3 mm over the last ``taper_mm`` (the tip)."""
     rel = p - a
     h = rel @ w
-    rho = np.linalg.norm(rel - h[:, None] * w, axis=1)
+    radial = rel - h[:, None] * w
+    rho = np.linalg.norm(radial, axis=1)
     r = radius - (radius - 0.3) * np.clip((h - (length - taper_mm)) / taper_mm, 0.0, 1.0)
-    slope = np.hypot(1.0, (radius - 0.3) / taper_mm)
-    d0 = (rho - r) / slope
+    slope = (radius - 0.3) / taper_mm
+    if thread_mm > 0.0:
+        e1 = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        phi = np.arctan2(radial @ np.cross(w, e1), radial @ e1)
+        turn = h / pitch_mm + phi / (2.0 * np.pi)
+        r = r - thread_mm * np.abs(2.0 * (turn - np.floor(turn)) - 1.0)
+        slope += 2.0 * thread_mm / pitch_mm
+    d0 = (rho - r) / np.hypot(1.0, slope)
     d1 = np.abs(h - 0.5 * length) - 0.5 * length
     return np.hypot(np.maximum(d0, 0.0), np.maximum(d1, 0.0)) + np.minimum(np.maximum(d0, d1), 0.0)
 
@@ -277,7 +287,7 @@ def _tulip_group(c, t, u, r, tulip_radius, head_radius, screw_dir, screw_len, sc
         _box_part(tulip, c + 0.5 * (top - bottom) * uu, fr, np.array([tulip_radius, 0.5 * (top + bottom), tulip_radius]), pad),
         _line_part(set_screw, c + (r - 0.2) * uu, c + top * uu, r + 1.0, pad),
         _Part(lambda p: np.linalg.norm(p - head, axis=1) - head_radius, head[None], np.array([head_radius + pad])),
-        _line_part(lambda p: _tapered_cylinder_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0), head, tip, screw_radius, pad),
+        _line_part(lambda p: _screw_shank_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0, 0.7), head, tip, screw_radius, pad),
     ]
     return _Solid(parts), head, tip
 
@@ -523,7 +533,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         interval so that they are 25-40 mm apart; more levels follow above T10 while the rod lasts.
     level_spacing_mm : allowed spacing of the levels along the rod, mm.
     convergence_deg : range of the screws' medial angles, deg (each screw draws one; limited so
-        that a tip stays 4 mm off the midline).
+        that a tip stays about 3 mm off the midline).
     screw_length_mm : range of the shank lengths, mm (6.5 mm diameter).
     crosslinks : number of cross-links (default: 1 or 2 at random), each at a random gap between
         two tulips.
@@ -601,9 +611,9 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         pedicles = []
         for side, c, tan, s_here, medial in (("left", cl, tl, sl, -lat), ("right", cr, tr, sr, lat)):
             length = float(rng.uniform(*screw_length_mm))
-            # the medial angle, limited so that the tip stays 4 mm off the midline
+            # the medial angle, limited so that the tip stays about 3 mm off the midline
             reach = r + head_radius + length
-            limit = np.degrees(np.arcsin(np.clip((half_sep - 5.0) / reach, 0.0, 1.0)))
+            limit = np.degrees(np.arcsin(np.clip((half_sep - 3.0) / reach, 0.0, 1.0)))
             conv = min(float(rng.uniform(*convergence_deg)), float(limit))
             tilt = np.radians(float(rng.uniform(-5.0, 5.0)))  # cranio-caudal
             ant = -post * np.cos(tilt) + t * np.sin(tilt)
