@@ -20,7 +20,7 @@ from prebent_cad.testing.synthetic import RodShape
 
 #: Short constructs (S1 to "T10" over 100-130 mm) keep the volumes small.
 SHORT = (RodShape(lordosis_deg=35, kyphosis_deg=10, coronal_lumbar_deg=8, interval_mm=115, proximal_mm=18),
-         RodShape(lordosis_deg=20, kyphosis_deg=25, coronal_thoracic_deg=-12, interval_mm=100, proximal_mm=30))
+         RodShape(lordosis_deg=20, kyphosis_deg=25, coronal_thoracic_deg=-12, interval_mm=110, proximal_mm=30))
 THRESHOLD_HU = 1500.0
 
 
@@ -37,8 +37,9 @@ def phantom():
 
 @pytest.fixture(scope="module")
 def other():
-    """Another shape, random spacing, extended HU, two cross-links."""
-    return _phantom(seed=5, family=1, patient="P02", pixel_mm=None, slice_mm=None, hu_scale="extended", crosslinks=2)
+    """Another shape, random spacing, extended HU, two cross-links, 5 levels S1-T10, flatter screws."""
+    return _phantom(seed=5, family=1, patient="P02", pixel_mm=None, slice_mm=None, hu_scale="extended", crosslinks=2,
+                    levels=5, convergence_deg=(8.0, 12.0))
 
 
 def _array(image):
@@ -93,7 +94,8 @@ def test_screws_converge_medially_into_metal(name, request):
             tip_off = abs((s.tip - mid) @ lat)
             assert tip_off < head_off - 5.0  # converging
             assert tip_off >= 2.5
-            assert 5.0 <= s.convergence_deg <= 25.0
+            low, high = (8.0, 12.0) if name == "other" else (10.0, 25.0)
+            assert low - 1e-9 <= s.convergence_deg <= high + 1e-9
             assert 40.0 <= s.length_mm <= 50.0
             # the shank is metal in the volume, 3 mm short of the tip
             k = _index(ph.image, [s.tip - 3.0 * s.direction])[0]
@@ -112,10 +114,17 @@ def test_tulips_are_25_to_40_mm_apart_and_spans_cover_them(name, request):
         widths = np.array([sp.s_end_mm - sp.s_start_mm for sp in tulips])
         assert np.all((widths >= 12.0) & (widths <= 13.0))
         assert np.isclose(centres[0], rod.sacral_s_mm) and np.any(np.isclose(centres, rod.t10_s_mm))
+        if name == "other":  # levels=5: five tulips from S1 to T10 (the default makes four)
+            assert np.sum(centres <= rod.t10_s_mm + 1e-6) == 5
         connectors = [sp for sp in rod.spans if sp.kind == "connector"]
         assert len(connectors) == len(ph.crosslinks)
         for c in connectors:  # between tulips, not over one
             assert all(c.s_end_mm <= t.s_start_mm or c.s_start_mm >= t.s_end_mm for t in tulips)
+
+
+def test_levels_too_close_are_refused():
+    with pytest.raises(ValueError, match="outside level_spacing_mm"):
+        _phantom(levels=8)
 
 
 def test_clip_at_3071_or_extended_scale(phantom, other):

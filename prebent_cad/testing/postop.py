@@ -343,17 +343,25 @@ def _bone_group(m, fr, a, b, half_h, pedicles, lamina):
 
 
 def _level_positions(s0: float, s1: float, total: float, rng: np.random.Generator,
-                     levels: int | None, spacing_mm: tuple[float, float]) -> np.ndarray:
-    """Arc lengths of the levels: S1 at ``s0``, T10 at ``s1``, evenly between (jittered), and on
-    above T10 while the rod lasts (at least 8 mm of rod beyond the last tulip)."""
+                     levels: int | None, spacing_mm: tuple[float, float], other_interval_mm: float) -> np.ndarray:
+    """Arc lengths of the levels on one rod: S1 at ``s0``, T10 at ``s1``, evenly between
+    (jittered), and on above T10 while the rod lasts (at least 8 mm of rod beyond the last
+    tulip). The other rod takes the same levels over its own interval ``other_interval_mm``:
+    the spacing must suit both."""
     interval = s1 - s0
     if levels is None:
-        levels = int(np.clip(round(interval / 32.0), np.ceil(interval / spacing_mm[1]), np.floor(interval / spacing_mm[0]))) + 1
+        mean = 0.5 * (interval + other_interval_mm)
+        levels = int(np.clip(round(mean / 32.0), np.ceil(mean / spacing_mm[1]), np.floor(mean / spacing_mm[0]))) + 1
     if levels < 2:
         raise ValueError(f"levels must be at least 2 (S1 and T10), got {levels}")
-    step = interval / (levels - 1)
-    s = s0 + step * np.arange(levels)
-    jitter = rng.uniform(-1.0, 1.0, levels) * max(0.0, min(3.0, step - spacing_mm[0], spacing_mm[1] - step) / 2.0)
+    steps = np.array([interval, other_interval_mm]) / (levels - 1)
+    if steps.min() < spacing_mm[0] - 1e-9 or steps.max() > spacing_mm[1] + 1e-9:
+        raise ValueError(f"{levels} levels over intervals of {interval:.1f} and {other_interval_mm:.1f} mm are "
+                         f"{steps.min():.1f}-{steps.max():.1f} mm apart, outside level_spacing_mm {spacing_mm}")
+    s = s0 + steps[0] * np.arange(levels)
+    # jitter (the same share on both rods) that keeps both rods' spacing in range
+    room = min(3.0, steps.min() - spacing_mm[0], spacing_mm[1] - steps.max()) / 2.0
+    jitter = rng.uniform(-1.0, 1.0, levels) * max(0.0, room) / steps.max() * steps[0]
     jitter[[0, -1]] = 0.0
     s = s + jitter
     above = []
@@ -530,7 +538,8 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         patient frame (+x left, +y anterior, +z cranial), the sacral and T10 points on it.
     seed : random seed; the same arguments give the same phantom (and the same voxels).
     levels : number of instrumented levels from S1 to T10 (both included), default from the
-        interval so that they are 25-40 mm apart; more levels follow above T10 while the rod lasts.
+        interval so that they are about 32 mm apart; more levels follow above T10 while the rod
+        lasts. ValueError if they would not be ``level_spacing_mm`` apart.
     level_spacing_mm : allowed spacing of the levels along the rod, mm.
     convergence_deg : range of the screws' medial angles, deg (each screw draws one; limited so
         that a tip stays about 3 mm off the midline).
@@ -574,7 +583,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         sides[rod.side] = (rod, curve, arc_length(curve), s0, s0 + float(rod.shape.interval_mm))
     lrod, lcurve, ls, l_s0, l_s1 = sides["left"]
     rrod, rcurve, rs, r_s0, r_s1 = sides["right"]
-    s_levels_l = _level_positions(l_s0, l_s1, ls[-1], rng, levels, level_spacing_mm)
+    s_levels_l = _level_positions(l_s0, l_s1, ls[-1], rng, levels, level_spacing_mm, r_s1 - r_s0)
     n_int = int(np.sum(s_levels_l <= l_s1 + 1e-9))
     frac = (s_levels_l[:n_int] - l_s0) / (l_s1 - l_s0)
     s_levels_r = np.concatenate([r_s0 + frac * (r_s1 - r_s0), s_levels_l[n_int:] - l_s1 + r_s1])
