@@ -666,14 +666,12 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         spans["right"].append(("connector", sr - 0.5 * length, sr + 0.5 * length))
         crosslinks.append(float(sl))
 
-    rod_axes = {}
-    for side, curve in (("left", lcurve), ("right", rcurve)):
+    for curve in (lcurve, rcurve):
         ax = TubeAxis.from_polyline(curve, 2.0 * r)
         tree = cKDTree(ax.samples)
         solid = _Solid([_Part(lambda p, a=ax.samples, tr=tree: _tube_sdf(a, tr, r, p), ax.samples[::10],
                               np.full(len(ax.samples[::10]), r + _METAL_PAD_MM))])
         metal_solids.append((solid, rod_hu))
-        rod_axes[side] = ax
 
     # Pose in the scanner and the grid.
     pose = Rotation.from_euler("xyz", rng.uniform(-4.0, 4.0, 3), degrees=True).as_matrix()
@@ -685,7 +683,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     hi = (anchors + reach).max(axis=0) + margin_mm
     size = np.ceil((hi - lo) / spacing).astype(int) + 1
     if full_size:
-        target = np.array([512, 512, max(400, int(size[2]))])
+        target = np.maximum(size, [512, 512, 400])
         lo = lo - 0.5 * (target - size) * spacing
         size = target
     grid = _Grid(lo, spacing, size, pose, offset)
@@ -708,7 +706,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         yc = np.interp(p[:, 2], zz, yy) + skin - semi_b
         q = np.stack([p[:, 0], p[:, 1] - yc], axis=1)
         val = np.full(len(p), AIR_HU)
-        for a, b, hu_in, hu_out in ((semi_a, semi_b, -100.0, AIR_HU), (semi_a - fat, semi_b - fat, tissue_hu, -100.0)):
+        for a, b, hu_in in ((semi_a, semi_b, -100.0), (semi_a - fat, semi_b - fat, tissue_hu)):  # fat, then muscle
             rho = np.sqrt((q[:, 0] / a) ** 2 + (q[:, 1] / b) ** 2)
             grad = np.sqrt((q[:, 0] / a**2) ** 2 + (q[:, 1] / b**2) ** 2) / np.maximum(rho, 1e-9)
             f = _smooth_fraction((rho - 1.0) / np.maximum(grad, 1e-9), sigma)
