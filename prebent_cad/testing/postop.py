@@ -959,8 +959,10 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
 
     Layout under ``folder``: ``study.toml`` (two [[rods]] per scan, ``ct`` source, landmarks as
     LPS numbers), ``scans/<patient>.nii.gz`` or ``scans/<patient>/slice_NNNN.dcm``,
-    ``truth/<rod id>.csv`` (true axes) and ``truth/<patient>.json``, and with ``markups``
-    ``landmarks/<patient>.mrk.json`` (LPS or RAS) or ``landmarks/<patient>.fcsv``.
+    ``truth/<rod id>.csv`` (true axes), ``truth/<rod id>.interval.csv`` (true I_e) and
+    ``truth/<patient>.json`` (see :func:`write_truth`), and with ``markups``
+    ``landmarks/<patient>.mrk.json`` (in LPS or RAS) or ``landmarks/<patient>.fcsv`` (in RAS),
+    labels "S1-L", "T10-L", "S1-R", "T10-R".
 
     ``patients`` is a count, (id, left family, right family) tuples, or ready phantoms;
     ``options`` go to :func:`make_postop_cohort` / :func:`make_postop_phantom`. The study's
@@ -973,6 +975,8 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
         phantoms = make_postop_cohort(patients, seed=seed, **options)
     else:
         phantoms = list(patients)
+    if not phantoms:
+        raise ValueError("write_postop_study needs at least one patient")
     diameters = {rod.diameter_mm for ph in phantoms for rod in ph.rods}
     if len(diameters) != 1:
         raise ValueError(f"a study has one rod diameter; the phantoms have {sorted(diameters)} mm")
