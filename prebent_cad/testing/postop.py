@@ -699,19 +699,22 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     yy = np.maximum(lcurve[:, 1], np.interp(zz, rcurve[:, 2], rcurve[:, 1]))
     tissue_hu = float(rng.uniform(35.0, 50.0))
     vol = np.empty(shape, dtype=np.float32)
-    ii, jj = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="xy")
+    # body-frame coordinates of a slice's voxel centres: an affine map of (i, j, k)
+    ii, jj = np.meshgrid(np.arange(size[0], dtype=np.float32), np.arange(size[1], dtype=np.float32), indexing="xy")
+    base = (grid.origin - offset) @ pose
+    step = spacing[:, None] * pose  # row c: one voxel along LPS axis c, in the body frame
+    plane = [base[c] + ii * step[0, c] + jj * step[1, c] for c in range(3)]
     for k in range(shape[0]):
-        ijk = np.stack([ii.ravel(), jj.ravel(), np.full(ii.size, k)], axis=1).astype(float)
-        p = grid.body(ijk)
-        yc = np.interp(p[:, 2], zz, yy) + skin - semi_b
-        q = np.stack([p[:, 0], p[:, 1] - yc], axis=1)
-        val = np.full(len(p), AIR_HU)
+        bx, by, bz = (plane[c] + k * step[2, c] for c in range(3))
+        qx = bx
+        qy = by - (np.interp(bz, zz, yy) + skin - semi_b)
+        val = np.full(qx.shape, AIR_HU, dtype=np.float32)
         for a, b, hu_in in ((semi_a, semi_b, -100.0), (semi_a - fat, semi_b - fat, tissue_hu)):  # fat, then muscle
-            rho = np.sqrt((q[:, 0] / a) ** 2 + (q[:, 1] / b) ** 2)
-            grad = np.sqrt((q[:, 0] / a**2) ** 2 + (q[:, 1] / b**2) ** 2) / np.maximum(rho, 1e-9)
+            rho = np.sqrt((qx / a) ** 2 + (qy / b) ** 2)
+            grad = np.sqrt((qx / a**2) ** 2 + (qy / b**2) ** 2) / np.maximum(rho, 1e-9)
             f = _smooth_fraction((rho - 1.0) / np.maximum(grad, 1e-9), sigma)
-            val = np.where(f > 0, val * (1 - f) + hu_in * f, val)
-        vol[k] = val.reshape(size[1], size[0])
+            val = val * (1 - f) + hu_in * f
+        vol[k] = val
 
     # Bone: cortical shell and cancellous core, blurred edges.
     for solid, cortical, cancellous, shell in bone_solids:
