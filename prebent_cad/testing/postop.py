@@ -54,6 +54,8 @@ class Span:
 
     ``kind`` is "tulip" or "connector"; ``s_start_mm`` < ``s_end_mm`` are arc lengths along the
     rod's true axis from its caudal end; ``start`` and ``end`` the (3,) LPS mm points there.
+    The span is the implant's own extent along the rod (a tulip's width, a clamp's length);
+    in the scan its blooming reaches a millimetre or two beyond.
     """
 
     kind: str
