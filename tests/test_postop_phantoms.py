@@ -194,7 +194,9 @@ def test_study_nifti_and_dicom_read_back_to_the_same_lps_geometry(tmp_path, phan
     study = po.write_postop_study(tmp_path / "st", [phantom, other], source="mixed", markups="LPS")
     text = study.read_text()
     assert 'ct = "scans/P01.nii.gz"' in text and 'ct = "scans/P02"' in text
+    assert 'sacral_point = { markups = "landmarks/P01.mrk.json", label = "S1-L" }' in text
     loaded = load_study(study)
+    assert loaded.rods[3].landmark_sources["t10_point"]["label"] == "T10-R"
     assert [r.id for r in loaded.rods] == ["P01-L", "P01-R", "P02-L", "P02-R"]
     for ph, path in ((phantom, tmp_path / "st" / "scans" / "P01.nii.gz"), (other, tmp_path / "st" / "scans" / "P02")):
         image = read_volume(path)

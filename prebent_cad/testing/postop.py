@@ -963,7 +963,7 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
     """Write a study of post-op scans with known answers.
 
     Layout under ``folder``: ``study.toml`` (two [[rods]] per scan, ``ct`` source, landmarks as
-    LPS numbers), ``scans/<patient>.nii.gz`` or ``scans/<patient>/slice_NNNN.dcm``,
+    LPS numbers, or with ``markups`` references to the markups files), ``scans/<patient>.nii.gz`` or ``scans/<patient>/slice_NNNN.dcm``,
     ``truth/<rod id>.csv`` (true axes), ``truth/<rod id>.interval.csv`` (true I_e) and
     ``truth/<patient>.json`` (see :func:`write_truth`), and with ``markups``
     ``landmarks/<patient>.mrk.json`` (in LPS or RAS) or ``landmarks/<patient>.fcsv`` (in RAS),
@@ -999,14 +999,19 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
             write_nifti(ph.image, folder / "scans" / f"{ph.patient}.nii.gz")
             rel = f"scans/{ph.patient}.nii.gz"
         write_truth(folder / "truth", ph)
+        suffix = ".fcsv" if markups == "fcsv" else ".mrk.json"
         if markups is not None:
-            suffix = ".fcsv" if markups == "fcsv" else ".mrk.json"
             write_markups(folder / "landmarks" / f"{ph.patient}{suffix}", landmark_points(ph),
                           coordinate_system="RAS" if markups == "fcsv" else markups)
         for rod in ph.rods:
+            if markups is None:
+                sacral, t10 = _fmt(rod.sacral_point), _fmt(rod.t10_point)
+            else:
+                ref = f'markups = "landmarks/{ph.patient}{suffix}", label = '
+                side = rod.side[0].upper()
+                sacral, t10 = f'{{ {ref}"S1-{side}" }}', f'{{ {ref}"T10-{side}" }}'
             lines += ["[[rods]]", f'id = "{rod.id}"', f'patient = "{rod.patient}"', f'side = "{rod.side}"',
-                      f'ct = "{rel}"', f"sacral_point = {_fmt(rod.sacral_point)}",
-                      f"t10_point = {_fmt(rod.t10_point)}", ""]
+                      f'ct = "{rel}"', f"sacral_point = {sacral}", f"t10_point = {t10}", ""]
     path = folder / "study.toml"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
