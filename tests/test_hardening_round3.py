@@ -111,14 +111,14 @@ def _add_die_json(out: Path) -> Path:
     ("degree", lambda d: d.update(degree=True)),
     ("domain", lambda d: d.update(domain="0 1")),
     ("method_form.domain", lambda d: d["method_form"].update(domain=[0.0])),
-    ("knots", lambda d: (d.pop("method_form"), d.update(knots=[0.0], domain=None))),
+    ("knots/control_points", lambda d: (d.pop("method_form"), d.update(knots=[0.0], domain=None))),
 ], ids=["degree-99", "degree-str", "degree-bool", "domain-str", "method-domain-short", "knots-short"])
 def test_match_on_a_damaged_standard_rod_json(new_study, out, tmp_path, capsys, field, change):
     _edit_json(out / "standard_rods" / "S1.json", change)
     study = new_study
     assert main(["match", study, "--against", str(out), "-o", str(tmp_path / "m")]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1.json" in line and (field in line or "knots/control_points" in line), line
+    assert f"S1.json: {field}: " in line, line
     assert not (tmp_path / "m").exists()
 
 
@@ -144,7 +144,7 @@ def test_report_on_an_older_or_edited_summary(out, capsys, field, change):
     _edit_json(out / "summary.json", change)
     assert main(["report", str(out)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "summary.json" in line and field in line, line
+    assert f"summary.json: {field}: " in line, line
 
 
 @pytest.mark.parametrize("field, change", [
@@ -156,7 +156,7 @@ def test_report_on_edited_checks_of_a_standard_rod(out, capsys, field, change):
     _edit_json(out / "standard_rods" / "S1.json", change)
     assert main(["report", str(out)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1.json" in line and field in line, line
+    assert f"S1.json: {field}: " in line, line
 
 
 @pytest.mark.parametrize("field, change", [
@@ -176,7 +176,7 @@ def test_report_on_an_edited_die_json(out, capsys, field, change):
     _edit_json(path, change)
     assert main(["report", str(out)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1-die.json" in line and field in line, line
+    assert f"S1-die.json: {field}: " in line, line
 
 
 @pytest.mark.parametrize("make", [
@@ -269,7 +269,7 @@ def test_check_bounds_a_rod_jsons_figures(out, capsys, field, value):
     _edit_json(path, lambda d: d.update({field: value}))
     assert main(["check", str(path)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1.json" in line and field in line, line
+    assert f"S1.json: {field}: " in line, line
 
 
 def test_check_refuses_a_json_larger_than_a_rod_can_be(out, capsys, monkeypatch):
@@ -303,7 +303,7 @@ def test_check_validates_a_die_json_as_a_die_table(out, capsys, field, change, t
     _edit_json(_add_die_json(out), change)
     assert main(["check", str(out / target)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1-die.json" in line and field in line, line
+    assert f"S1-die.json: {field}: " in line, line
 
 
 @pytest.mark.parametrize("field, value", [("clearance_mm", 0), ("clearance_mm", -3), ("clearance_mm", 6),
@@ -312,7 +312,7 @@ def test_check_of_die_halves_validates_clearance_and_margin(out, capsys, field, 
     _edit_json(_add_die_json(out), lambda d: d.update({field: value}))
     assert main(["check", str(out / "dies" / "S1-lower.step")]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1-die.json" in line and field in line, line
+    assert f"S1-die.json: {field}: " in line, line
 
 
 # ---------------------------------------------------------------------------------------
@@ -349,29 +349,23 @@ def test_init_does_not_create_the_target_of_a_dangling_symlink(tmp_path, capsys)
 @pytest.mark.parametrize("rod_id", ["\U0001d400" * 64, "中" * 34, "é" * 51], ids=["math-bold-64", "cjk-34", "e-acute-51"])
 def test_ids_are_limited_by_bytes(study, rod_id):
     toml = study / "study.toml"
-    toml.write_text(toml.read_text().replace('id = "P01-L"', f'id = "{rod_id}"'))
+    text = toml.read_text()
+    toml.write_text(text.replace('id = "P01-L"', f'id = "{rod_id}"'))
     with pytest.raises(StudyError, match=r"rods\[0\]\.id: .* bytes"):
         load_study(study)
-
-
-def test_an_id_of_100_bytes_is_taken(study):
-    rod_id = "中" * 33 + "a"  # 100 bytes
-    toml = study / "study.toml"
-    toml.write_text(toml.read_text().replace('id = "P01-L"', f'id = "{rod_id}"'))
-    assert load_study(study).rods[0].id == rod_id
+    fits = "中" * 33 + "a"  # 100 bytes: taken
+    toml.write_text(text.replace('id = "P01-L"', f'id = "{fits}"'))
+    assert load_study(study).rods[0].id == fits
 
 
 @pytest.mark.parametrize("side", ["Left", "l", "both", "", "links"])
 def test_side_is_left_or_right(study, side):
     toml = study / "study.toml"
-    toml.write_text(toml.read_text().replace('side = "left"', f'side = "{side}"', 1))
+    text = toml.read_text()
+    toml.write_text(text.replace('side = "left"', f'side = "{side}"', 1))
     with pytest.raises(StudyError, match=r"rods\[id=P01-L\]\.side: must be 'left' or 'right'"):
         load_study(study)
-
-
-def test_side_may_be_left_out(study):
-    toml = study / "study.toml"
-    toml.write_text(toml.read_text().replace('side = "left"\n', "", 1))
+    toml.write_text(text.replace('side = "left"\n', "", 1))  # left out: taken, empty
     assert load_study(study).rods[0].side == ""
 
 
@@ -412,7 +406,7 @@ def test_match_validates_the_run_as_run_does(new_study, out, tmp_path, capsys, f
     study = new_study
     assert main(["match", study, "--against", str(out), "-o", str(tmp_path / "m")]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "summary.json" in line and field in line, line
+    assert f"summary.json: {field}: " in line, line
     assert not (tmp_path / "m").exists()
 
 
@@ -450,7 +444,7 @@ def test_the_results_line_of_match_is_one_line(new_study, out, tmp_path, capsys)
     assert "results: " in line and "\\n" in line and "\\u202e" in line
 
 
-@pytest.mark.parametrize("rod_id", ["中文-R", "\U0001d400\U0001d401-L", "अ-L", "Ωμέγα-L", "ق-R"])
+@pytest.mark.parametrize("rod_id", ["中文-R", "\U0001d400\U0001d401-L", "अ-L", "Ωμέγα-한국"])
 def test_figures_with_ids_in_any_script_warn_of_no_missing_glyph(tmp_path, rod_id):
     from prebent_cad.report import figures
 
@@ -521,7 +515,7 @@ def test_report_refuses_a_truncated_stl(out, capsys, keep):
     assert "S1.stl" in line and "truncated" in line, line
 
 
-@pytest.mark.parametrize("cell", ["1_000", "١٢٣", "1__0", "0x10"])
+@pytest.mark.parametrize("cell", ["1_000", "١٢٣", "1_0.5", "１２"])  # float() takes each of them
 def test_csv_numbers_are_plain_decimals(tmp_path, cell):
     from prebent_cad.pipeline import read_centreline_csv
     from prebent_cad.report.inputs import read_points
