@@ -163,9 +163,9 @@ def is_safe_id(text: object) -> bool:
     return isinstance(text, str) and SAFE_ID.fullmatch(text) is not None and len(text.encode("utf-8")) <= MAX_ID_BYTES
 
 
-#: Largest JSON file the tool reads back (a summary.json of 10,000 rods is some 20 MB): a larger
-#: file is not one the tool wrote, and parsing it whole takes several times its size in memory.
-MAX_JSON_BYTES = 64 * 2**20
+#: Largest JSON file the tool reads back (summary.json grows by a few kB per rod): a larger file
+#: is not one the tool wrote, and parsing it whole takes several times its size in memory.
+MAX_JSON_BYTES = 256 * 2**20
 
 
 def read_json(path: str | Path, max_bytes: int | None = None) -> Any:

@@ -272,14 +272,24 @@ def test_check_bounds_a_rod_jsons_figures(out, capsys, field, value):
     assert f"S1.json: {field}: " in line, line
 
 
-def test_check_refuses_a_json_larger_than_a_rod_can_be(out, capsys, monkeypatch):
-    from prebent_cad import study
-
-    path = out / "standard_rods" / "S1.json"
-    monkeypatch.setattr(study, "MAX_JSON_BYTES", path.stat().st_size - 1)
+@pytest.mark.parametrize("name", ["S1.json", "S1-die.json"])
+def test_check_refuses_a_json_larger_than_a_rod_can_be(out, capsys, name):
+    _add_die_json(out)
+    path = out / "standard_rods" / name
+    text = path.read_text()
+    path.write_text(text[:-1] + " " * (17 * 2**20) + "}")  # valid JSON, 17 MiB
     assert main(["check", str(path)]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "S1.json" in line and "MiB" in line, line
+    assert f"{name}: " in line and "MiB" in line, line
+
+
+def test_a_json_read_back_is_bounded_in_size(out, capsys, monkeypatch):
+    from prebent_cad import study
+
+    monkeypatch.setattr(study, "MAX_JSON_BYTES", 1000)  # summary.json is larger
+    assert main(["report", str(out)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "summary.json: " in line and "MiB" in line, line
 
 
 # ---------------------------------------------------------------------------------------

@@ -273,6 +273,10 @@ def _loose_edges(shapes: list) -> list:
 #: Highest B-spline degree accepted in a standard rod's JSON.
 MAX_JSON_DEGREE = 10
 
+#: Largest standard rod or die JSON `prebent check` reads (the tool writes a few kB): checked
+#: before the file is parsed, which takes several times its size in memory.
+MAX_ROD_JSON_BYTES = 16 * 2**20
+
 
 def _positive_option(name: str, value: float | None) -> None:
     if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -293,7 +297,7 @@ def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
     """The fields of a standard rod JSON that `prebent check` uses, each named with the file."""
     from ..study import MAX_PROXIMAL_EXTENSION_MM, read_json
 
-    data = read_json(path)  # at most MAX_JSON_BYTES: a rod's JSON is a few kB
+    data = read_json(path)
     if not isinstance(data, dict):
         raise StudyError(path, None, "must hold a JSON object")
 
@@ -351,6 +355,9 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
         raise StudyError(path, None, "file not found")
     if not path.is_file():
         raise StudyError(path, None, "not a regular file")
+    if path.suffix.lower() == ".json" and path.stat().st_size > MAX_ROD_JSON_BYTES:
+        raise StudyError(path, None, f"{path.stat().st_size} bytes, more than the {MAX_ROD_JSON_BYTES // 2**20} MiB "
+                         "a standard rod or die JSON can be")
     if path.stem.endswith("-die"):  # a die curve (standard_rods/<name>-die.json, dies/<name>-die.step)
         from ..die.stage import check_die_file
 
