@@ -286,8 +286,9 @@ def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
     table (``study.load_material`` and the press direction, draft, clearance and margin), the rod
     diameter as a study's, and the standard rod's name as an id: (the JSON, a ``DieConfig``, the
     rod diameter mm, the standard rod's name). StudyError names the JSON's field."""
+    from ..cad.export import _diameter_in_range
     from ..errors import StudyError
-    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM, _check_positive, _load_die, is_safe_id, read_json
+    from ..study import _check_positive, _load_die, is_safe_id, read_json
 
     data = read_json(json_path)
     if not isinstance(data, dict):
@@ -315,9 +316,7 @@ def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
                      str(material.get("source", "")), config.material.elongation)
     config = replace(config, material=named)
     diameter = _check_positive(json_path, "rod_diameter_mm", data.get("rod_diameter_mm"))
-    if not MIN_ROD_DIAMETER_MM <= diameter <= MAX_ROD_DIAMETER_MM:
-        raise StudyError(json_path, "rod_diameter_mm", f"must be between {MIN_ROD_DIAMETER_MM:g} and "
-                         f"{MAX_ROD_DIAMETER_MM:g} mm, got {diameter:g}")
+    _diameter_in_range(json_path, "rod_diameter_mm", diameter)
     standard_name = data.get("standard_rod")
     if not is_safe_id(standard_name):  # it names a file beside the die JSON
         raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, S2, ...), got {standard_name!r}")
