@@ -203,8 +203,9 @@ def check(
     Example: prebent check prebent-out/standard_rods/S1.step --json
     """
     from .cad import check_command
+    from .die.files import check_path
 
-    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius))
+    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius, checker=check_path))
 
 
 @app.command()

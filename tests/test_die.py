@@ -131,7 +131,7 @@ def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):
 
 
 def test_prebent_check_takes_a_die_file(tmp_path):
-    from prebent_cad.cad import check_path
+    from prebent_cad.die.files import check_path
     from prebent_cad.die.stage import run_die_stage
 
     curve = s_curve()
@@ -150,3 +150,24 @@ def test_prebent_check_takes_a_die_file(tmp_path):
     assert "die_release" in failed and "die_fit" in failed
     with pytest.raises(StudyError):
         check_path(tmp_path / "dies" / "S1-die.step")  # no longer matches its JSON
+
+
+def test_no_module_of_the_cad_layer_imports_the_die_package():
+    """cad/ knows nothing of dies: no module in prebent_cad/cad imports prebent_cad.die (at
+    the top or inside a function); the die writes and checks its own files (die/files.py,
+    die/checks.py)."""
+    import ast
+
+    import prebent_cad.cad
+
+    found = []
+    for path in sorted(Path(prebent_cad.cad.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                module = node.module or ""
+                names = [module] + [f"{module}.{a.name}" if module else a.name for a in node.names]
+                if (node.level >= 2 and any(n.split(".")[0] == "die" for n in names)) or module.startswith("prebent_cad.die"):
+                    found.append(f"{path.name}:{node.lineno}")
+            elif isinstance(node, ast.Import):
+                found += [f"{path.name}:{node.lineno}" for a in node.names if a.name.startswith("prebent_cad.die")]
+    assert found == []

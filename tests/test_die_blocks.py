@@ -99,7 +99,7 @@ def _short_curve() -> StandardCurve:
 
 @pytest.fixture(scope="module")
 def short_pair():
-    from prebent_cad.cad import checks
+    from prebent_cad.die import checks
 
     pair = blocks.build_die_pair(_short_curve(), np.array([0.0, 0.0, 1.0]), 2.75, name="T")
     return pair, checks.die_meshes(*pair.halves, pair)[0]
@@ -111,7 +111,8 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
     into the groove (the mesh at the files' deflection alone: twice that, the whole clearance)."""
     from scipy.spatial import cKDTree
 
-    from prebent_cad.cad import checks, kernel
+    from prebent_cad.cad import kernel
+    from prebent_cad.die import checks
 
     pair, meshes = short_pair
     solids = [checks._manifold(*m) for m in meshes]
@@ -137,7 +138,8 @@ def test_check_meshes_are_watertight_and_fine_only_on_the_groove(short_pair):
 
 def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
     """die_meshes lets BRepMesh use OCCT's threads: the same triangles as one face at a time."""
-    from prebent_cad.cad import checks, kernel
+    from prebent_cad.cad import kernel
+    from prebent_cad.die import checks
 
     pair, meshes = short_pair
     faces = [kernel.subshapes(h, "face") for h in pair.halves]
@@ -149,7 +151,7 @@ def test_graded_meshes_on_threads_are_the_serial_ones(short_pair):
 
 
 def test_rod_mesh_is_a_closed_tube_on_the_rod():
-    from prebent_cad.cad.checks import _manifold
+    from prebent_cad.die.checks import _manifold
 
     curve = _short_curve()
     vertices, triangles = blocks.rod_mesh(curve, 2.75)
@@ -188,7 +190,7 @@ def test_rod_mesh_facets_stay_near_the_tube_on_a_tight_bend():
 
 
 def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pair):
-    from prebent_cad.cad.checks import check_die_pair
+    from prebent_cad.die.checks import check_die_pair
 
     pair, meshes = short_pair
     assert len(pair.halves) == 2
@@ -209,7 +211,7 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     import dataclasses
 
     from prebent_cad.cad import kernel
-    from prebent_cad.cad.checks import DIE_FILE_MESH_DEFLECTION, check_die_pair
+    from prebent_cad.die.checks import DIE_FILE_MESH_DEFLECTION, check_die_pair
 
     pair, meshes = short_pair
     thick = dataclasses.replace(pair, rod_radius_mm=pair.groove_radius_mm + 0.05)

@@ -78,7 +78,7 @@ def test_die_halves_are_byte_identical_on_a_rerun(demo_die, tmp_path):
 def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
     import shutil
 
-    from prebent_cad.cad import check_path
+    from prebent_cad.die.files import check_path
 
     out, _ = demo_die
     report = check_path(out / "dies" / "S1-upper.step")

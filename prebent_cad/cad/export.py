@@ -34,7 +34,7 @@ from .checks import (
     run_checks,
     sweep_failure_report,
 )
-from .rod import CurveLike, RodGeometry, as_curve, build_rod, kernel_curves, rod_diameter
+from .rod import CurveLike, RodGeometry, as_curve, build_rod, rod_diameter
 
 StepSchemaName = Literal["AP242", "AP214"]
 AUTHOR = "prebent-cad"
@@ -319,8 +319,7 @@ def read_step_file(path: str | Path) -> "kernel.StepContents":
 def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
     standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
-    A die curve (``<name>-die.json`` / ``.step``) or a die half (``dies/<name>-upper.step`` or
-    ``-lower.step``, checked as a pair with the other half) gets the die checks instead.
+    (Die files: ``prebent_cad.die.files.check_path``, which hands every other file to this one.)
 
     A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
     may save it) is reported as skipped, and a skipped check fails the report.
@@ -335,15 +334,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
         raise StudyError(path, None, "file not found")
     if not path.is_file():
         raise StudyError(path, None, "not a regular file")
-    if path.stem.endswith("-die"):  # a die curve (standard_rods/<name>-die.json, dies/<name>-die.step)
-        from ..die.stage import check_die_file
-
-        return check_die_file(path)
     suffix = path.suffix.lower()
-    if suffix in (".step", ".stp") and path.stem.endswith(("-upper", "-lower")):  # a die half (dies/<name>-upper.step)
-        from ..die.stage import check_die_half_file
-
-        return check_die_half_file(path)
     if suffix == ".json":
         _check_rod_json(path, diameter_mm)
         rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))
@@ -408,14 +399,17 @@ def _json_extension(path: Path) -> float:
     return value
 
 
-def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> int:
+def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None,
+                  *, checker: Callable[..., CheckReport] | None = None) -> int:
     """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout.
 
-    Returns 0 when every check passes, 1 when one fails or could not run. ``StudyError``
-    propagates (exit 2). The kernel's own messages go to stderr, never into the report.
+    ``checker``: the function that checks the file (default :func:`check_path`; the CLI passes
+    ``prebent_cad.die.files.check_path``, which takes the die files too). Returns 0 when every
+    check passes, 1 when one fails or could not run. ``StudyError`` propagates (exit 2). The
+    kernel's own messages go to stderr, never into the report.
     """
     with _stdout_to_stderr():
-        report = check_path(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
+        report = (checker or check_path)(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
     if as_json:
         sys.stdout.write(report.to_json() + "\n")
     else:
@@ -423,29 +417,3 @@ def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = N
 
         Console().print(report.rich_table())
     return 0 if report.passed else 1
-
-
-def write_curve_step(curve: StandardCurve, path: str | Path, product_name: str, *, description: str,
-                     step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
-    """A STEP file with one product: the exact B-spline ``curve`` as a wire (mm, the curve's frame).
-
-    Used for the die curves (``dies/<name>-die.step``); deterministic like the rod files.
-    """
-    _check_schema(step_schema)
-    _, clamped = kernel_curves(curve)
-    wire = kernel.wire_from_edges([kernel.edge_from_curve(clamped)])
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    kernel.write_step(path, [kernel.StepPart(product_name, wire)], _header(product_name, epoch, description), schema=step_schema)
-
-
-def write_die_half(shape, mesh: tuple[np.ndarray, np.ndarray], out_dir: str | Path, name: str, *, description: str,
-                   step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
-    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` and
-    ``<name>.glb`` from its tessellation ``mesh`` (vertices mm, triangles); deterministic."""
-    _check_schema(step_schema)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    kernel.write_step(out_dir / f"{name}.step", [kernel.StepPart(name, shape)], _header(name, epoch, description), schema=step_schema)
-    verts, tris = _merged_mesh(*mesh)
-    write_stl(verts, tris, out_dir / f"{name}.stl", name)
-    write_glb(verts, tris, out_dir / f"{name}.glb", name)

@@ -18,75 +18,17 @@ from typing import Any
 import numpy as np
 
 from ..bspline import StandardCurve
-from .curve import DieCurve, best_fit_normal, compensate, verify
-
-HALVES = ("upper", "lower")
-
-DIE_SUFFIX = "-die"
-
-
-def _f(value: float) -> float:
-    return float(f"{value:.6f}")
-
-
-def die_json(die: DieCurve, standard_name: str, press_direction: np.ndarray, checks: dict, min_draft_deg: float) -> dict[str, Any]:
-    """The die curve file's content: the standard rod JSON's curve fields plus material, springback
-    figures, press direction and checks (floats rounded for byte-identical reruns)."""
-    c = die.curve
-    figures = {k: (None if v is None else (_f(v) if isinstance(v, float) else v))
-               for k, v in die.springback_figures().items() if k != "straight_intervals_mm"}
-    figures["straight_intervals_mm"] = [[_f(a), _f(b)] for a, b in die.straight_intervals_mm]
-    m = die.material
-    return {
-        "name": c.name,
-        "standard_rod": standard_name,
-        "degree": int(c.degree),
-        "knots": [_f(k) for k in c.knots],
-        "knot_mode": "clamped",
-        "control_points": [[_f(v) for v in p] for p in c.control_points],
-        "domain": [_f(c.domain[0]), _f(c.domain[1])],
-        "frame": "the standard rod's frame (start point at the origin, the standard curve's chord along +z); parameter: arc length; mm",
-        "units": "mm",
-        "rod_diameter_mm": _f(2 * die.radius_mm),
-        "length_mm": _f(c.length_mm()),
-        "material": m.to_dict(),
-        "springback": figures,
-        "press_direction": [_f(v) for v in press_direction],
-        "curvature_profile": {  # every 20th sample: arc length, standard, die and released curvature
-            "s_mm": [_f(v) for v in die.standard.s[::20]],
-            "standard_per_mm": [_f(v) for v in die.standard.kappa[::20]],
-            "die_per_mm": [_f(v) for v in die.die.kappa[::20]],
-            "released_per_mm": [_f(v) for v in die.released.kappa[::20]],
-        },
-        "checks": checks,
-        "min_draft_deg": min_draft_deg,
-    }
-
-
-def pair_json(pair: Any, config: Any) -> dict[str, Any]:
-    """The die pair's entry in the die JSON: press frame, block, groove, volumes (rounded)."""
-    return {
-        "frame": "press frame: x, y, z rows in the rod frame (z = press direction, upper half on +z), origin = die curve start (rod frame); press = (rod - origin) @ rows^T; mm",
-        "press_frame_rows": [[_f(v) for v in row] for row in pair.frame.rotation],
-        "press_frame_origin_mm": [_f(v) for v in pair.frame.origin_mm],
-        "block_min_mm": [_f(v) for v in pair.lo_mm],
-        "block_max_mm": [_f(v) for v in pair.hi_mm],
-        "block_margin_mm": config.block_margin_mm,
-        "clearance_mm": config.clearance_mm,
-        "groove_radius_mm": _f(pair.groove_radius_mm),
-        "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}"} for e in pair.exits],
-        "volumes_mm3": {"block": round(pair.block_volume_mm3, 3), "upper": round(pair.volumes_mm3[0], 3),
-                        "lower": round(pair.volumes_mm3[1], 3), "groove_expected": round(pair.groove_volume_mm3, 3)},
-        "files": {h: f"dies/{pair.name}-{h}.step" for h in HALVES},
-    }
+from .curve import DieCurve, best_fit_normal, compensate
+from .files import DIE_SUFFIX, HALVES, _f, die_json, pair_json
 
 
 def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diameter_mm: float,
                  out_dir: Path, step_schema: str, epoch: int | None):
     """Build, check and write the die pair of one standard rod. Returns (checks, pair or None)."""
     from ..cad import kernel
-    from ..cad.checks import Check, check_die_pair, die_meshes
-    from ..cad.export import write_die_half
+    from ..cad.checks import Check
+    from .checks import check_die_pair, die_meshes
+    from .files import write_die_half
     from .blocks import build_die_pair
 
     try:
@@ -154,8 +96,9 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
             epoch: int | None, die_pair: bool) -> dict:
     """The die stage of one standard rod (``run_die_stage``): its die curve, die pair, checks and
     files. Returns the die check report dict."""
-    from ..cad.checks import CheckReport, check_die_curve
-    from ..cad.export import write_curve_step
+    from ..cad.checks import CheckReport
+    from .checks import check_die_curve
+    from .files import write_die_curve_step
 
     # the die follows the standard curve as published in standard_rods/<name>.json (6 decimals)
     curve = StandardCurve(curve.degree, np.array([_f(k) for k in curve.knots]),
@@ -185,102 +128,7 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
     path = out_dir / "standard_rods" / f"{die.curve.name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    write_curve_step(rounded, out_dir / "dies" / f"{die.curve.name}.step", die.curve.name + "_curve",
+    write_die_curve_step(rounded, out_dir / "dies" / f"{die.curve.name}.step", die.curve.name + "_curve",
                      description=f"springback-compensated die curve of standard rod {curve.name}, {config.material.name}, rod {diameter_mm:g} mm",
                      step_schema=step_schema, epoch=epoch)
     return checks
-
-
-def check_die_file(path: Path) -> Any:
-    """``prebent check`` on a die: ``standard_rods/<name>-die.json`` or ``dies/<name>-die.step``.
-
-    The die curve is read from the file (for a STEP: its B-spline edge, which must match the JSON
-    beside the run's standard rods), the standard curve from ``standard_rods/<standard_rod>.json``
-    and the material and press direction from the die JSON; then the die checks run again.
-    Bad input raises ``StudyError``. Returns a ``CheckReport``.
-    """
-    from ..cad import kernel
-    from ..cad.checks import check_die_curve
-    from ..cad.export import read_step_file
-    from ..errors import StudyError
-    from .springback import Material
-
-    path = Path(path)
-    if path.suffix.lower() in (".step", ".stp"):
-        json_path = path.parent.parent / "standard_rods" / f"{path.stem}.json"
-        if not json_path.is_file():
-            raise StudyError(path, None, f"a die STEP is checked with its die JSON, not found: {json_path}")
-        contents = read_step_file(path)
-        edges = [e for s in contents.shapes for e in kernel.subshapes(s, "edge")]
-        splines = [kernel.edge_bspline(e) for e in edges]
-        if len(edges) != 1 or splines[0] is None:
-            raise StudyError(path, None, f"expected the die curve as one B-spline edge, found {len(edges)} edge(s)")
-        step_points = kernel.edge_points_mm(edges[0], 200)
-    else:
-        json_path, step_points = path, None
-    die_curve = StandardCurve.load(json_path)
-    data = json.loads(json_path.read_text(encoding="utf-8"))
-    try:
-        m = data["material"]
-        elongation = m.get("elongation")
-        material = Material(str(m["name"]), float(m["youngs_modulus_gpa"]), float(m["yield_strength_mpa"]),
-                            float(m["hardening_modulus_gpa"]), str(m.get("source", "")),
-                            None if elongation is None else float(elongation))
-        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
-        diameter = float(data["rod_diameter_mm"])
-        standard_name = str(data["standard_rod"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(json_path, "material/press_direction/rod_diameter_mm/standard_rod", f"missing or invalid: {exc}") from None
-    if step_points is not None:
-        ts = np.linspace(*die_curve.domain, 200)
-        gap = float(np.linalg.norm(step_points - die_curve(ts), axis=1).max())
-        if gap > 1e-3:
-            raise StudyError(path, None, f"the STEP curve differs from {json_path.name} by {gap:.3g} mm")
-    standard = StandardCurve.load(json_path.parent / f"{standard_name}.json")
-    die = verify(die_curve, standard, material, 0.5 * diameter)
-    return check_die_curve(die_curve.name, die, press, min_draft_deg=float(data.get("min_draft_deg", 5.0)))
-
-
-def check_die_half_file(path: Path) -> Any:
-    """``prebent check dies/<name>-upper.step`` (or ``-lower``): the die pair checks on the two
-    half STEP files beside each other, against the design rebuilt from ``standard_rods/<name>-die.json``
-    (die curve, press direction, rod diameter, clearance and margin; the parting surface and the
-    block follow from them). Bad input raises ``StudyError``. Returns a ``CheckReport``.
-    """
-    from ..cad import kernel
-    from ..cad.checks import check_die_pair
-    from ..cad.export import read_step_file
-    from ..errors import StudyError
-    from .blocks import build_die_pair
-
-    path = Path(path)
-    name, _, _ = path.stem.rpartition("-")
-    json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
-    if not json_path.is_file():
-        raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
-    try:
-        data = json.loads(json_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StudyError(json_path, None, f"not a readable JSON file: {exc}") from None
-    try:
-        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
-        radius = 0.5 * float(data["rod_diameter_mm"])
-        clearance, margin = float(data["clearance_mm"]), float(data["block_margin_mm"])
-        block = np.asarray([data["die_pair"]["block_min_mm"], data["die_pair"]["block_max_mm"]], dtype=float)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(json_path, "die_pair/press_direction/rod_diameter_mm/clearance_mm", f"missing or invalid: {exc}") from None
-    halves = []
-    for half in HALVES:
-        file = path.parent / f"{name}-{half}{path.suffix}"  # the other half saved like this one (.step, .stp, .STEP)
-        if not file.is_file():
-            raise StudyError(path, None, f"the other die half is needed too, not found: {file}")
-        contents = read_step_file(file)
-        items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
-        if len(items) != 1 or items[0][0] != f"{name}-{half}":
-            raise StudyError(file, None, f"expected one solid product named {name}-{half}, found {[n for n, _ in items]}")
-        halves.append(items[0][1])
-    pair = build_die_pair(StandardCurve.load(json_path), press, radius, clearance_mm=clearance, block_margin_mm=margin, name=name)
-    gap = float(np.abs(np.stack([pair.lo_mm, pair.hi_mm]) - block).max())
-    if gap > 1e-3:
-        raise StudyError(json_path, "die_pair.block_min_mm", f"the block rebuilt from the die curve differs from the file's by {gap:.3g} mm")
-    return check_die_pair(name, halves[0], halves[1], pair, min_draft_deg=float(data.get("min_draft_deg", 5.0)))

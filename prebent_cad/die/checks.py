@@ -1,0 +1,214 @@
+"""The die's checks: the compensated die curve (``check_die_curve``) and the die pair
+(``check_die_pair``), in the same ``Check`` / ``CheckReport`` form as the rod's
+(``prebent_cad.cad.checks``). Press frame, mm.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..cad import kernel
+from ..cad.checks import DEFAULT_MARGIN_MM, MESH_ANGULAR_DEFLECTION_RAD, MESH_LINEAR_DEFLECTION_MM, Check, CheckReport, curvature_radius
+
+# --------------------------------------------------------------------------------------------
+# Die curve checks (prebent_cad.die): the same Check / CheckReport form as the rod's
+# --------------------------------------------------------------------------------------------
+
+DIE_RELEASE_TOLERANCE_MM = 0.05  # released die curve vs the standard curve, largest distance
+DIE_FIT_TOLERANCE_MM = 0.01  # fitted die B-spline vs the integrated die curve
+DEFAULT_MIN_DRAFT_DEG = 5.0  # smallest angle between the die curve's tangent and the press direction
+
+
+def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
+                    margin_mm: float = DEFAULT_MARGIN_MM) -> CheckReport:
+    """Checks of a compensated die curve (``prebent_cad.die.curve.DieCurve``), in report order:
+
+    ``die_release``    the fitted die, released by the springback model, lies within
+                       ``DIE_RELEASE_TOLERANCE_MM`` of the standard curve (same arc length)
+    ``die_fit``        the B-spline holds the integrated die curve within ``DIE_FIT_TOLERANCE_MM``
+    ``die_curvature``  the die curve's smallest radius of curvature > rod radius + margin
+    ``die_draft``      its tangent stays more than ``min_draft_deg`` from the press direction (3,),
+                       so that a groove along it opens along the press direction
+    ``die_straight``   informative: where the die stays straight (the standard curve bends at
+                       more than ``STRAIGHT_RADIUS_MM``; the rod comes out straight there)
+    """
+    from .curve import STRAIGHT_RADIUS_MM, angle_to_direction_deg
+
+    checks = [
+        Check("die_release", die.release_max_mm <= DIE_RELEASE_TOLERANCE_MM,
+              f"released die vs standard curve: largest distance {die.release_max_mm:.4f} mm (limit {DIE_RELEASE_TOLERANCE_MM:g} mm)",
+              die.release_max_mm),
+        Check("die_fit", die.fit_max_mm <= DIE_FIT_TOLERANCE_MM,
+              f"B-spline with {len(die.curve.control_points)} control points within {die.fit_max_mm:.4f} mm of the integrated die curve (limit {DIE_FIT_TOLERANCE_MM:g} mm)",
+              die.fit_max_mm),
+    ]
+    bend_r, bend_pos = curvature_radius(die.curve)
+    limit = die.radius_mm + margin_mm
+    checks.append(Check("die_curvature", bend_r > limit,
+                        f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r))
+    angles = angle_to_direction_deg(die.die.frames[:, 0], press_direction)
+    k = int(np.argmin(angles))
+    checks.append(Check("die_draft", float(angles[k]) > min_draft_deg,
+                        f"smallest angle between tangent and press direction {angles[k]:.2f} deg at {die.die.s[k]:.1f} mm (needs > {min_draft_deg:g} deg)",
+                        float(angles[k])))
+    runs = die.straight_intervals_mm
+    text = ("none" if not runs else ", ".join(f"{a:.1f}-{b:.1f} mm" for a, b in runs))
+    checks.append(Check("die_straight", True, f"stretches where the standard curve bends at more than {STRAIGHT_RADIUS_MM:g} mm and the die stays straight: {text}",
+                        float(sum(b - a for a, b in runs))))
+    return CheckReport(name, tuple(checks), bend_r, bend_pos, None)
+
+
+# --------------------------------------------------------------------------------------------
+# Die pair checks (prebent_cad.die.blocks): the same form again
+# --------------------------------------------------------------------------------------------
+
+DEFAULT_MIN_WALL_MM = 5.0  # thinnest wall between the groove and a block face
+GROOVE_VOLUME_TOLERANCE = 1e-3  # relative: groove volume of the pair vs pi R^2 L inside the block
+UNDERCUT_TOLERANCE_MM = 0.02  # largest depth of a groove point on the wrong side of the parting surface
+HALVES_OVERLAP_TOLERANCE = 1e-5  # relative to the block volume (the meshes' shared face)
+ROD_OVERLAP_TOLERANCE_MM3 = 1e-3
+
+
+def _solid_check(label: str, shape: Any, self_intersection: bool = True) -> Check:
+    """One die half: exactly one solid, closed, BRepCheck_Analyzer and BRepAlgoAPI_Check valid
+    (with its self-intersection test unless ``self_intersection=False``; the detail says which)."""
+    solids = kernel.subshapes(shape, "solid")
+    closed = len(solids) == 1 and kernel.is_closed(solids[0])
+    analyzer = kernel.analyzer_valid(shape)
+    boolean_ok, faults = kernel.boolean_check(shape, parallel=True, self_intersection=self_intersection)
+    ok = closed and analyzer and boolean_ok
+    test = ("with self-intersection test" if self_intersection
+            else "WITHOUT its self-intersection test (not run in prebent run; prebent check on the half file runs it)")
+    detail = (f"{len(solids)} solid(s), {'closed' if closed else 'not closed'}; BRepCheck_Analyzer {'valid' if analyzer else 'INVALID'}; "
+              f"BRepAlgoAPI_Check {test}: {faults} fault(s)")
+    return Check(f"{label}_solid", ok, detail, float(len(solids)))
+
+
+def _manifold(vertices: np.ndarray, triangles: np.ndarray):
+    import manifold3d
+
+    mesh = manifold3d.Mesh(np.ascontiguousarray(vertices, dtype=np.float32), np.ascontiguousarray(triangles, dtype=np.uint32))
+    mesh.merge()
+    solid = manifold3d.Manifold(mesh)
+    return solid if solid.status() == manifold3d.Error.NoError else None
+
+
+def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
+                   min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None,
+                   manifolds: list | None = None, self_intersection: bool = True) -> CheckReport:
+    """Checks of a die pair: the two half solids (raw kernel shapes, press frame, mm) against the
+    design ``pair`` (``prebent_cad.die.blocks.DiePair``: block, die curve, parting surface), in order:
+
+    ``upper_solid``, ``lower_solid``  each half exactly one closed solid, valid for
+                       BRepCheck_Analyzer and for BRepAlgoAPI_Check with its self-intersection test
+                       (``self_intersection=False``: BRepAlgoAPI_Check without it, as ``prebent run``
+                       does, the test taking seconds per half; ``prebent check`` on a half file runs it)
+    ``groove_volume``  block volume minus the halves' volumes (adaptive integration) within
+                       ``GROOVE_VOLUME_TOLERANCE`` of pi (r + clearance)^2 times the spine's length
+                       inside the block (a Boolean that loses part of the groove fails here, even
+                       when BRepCheck calls the result valid)
+    ``halves_overlap`` volume common to the two halves (manifold3d on their tessellations; they
+                       share the parting face) at most ``HALVES_OVERLAP_TOLERANCE`` of the block
+    ``rod_clear``      the rod (rod radius, swept along the die curve) meets neither half: common
+                       volume of the meshes <= ``ROD_OVERLAP_TOLERANCE_MM3`` (the halves' groove
+                       faces meshed at half the clearance, the rod by ``rod_mesh``)
+    ``undercut``       the die curve's tangent stays more than ``min_draft_deg`` from the press
+                       direction (z), and no sampled groove point lies on the wrong side of the
+                       parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
+                       away from the centre line points up belong to the upper half, and down: lower)
+    ``wall_thickness`` thinnest wall between the groove and a block face >= ``min_wall_mm``
+                       (each straight extension's own exit face skipped)
+
+    ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
+    ``die_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB) and
+    ``manifolds`` their manifold3d solids if already built (``die_meshes`` builds both). The rod's
+    mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, facets inside it by about
+    0.007 mm at most: 0.0033 mm chord around, as much along the bend).
+    """
+    from .blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
+    from .curve import angle_to_direction_deg
+
+    checks = [_solid_check("upper", upper, self_intersection), _solid_check("lower", lower, self_intersection)]
+    if len(pair.halves) == 2 and upper is pair.halves[0] and lower is pair.halves[1]:
+        v_upper, v_lower = pair.volumes_mm3  # the build's own halves: already integrated
+    else:
+        (v_upper, _), (v_lower, _) = kernel.volume_centres((upper, lower), 0.5 * (pair.lo_mm + pair.hi_mm))
+    removed = pair.block_volume_mm3 - v_upper - v_lower
+    rel = removed / pair.groove_volume_mm3 - 1
+    checks.append(Check("groove_volume", abs(rel) <= GROOVE_VOLUME_TOLERANCE,
+                        f"block {pair.block_volume_mm3:.1f} mm^3 - upper {v_upper:.1f} - lower {v_lower:.1f} = {removed:.2f} mm^3; "
+                        f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
+                        removed))
+    if meshes is None:
+        meshes, solids = die_meshes(upper, lower, pair)
+    else:
+        solids = list(manifolds) if manifolds is not None else [_manifold(*m) for m in meshes]
+    solids = [*solids, _manifold(*rod_mesh(pair.curve, pair.rod_radius_mm))]
+    if any(s is None for s in solids):
+        checks.append(Check("halves_overlap", None, "skipped: a tessellation is not a manifold"))
+        checks.append(Check("rod_clear", None, "skipped: a tessellation is not a manifold"))
+    else:
+        overlap = (solids[0] ^ solids[1]).volume()
+        limit = HALVES_OVERLAP_TOLERANCE * pair.block_volume_mm3
+        checks.append(Check("halves_overlap", overlap <= limit,
+                            f"common volume of the halves {overlap:.3f} mm^3 (limit {limit:.1f} mm^3: the meshes of the shared parting face)", overlap))
+        rod = [(solids[2] ^ solids[k]).volume() for k in (0, 1)]
+        checks.append(Check("rod_clear", max(rod) <= ROD_OVERLAP_TOLERANCE_MM3,
+                            f"rod (radius {pair.rod_radius_mm:g} mm) common with upper {rod[0]:.4f} mm^3, lower {rod[1]:.4f} mm^3 "
+                            f"(clearance {pair.groove_radius_mm - pair.rod_radius_mm:g} mm)", max(rod)))
+    ts = np.linspace(*pair.curve.domain, 2001)
+    tangents = pair.curve(ts, 1)
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    angle = float(angle_to_direction_deg(tangents, np.array([0.0, 0.0, 1.0])).min())
+    samples = groove_samples(pair.curve, pair.exits, pair.groove_radius_mm)
+    depth = undercut_mm(samples, pair.surface)
+    checks.append(Check("undercut", angle > min_draft_deg and depth <= UNDERCUT_TOLERANCE_MM,
+                        f"smallest angle between tangent and press direction {angle:.2f} deg (needs > {min_draft_deg:g}); "
+                        f"deepest groove point on the wrong side of the parting surface {max(depth, 0.0):.4f} mm "
+                        f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
+    wall, face = thinnest_wall_mm(samples, pair.lo_mm, pair.hi_mm, pair.exits)
+    checks.append(Check("wall_thickness", wall >= min_wall_mm, f"thinnest wall {wall:.2f} mm to the {face} (needs >= {min_wall_mm:g} mm)", wall))
+    return CheckReport(name, tuple(checks))
+
+
+def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:
+    """The two halves' meshes (vertices, triangles) for ``halves_overlap`` and ``rod_clear``, and
+    the die files' (STL, GLB, the report's 3D view), with their manifold3d solids (built once:
+    for the test of closure here and for the Booleans of ``check_die_pair``; None where a mesh
+    is not a manifold): the groove's faces (those neither planar nor shared by the two halves,
+    which share the parting faces) at ``die_mesh_deflection_mm`` (half the clearance: the
+    groove's facets reach at most that far towards the rod), the parting and block faces at the
+    coarser ``DIE_FILE_MESH_DEFLECTION`` (they do not come near the rod; the shared parting faces
+    are meshed once, the same in both halves).
+
+    Where a graded mesh does not close (seen on halves read back from their STEP files, which
+    share no face: BRepMesh re-discretises some edges there), both halves are meshed at the fine
+    deflection throughout instead: slower, the same check.
+    """
+    faces = [kernel.subshapes(upper, "face"), kernel.subshapes(lower, "face")]
+    groove = [f for k in (0, 1) for f in faces[k]
+              if not kernel.is_planar(f) and not any(f.IsSame(g) for g in faces[1 - k])]
+    fine = (die_mesh_deflection_mm(pair), MESH_ANGULAR_DEFLECTION_RAD)
+    meshes = tuple(kernel.tessellate_graded((upper, lower), groove, fine, DIE_FILE_MESH_DEFLECTION, parallel=True))
+    solids = [_manifold(*m) for m in meshes]
+    if all(s is not None for s in solids):
+        return meshes, solids
+    meshes = tuple(kernel.tessellate(s, *fine) for s in (upper, lower))
+    return meshes, [_manifold(*m) for m in meshes]
+
+
+#: (linear mm, angular rad) deflection of the die halves' parting and block faces in their meshes
+#: (the checks' and the files': STL, GLB, the report's 3D view); the groove's is finer
+DIE_FILE_MESH_DEFLECTION = (0.1, 0.5)
+
+
+def die_mesh_deflection_mm(pair: Any) -> float:
+    """Linear deflection of the groove faces in the die meshes: fine enough that the groove's
+    facets, which lie inside the groove (towards the rod) by at most this, keep half the
+    clearance between them and the rod (at most the rod checks' ``MESH_LINEAR_DEFLECTION_MM``).
+    A coarser mesh only makes ``rod_clear`` stricter (it could fail a sound die, never pass a
+    groove that cuts into the rod); half the clearance keeps the sound dies' margin and
+    takes a third of a quarter's meshing time."""
+    return min(MESH_LINEAR_DEFLECTION_MM, 0.5 * (pair.groove_radius_mm - pair.rod_radius_mm))
