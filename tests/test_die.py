@@ -171,3 +171,32 @@ def test_no_module_of_the_cad_layer_imports_the_die_package():
             elif isinstance(node, ast.Import):
                 found += [f"{path.name}:{node.lineno}" for a in node.names if a.name.startswith("prebent_cad.die")]
     assert found == []
+
+
+def test_forming_strain_is_r_kappa_of_the_die_against_the_elongation():
+    """forming_strain: r / (smallest die radius) against 0.9 x the minimum elongation; it fails
+    on a bar lot with a smaller elongation, and on a material without one (the limit unknown)."""
+    import dataclasses
+
+    from prebent_cad.die.checks import forming_strain_check
+    from prebent_cad.die.curve import compensate
+    from prebent_cad.die.springback import PRESETS
+
+    die = compensate(s_curve(), PRESETS["Ti-6Al-4V"], 2.75)
+    check = forming_strain_check(die)
+    assert check.passed and check.value == pytest.approx(2.75 / die.springback_figures()["min_die_radius_mm"], rel=1e-9)
+    assert "limit 0.9 x the minimum elongation 10 % = 9.00 %" in check.detail
+    brittle = dataclasses.replace(die.material, elongation=check.value)  # 0.9 x it is below the strain
+    assert not forming_strain_check(dataclasses.replace(die, material=brittle)).passed
+    unknown = forming_strain_check(dataclasses.replace(die, material=dataclasses.replace(die.material, elongation=None)))
+    assert unknown.passed is False and "give [die] elongation" in unknown.detail
+
+
+def test_a_custom_die_material_without_elongation_fails_the_strain_check_only(tmp_path):
+    from prebent_cad.die.stage import run_die_stage
+    from prebent_cad.die.springback import Material
+    from prebent_cad.study import DieConfig
+
+    config = DieConfig(Material("lot 7", 110.0, 860.0), "auto", 5.0)
+    res = run_die_stage([s_curve()], config, diameter_mm=5.5, out_dir=tmp_path, epoch=0, die_pair=False)["S1"]
+    assert [c["name"] for c in res["checks"] if c["passed"] is not True] == ["forming_strain"]

@@ -74,10 +74,51 @@ def test_undercut_measure_is_zero_on_the_parting_surface_and_sees_a_shifted_one(
     assert poles.shape == surface.coefficients.shape + (3,)
 
 
-def test_thinnest_wall_is_the_margin_minus_the_groove_radius(design):
-    curve, lo, hi, exits, _ = design
-    wall, face = blocks.thinnest_wall_mm(blocks.groove_samples(curve, exits, 2.85), lo, hi, exits)
-    assert wall == pytest.approx(15.0 - 2.85, abs=0.01)
+def test_vertical_sections_of_a_box_a_wedge_and_two_layers():
+    """vertical_sections_mm against known answers: a 7 mm box, a wedge 1 + 0.5 x mm thick, two
+    boxes stacked with a gap (the thinner layer counts), no material outside."""
+    import trimesh
+
+    from prebent_cad.die.checks import vertical_sections_mm
+
+    xs, ys = np.linspace(0.25, 9.75, 20), np.linspace(0.25, 9.75, 20)
+    box = trimesh.creation.box(bounds=[[0, 0, 0], [10, 10, 7]])
+    thin, count = vertical_sections_mm(box.vertices, box.faces, xs, ys)
+    assert np.allclose(thin, 7.0) and (count == 2).all()
+    corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 10) for z in (0, 1)], float)
+    corners[corners[:, 2] == 1, 2] += 0.5 * corners[corners[:, 2] == 1, 0]
+    wedge = trimesh.convex.convex_hull(corners)
+    thin, _ = vertical_sections_mm(wedge.vertices, wedge.faces, xs, ys)
+    assert np.allclose(thin, 1.0 + 0.5 * xs[:, None] + 0 * ys[None, :])
+    layers = trimesh.util.concatenate([trimesh.creation.box(bounds=[[0, 0, 0], [10, 10, 2]]),
+                                       trimesh.creation.box(bounds=[[0, 0, 5], [10, 10, 12]])])
+    thin, count = vertical_sections_mm(layers.vertices, layers.faces, xs, ys)
+    assert np.allclose(thin, 2.0) and (count == 4).all()
+    thin, count = vertical_sections_mm(box.vertices, box.faces, xs + 20.0, ys)
+    assert (thin == 0).all() and (count == 0).all()
+
+
+def test_land_is_flat_where_the_groove_allows_and_never_steep(design):
+    """Away from the groove the parting surface is the flat land at the block's mid-height, its
+    slope stays at the land's (30 deg, or the curve's tilt + 1 deg), and its heights stay within
+    the curve's (so within the block by its margin)."""
+    curve, lo, hi, _, surface = design
+    slope, _ = blocks.parting_slope_deg(surface, lo, hi)
+    pts = curve(np.linspace(*curve.domain, 2001))
+    step = np.diff(pts, axis=0)
+    tilt = np.degrees(np.arctan2(np.abs(step[:, 2]), np.linalg.norm(step[:, :2], axis=1))).max()
+    assert slope <= max(blocks.LAND_SLOPE_DEG, tilt + 1.0) + 3.0
+    gx, gy = (g.ravel() for g in np.meshgrid(np.linspace(lo[0], hi[0], 200), np.linspace(lo[1], hi[1], 60), indexing="ij"))
+    h = surface(gx, gy)
+    t0, t1 = curve(curve.domain[0], 1), curve(curve.domain[1], 1)
+    ext = np.linspace(0.0, 60.0, 121)[:, None]
+    extended = np.concatenate([pts[0] - ext * t0 / np.linalg.norm(t0), pts, pts[-1] + ext * t1 / np.linalg.norm(t1)])
+    extended = extended[((extended[:, :2] >= lo[:2] - 10) & (extended[:, :2] <= hi[:2] + 10)).all(axis=1)]  # near the block (the band reaches R + 7 mm)
+    assert extended[:, 2].min() - 0.2 <= h.min() and h.max() <= extended[:, 2].max() + 0.2
+    assert lo[2] + 12.0 <= h.min() and h.max() <= hi[2] - 12.0
+    e = 0.05
+    flat = np.hypot(surface(gx + e, gy) - surface(gx - e, gy), surface(gx, gy + e) - surface(gx, gy - e)) / (2 * e) < 0.02
+    assert flat.mean() > 0.2 and np.abs(h[flat] - 0.5 * (lo[2] + hi[2])).max() < 0.1  # the fit ripples by < 0.1 mm
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,12 +238,13 @@ def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pai
     report = check_die_pair("T", *pair.halves, pair, meshes=meshes)  # self_intersection=True: prebent check's form
     assert report.passed, [c for c in report.checks if not c.passed]
     assert [c.name for c in report.checks] == ["upper_solid", "lower_solid", "groove_volume", "halves_overlap",
-                                               "rod_clear", "undercut", "wall_thickness"]
+                                               "rod_clear", "undercut", "thickness", "parting_slope"]
+    assert report.checks[6].value == pytest.approx(15.0 - 2.85, abs=0.1)  # under the groove: the margin less R
     assert "with self-intersection test: 0 fault(s)" in report.checks[0].detail
     # the run's form leaves the self-intersection test out and says so in the detail
     run = check_die_pair("T", *pair.halves, pair, meshes=meshes, self_intersection=False)
     assert run.passed and "WITHOUT its self-intersection test" in run.checks[0].detail
-    assert abs(run.checks[2].value / pair.groove_volume_mm3 - 1) < 1e-4
+    assert abs(run.checks[2].value / pair.groove_volume_mm3 - 1) < 1e-4 and pair.hole_volume_mm3 > 0
 
 
 def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short_pair):
@@ -231,10 +273,83 @@ def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):
     pair, _ = short_pair
     alone = [kernel.volume_centre(h) for h in pair.halves]
     for v, (v_alone, _) in zip(pair.volumes_mm3, alone):
-        assert v == pytest.approx(v_alone, rel=1e-9)
+        assert v == pytest.approx(v_alone, rel=1e-8)  # the adaptive rule works to 1e-7
     together = kernel.volume_centres(pair.halves, 0.5 * (pair.lo_mm + pair.hi_mm))
     for (v, c), (v_alone, c_alone) in zip(together, alone):
-        assert v == pytest.approx(v_alone, rel=1e-9) and np.abs(c - c_alone).max() < 1e-6
+        assert v == pytest.approx(v_alone, rel=1e-8) and np.abs(c - c_alone).max() < 1e-6
     # one shape twice: its faces are met again with the same orientation
     (v1, _), (v2, _) = kernel.volume_centres([pair.halves[0]] * 2, (0.0, 0.0, 0.0))
-    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-9)
+    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-8)
+
+
+def test_thickness_fails_on_a_parting_surface_that_runs_out_of_the_block(short_pair):
+    """The check on halves that thin out to nothing (the parting surface tilted by 0.5 mm/mm
+    along x, as the issue's S2 lower half ran out of the block at one end): it fails with the
+    lower half missing over part of the plan; the design's own halves pass it."""
+    from prebent_cad.cad import kernel
+    from prebent_cad.die import checks
+
+    pair, meshes = short_pair
+    assert checks.thickness_check(meshes, pair.lo_mm, pair.hi_mm, exclude=checks.pin_bores(pair)).passed
+    s = pair.surface
+    x_greville = s.poles_mm()[:, 0, 0]
+    tilted = blocks.HeightField(s.knots_x, s.knots_y, s.coefficients + 0.5 * (x_greville - x_greville.mean())[:, None], s.degree)
+    block = kernel.cut(kernel.box_solid(pair.lo_mm, pair.hi_mm), pair.groove)  # the pin holes left out: excluded
+    halves = kernel.split_solids(block, kernel.height_field_face(tilted.poles_mm(), tilted.knots_x, tilted.knots_y, 3))
+    halves = sorted(halves, key=lambda h: -kernel.volume_centre(h, 1e-4)[1][2])[:2]
+    thin = [kernel.tessellate(h, *checks.DIE_FILE_MESH_DEFLECTION) for h in halves]
+    check = checks.thickness_check(thin, pair.lo_mm, pair.hi_mm, exclude=checks.pin_bores(pair))
+    assert not check.passed and check.value == 0.0 and "lower 0.00 mm" in check.detail, check.detail  # the lower half runs out
+
+
+def test_short_pair_has_its_datum_stop_and_guide_pins(short_pair):
+    """The press frame's origin at the block's low corner; the groove ends at the sacral end stop
+    (material all the way up behind it, the groove's void in front of it); guide pins away from
+    the groove with a dowel hole through the lower half and a bushing bore through the upper."""
+    from scipy.spatial import cKDTree
+
+    from prebent_cad.die.checks import vertical_sections_mm
+
+    pair, meshes = short_pair
+    assert np.abs(pair.lo_mm).max() < 1e-9
+    start = pair.curve(pair.curve.domain[0])
+    normal, behind = pair.end_stops[0]
+    assert pair.end_stops[1] is None  # the other end leaves through the +x face: open
+    normal = np.asarray(normal)
+
+    def column(point):
+        """(upper, lower) thinnest section and crossings of the vertical line through (x, y)."""
+        return [vertical_sections_mm(*m, np.array([point[0]]), np.array([point[1]])) for m in meshes]
+
+    (tu, _), (tl, _) = column(start + (behind + 1.0) * normal)
+    assert tu[0, 0] + tl[0, 0] == pytest.approx(pair.hi_mm[2], abs=0.05)  # solid from bottom to top behind the stop
+    (tu, _), (tl, _) = column(start - 1.0 * normal)
+    assert tu[0, 0] + tl[0, 0] < pair.hi_mm[2] - 4.0  # the groove in front of it
+    assert 2 <= len(pair.pins_mm) <= 4
+    tree = cKDTree(pair.curve(np.linspace(*pair.curve.domain, 2001))[:, :2])
+    assert (tree.query(pair.pins_mm)[0] >= pair.groove_radius_mm + 6.0 + 5.0 - 1e-6).all()
+    for xy in pair.pins_mm:
+        (_, cu), (_, cl) = column(xy)
+        assert cu[0, 0] == 0 and cl[0, 0] == 0  # through both: the dowel hole
+        (_, cu), (tl, cl) = column(xy + [5.0, 0.0])
+        assert cu[0, 0] == 0 and cl[0, 0] == 2  # bushing bore through the upper, the lower solid under its counterbore
+
+
+def test_pair_assembly_and_die_half_files(short_pair, tmp_path):
+    """dies/<name>-pair.step holds both halves and the rod (gmsh reads three named volumes, the
+    rod's pi r^2 L) and the die curve; a die half's STL header calls it a die half."""
+    from prebent_cad.die.files import write_die_half, write_pair_assembly
+
+    from test_cad import gmsh_read
+
+    pair, meshes = short_pair
+    write_pair_assembly(pair, tmp_path / "T-pair.step", description="test", epoch=0)
+    volumes, names, curves = gmsh_read(tmp_path / "T-pair.step")
+    assert sorted(n.rsplit("/", 1)[-1] for n in names) == ["T-lower", "T-rod", "T-upper"] and curves > 0
+    by_name = {n.rsplit("/", 1)[-1]: v for n, v in zip(names, volumes)}
+    assert by_name["T-rod"] == pytest.approx(math.pi * 2.75 ** 2 * pair.curve.length_mm(), rel=1e-3)
+    for half, v in zip(("T-upper", "T-lower"), pair.volumes_mm3):
+        assert by_name[half] == pytest.approx(v, rel=5e-3)
+    write_die_half(pair.halves[0], meshes[0], tmp_path, "T-upper", description="test", epoch=0)
+    header = (tmp_path / "T-upper.stl").read_bytes()[:80]
+    assert header.startswith(b"prebent-cad ") and b" die half T-upper mm" in header

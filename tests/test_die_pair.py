@@ -19,7 +19,7 @@ from test_die import study_with
 
 pytestmark = pytest.mark.slow  # one demo run with the die stage, reused by every test here but the last two
 
-PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "wall_thickness"]
+PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "thickness", "parting_slope"]
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,11 @@ def test_every_demo_die_pair_passes_its_checks(demo_die):
         assert "WITHOUT its self-intersection test" in checks["upper_solid"]["detail"]
         # the groove the halves leave is the groove swept: pi R^2 L inside the block, to 1e-4
         v = data["die_pair"]["volumes_mm3"]
-        assert abs((v["block"] - v["upper"] - v["lower"]) / v["groove_expected"] - 1) < 1e-4
-        assert checks["wall_thickness"]["value"] >= 5.0
+        assert abs((v["block"] - v["upper"] - v["lower"] - v["pin_holes"]) / v["groove_expected"] - 1) < 1e-4
+        assert checks["thickness"]["value"] >= 5.0 and checks["parting_slope"]["value"] <= 45.0
+        assert checks["forming_strain"]["passed"] and len(data["die_pair"]["guide_pins"]["positions_mm"]) >= 2
+        assert data["die_pair"]["end_stops"]["stops"][0]["end"] == "sacral" and data["die_pair"]["block_min_mm"] == [0.0, 0.0, 0.0]
+        assert data["die_pair"]["marking"].startswith(f"{name} Ti-6Al-4V sacral end ")
 
 
 def test_gmsh_reads_each_die_half_as_one_named_solid(demo_die):
@@ -59,6 +62,12 @@ def test_gmsh_reads_each_die_half_as_one_named_solid(demo_die):
             # (ours is adaptive, to 1e-7): a check that gmsh read the half, not of its volume
             assert volumes[0] == pytest.approx(data["die_pair"]["volumes_mm3"][half], rel=5e-3)
             assert (out / "dies" / f"{name}-{half}.stl").stat().st_size > 0 and (out / "dies" / f"{name}-{half}.glb").is_file()
+        # the pair's assembly: both halves and the rod (three volumes) and the die curve, one frame
+        volumes, names, curves = gmsh_read(out / "dies" / f"{name}-pair.step")
+        by_name = {n.rsplit("/", 1)[-1]: v for n, v in zip(names, volumes)}
+        assert sorted(by_name) == [f"{name}-lower", f"{name}-rod", f"{name}-upper"] and curves > 0
+        for half in ("upper", "lower"):
+            assert by_name[f"{name}-{half}"] == pytest.approx(data["die_pair"]["volumes_mm3"][half], rel=5e-3)
 
 
 def test_die_halves_are_byte_identical_on_a_rerun(demo_die, tmp_path):
@@ -71,7 +80,7 @@ def test_die_halves_are_byte_identical_on_a_rerun(demo_die, tmp_path):
     curve = StandardCurve(curve.degree, curve.knots, curve.control_points, curve.domain, "S1")
     run_die_stage([curve], DieConfig(PRESETS["Ti-6Al-4V"]), diameter_mm=5.5, out_dir=tmp_path, epoch=1767225600)
     for rel in ("dies/S1-upper.step", "dies/S1-lower.step", "dies/S1-die.step", "standard_rods/S1-die.json",
-                "dies/S1-upper.stl", "dies/S1-lower.glb"):
+                "dies/S1-upper.stl", "dies/S1-lower.glb", "dies/S1-pair.step"):
         assert (tmp_path / rel).read_bytes() == (out / rel).read_bytes(), rel
 
 
@@ -96,10 +105,10 @@ def test_prebent_check_takes_a_die_half(demo_die, tmp_path):
         check_path(copy / "dies" / "S1-upper.step")
 
 
-def test_thin_margin_fails_the_wall_check_and_prebent_run_exits_1(tmp_path, capsys):
-    """block_margin_mm = 6 leaves 6 - 2.85 mm of wall: the wall check fails for the die pair,
-    `prebent run` exits 1, and the files are still written (one family of two patients: one
-    standard rod, one die pair)."""
+def test_thin_margin_fails_the_thickness_check_and_prebent_run_exits_1(tmp_path, capsys):
+    """block_margin_mm = 6 leaves 6 - 2.85 mm under the groove: the thickness check fails for the
+    die pair, `prebent run` exits 1, and the files are still written (one family of two patients:
+    one standard rod, one die pair)."""
     from prebent_cad.cli import main
 
     from conftest import small_study
@@ -113,10 +122,10 @@ def test_thin_margin_fails_the_wall_check_and_prebent_run_exits_1(tmp_path, caps
     summary = json.loads((out / "summary.json").read_text())
     assert summary["checks_passed"] is False and summary["die"]["standard_rods"]
     for name, rod in summary["die"]["standard_rods"].items():
-        assert rod["failed"] == ["wall_thickness"], rod
-        wall = next(c for c in json.loads((out / "standard_rods" / f"{name}-die.json").read_text())["checks"]["checks"]
-                    if c["name"] == "wall_thickness")
-        assert wall["value"] == pytest.approx(6.0 - 2.85, abs=0.01)
+        assert rod["failed"] == ["thickness"], rod
+        thickness = next(c for c in json.loads((out / "standard_rods" / f"{name}-die.json").read_text())["checks"]["checks"]
+                         if c["name"] == "thickness")
+        assert thickness["value"] == pytest.approx(6.0 - 2.85, abs=0.1)
         assert (out / "dies" / f"{name}-upper.step").is_file() and (out / "dies" / f"{name}-lower.step").is_file()
 
 

@@ -81,8 +81,9 @@ def write_rod_step(rod: RodGeometry, path: str | Path, *, step_schema: StepSchem
     kernel.write_step(path, parts, _header(rod.name, epoch, f"standard pre-bent rod {rod.name}, diameter {rod.diameter_mm:g} mm"), schema=step_schema)
 
 
-def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str) -> None:
-    """Binary STL in mm with a fixed 80-byte header; facet normals from the vertex order."""
+def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str, *, kind: str = "rod") -> None:
+    """Binary STL in mm with a fixed 80-byte header (``prebent-cad <version> <kind> <name> mm``,
+    ``kind`` saying what the part is); facet normals from the vertex order."""
     v = np.asarray(vertices_mm, dtype=np.float64)
     tri = v[np.asarray(triangles)]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -91,7 +92,7 @@ def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, 
     record = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
     record["n"] = normals
     record["v"] = tri
-    header = f"prebent-cad {__version__} rod {name} mm".encode("ascii", "replace")[:80].ljust(80, b" ")
+    header = f"prebent-cad {__version__} {kind} {name} mm".encode("ascii", "replace")[:80].ljust(80, b" ")
     Path(path).write_bytes(header + struct.pack("<I", len(tri)) + record.tobytes())
 
 

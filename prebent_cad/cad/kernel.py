@@ -44,7 +44,7 @@ from OCP.BRepCheck import BRepCheck_Analyzer
 from OCP.BRepGProp import BRepGProp, BRepGProp_Domain, BRepGProp_Face, BRepGProp_Vinert
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
-from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder
 from OCP.BRepTools import BRepTools
 from OCP.Geom import Geom_BSplineCurve, Geom_BSplineSurface
 from OCP.GeomAbs import GeomAbs_CurveType, GeomAbs_SurfaceType
@@ -360,6 +360,35 @@ def edge_points_mm(edge: TopoDS_Shape, count: int) -> np.ndarray:
 def box_solid(lo_mm: Sequence[float], hi_mm: Sequence[float]) -> TopoDS_Shape:
     """Axis-aligned box solid between the corners ``lo_mm`` and ``hi_mm`` (3,), mm."""
     return BRepPrimAPI_MakeBox(gp_Pnt(*map(float, lo_mm)), gp_Pnt(*map(float, hi_mm))).Shape()
+
+
+def cylinder_solid(axis_xy_mm: Sequence[float], radius_mm: float, z0_mm: float, z1_mm: float) -> TopoDS_Shape:
+    """Solid cylinder of ``radius_mm`` about the vertical axis through (x, y) ``axis_xy_mm``, from
+    z0 to z1 (mm)."""
+    x, y = map(float, axis_xy_mm)
+    axes = gp_Ax2(gp_Pnt(x, y, float(z0_mm)), gp_Dir(0.0, 0.0, 1.0))
+    return BRepPrimAPI_MakeCylinder(axes, float(radius_mm), float(z1_mm) - float(z0_mm)).Shape()
+
+
+def box_in_frame(rotation: np.ndarray, origin_mm: Sequence[float], lo_mm: Sequence[float], hi_mm: Sequence[float]) -> TopoDS_Shape:
+    """Box [lo, hi] (mm) given in a local frame: rows of ``rotation`` (3, 3) are the local x, y, z
+    axes (orthonormal, right-handed) and ``origin_mm`` (3,) its origin, both in world coordinates."""
+    r = np.asarray(rotation, dtype=float)
+    trsf = gp_Trsf()
+    trsf.SetValues(*(float(v) for row in range(3) for v in (*r[:, row], float(origin_mm[row]))))
+    return box_solid(lo_mm, hi_mm).Moved(TopLoc_Location(trsf))
+
+
+def cut_all(shape: TopoDS_Shape, tools: Sequence[TopoDS_Shape]) -> TopoDS_Shape:
+    """``shape`` minus every solid of ``tools`` in one Boolean (BRepAlgoAPI_Cut with a tool list).
+    Raises ``RuntimeError`` if it fails."""
+    op = BRepAlgoAPI_Cut()
+    op.SetArguments(_shape_list([shape]))
+    op.SetTools(_shape_list(list(tools)))
+    op.Build()
+    if not op.IsDone():
+        raise RuntimeError("Boolean cut failed")
+    return op.Shape()
 
 
 def _knots_mults(knots: np.ndarray):

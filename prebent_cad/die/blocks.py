@@ -29,11 +29,11 @@ The pair, step by step (geometry in numpy, kernel calls through ``cad.kernel``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import sparse
-from scipy.interpolate import BSpline
+from scipy.interpolate import BSpline, RegularGridInterpolator
 from scipy.sparse import linalg as splinalg
 from scipy.spatial import cKDTree
 
@@ -42,17 +42,25 @@ from ..bspline import StandardCurve
 DEFAULT_CLEARANCE_MM = 0.1
 DEFAULT_BLOCK_MARGIN_MM = 15.0
 EXACT_BAND_MM = 2.0  # the parting surface follows the curve's rulings up to r + clearance + this
-BLEND_MM = 15.0  # width of the blend into the far field
-FAR_SMOOTHING_MM = 15.0  # Gaussian width of the far field's smoothing along x
+BLEND_MM = 5.0  # width of the blend from the band into the land
+LAND_SLOPE_DEG = 30.0  # the land's slope from the band down or up to its flat part (steeper where the curve is)
+LAND_SMOOTHING_MM = 2.0  # Gaussian width that rounds the land's creases
+LAND_SOURCE_STEP_MM = 2.0  # spacing of the die curve's points that raise the land's cones
 GRID_STEP_MM = 1.0  # height samples of the parting surface
 KNOT_STEP_MM = 5.0  # knot spacing of the parting surface's B-spline
 NEAR_WEIGHT = 100.0  # least-squares weight of the height samples near the groove
-SURFACE_OVERHANG_MM = 5.0  # the parting surface reaches this far past the block in x and y
+SURFACE_OVERHANG_MM = 1.5 * KNOT_STEP_MM  # the parting surface reaches at most this far past the block in x and y
 SAMPLE_STEP_MM = 0.5  # groove samples along the spine for the numeric checks
 SAMPLE_ANGLES = 64  # groove samples around the circle (offset half a step off the parting line)
 #: the groove sweep's surface: degree 5 with up to 200 spans along the spine instead of OCCT's
 #: degree 9-11 on 30 (same 1e-4 mm tolerance): the split, the meshes and the volumes evaluate it
 #: faster (about 0.2-0.3 s of a pair's 2.5 s)
+PIN_DIAMETER_MM = 8.0  # dowel hole through the lower half (an 8 mm m6 dowel pressed in; ream H7)
+BUSHING_DIAMETER_MM = 12.0  # bushing bore through the upper half (a 12 mm OD guide bushing, 8 mm bore)
+COUNTERBORE_MM = 1.0  # the bushing bore reaches this far into the lower half, below the parting surface
+PIN_INSET_MM = 12.0  # pin axes this far inside the block's side faces
+PIN_GROOVE_WALL_MM = 5.0  # least wall between a bushing bore and the groove, in plan
+PIN_MAX_WIDEN_MM = 30.0  # the block grows in y by up to this on each side to make room for two pins
 GROOVE_SWEEP_MAX_DEGREE = 5
 GROOVE_SWEEP_MAX_SEGMENTS = 200
 
@@ -202,51 +210,127 @@ def _greville(knots: np.ndarray, degree: int) -> np.ndarray:
     return np.array([knots[i + 1 : i + degree + 1].mean() for i in range(n)])
 
 
-def _clamped_knots(a: float, b: float, step: float, degree: int) -> np.ndarray:
-    n = max(1, int(math.ceil((b - a) / step)))
-    return np.concatenate([[a] * degree, np.linspace(a, b, n + 1), [b] * degree])
+def _clamped_knots(lo: float, hi: float, step: float, degree: int) -> np.ndarray:
+    """Clamped knots over [lo, hi] widened by 1.5 spans on each side, spans of at most ``step``,
+    with lo and hi (the block's faces) in the middle of a span: a knot line next to a face's
+    edge leaves a sliver of a span that the adaptive volume rule refines for seconds."""
+    n = max(1, int(math.ceil((hi - lo) / step)))
+    h = (hi - lo) / n
+    breaks = lo + h * (np.arange(-1, n + 2) - 0.5)
+    return np.concatenate([[breaks[0]] * degree, breaks, [breaks[-1]] * degree])
+
+
+def _grid(a: float, b: float) -> np.ndarray:
+    """Samples from a to b at most ``GRID_STEP_MM`` apart, both ends included."""
+    return np.linspace(a, b, int(math.ceil((b - a) / GRID_STEP_MM)) + 1)
 
 
 def parting_surface(centre_mm: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray, groove_radius_mm: float,
-                    plan_bend_radius_mm: float) -> HeightField:
-    """The parting height field over [lo, hi] (x, y) plus ``SURFACE_OVERHANG_MM`` (press frame, mm).
+                    plan_bend_radius_mm: float, *, land_slope_deg: float | None = None) -> HeightField:
+    """The parting height field over [lo, hi] (x, y) plus 1.5 knot spans (press frame, mm).
 
     centre_mm (k, 3): the die curve with its straight extensions, as a fine polyline, reaching
     past the surface's x, y range. ``plan_bend_radius_mm``: the plan view's (x, y) smallest
-    radius of curvature. Heights on a ``GRID_STEP_MM`` grid (module docstring, step 3), fitted
-    by least squares with knots every ``KNOT_STEP_MM``.
+    radius of curvature. Heights on a ``GRID_STEP_MM`` grid (module docstring, step 3): the
+    band's exact heights, blended into the flat land of :func:`land_heights` (slope at most
+    ``land_slope_deg``, default :func:`land_slope_deg`), fitted by least squares with knots
+    every ``KNOT_STEP_MM``.
     """
     near = groove_radius_mm + EXACT_BAND_MM
     far = max(near + 1.0, min(near + BLEND_MM, 0.5 * plan_bend_radius_mm))
-    xs = np.arange(lo_mm[0] - SURFACE_OVERHANG_MM, hi_mm[0] + SURFACE_OVERHANG_MM + GRID_STEP_MM / 2, GRID_STEP_MM)
-    ys = np.arange(lo_mm[1] - SURFACE_OVERHANG_MM, hi_mm[1] + SURFACE_OVERHANG_MM + GRID_STEP_MM / 2, GRID_STEP_MM)
+    degree = 3
+    tx = _clamped_knots(lo_mm[0], hi_mm[0], KNOT_STEP_MM, degree)
+    ty = _clamped_knots(lo_mm[1], hi_mm[1], KNOT_STEP_MM, degree)
+    xs, ys = _grid(tx[0], tx[-1]), _grid(ty[0], ty[-1])
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     query = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    # beyond `far` only the far field counts (blend 0): the foot point is needed within it, so
+    # beyond `far` only the land counts (blend 0): the foot point is needed within it, so
     # the nearest vertex within far + the longest segment (the same heights as a full search)
     longest = float(np.linalg.norm(np.diff(centre_mm[:, :2], axis=0), axis=1).max())
     seg, frac, dist = _foot_points(centre_mm[:, :2], query, max_distance_mm=far + longest)
     near_h = centre_mm[seg, 2] * (1 - frac) + centre_mm[seg + 1, 2] * frac
-    coarse = centre_mm[:: max(1, len(centre_mm) // 400)]
-    bins = np.arange(xs[0], xs[-1] + GRID_STEP_MM / 2, GRID_STEP_MM)
-    weight = np.exp(-0.5 * ((bins[:, None] - coarse[None, :, 0]) / FAR_SMOOTHING_MM) ** 2)
-    far_of_x = (weight @ coarse[:, 2]) / weight.sum(axis=1)
-    far_h = np.interp(query[:, 0], bins, far_of_x)
+    inside = ((centre_mm[:, :2] >= [xs[0], ys[0]]) & (centre_mm[:, :2] <= [xs[-1], ys[-1]])).all(axis=1)
+    sources = centre_mm[inside]
+    slope = land_slope_deg if land_slope_deg is not None else _land_slope_deg(sources)
+    z0 = 0.5 * (float(lo_mm[2]) + float(hi_mm[2]))
+    # the land on a grid twice as coarse (its cones vary slowly), interpolated linearly: the
+    # slope bound holds for the interpolant too
+    cx, cy = xs[::2] if len(xs) % 2 else np.append(xs[::2], xs[-1]), ys[::2] if len(ys) % 2 else np.append(ys[::2], ys[-1])
+    coarse = land_heights(*np.meshgrid(cx, cy, indexing="ij"), sources, far, z0, math.tan(math.radians(slope)))
+    land_h = RegularGridInterpolator((cx, cy), coarse)(query)
     u = np.clip((dist - near) / (far - near), 0.0, 1.0)
     blend = 1.0 - u * u * (3.0 - 2.0 * u)
-    heights = (blend * near_h + (1.0 - blend) * far_h).reshape(gx.shape)
-    degree = 3
-    tx = _clamped_knots(xs[0], xs[-1], KNOT_STEP_MM, degree)
-    ty = _clamped_knots(ys[0], ys[-1], KNOT_STEP_MM, degree)
+    heights = (blend * near_h + (1.0 - blend) * land_h).reshape(gx.shape)
     bx = BSpline.design_matrix(xs, tx, degree)
     by = BSpline.design_matrix(ys, ty, degree)
     # weighted least squares: the band that must hold the groove's silhouette counts NEAR_WEIGHT
-    # times more than the blend and the far field (row i * len(ys) + j is grid point (i, j))
+    # times more than the blend and the land (row i * len(ys) + j is grid point (i, j))
     design = sparse.kron(bx, by, format="csr")
     weight = np.where(dist <= near, NEAR_WEIGHT, 1.0)
     lhs = (design.T @ sparse.diags(weight) @ design).tocsc()
     coefficients = splinalg.spsolve(lhs, design.T @ (weight * heights.ravel())).reshape(bx.shape[1], by.shape[1])
     return HeightField(tx, ty, coefficients, degree)
+
+
+def _land_slope_deg(centre_mm: np.ndarray) -> float:
+    """The land's slope: ``LAND_SLOPE_DEG``, or the steepest tilt of the (extended) die curve
+    from the horizontal plus 1 deg where that is steeper (the band along the groove has the
+    curve's own slope, and the land must not be steeper than its own rule next to it)."""
+    step = np.diff(centre_mm, axis=0)
+    tilt = np.degrees(np.arctan2(np.abs(step[:, 2]), np.linalg.norm(step[:, :2], axis=1))).max() if len(step) else 0.0
+    return max(LAND_SLOPE_DEG, float(tilt) + 1.0)
+
+
+def land_heights(gx: np.ndarray, gy: np.ndarray, centre_mm: np.ndarray, band_mm: float, z0_mm: float,
+                 slope: float) -> np.ndarray:
+    """The parting surface away from the groove: the flat land z = ``z0_mm`` wherever the
+    groove allows, and slopes of at most ``slope`` (rise over run) down or up to the groove's
+    band elsewhere. Press frame, mm.
+
+    gx, gy (n, m): the plan grid. centre_mm (k, 3): the (extended) die curve. With the ramp
+    d(p, q) = max(|p - q|_xy - band_mm, 0) from each centre point q, the cones
+    U(p) = min_q z_q + slope d(p, q) and L(p) = max_q z_q - slope d(p, q) are Lipschitz with
+    constant ``slope``, equal the curve's height at the band's edge where the curve itself is
+    less steep, and h = clip(z0, L, U) is the flattest height field between them (flat at z0
+    where the cones allow). A Gaussian of ``LAND_SMOOTHING_MM`` rounds its creases; a
+    convolution keeps the Lipschitz bound. Between the band's highest and lowest heights, or
+    at z0: inside the block by at least its margin less the groove's radius.
+    """
+    from scipy.ndimage import gaussian_filter
+    from scipy.spatial.distance import cdist
+
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre_mm, axis=0), axis=1))])
+    picks = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1], LAND_SOURCE_STEP_MM)))
+    src = centre_mm[np.append(picks, len(centre_mm) - 1)]  # about every LAND_SOURCE_STEP_MM along the curve
+    p = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    upper = np.full(len(p), np.inf)
+    lower = np.full(len(p), -np.inf)
+    for a in range(0, len(src), 64):  # (points x sources) in chunks of 64 sources
+        q = src[a:a + 64]
+        ramp = cdist(p, q[:, :2])
+        ramp -= band_mm
+        np.maximum(ramp, 0.0, out=ramp)
+        ramp *= slope
+        upper = np.minimum(upper, (q[None, :, 2] + ramp).min(axis=1))
+        lower = np.maximum(lower, (q[None, :, 2] - ramp).max(axis=1))
+    h = np.where(lower <= upper, np.clip(z0_mm, lower, upper), 0.5 * (lower + upper))
+    step = float(gx[1, 0] - gx[0, 0]) if gx.shape[0] > 1 else 1.0  # the grid's step along x (and y)
+    return gaussian_filter(h.reshape(gx.shape), LAND_SMOOTHING_MM / step, mode="nearest")
+
+
+def parting_slope_deg(surface: HeightField, lo_mm: np.ndarray, hi_mm: np.ndarray, step_mm: float = 1.0
+                      ) -> tuple[float, np.ndarray]:
+    """Steepest slope of the parting surface over the block's plan [lo, hi] (x, y), degrees from
+    the horizontal, and where (x, y) mm: central differences of h (0.05 mm) on a ``step_mm`` grid."""
+    xs = np.linspace(lo_mm[0], hi_mm[0], max(2, int(math.ceil((hi_mm[0] - lo_mm[0]) / step_mm)) + 1))
+    ys = np.linspace(lo_mm[1], hi_mm[1], max(2, int(math.ceil((hi_mm[1] - lo_mm[1]) / step_mm)) + 1))
+    gx, gy = (g.ravel() for g in np.meshgrid(xs, ys, indexing="ij"))
+    e = 0.05
+    dx = (surface(gx + e, gy) - surface(gx - e, gy)) / (2 * e)
+    dy = (surface(gx, gy + e) - surface(gx, gy - e)) / (2 * e)
+    slope = np.degrees(np.arctan(np.hypot(dx, dy)))
+    k = int(np.argmax(slope))
+    return float(slope[k]), np.array([gx[k], gy[k]])
 
 
 def plan_bend_radius_mm(curve: StandardCurve, count: int = 4001) -> float:
@@ -301,23 +385,6 @@ def undercut_mm(samples: GrooveSamples, surface: HeightField) -> float:
     gap = p[:, 2] - surface(p[:, 0], p[:, 1])  # > 0: above the parting surface
     wrong = np.where(nz > 0, -gap, np.where(nz < 0, gap, -np.inf))
     return float(wrong.max())
-
-
-def thinnest_wall_mm(samples: GrooveSamples, lo_mm: np.ndarray, hi_mm: np.ndarray, exits: tuple[Exit, Exit]) -> tuple[float, str]:
-    """Smallest distance from the groove surface to a block face (mm), and which face; each
-    extension's own exit face is skipped for that extension's samples (the groove opens there)."""
-    p = samples.points_mm
-    best, where = math.inf, ""
-    for axis in range(3):
-        for side, dist in ((-1, p[:, axis] - lo_mm[axis]), (1, hi_mm[axis] - p[:, axis])):
-            mask = np.ones(len(p), dtype=bool)
-            for k, ex in enumerate(exits, start=1):
-                if ex.axis == axis and ex.side == side:
-                    mask &= samples.end != k
-            if mask.any() and dist[mask].min() < best:
-                best = float(dist[mask].min())
-                where = f"{'-+'[side > 0]}{'xyz'[axis]} face"
-    return best, where
 
 
 def seam_direction(curve: StandardCurve) -> np.ndarray:
@@ -385,6 +452,14 @@ def rod_mesh(curve: StandardCurve, radius_mm: float) -> tuple[np.ndarray, np.nda
     return vertices, np.concatenate([side, caps]).astype(np.int64)
 
 
+def volume_reference_mm(lo_mm: np.ndarray, hi_mm: np.ndarray) -> np.ndarray:
+    """The point (3,) mm the halves' volumes are integrated from (``kernel.volume_centres``): the
+    block's centre raised by a quarter of its height. Not in the plane of a block face nor of
+    the flat land (at mid-height): a face through the reference point contributes a cone of
+    no volume, which the adaptive rule, working to a relative tolerance, refines for seconds."""
+    return 0.5 * (lo_mm + hi_mm) + np.array([0.0, 0.0, 0.25 * (hi_mm[2] - lo_mm[2])])
+
+
 @dataclass(frozen=True)
 class DiePair:
     """The die pair of one die curve. Shapes are raw kernel solids in the press frame.
@@ -395,6 +470,10 @@ class DiePair:
     fewer/more if the split did not give two. ``volumes_mm3`` their volumes (adaptive rule,
     ``kernel.volume_centres``: a face shared by the halves integrated once).
     ``block_volume_mm3``; ``groove_volume_mm3``: pi R^2 times the spine's length inside the block.
+    ``pins_mm`` (k, 2): the guide pins' plan positions; ``hole_volume_mm3``: the pin holes'
+    volume (dowel holes, bushing bores, counterbores). ``end_stops``: per end (sacral, other),
+    (the stop plane's normal (3,) pointing out, its distance past the die curve's end, mm), or
+    None where the groove runs out of the block.
     """
 
     name: str
@@ -411,46 +490,143 @@ class DiePair:
     volumes_mm3: tuple[float, ...]
     block_volume_mm3: float
     groove_volume_mm3: float
+    pins_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    hole_volume_mm3: float = 0.0
+    end_stops: tuple = (None, None)
+
+
+def end_stop_plane(end_mm: np.ndarray, outward: np.ndarray, rod_radius_mm: float, clearance_mm: float
+                   ) -> tuple[np.ndarray, float]:
+    """An end stop: the vertical plane past a die curve's end that the rod's end face comes up
+    to. ``outward`` (3,): the unit direction leaving the curve at that end (minus the start
+    tangent at the sacral end, the end tangent at the other). Returns (n (3,): the plane's
+    horizontal unit normal pointing out, away from the curve; d mm: its distance past
+    ``end_mm`` along n). The rod's flat end face, normal to the tangent (tilted by beta from the
+    horizontal), reaches out by r sin(beta) at its rim: d = r sin(beta) + clearance keeps the
+    clearance there. Press frame, mm. The plane is vertical, so both halves release from it
+    along the press direction."""
+    out = np.asarray(outward, dtype=float)
+    horizontal = np.array([out[0], out[1], 0.0])
+    n = horizontal / np.linalg.norm(horizontal)  # the die_draft check keeps the tangent off vertical
+    return n, float(rod_radius_mm) * abs(float(out[2])) + float(clearance_mm)
+
+
+def guide_pins(groove_path_mm: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray, groove_radius_mm: float) -> np.ndarray:
+    """Plan positions (k, 2) mm of the guide pins: one near each corner of the block, on the
+    line ``PIN_INSET_MM`` inside its faces, the nearest point to the corner whose bushing bore
+    keeps ``PIN_GROOVE_WALL_MM`` from the groove (groove_path_mm (m, 3): the groove's centre
+    line, the die curve with its straight extensions). A corner with no such point gets no pin.
+    Press frame."""
+    inset = PIN_INSET_MM
+    x0, y0, x1, y1 = lo_mm[0] + inset, lo_mm[1] + inset, hi_mm[0] - inset, hi_mm[1] - inset
+    n = max(2, int(math.ceil(2 * ((x1 - x0) + (y1 - y0)))))  # about every 0.5 mm round the inset rectangle
+    u = np.linspace(0.0, 1.0, n, endpoint=False)
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    edges = np.roll(corners, -1, axis=0) - corners
+    lengths = np.linalg.norm(edges, axis=1)
+    arc = u * lengths.sum()
+    k = np.minimum(np.searchsorted(np.cumsum(lengths), arc, side="right"), 3)
+    start = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+    candidates = corners[k] + ((arc - start[k]) / np.maximum(lengths[k], 1e-12))[:, None] * edges[k]
+    clear = cKDTree(groove_path_mm[:, :2]).query(candidates)[0] >= groove_radius_mm + 0.5 * BUSHING_DIAMETER_MM + PIN_GROOVE_WALL_MM
+    pins = []
+    for corner in corners:
+        if clear.any():
+            d = np.where(clear, np.linalg.norm(candidates - corner, axis=1), np.inf)
+            best = int(np.argmin(d))
+            if d[best] <= 0.5 * min(x1 - x0, y1 - y0) and not any(np.linalg.norm(candidates[best] - q) < 2 * BUSHING_DIAMETER_MM for q in pins):
+                pins.append(candidates[best])
+    return np.array(pins).reshape(-1, 2)
 
 
 def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_radius_mm: float, *,
                    clearance_mm: float = DEFAULT_CLEARANCE_MM, block_margin_mm: float = DEFAULT_BLOCK_MARGIN_MM,
-                   name: str | None = None) -> DiePair:
+                   name: str | None = None, end_stop: bool = True, pins: bool = True) -> DiePair:
     """Block, groove, parting surface and the two halves of a die curve (rod frame, mm).
 
     press_direction (3,): unit vector in the rod frame. The halves are ordered (upper, lower) by
-    the height of their centre of mass above the parting surface.
+    the height of their centre of mass above the parting surface. ``end_stop``: the groove ends
+    at the sacral end stop (:func:`end_stop_plane`) instead of running out of the block there,
+    and at a stop at the other end too where its straight extension would leave the block
+    through its top or bottom face.
+    ``pins``: guide pin holes (:func:`guide_pins`): a dowel hole of ``PIN_DIAMETER_MM`` through
+    the lower half, a bushing bore of ``BUSHING_DIAMETER_MM`` through the upper (and
+    ``COUNTERBORE_MM`` into the lower, so that the bore's bottom is not on the parting surface);
+    a block with no room for two of them clear of the groove grows in y (5 mm steps on each side,
+    up to ``PIN_MAX_WIDEN_MM``).
     """
     from ..cad import kernel
     from ..cad.rod import kernel_curves
 
     frame = press_frame(die_curve, press_direction)
-    curve = frame.curve(die_curve)
     radius = float(rod_radius_mm) + float(clearance_mm)
-    t = np.linspace(*curve.domain, 4001)
-    points = curve(t)
-    t0, t1 = curve(curve.domain[0], 1), curve(curve.domain[1], 1)
-    t0, t1 = t0 / np.linalg.norm(t0), t1 / np.linalg.norm(t1)
-    lo, hi, exits = block_extent(points, t0, t1, float(block_margin_mm))
-    # the spine runs past each exit until the groove's end cap is clear of the exit face
-    overshoot = [radius / max(abs(ex.direction[ex.axis]), 0.2) + 1.0 for ex in exits]
-    a = exits[0].start_mm + (exits[0].length_mm + overshoot[0]) * exits[0].direction
-    b = exits[1].start_mm + (exits[1].length_mm + overshoot[1]) * exits[1].direction
+    t = np.linspace(*die_curve.domain, 4001)
+    widen = 0.0
+    for datum in (False, True):  # the block in the frame at the curve's start, then at its corner
+        curve = frame.curve(die_curve)
+        points = curve(t)
+        t0, t1 = curve(curve.domain[0], 1), curve(curve.domain[1], 1)
+        t0, t1 = t0 / np.linalg.norm(t0), t1 / np.linalg.norm(t1)
+        lo, hi, exits = block_extent(points, t0, t1, float(block_margin_mm))
+        # end stops: at the sacral end; at the other end too where its extension would leave
+        # through the top or the bottom face (cutting a half through)
+        ends = ((points[0], -t0), (points[-1], t1))
+        stopped = [end_stop, end_stop and exits[1].axis == 2]
+        stops = [end_stop_plane(e, d, rod_radius_mm, clearance_mm) if on else None for on, (e, d) in zip(stopped, ends)]
+        # a stopped end's groove runs to where the stop plane crosses its axis (the oblique cut
+        # through an axis point removes as much of the tube as it leaves)
+        exits = tuple(ex if stop is None else Exit(ex.start_mm, ex.direction, stop[1] / float(d @ stop[0]), ex.axis, ex.side)
+                      for ex, stop, (_, d) in zip(exits, stops, ends))
+        path = np.concatenate([points, *(e + np.linspace(0.0, ex.length_mm + 2 * radius, 200)[:, None] * d
+                                         for ex, (e, d) in zip(exits, ends))])
+        while pins and not datum and widen < PIN_MAX_WIDEN_MM and len(guide_pins(path, lo - [0, widen, 0], hi + [0, widen, 0], radius)) < 2:
+            widen += 5.0  # a block too narrow for two guide pins clear of the groove grows in y
+        lo, hi = lo - [0.0, widen, 0.0], hi + [0.0, widen, 0.0]
+        if not datum:  # the datum: the press frame's origin at the block's low corner (block_extent moves with it)
+            frame = PressFrame(frame.rotation, frame.origin_mm + frame.rotation.T @ lo)
+    # the parting surface follows the groove's centre line: past an open end its straight
+    # extension to beyond the surface's edges, past a stopped end only its short tail
+    reach = float(np.linalg.norm(hi - lo)) + 2 * SURFACE_OVERHANG_MM
+    lengths = [reach if stop is None else ex.length_mm + 2 * radius + 1.0 for ex, stop in zip(exits, stops)]
+    ext = [np.linspace(0.0, n, int(n / SAMPLE_STEP_MM) + 2)[1:] for n in lengths]
+    centre = np.concatenate([points[0] - ext[0][::-1, None] * t0, points, points[-1] + ext[1][:, None] * t1])
+    surface = parting_surface(centre, lo, hi, radius, plan_bend_radius_mm(curve))
+    # the spine runs past each open exit until the groove's end cap is clear of the exit face;
+    # at a stopped end, to just past the stop plane (the tube's cap wholly past it)
+    spine_ends = []
+    for ex, stop, (e, d) in zip(exits, stops, ends):
+        if stop is None:
+            spine_ends.append(e + (ex.length_mm + radius / max(abs(ex.direction[ex.axis]), 0.2) + 1.0) * d)
+        else:
+            cos_beta = float(d @ stop[0])
+            spine_ends.append(e + (stop[1] + 0.5 + radius * math.sqrt(max(1.0 - cos_beta ** 2, 0.0))) / cos_beta * d)
+    a, b = spine_ends
     _, clamped = kernel_curves(curve)
     curve_edge = kernel.edge_from_curve(clamped)
     spine = kernel.wire_from_edges([kernel.line_edge(a, points[0]), curve_edge, kernel.line_edge(points[-1], b)])
     groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve),
                                  max_degree=GROOVE_SWEEP_MAX_DEGREE, max_segments=GROOVE_SWEEP_MAX_SEGMENTS)
+    for stop, (e, _), tip in zip(stops, ends, spine_ends):  # the tube's tail past a stop plane cut off: a box round the tail
+        if stop is not None:
+            inward = -stop[0]
+            rows = np.stack([inward, np.cross([0.0, 0.0, 1.0], inward), [0.0, 0.0, 1.0]])
+            size = float(np.linalg.norm(tip - e)) + radius + 1.0
+            tail = kernel.box_in_frame(rows, e + stop[1] * stop[0], (-size, -radius - 1.0, -size), (0.0, radius + 1.0, size))
+            groove = kernel.cut(groove, tail)
+    pin_xy = guide_pins(path, lo, hi, radius) if pins else np.zeros((0, 2))
+    tools, hole_volume = [groove], 0.0
+    for xy in pin_xy:
+        ring = xy + 0.5 * BUSHING_DIAMETER_MM * np.stack([np.cos(np.linspace(0, 2 * np.pi, 73)), np.sin(np.linspace(0, 2 * np.pi, 73))], 1)
+        bottom = float(min(surface(ring[:, 0], ring[:, 1]).min(), surface(xy[:1], xy[1:])[0])) - COUNTERBORE_MM
+        tools.append(kernel.cylinder_solid(xy, 0.5 * PIN_DIAMETER_MM, lo[2] - 1.0, hi[2] + 1.0))
+        tools.append(kernel.cylinder_solid(xy, 0.5 * BUSHING_DIAMETER_MM, bottom, hi[2] + 1.0))
+        hole_volume += math.pi / 4 * (PIN_DIAMETER_MM ** 2 * (bottom - lo[2]) + BUSHING_DIAMETER_MM ** 2 * (hi[2] - bottom))
     box = kernel.box_solid(lo, hi)
-    block = kernel.cut(box, groove)
-    reach = float(np.linalg.norm(hi - lo)) + 2 * SURFACE_OVERHANG_MM  # the polyline must pass the surface's edges
-    ext = np.linspace(0.0, reach, int(reach / SAMPLE_STEP_MM) + 2)[1:]
-    centre = np.concatenate([points[0] - ext[::-1, None] * t0, points, points[-1] + ext[:, None] * t1])
-    surface = parting_surface(centre, lo, hi, radius, plan_bend_radius_mm(curve))
+    block = kernel.cut_all(box, tools)
     face = kernel.height_field_face(surface.poles_mm(), surface.knots_x, surface.knots_y, surface.degree)
     solids = kernel.split_solids(block, face)
     # the halves share their parting faces: integrated once (kernel.volume_centres)
-    props = kernel.volume_centres(solids, 0.5 * (lo + hi))
+    props = kernel.volume_centres(solids, volume_reference_mm(lo, hi))
     above = [float(c[2] - surface(c[:1], c[1:2])[0]) for _, c in props]
     order = sorted(range(len(solids)), key=lambda i: -above[i])
     length_inside = curve.length_mm(20001) + exits[0].length_mm + exits[1].length_mm
@@ -459,9 +635,11 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
         groove_radius_mm=radius, exits=exits, surface=surface, groove=groove,
         halves=tuple(solids[i] for i in order), volumes_mm3=tuple(props[i][0] for i in order),
         block_volume_mm3=float(np.prod(hi - lo)), groove_volume_mm3=math.pi * radius * radius * length_inside,
+        pins_mm=pin_xy, hole_volume_mm3=float(hole_volume),
+        end_stops=tuple(None if stop is None else (tuple(float(v) for v in stop[0]), float(stop[1])) for stop in stops),
     )
 
 
 __all__ = ["DiePair", "Exit", "GrooveSamples", "HeightField", "PressFrame", "block_extent", "build_die_pair",
-           "groove_samples", "parting_surface", "press_frame", "rod_mesh", "thinnest_wall_mm", "undercut_mm",
+           "end_stop_plane", "groove_samples", "guide_pins", "parting_surface", "parting_slope_deg", "press_frame", "rod_mesh", "undercut_mm",
            "DEFAULT_BLOCK_MARGIN_MM", "DEFAULT_CLEARANCE_MM"]

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,24 @@ DIE_FIT_TOLERANCE_MM = 0.01  # fitted die B-spline vs the integrated die curve
 DEFAULT_MIN_DRAFT_DEG = 5.0  # smallest angle between the die curve's tangent and the press direction
 
 
+def forming_strain_check(die: Any) -> Check:
+    """``forming_strain``: the outer fibre's strain r kappa where the die curve bends tightest
+    (``die.die``: the integrated die curve's curvature; r: the rod radius), against
+    ``FORMING_STRAIN_FRACTION`` times ``die.material.elongation``. Fails, saying so, when the
+    material has no elongation (a custom [die] material without ``elongation``)."""
+    kappa = die.die.kappa
+    k = int(np.argmax(kappa))
+    strain = float(die.radius_mm * kappa[k])
+    where = f"r kappa = {100 * strain:.2f} % at {die.die.s[k]:.1f} mm from the sacral end (die radius {1 / kappa[k] if kappa[k] > 0 else math.inf:.1f} mm)"
+    elongation = die.material.elongation
+    if elongation is None:
+        return Check("forming_strain", False, f"{where}; the material {die.material.name!r} has no minimum elongation: "
+                                              "give [die] elongation (a fraction, 0.10 for 10 %) to check the forming strain", strain)
+    limit = FORMING_STRAIN_FRACTION * elongation
+    return Check("forming_strain", strain <= limit,
+                 f"{where}; limit {FORMING_STRAIN_FRACTION:g} x the minimum elongation {100 * elongation:g} % = {100 * limit:.2f} %", strain)
+
+
 def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
                     margin_mm: float = DEFAULT_MARGIN_MM) -> CheckReport:
     """Checks of a compensated die curve (``prebent_cad.die.curve.DieCurve``), in report order:
@@ -31,6 +50,9 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
     ``die_curvature``  the die curve's smallest radius of curvature > rod radius + margin
     ``die_draft``      its tangent stays more than ``min_draft_deg`` from the press direction (3,),
                        so that a groove along it opens along the press direction
+    ``forming_strain`` the largest bending strain of the rod in the die, r kappa_die, at most
+                       ``FORMING_STRAIN_FRACTION`` of the material's minimum elongation (a
+                       material without ``elongation`` fails it: the limit is unknown)
     ``die_straight``   informative: where the die stays straight (the standard curve bends at
                        more than ``STRAIGHT_RADIUS_MM``; the rod comes out straight there)
     """
@@ -53,6 +75,7 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
     checks.append(Check("die_draft", float(angles[k]) > min_draft_deg,
                         f"smallest angle between tangent and press direction {angles[k]:.2f} deg at {die.die.s[k]:.1f} mm (needs > {min_draft_deg:g} deg)",
                         float(angles[k])))
+    checks.append(forming_strain_check(die))
     runs = die.straight_intervals_mm
     text = ("none" if not runs else ", ".join(f"{a:.1f}-{b:.1f} mm" for a, b in runs))
     checks.append(Check("die_straight", True, f"stretches where the standard curve bends at more than {STRAIGHT_RADIUS_MM:g} mm and the die stays straight: {text}",
@@ -64,7 +87,12 @@ def check_die_curve(name: str, die: Any, press_direction: np.ndarray, *, min_dra
 # Die pair checks (prebent_cad.die.blocks): the same form again
 # --------------------------------------------------------------------------------------------
 
-DEFAULT_MIN_WALL_MM = 5.0  # thinnest wall between the groove and a block face
+DEFAULT_MIN_THICKNESS_MM = 5.0  # thinnest vertical section of either half, anywhere in the block's plan
+THICKNESS_GRID_MM = 1.0  # spacing of the vertical lines that measure it
+MAX_PARTING_SLOPE_DEG = 45.0  # steepest parting surface a die maker takes (the land is 30 deg or the curve's tilt)
+EDGE_BAND_MM = 0.5  # the groove's edge in plan: within this of the groove radius from its centre line
+EDGE_SLIVER_MM = 0.1  # a stretch of material thinner than this at the groove's edge is its feather edge
+FORMING_STRAIN_FRACTION = 0.9  # largest forming strain r kappa as a fraction of the alloy's minimum elongation
 GROOVE_VOLUME_TOLERANCE = 1e-3  # relative: groove volume of the pair vs pi R^2 L inside the block
 UNDERCUT_TOLERANCE_MM = 0.02  # largest depth of a groove point on the wrong side of the parting surface
 HALVES_OVERLAP_TOLERANCE = 1e-5  # relative to the block volume (the meshes' shared face)
@@ -96,7 +124,7 @@ def _manifold(vertices: np.ndarray, triangles: np.ndarray):
 
 
 def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_deg: float = DEFAULT_MIN_DRAFT_DEG,
-                   min_wall_mm: float = DEFAULT_MIN_WALL_MM, meshes: tuple | None = None,
+                   min_thickness_mm: float = DEFAULT_MIN_THICKNESS_MM, meshes: tuple | None = None,
                    manifolds: list | None = None, self_intersection: bool = True) -> CheckReport:
     """Checks of a die pair: the two half solids (raw kernel shapes, press frame, mm) against the
     design ``pair`` (``prebent_cad.die.blocks.DiePair``: block, die curve, parting surface), in order:
@@ -118,8 +146,12 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        direction (z), and no sampled groove point lies on the wrong side of the
                        parting surface by more than ``UNDERCUT_TOLERANCE_MM`` (points whose normal
                        away from the centre line points up belong to the upper half, and down: lower)
-    ``wall_thickness`` thinnest wall between the groove and a block face >= ``min_wall_mm``
-                       (each straight extension's own exit face skipped)
+    ``thickness``      the thinnest vertical section of either half over the block's whole plan
+                       >= ``min_thickness_mm``: vertical lines every ``THICKNESS_GRID_MM`` through
+                       each half's mesh (:func:`vertical_sections_mm`); a line that meets no
+                       material of a half counts 0 mm (a half that runs out)
+    ``parting_slope``  the parting surface's steepest slope over the block's plan at most
+                       ``MAX_PARTING_SLOPE_DEG`` from the horizontal
 
     ``meshes``: (upper, lower) tessellations (vertices, triangles) if already made (default:
     ``die_meshes``; ``prebent run`` makes them once and writes them as the STL / GLB) and
@@ -127,18 +159,19 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     mesh is ``prebent_cad.die.blocks.rod_mesh`` (vertices on the tube, facets inside it by about
     0.007 mm at most: 0.0033 mm chord around, as much along the bend).
     """
-    from .blocks import groove_samples, rod_mesh, thinnest_wall_mm, undercut_mm
+    from .blocks import groove_samples, parting_slope_deg, rod_mesh, undercut_mm, volume_reference_mm
     from .curve import angle_to_direction_deg
 
     checks = [_solid_check("upper", upper, self_intersection), _solid_check("lower", lower, self_intersection)]
     if len(pair.halves) == 2 and upper is pair.halves[0] and lower is pair.halves[1]:
         v_upper, v_lower = pair.volumes_mm3  # the build's own halves: already integrated
     else:
-        (v_upper, _), (v_lower, _) = kernel.volume_centres((upper, lower), 0.5 * (pair.lo_mm + pair.hi_mm))
-    removed = pair.block_volume_mm3 - v_upper - v_lower
+        (v_upper, _), (v_lower, _) = kernel.volume_centres((upper, lower), volume_reference_mm(pair.lo_mm, pair.hi_mm))
+    holes = pair.hole_volume_mm3
+    removed = pair.block_volume_mm3 - v_upper - v_lower - holes
     rel = removed / pair.groove_volume_mm3 - 1
-    checks.append(Check("groove_volume", abs(rel) <= GROOVE_VOLUME_TOLERANCE,
-                        f"block {pair.block_volume_mm3:.1f} mm^3 - upper {v_upper:.1f} - lower {v_lower:.1f} = {removed:.2f} mm^3; "
+    checks.append(Check("groove_volume", bool(abs(rel) <= GROOVE_VOLUME_TOLERANCE),
+                        f"block {pair.block_volume_mm3:.1f} mm^3 - upper {v_upper:.1f} - lower {v_lower:.1f} - pin holes {holes:.1f} = {removed:.2f} mm^3; "
                         f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
                         removed))
     if meshes is None:
@@ -168,8 +201,12 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"smallest angle between tangent and press direction {angle:.2f} deg (needs > {min_draft_deg:g}); "
                         f"deepest groove point on the wrong side of the parting surface {max(depth, 0.0):.4f} mm "
                         f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
-    wall, face = thinnest_wall_mm(samples, pair.lo_mm, pair.hi_mm, pair.exits)
-    checks.append(Check("wall_thickness", wall >= min_wall_mm, f"thinnest wall {wall:.2f} mm to the {face} (needs >= {min_wall_mm:g} mm)", wall))
+    checks.append(thickness_check(meshes, pair.lo_mm, pair.hi_mm, min_thickness_mm, exclude=pin_bores(pair),
+                                  groove=(groove_centre_mm(pair), pair.groove_radius_mm)))
+    slope, where = parting_slope_deg(pair.surface, pair.lo_mm, pair.hi_mm)
+    checks.append(Check("parting_slope", slope <= MAX_PARTING_SLOPE_DEG,
+                        f"steepest parting surface {slope:.1f} deg from the horizontal at x {where[0]:.1f}, y {where[1]:.1f} mm "
+                        f"(limit {MAX_PARTING_SLOPE_DEG:g} deg)", slope))
     return CheckReport(name, tuple(checks))
 
 
@@ -212,3 +249,122 @@ def die_mesh_deflection_mm(pair: Any) -> float:
     groove that cuts into the rod); half the clearance keeps the sound dies' margin and
     takes a third of a quarter's meshing time."""
     return min(MESH_LINEAR_DEFLECTION_MM, 0.5 * (pair.groove_radius_mm - pair.rod_radius_mm))
+
+
+def vertical_sections_mm(vertices: np.ndarray, triangles: np.ndarray, xs: np.ndarray, ys: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Material along vertical lines through a closed triangle mesh (press frame, mm).
+
+    vertices (V, 3) mm, triangles (T, 3); xs (nx,), ys (ny,) increasing, evenly spaced: the
+    lines x = xs[i], y = ys[j]. Each line's crossings with the mesh are found triangle by
+    triangle (every triangle with the grid points inside its plan view, barycentric heights:
+    a ray cast along z for all lines at once; trimesh's ray caster took about 1 s per half for
+    the same lines); crossings that coincide (a line through an edge shared by two triangles)
+    count once. Between the sorted crossings, material and void alternate.
+
+    Returns (thinnest (nx, ny) mm: the shortest stretch of material along each line, 0 where the
+    line meets no material, nan where it crosses the mesh an odd number of times (it grazes a
+    silhouette edge); count (nx, ny): its crossings).
+    """
+    v = np.asarray(vertices, dtype=float)
+    tri = v[np.asarray(triangles)]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    det = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+    keep = np.abs(det) > 1e-12  # a vertical triangle is met by no vertical line (but on its edge)
+    a, ab, ac, det, tri = a[keep], ab[keep], ac[keep], det[keep], tri[keep]
+    nx, ny = len(xs), len(ys)
+    dx = float(xs[1] - xs[0]) if nx > 1 else 1.0
+    dy = float(ys[1] - ys[0]) if ny > 1 else 1.0
+    i0 = np.clip(np.ceil((tri[:, :, 0].min(axis=1) - xs[0]) / dx - 1e-9), 0, nx).astype(int)
+    i1 = np.clip(np.floor((tri[:, :, 0].max(axis=1) - xs[0]) / dx + 1e-9), -1, nx - 1).astype(int)
+    j0 = np.clip(np.ceil((tri[:, :, 1].min(axis=1) - ys[0]) / dy - 1e-9), 0, ny).astype(int)
+    j1 = np.clip(np.floor((tri[:, :, 1].max(axis=1) - ys[0]) / dy + 1e-9), -1, ny - 1).astype(int)
+    ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    counts = ni * nj
+    k = np.repeat(np.arange(len(tri)), counts)
+    local = np.arange(len(k)) - np.repeat(np.cumsum(counts) - counts, counts)
+    gi, gj = i0[k] + local // nj[k], j0[k] + local % nj[k]
+    px, py = xs[gi] - a[k, 0], ys[gj] - a[k, 1]
+    u = (px * ac[k, 1] - py * ac[k, 0]) / det[k]
+    w = (py * ab[k, 0] - px * ab[k, 1]) / det[k]
+    inside = (u >= -1e-12) & (w >= -1e-12) & (u + w <= 1 + 1e-12)
+    z = a[k, 2] + u * ab[k, 2] + w * ac[k, 2]
+    line, z = (gi * ny + gj)[inside], z[inside]
+    order = np.lexsort((z, line))
+    line, z = line[order], z[order]
+    first = np.ones(len(z), dtype=bool)
+    first[1:] = (line[1:] != line[:-1]) | (np.diff(z) > 1e-6)
+    line, z = line[first], z[first]
+    count = np.bincount(line, minlength=nx * ny)
+    start = np.cumsum(count) - count
+    rank = np.arange(len(z)) - start[line]
+    thinnest = np.full(nx * ny, np.inf)
+    ends = rank % 2 == 1  # the top of each stretch of material
+    np.minimum.at(thinnest, line[ends], z[ends] - z[np.flatnonzero(ends) - 1])
+    thinnest[count == 0] = 0.0
+    thinnest[count % 2 == 1] = np.nan
+    return thinnest.reshape(nx, ny), count.reshape(nx, ny)
+
+
+def groove_centre_mm(pair: Any) -> np.ndarray:
+    """The groove's centre line (m, 3) mm: the die curve and its extensions up to the exits (or
+    the end stops' planes), press frame."""
+    c = pair.curve
+    points = c(np.linspace(*c.domain, 2001))
+    t0, t1 = c(c.domain[0], 1), c(c.domain[1], 1)
+    ends = ((points[0], -t0 / np.linalg.norm(t0)), (points[-1], t1 / np.linalg.norm(t1)))
+    tails = [e + np.arange(0.0, ex.length_mm + 0.25, 0.25)[:, None] * d for ex, (e, d) in zip(pair.exits, ends)]
+    return np.concatenate([tails[0][::-1], points, tails[1]])
+
+
+def pin_bores(pair: Any) -> list[tuple[np.ndarray, float]]:
+    """The guide pins' bores as (centre (2,), radius) plan discs, widened by a grid step: the
+    plan points ``thickness`` leaves out (no material there by design)."""
+    from .blocks import BUSHING_DIAMETER_MM
+
+    return [(np.asarray(xy), 0.5 * BUSHING_DIAMETER_MM + THICKNESS_GRID_MM) for xy in pair.pins_mm]
+
+
+def thickness_check(meshes: tuple, lo_mm: np.ndarray, hi_mm: np.ndarray, min_thickness_mm: float = DEFAULT_MIN_THICKNESS_MM,
+                    *, exclude: list[tuple[np.ndarray, float]] = (), groove: tuple[np.ndarray, float] | None = None) -> Check:
+    """``thickness``: the thinnest vertical section of the two halves' meshes (upper, lower) over
+    the block's plan [lo, hi] (x, y; press frame, mm) on a ``THICKNESS_GRID_MM`` grid of lines,
+    half a step inside the block's faces. ``exclude``: (centre (2,) mm, radius mm) plan discs
+    that are meant to hold no material (guide pin holes). ``groove``: (the groove's centre line
+    (m, 3), its radius) mm: along the groove's edge (plan distance within ``EDGE_BAND_MM`` of the
+    radius) a stretch thinner than ``EDGE_SLIVER_MM`` is the feather edge where the groove wall
+    meets the parting surface (which passes within the fit's 0.02 mm of the groove's widest
+    line), not a section of the block: left out, and counted in the detail."""
+    nx = max(2, int(math.ceil((hi_mm[0] - lo_mm[0]) / THICKNESS_GRID_MM)))
+    ny = max(2, int(math.ceil((hi_mm[1] - lo_mm[1]) / THICKNESS_GRID_MM)))
+    xs = lo_mm[0] + (np.arange(nx) + 0.5) * (hi_mm[0] - lo_mm[0]) / nx
+    ys = lo_mm[1] + (np.arange(ny) + 0.5) * (hi_mm[1] - lo_mm[1]) / ny
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    mask = np.ones(gx.shape, dtype=bool)
+    for centre, radius in exclude:
+        mask &= np.hypot(gx - centre[0], gy - centre[1]) > radius
+    edge = np.zeros(gx.shape, dtype=bool)
+    if groove is not None:
+        from scipy.spatial import cKDTree
+
+        d = cKDTree(np.asarray(groove[0])[:, :2]).query(np.stack([gx.ravel(), gy.ravel()], axis=1))[0].reshape(gx.shape)
+        edge = np.abs(d - groove[1]) <= EDGE_BAND_MM
+    parts, worst = [], math.inf
+    cell = (hi_mm[0] - lo_mm[0]) / nx * (hi_mm[1] - lo_mm[1]) / ny
+    for half, (vertices, triangles) in zip(("upper", "lower"), meshes):
+        thin, _ = vertical_sections_mm(vertices, triangles, xs, ys)
+        sliver = mask & edge & (thin > 0) & (thin < EDGE_SLIVER_MM)
+        thin = np.where(sliver, np.inf, thin)
+        odd = mask & np.isnan(thin)
+        t = np.where(mask & ~odd, thin, np.inf)
+        i, j = np.unravel_index(int(np.argmin(t)), t.shape)
+        worst = min(worst, float(t[i, j]))
+        missing = float(np.count_nonzero(mask & (thin == 0.0)) * cell)
+        below = float(np.count_nonzero(mask & (thin < min_thickness_mm)) * cell)
+        parts.append(f"{half} {t[i, j]:.2f} mm at x {xs[i]:.1f}, y {ys[j]:.1f} (thinner than {min_thickness_mm:g} mm over "
+                     f"{below:.0f} mm^2, no material over {missing:.0f} mm^2{f', {int(odd.sum())} grazing lines left out' if odd.any() else ''}"
+                     f"{f', {int(sliver.sum())} feather-edge lines at the groove edge left out' if sliver.any() else ''})")
+    return Check("thickness", worst >= min_thickness_mm,
+                 f"thinnest vertical section: {'; '.join(parts)}; lines every {THICKNESS_GRID_MM:g} mm over the block's plan "
+                 f"(needs >= {min_thickness_mm:g} mm)", worst)

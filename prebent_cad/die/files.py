@@ -15,6 +15,7 @@ from ..cad import kernel
 from ..cad.export import StepSchemaName, _check_schema, _header, _merged_mesh, read_step_file, write_glb, write_stl
 from ..cad.rod import kernel_curves
 from ..errors import StudyError
+from .blocks import BUSHING_DIAMETER_MM, COUNTERBORE_MM, PIN_DIAMETER_MM
 from .curve import DieCurve, verify
 
 HALVES = ("upper", "lower")
@@ -61,20 +62,36 @@ def die_json(die: DieCurve, standard_name: str, press_direction: np.ndarray, che
 
 
 def pair_json(pair: Any, config: Any) -> dict[str, Any]:
-    """The die pair's entry in the die JSON: press frame, block, groove, volumes (rounded)."""
+    """The die pair's entry in the die JSON: press frame and datum, block, groove, end stop, guide
+    pins, volumes, marking and files (rounded)."""
+    stops = [None if stop is None else {"end": end, "normal": [_f(v) for v in stop[0]], "past_end_mm": _f(stop[1])}
+             for end, stop in zip(("sacral", "proximal"), pair.end_stops)]
     return {
-        "frame": "press frame: x, y, z rows in the rod frame (z = press direction, upper half on +z), origin = die curve start (rod frame); press = (rod - origin) @ rows^T; mm",
+        "frame": "press frame: x, y, z rows in the rod frame (z = press direction, upper half on +z), origin = the block's low corner (rod frame); press = (rod - origin) @ rows^T; mm",
         "press_frame_rows": [[_f(v) for v in row] for row in pair.frame.rotation],
         "press_frame_origin_mm": [_f(v) for v in pair.frame.origin_mm],
+        "datum": {"origin": "the block's corner at its lowest x, y and z (press frame origin)",
+                  "A": "z = 0: the lower half's bottom face (on the press table)",
+                  "B": "y = 0: the block's -y side face", "C": "x = 0: the block's -x side face",
+                  "upper_top": "z = block_max_mm[2]: the upper half's top face (marking face)"},
         "block_min_mm": [_f(v) for v in pair.lo_mm],
         "block_max_mm": [_f(v) for v in pair.hi_mm],
         "block_margin_mm": config.block_margin_mm,
         "clearance_mm": config.clearance_mm,
         "groove_radius_mm": _f(pair.groove_radius_mm),
         "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}"} for e in pair.exits],
+        "end_stops": {"stops": [x for x in stops if x is not None],
+                      "note": "vertical planes past the die curve's ends (always the sacral one; the proximal one where the groove "
+                              "would leave through the top or bottom face): the rod's end faces come up to them"},
+        "guide_pins": {"positions_mm": [[_f(v) for v in p] for p in pair.pins_mm],
+                       "dowel_hole_diameter_mm": PIN_DIAMETER_MM, "bushing_bore_diameter_mm": BUSHING_DIAMETER_MM,
+                       "counterbore_depth_mm": COUNTERBORE_MM,
+                       "note": "dowel holes through the lower half, bushing bores through the upper half (and a counterbore below the parting surface)"},
+        "marking": marking(pair, config.material.name),
         "volumes_mm3": {"block": round(pair.block_volume_mm3, 3), "upper": round(pair.volumes_mm3[0], 3),
-                        "lower": round(pair.volumes_mm3[1], 3), "groove_expected": round(pair.groove_volume_mm3, 3)},
-        "files": {h: f"dies/{pair.name}-{h}.step" for h in HALVES},
+                        "lower": round(pair.volumes_mm3[1], 3), "groove_expected": round(pair.groove_volume_mm3, 3),
+                        "pin_holes": round(pair.hole_volume_mm3, 3)},
+        "files": {**{h: f"dies/{pair.name}-{h}.step" for h in HALVES}, "pair": f"dies/{pair.name}{PAIR_SUFFIX}.step"},
     }
 
 
@@ -93,15 +110,45 @@ def write_die_curve_step(curve: StandardCurve, path: str | Path, product_name: s
 
 def write_die_half(shape, mesh: tuple[np.ndarray, np.ndarray], out_dir: str | Path, name: str, *, description: str,
                    step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
-    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` and
-    ``<name>.glb`` from its tessellation ``mesh`` (vertices mm, triangles); deterministic."""
+    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` (header
+    ``prebent-cad <version> die half <name> mm``) and ``<name>.glb`` from its tessellation
+    ``mesh`` (vertices mm, triangles); deterministic."""
     _check_schema(step_schema)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     kernel.write_step(out_dir / f"{name}.step", [kernel.StepPart(name, shape)], _header(name, epoch, description), schema=step_schema)
     verts, tris = _merged_mesh(*mesh)
-    write_stl(verts, tris, out_dir / f"{name}.stl", name)
+    write_stl(verts, tris, out_dir / f"{name}.stl", name, kind="die half")
     write_glb(verts, tris, out_dir / f"{name}.glb", name)
+
+
+PAIR_SUFFIX = "-pair"
+
+
+def write_pair_assembly(pair: Any, path: str | Path, *, description: str, step_schema: StepSchemaName = "AP242",
+                        epoch: int | None = None) -> None:
+    """``dies/<name>-pair.step``: one assembly product ``<name>-pair`` holding the upper and lower
+    halves (``<name>-upper``, ``<name>-lower``), the die curve as a wire (``<name>-die_curve``) and
+    the rod bent to it (``<name>-rod``: the rod's radius swept along the die curve), all in the
+    press frame (origin at the block's low corner; mm). Deterministic like the other files."""
+    from ..cad.rod import build_rod
+
+    _check_schema(step_schema)
+    rod = build_rod(pair.curve, 2.0 * pair.rod_radius_mm)
+    parts = [kernel.StepPart(f"{pair.name}-{h}", shape) for h, shape in zip(HALVES, pair.halves)]
+    parts += [kernel.StepPart(f"{pair.name}-die_curve", rod.centre_wire), kernel.StepPart(f"{pair.name}-rod", rod.solid)]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(path, parts, _header(f"{pair.name}{PAIR_SUFFIX}", epoch, description), schema=step_schema,
+                      assembly_name=f"{pair.name}{PAIR_SUFFIX}")
+
+
+def marking(pair: Any, material_name: str) -> str:
+    """The text each half carries: the standard rod's name, the material and where the sacral
+    end is (the end stop's side of the block), e.g. ``S1 Ti-6Al-4V sacral end -y``."""
+    start = pair.curve(pair.curve.domain[0])
+    faces = np.concatenate([start[:2] - pair.lo_mm[:2], pair.hi_mm[:2] - start[:2]])  # -x, -y, +x, +y
+    k = int(np.argmin(faces))
+    return f"{pair.name} {material_name} sacral end {'--++'[k]}{'xyxy'[k]}"
 
 
 def check_die_file(path: Path) -> Any:

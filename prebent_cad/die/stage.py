@@ -5,7 +5,9 @@ Writes ``standard_rods/<name>-die.json`` (the die curve in the standard rod's fr
 material, the springback figures, the die pair's press frame and block, and the checks),
 ``dies/<name>-die.step`` (the die curve as a wire, product ``<name>-die_curve``) and the die
 halves ``dies/<name>-upper.step`` / ``dies/<name>-lower.step`` (products ``<name>-upper`` /
-``<name>-lower``, press frame) with their ``.stl`` / ``.glb``. Runs only when the study has a
+``<name>-lower``, press frame) with their ``.stl`` / ``.glb``, and the pair's assembly
+``dies/<name>-pair.step`` (both halves, the die curve and the rod in the press frame). The files
+are written by ``files.py``, the checks are ``checks.py``'s. Runs only when the study has a
 ``[die]`` table.
 """
 
@@ -28,7 +30,7 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
     from ..cad import kernel
     from ..cad.checks import Check
     from .checks import check_die_pair, die_meshes
-    from .files import write_die_half
+    from .files import PAIR_SUFFIX, marking, write_die_half, write_pair_assembly
     from .blocks import build_die_pair
 
     try:
@@ -45,11 +47,17 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
     # check dies/<name>-upper.step` runs it); the check's detail says so
     report = check_die_pair(name, *pair.halves, pair, min_draft_deg=config.min_draft_deg, meshes=meshes, manifolds=manifolds,
                             self_intersection=False)
+    mark = marking(pair, config.material.name)
     for half, shape, mesh in zip(HALVES, pair.halves, meshes):
         write_die_half(shape, mesh, out_dir / "dies", f"{name}-{half}",
                        description=f"{half} die half of standard rod {name}, {config.material.name}, rod {diameter_mm:g} mm, "
-                                   f"clearance {config.clearance_mm:g} mm; press frame (z = press direction)",
+                                   f"clearance {config.clearance_mm:g} mm; marking '{mark}'; press frame (z = press direction, "
+                                   "origin at the block's low corner)",
                        step_schema=step_schema, epoch=epoch)
+    write_pair_assembly(pair, out_dir / "dies" / f"{name}{PAIR_SUFFIX}.step",
+                        description=f"die pair of standard rod {name}: upper and lower halves, die curve and rod, {config.material.name}, "
+                                    f"rod {diameter_mm:g} mm; marking '{mark}'; press frame (origin at the block's low corner)",
+                        step_schema=step_schema, epoch=epoch)
     return list(report.checks), pair
 
 
