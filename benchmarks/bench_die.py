@@ -2,12 +2,14 @@
 
 Steps per rod: the compensated die curve (RMF profile, die curvature per point, frame
 integration, B-spline fit, release back), the die curve checks, the die pair (block, groove
-sweep and cut, parting surface, split, the halves' volumes with their shared parting faces
-integrated once), one mesh per half (groove at half the clearance), the die pair checks as
-`prebent run` does them (BRepCheck, BRepAlgoAPI_Check without its self-intersection test,
-groove volume, manifold3d Booleans of the meshes: halves overlap, rod against each half;
-undercut, wall) and the files (die JSON, die-curve STEP, two half STEPs, STL and GLB from the check
-meshes). Baseline in the same run: the die curve stage alone (``die_pair=False``, what the
+sweep, end stop and cut with the guide pin holes, parting surface with its land, split, the
+halves' volumes with their shared parting faces integrated once), one mesh per half (groove at
+half the clearance), the die pair checks as `prebent run` does them (BRepCheck,
+BRepAlgoAPI_Check without its self-intersection test, groove volume, manifold3d Booleans of the
+meshes: halves overlap, rod against each half; undercut, thickness over the plan, parting
+slope) and the files (die JSON, die-curve STEP, two half STEPs, STL and GLB from the check
+meshes, the pair's assembly STEP). Before/after: run it at the commit before the die-blocks
+work (8a94eb0) and at this one. Baseline in the same run: the die curve stage alone (``die_pair=False``, what the
 stage did before the pair).
 The rods are the S-shapes of bench_cad.py (lordosis into kyphosis, ~280 mm, 5.5 mm) in
 Ti-6Al-4V (ASTM F136 preset). The first rod runs once before timing (imports, OCCT start-up).

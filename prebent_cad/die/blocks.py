@@ -1,9 +1,9 @@
 """The stamping-die pair of a die curve: a block minus the groove, split into upper and lower halves.
 
 Frames and units: mm. The *press frame* has z along the press direction (upper half on +z), x
-along the die curve's chord projected normal to z, y = z x x, and its origin at the die curve's
-start point (rod frame). The die halves are built and written in the press frame; ``PressFrame``
-maps rod-frame points into it.
+along the die curve's chord projected normal to z, y = z x x, and its origin at the block's low
+corner (the datum: faces x = 0, y = 0, z = 0). The die halves are built and written in the press
+frame; ``PressFrame`` maps rod-frame points into it.
 
 The pair, step by step (geometry in numpy, kernel calls through ``cad.kernel``):
 
@@ -11,19 +11,25 @@ The pair, step by step (geometry in numpy, kernel calls through ``cad.kernel``):
    every side, grown where the groove's straight extensions need it, so that each extension
    leaves the block through one face with at least the margin of wall around the exit
    (:func:`block_extent`; the plain bounding box lets an extension that rises along z leave
-   through the block's edge, cutting a notch into the top face).
+   through the block's edge, cutting a notch into the top face), and in y where two guide pins
+   would not fit clear of the groove.
 2. The **groove**: a circle of radius r + ``clearance_mm`` swept (corrected Frenet) along the
-   spine line - die curve - line, the lines straight along the end tangents until past the block.
+   spine line - die curve - line, the lines straight along the end tangents until past the
+   block; at the sacral end (and at the other end where its extension would leave through the
+   top or bottom face) the groove stops at a vertical **end stop** plane (:func:`end_stop_plane`).
 3. The **parting surface**: a height field z = h(x, y) (:class:`HeightField`), a clamped bicubic
-   B-spline. Within r + clearance + 2 mm of the die curve's plan view, h is the height of the
-   nearest point of the (extended) die curve: the surface holds the rulings along z x tangent
-   through the curve, so it passes through the groove's silhouette seen along z and each half
-   releases its part of the groove. Farther out it blends (smoothstep, over 15 mm, staying
-   inside half the plan view's smallest bend radius, where the nearest point is unique) into
-   the curve's height smoothed along x (Gaussian, 15 mm): a graph over x, y cannot fold, which
-   the issue's ruled surface does wherever the block is wider than the plan view's bend radius.
-4. The **halves**: the block minus the groove split by the parting surface (BRepAlgoAPI_Splitter):
-   two solids, the upper one above h.
+   B-spline. Within r + clearance + 2 mm of the groove's centre line in plan, h is the height
+   of its nearest point: the surface holds the rulings along z x tangent through the curve, so
+   it passes through the groove's silhouette seen along z and each half releases its part of
+   the groove. Farther out, over 5 mm, it blends into the **land** (:func:`land_heights`): flat
+   at the block's mid-height wherever the groove allows, with slopes of at most 30 deg (or the
+   die curve's own tilt + 1 deg, if steeper) between the flat and the groove's band. A graph
+   over x, y cannot fold; the land keeps each half at least the block margin less the groove's
+   radius thick and the surface no steeper than the curve makes it.
+4. **Guide pins** (:func:`guide_pins`): a dowel hole through the lower half and a bushing bore
+   through the upper at up to four places near the block's corners, clear of the groove.
+5. The **halves**: the block minus the groove and the pin holes split by the parting surface
+   (BRepAlgoAPI_Splitter): two solids, the upper one above h.
 """
 
 from __future__ import annotations

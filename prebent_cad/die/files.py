@@ -79,7 +79,8 @@ def pair_json(pair: Any, config: Any) -> dict[str, Any]:
         "block_margin_mm": config.block_margin_mm,
         "clearance_mm": config.clearance_mm,
         "groove_radius_mm": _f(pair.groove_radius_mm),
-        "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}"} for e in pair.exits],
+        "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}" if stop is None else "end stop"}
+                         for e, stop in zip(pair.exits, pair.end_stops)],
         "end_stops": {"stops": [x for x in stops if x is not None],
                       "note": "vertical planes past the die curve's ends (always the sacral one; the proximal one where the groove "
                               "would leave through the top or bottom face): the rod's end faces come up to them"},

@@ -235,6 +235,9 @@ def _die_entry(out_dir: Path, name: str, fig_dir: Path) -> dict[str, Any] | None
             rel = f"dies/{name}-{half}.{ext}"
             if (out_dir / rel).is_file():
                 downloads.append({"label": f"{half} half {label}", "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
+    rel = f"dies/{name}-pair.step"
+    if (out_dir / rel).is_file():
+        downloads.append({"label": "die pair assembly STEP", "href": rel, "size_kb": (out_dir / rel).stat().st_size / 1024})
     return {"curvature": _rel(out_dir, curv), "springback": springback, "checks": checks, "material": material,
             "press_direction": data.get("press_direction"), "downloads": downloads,
             "pair": data.get("die_pair"), "mesh": _die_pair_mesh(out_dir, name, path, data)}
