@@ -200,3 +200,12 @@ def test_a_custom_die_material_without_elongation_fails_the_strain_check_only(tm
     config = DieConfig(Material("lot 7", 110.0, 860.0), "auto", 5.0)
     res = run_die_stage([s_curve()], config, diameter_mm=5.5, out_dir=tmp_path, epoch=0, die_pair=False)["S1"]
     assert [c["name"] for c in res["checks"] if c["passed"] is not True] == ["forming_strain"]
+
+
+def test_prebent_check_on_a_die_pair_assembly_names_the_halves(tmp_path, capfd):
+    from prebent_cad.cli import main
+
+    (tmp_path / "S1-pair.step").write_text("ISO-10303-21;\n")
+    assert main(["check", str(tmp_path / "S1-pair.step")]) == 2
+    err = capfd.readouterr().err
+    assert "S1-upper.step" in err and len(err.strip().splitlines()) == 1

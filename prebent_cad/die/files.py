@@ -253,4 +253,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
         return check_die_file(p)
     if p.is_file() and p.suffix.lower() in (".step", ".stp") and p.stem.endswith(tuple(f"-{h}" for h in HALVES)):
         return check_die_half_file(p)
+    if p.is_file() and p.suffix.lower() in (".step", ".stp") and p.stem.endswith(PAIR_SUFFIX):
+        name = p.stem[: -len(PAIR_SUFFIX)]
+        raise StudyError(p, None, f"a die pair's assembly: check its halves instead, {name}-upper.step (with {name}-lower.step beside it)")
     return check_rod_path(p, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
