@@ -91,7 +91,12 @@ DEFAULT_MIN_THICKNESS_MM = 5.0  # thinnest vertical section of either half, anyw
 THICKNESS_GRID_MM = 1.0  # spacing of the vertical lines that measure it
 MAX_PARTING_SLOPE_DEG = 45.0  # steepest parting surface a die maker takes (the land is 30 deg or the curve's tilt)
 EDGE_BAND_MM = 0.5  # the groove's edge in plan: within this of the groove radius from its centre line
-EDGE_SLIVER_MM = 0.1  # a stretch of material thinner than this at the groove's edge is its feather edge
+#: a stretch of material thinner than this at the groove's edge is the meshes' artefact, not a
+#: section: the parting face's mesh ends on chords of the groove's edge, which cut up to its 0.1 mm
+#: deflection into the groove's plan outline, where the groove wall stands up to
+#: sqrt(2 R 0.1) = 0.75 mm above the parting surface; and the exact feather edge (the parting
+#: surface passes within 0.02 mm of the groove's widest line) is thinner still
+EDGE_SLIVER_MM = 1.0
 FORMING_STRAIN_FRACTION = 0.9  # largest forming strain r kappa as a fraction of the alloy's minimum elongation
 GROOVE_VOLUME_TOLERANCE = 1e-3  # relative: groove volume of the pair vs pi R^2 L inside the block
 UNDERCUT_TOLERANCE_MM = 0.02  # largest depth of a groove point on the wrong side of the parting surface
@@ -333,9 +338,10 @@ def thickness_check(meshes: tuple, lo_mm: np.ndarray, hi_mm: np.ndarray, min_thi
     half a step inside the block's faces. ``exclude``: (centre (2,) mm, radius mm) plan discs
     that are meant to hold no material (guide pin holes). ``groove``: (the groove's centre line
     (m, 3), its radius) mm: along the groove's edge (plan distance within ``EDGE_BAND_MM`` of the
-    radius) a stretch thinner than ``EDGE_SLIVER_MM`` is the feather edge where the groove wall
-    meets the parting surface (which passes within the fit's 0.02 mm of the groove's widest
-    line), not a section of the block: left out, and counted in the detail."""
+    radius) a stretch thinner than ``EDGE_SLIVER_MM`` is where the groove wall meets the parting
+    surface at right angles, seen through the meshes' chords (``EDGE_SLIVER_MM``), not a section
+    of the block: left out, and counted in the detail. A thin wall over or under the groove, or
+    a half that runs out, shows on the lines beside that band."""
     nx = max(2, int(math.ceil((hi_mm[0] - lo_mm[0]) / THICKNESS_GRID_MM)))
     ny = max(2, int(math.ceil((hi_mm[1] - lo_mm[1]) / THICKNESS_GRID_MM)))
     xs = lo_mm[0] + (np.arange(nx) + 0.5) * (hi_mm[0] - lo_mm[0]) / nx
@@ -362,9 +368,10 @@ def thickness_check(meshes: tuple, lo_mm: np.ndarray, hi_mm: np.ndarray, min_thi
         worst = min(worst, float(t[i, j]))
         missing = float(np.count_nonzero(mask & (thin == 0.0)) * cell)
         below = float(np.count_nonzero(mask & (thin < min_thickness_mm)) * cell)
+        notes = ([f"{int(odd.sum())} grazing lines left out"] if odd.any() else []) + (
+            [f"{int(sliver.sum())} lines at the groove edge with a sliver under {EDGE_SLIVER_MM:g} mm left out"] if sliver.any() else [])
         parts.append(f"{half} {t[i, j]:.2f} mm at x {xs[i]:.1f}, y {ys[j]:.1f} (thinner than {min_thickness_mm:g} mm over "
-                     f"{below:.0f} mm^2, no material over {missing:.0f} mm^2{f', {int(odd.sum())} grazing lines left out' if odd.any() else ''}"
-                     f"{f', {int(sliver.sum())} feather-edge lines at the groove edge left out' if sliver.any() else ''})")
+                     f"{below:.0f} mm^2, no material over {missing:.0f} mm^2{''.join(', ' + n for n in notes)})")
     return Check("thickness", worst >= min_thickness_mm,
                  f"thinnest vertical section: {'; '.join(parts)}; lines every {THICKNESS_GRID_MM:g} mm over the block's plan "
                  f"(needs >= {min_thickness_mm:g} mm)", worst)
