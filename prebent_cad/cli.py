@@ -316,8 +316,9 @@ def check(
     Example: prebent check prebent-out/standard_rods/S1.step --json
     """
     from .cad import check_command
+    from .checkfile import check_file
 
-    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius))
+    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius, checker=check_file))
 
 
 @app.command()

@@ -131,7 +131,7 @@ def test_die_checks_fail_when_the_press_runs_along_the_rod(tmp_path):
 
 
 def test_prebent_check_takes_a_die_file(tmp_path):
-    from prebent_cad.cad import check_path
+    from prebent_cad.die.files import check_path
     from prebent_cad.die.stage import run_die_stage
 
     curve = s_curve()
@@ -150,3 +150,62 @@ def test_prebent_check_takes_a_die_file(tmp_path):
     assert "die_release" in failed and "die_fit" in failed
     with pytest.raises(StudyError):
         check_path(tmp_path / "dies" / "S1-die.step")  # no longer matches its JSON
+
+
+def test_no_module_of_the_cad_layer_imports_the_die_package():
+    """cad/ knows nothing of dies: no module in prebent_cad/cad imports prebent_cad.die (at
+    the top or inside a function); the die writes and checks its own files (die/files.py,
+    die/checks.py)."""
+    import ast
+
+    import prebent_cad.cad
+
+    found = []
+    for path in sorted(Path(prebent_cad.cad.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                module = node.module or ""
+                names = [module] + [f"{module}.{a.name}" if module else a.name for a in node.names]
+                if (node.level >= 2 and any(n.split(".")[0] == "die" for n in names)) or module.startswith("prebent_cad.die"):
+                    found.append(f"{path.name}:{node.lineno}")
+            elif isinstance(node, ast.Import):
+                found += [f"{path.name}:{node.lineno}" for a in node.names if a.name.startswith("prebent_cad.die")]
+    assert found == []
+
+
+def test_forming_strain_is_r_kappa_of_the_die_against_the_elongation():
+    """forming_strain: r / (smallest die radius) against 0.9 x the minimum elongation; it fails
+    on a bar lot with a smaller elongation, and on a material without one (the limit unknown)."""
+    import dataclasses
+
+    from prebent_cad.die.checks import forming_strain_check
+    from prebent_cad.die.curve import compensate
+    from prebent_cad.die.springback import PRESETS
+
+    die = compensate(s_curve(), PRESETS["Ti-6Al-4V"], 2.75)
+    check = forming_strain_check(die)
+    assert check.passed and check.value == pytest.approx(2.75 / die.springback_figures()["min_die_radius_mm"], rel=1e-9)
+    assert "limit 0.9 x the minimum elongation 10 % = 9.00 %" in check.detail
+    brittle = dataclasses.replace(die.material, elongation=check.value)  # 0.9 x it is below the strain
+    assert not forming_strain_check(dataclasses.replace(die, material=brittle)).passed
+    unknown = forming_strain_check(dataclasses.replace(die, material=dataclasses.replace(die.material, elongation=None)))
+    assert unknown.passed is False and "give [die] elongation" in unknown.detail
+
+
+def test_a_custom_die_material_without_elongation_fails_the_strain_check_only(tmp_path):
+    from prebent_cad.die.stage import run_die_stage
+    from prebent_cad.die.springback import Material
+    from prebent_cad.study import DieConfig
+
+    config = DieConfig(Material("lot 7", 110.0, 860.0), "auto", 5.0)
+    res = run_die_stage([s_curve()], config, diameter_mm=5.5, out_dir=tmp_path, epoch=0, die_pair=False)["S1"]
+    assert [c["name"] for c in res["checks"] if c["passed"] is not True] == ["forming_strain"]
+
+
+def test_prebent_check_on_a_die_pair_assembly_names_the_halves(tmp_path, capfd):
+    from prebent_cad.cli import main
+
+    (tmp_path / "S1-pair.step").write_text("ISO-10303-21;\n")
+    assert main(["check", str(tmp_path / "S1-pair.step")]) == 2
+    err = capfd.readouterr().err
+    assert "S1-upper.step" in err and len(err.strip().splitlines()) == 1

@@ -33,7 +33,7 @@ from .checks import (
     run_checks,
     sweep_failure_report,
 )
-from .rod import CurveLike, RodGeometry, as_curve, build_rod, kernel_curves, rod_diameter
+from .rod import CurveLike, RodGeometry, as_curve, build_rod, rod_diameter
 
 StepSchemaName = Literal["AP242", "AP214"]
 AUTHOR = "prebent-cad"
@@ -80,8 +80,9 @@ def write_rod_step(rod: RodGeometry, path: str | Path, *, step_schema: StepSchem
     kernel.write_step(path, parts, _header(rod.name, epoch, f"standard pre-bent rod {rod.name}, diameter {rod.diameter_mm:g} mm"), schema=step_schema)
 
 
-def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str) -> None:
-    """Binary STL in mm with a fixed 80-byte header; facet normals from the vertex order."""
+def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, name: str, *, kind: str = "rod") -> None:
+    """Binary STL in mm with a fixed 80-byte header (``prebent-cad <version> <kind> <name> mm``,
+    ``kind`` saying what the part is); facet normals from the vertex order."""
     v = np.asarray(vertices_mm, dtype=np.float64)
     tri = v[np.asarray(triangles)]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -90,7 +91,7 @@ def write_stl(vertices_mm: np.ndarray, triangles: np.ndarray, path: str | Path, 
     record = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
     record["n"] = normals
     record["v"] = tri
-    header = f"prebent-cad {__version__} rod {name} mm".encode("ascii", "replace")[:80].ljust(80, b" ")
+    header = f"prebent-cad {__version__} {kind} {name} mm".encode("ascii", "replace")[:80].ljust(80, b" ")
     Path(path).write_bytes(header + struct.pack("<I", len(tri)) + record.tobytes())
 
 
@@ -337,9 +338,8 @@ def read_step_file(path: str | Path) -> "kernel.StepContents":
 def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> CheckReport:
     """Check a rod from its ``.step`` file (as written by :func:`export_standard_rod`) or its
     standard rod ``.json`` (diameter from ``rod_diameter_mm``). Bad input raises ``StudyError``.
-    A die curve (``<name>-die.json`` / ``.step``) or a die half (``dies/<name>-upper.step`` or
-    ``-lower.step``, checked as a pair with the other half) gets the die checks instead, a bend program
-    (``<name>-bend.csv``, with its bend JSON and the standard rod JSON beside it) the bend checks.
+    (Die files: ``prebent_cad.die.files.check_path``, bend programs: ``prebent_cad.checkfile``,
+    which hand every other file to this one.)
 
     A check that cannot run (a STEP file without the centre-curve wire, say, as a CAD program
     may save it) is reported as skipped, and a skipped check fails the report.
@@ -359,19 +359,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     if path.suffix.lower() == ".json" and path.stat().st_size > MAX_ROD_JSON_BYTES:
         raise StudyError(path, None, f"{path.stat().st_size} bytes, more than the {MAX_ROD_JSON_BYTES // 2**20} MiB "
                          "a standard rod or die JSON can be")
-    if path.stem.endswith("-bend") and path.suffix.lower() in (".csv", ".json"):  # a bend program (standard_rods/<name>-bend.csv)
-        from ..bend.stage import check_bend_file
-
-        return check_bend_file(path)
-    if path.stem.endswith("-die"):  # a die curve (standard_rods/<name>-die.json, dies/<name>-die.step)
-        from ..die.stage import check_die_file
-
-        return check_die_file(path)
     suffix = path.suffix.lower()
-    if suffix in (".step", ".stp") and path.stem.endswith(("-upper", "-lower")):  # a die half (dies/<name>-upper.step)
-        from ..die.stage import check_die_half_file
-
-        return check_die_half_file(path)
     if suffix == ".json":
         _check_rod_json(path, diameter_mm)
         rod = build_rod(StandardCurve.load(path), diameter_mm, proximal_extension_mm=float(_json_extension(path)))
@@ -432,14 +420,17 @@ def _json_extension(path: Path) -> float:
     return float(read_json(path).get("proximal_extension_mm", 0.0))
 
 
-def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> int:
+def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None,
+                  *, checker: Callable[..., CheckReport] | None = None) -> int:
     """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout.
 
-    Returns 0 when every check passes, 1 when one fails or could not run. ``StudyError``
-    propagates (exit 2). The kernel's own messages go to stderr, never into the report.
+    ``checker``: the function that checks the file (default :func:`check_path`; the CLI passes
+    ``prebent_cad.die.files.check_path``, which takes the die files too). Returns 0 when every
+    check passes, 1 when one fails or could not run. ``StudyError`` propagates (exit 2). The
+    kernel's own messages go to stderr, never into the report.
     """
     with _stdout_to_stderr():
-        report = check_path(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
+        report = (checker or check_path)(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
     if as_json:
         sys.stdout.write(report.to_json() + "\n")
     else:
@@ -447,29 +438,3 @@ def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = N
 
         Console().print(report.rich_table())
     return 0 if report.passed else 1
-
-
-def write_curve_step(curve: StandardCurve, path: str | Path, product_name: str, *, description: str,
-                     step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
-    """A STEP file with one product: the exact B-spline ``curve`` as a wire (mm, the curve's frame).
-
-    Used for the die curves (``dies/<name>-die.step``); deterministic like the rod files.
-    """
-    _check_schema(step_schema)
-    _, clamped = kernel_curves(curve)
-    wire = kernel.wire_from_edges([kernel.edge_from_curve(clamped)])
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    kernel.write_step(path, [kernel.StepPart(product_name, wire)], _header(product_name, epoch, description), schema=step_schema)
-
-
-def write_die_half(shape, mesh: tuple[np.ndarray, np.ndarray], out_dir: str | Path, name: str, *, description: str,
-                   step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
-    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` and
-    ``<name>.glb`` from its tessellation ``mesh`` (vertices mm, triangles); deterministic."""
-    _check_schema(step_schema)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    kernel.write_step(out_dir / f"{name}.step", [kernel.StepPart(name, shape)], _header(name, epoch, description), schema=step_schema)
-    verts, tris = _merged_mesh(*mesh)
-    write_stl(verts, tris, out_dir / f"{name}.stl", name)
-    write_glb(verts, tris, out_dir / f"{name}.glb", name)

@@ -30,7 +30,7 @@ from ..bspline import StandardCurve
 from ..errors import StudyError
 from .curve import DieCurve, compensate, release
 from .springback import Material
-from .stage import _f
+from .files import _f
 
 #: E is fitted too when the smaller singular value of the Jacobian over (log sigma_y, log E) is at
 #: least this fraction of the larger (the data tell the two apart).
@@ -208,10 +208,11 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     ``correction``), ``<name>-die-corrected.step`` (the die curve) and the corrected die halves
     ``dies/<name>-die-corrected-upper|lower.step|stl|glb`` in ``out_dir``, with the die stage's
     writers, checks and die pair builder. Returns the corrected die's check report dict."""
-    from ..cad.checks import CheckReport, check_die_curve
-    from ..cad.export import write_curve_step
+    from ..cad.checks import CheckReport
     from ..study import DieConfig
-    from .stage import _pair_report, die_json, pair_json
+    from .checks import check_die_curve
+    from .files import die_json, pair_json, write_die_curve_step
+    from .stage import _pair_report
 
     d, die = correction.die, correction.corrected
     name = die.curve.name
@@ -234,7 +235,7 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     if pair is not None and len(pair.halves) == 2:
         data["die_pair"] = pair_json(pair, config)
     (out_dir / f"{name}.json").write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    write_curve_step(rounded, out_dir / f"{name}.step", name + "_curve",
+    write_die_curve_step(rounded, out_dir / f"{name}.step", name + "_curve",
                      description=f"try-out corrected die curve of standard rod {d.name}, {correction.material.name}, "
                                  f"rod {2 * d.radius_mm:g} mm", step_schema="AP242", epoch=epoch)
     return data["checks"]

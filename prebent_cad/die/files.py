@@ -1,0 +1,295 @@
+"""The die's files: the die JSON (``standard_rods/<name>-die.json``), the die curve STEP, the die
+halves (STEP, STL, GLB) and the pair's assembly STEP, and ``prebent check`` on them. Written
+deterministically like the rod files (``prebent_cad.cad.export``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..bspline import StandardCurve
+from ..cad import kernel
+from ..cad.export import StepSchemaName, _check_schema, _header, _merged_mesh, read_step_file, write_glb, write_stl
+from ..cad.rod import kernel_curves
+from ..errors import StudyError
+from .blocks import BUSHING_DIAMETER_MM, COUNTERBORE_MM, PIN_DIAMETER_MM
+from .curve import DieCurve, verify
+
+HALVES = ("upper", "lower")
+
+DIE_SUFFIX = "-die"
+
+
+def _f(value: float) -> float:
+    return float(f"{value:.6f}")
+
+
+def die_json(die: DieCurve, standard_name: str, press_direction: np.ndarray, checks: dict, min_draft_deg: float) -> dict[str, Any]:
+    """The die curve file's content: the standard rod JSON's curve fields plus material, springback
+    figures, press direction and checks (floats rounded for byte-identical reruns)."""
+    c = die.curve
+    figures = {k: (None if v is None else (_f(v) if isinstance(v, float) else v))
+               for k, v in die.springback_figures().items() if k != "straight_intervals_mm"}
+    figures["straight_intervals_mm"] = [[_f(a), _f(b)] for a, b in die.straight_intervals_mm]
+    m = die.material
+    return {
+        "name": c.name,
+        "standard_rod": standard_name,
+        "degree": int(c.degree),
+        "knots": [_f(k) for k in c.knots],
+        "knot_mode": "clamped",
+        "control_points": [[_f(v) for v in p] for p in c.control_points],
+        "domain": [_f(c.domain[0]), _f(c.domain[1])],
+        "frame": "the standard rod's frame (start point at the origin, the standard curve's chord along +z); parameter: arc length; mm",
+        "units": "mm",
+        "rod_diameter_mm": _f(2 * die.radius_mm),
+        "length_mm": _f(c.length_mm()),
+        "material": m.to_dict(),
+        "springback": figures,
+        "press_direction": [_f(v) for v in press_direction],
+        "curvature_profile": {  # every 20th sample: arc length, standard, die and released curvature
+            "s_mm": [_f(v) for v in die.standard.s[::20]],
+            "standard_per_mm": [_f(v) for v in die.standard.kappa[::20]],
+            "die_per_mm": [_f(v) for v in die.die.kappa[::20]],
+            "released_per_mm": [_f(v) for v in die.released.kappa[::20]],
+        },
+        "checks": checks,
+        "min_draft_deg": min_draft_deg,
+    }
+
+
+def pair_json(pair: Any, config: Any) -> dict[str, Any]:
+    """The die pair's entry in the die JSON: press frame and datum, block, groove, end stop, guide
+    pins, volumes, marking and files (rounded)."""
+    stops = [None if stop is None else {"end": end, "normal": [_f(v) for v in stop[0]], "past_end_mm": _f(stop[1])}
+             for end, stop in zip(("sacral", "proximal"), pair.end_stops)]
+    return {
+        "frame": "press frame: x, y, z rows in the rod frame (z = press direction, upper half on +z), origin = the block's low corner (rod frame); press = (rod - origin) @ rows^T; mm",
+        "press_frame_rows": [[_f(v) for v in row] for row in pair.frame.rotation],
+        "press_frame_origin_mm": [_f(v) for v in pair.frame.origin_mm],
+        "datum": {"origin": "the block's corner at its lowest x, y and z (press frame origin)",
+                  "A": "z = 0: the lower half's bottom face (on the press table)",
+                  "B": "y = 0: the block's -y side face", "C": "x = 0: the block's -x side face",
+                  "upper_top": "z = block_max_mm[2]: the upper half's top face (marking face)"},
+        "block_min_mm": [_f(v) for v in pair.lo_mm],
+        "block_max_mm": [_f(v) for v in pair.hi_mm],
+        "block_margin_mm": config.block_margin_mm,
+        "clearance_mm": config.clearance_mm,
+        "groove_radius_mm": _f(pair.groove_radius_mm),
+        "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}" if stop is None else "end stop"}
+                         for e, stop in zip(pair.exits, pair.end_stops)],
+        "end_stops": {"stops": [x for x in stops if x is not None],
+                      "note": "vertical planes past the die curve's ends (always the sacral one; the proximal one where the groove "
+                              "would leave through the top or bottom face): the rod's end faces come up to them"},
+        "guide_pins": {"positions_mm": [[_f(v) for v in p] for p in pair.pins_mm],
+                       "dowel_hole_diameter_mm": PIN_DIAMETER_MM, "bushing_bore_diameter_mm": BUSHING_DIAMETER_MM,
+                       "counterbore_depth_mm": COUNTERBORE_MM,
+                       "note": "dowel holes through the lower half, bushing bores through the upper half (and a counterbore below the parting surface)"},
+        "marking": marking(pair, config.material.name),
+        "volumes_mm3": {"block": round(pair.block_volume_mm3, 3), "upper": round(pair.volumes_mm3[0], 3),
+                        "lower": round(pair.volumes_mm3[1], 3), "groove_expected": round(pair.groove_volume_mm3, 3),
+                        "pin_holes": round(pair.hole_volume_mm3, 3)},
+        "files": {**{h: f"dies/{pair.name}-{h}.step" for h in HALVES}, "pair": f"dies/{pair.name}{PAIR_SUFFIX}.step"},
+    }
+
+
+def write_die_curve_step(curve: StandardCurve, path: str | Path, product_name: str, *, description: str,
+                     step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
+    """A STEP file with one product: the exact B-spline ``curve`` as a wire (mm, the curve's frame).
+
+    Used for the die curves (``dies/<name>-die.step``); deterministic like the rod files.
+    """
+    _check_schema(step_schema)
+    _, clamped = kernel_curves(curve)
+    wire = kernel.wire_from_edges([kernel.edge_from_curve(clamped)])
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(path, [kernel.StepPart(product_name, wire)], _header(product_name, epoch, description), schema=step_schema)
+
+
+def write_die_half(shape, mesh: tuple[np.ndarray, np.ndarray], out_dir: str | Path, name: str, *, description: str,
+                   step_schema: StepSchemaName = "AP242", epoch: int | None = None) -> None:
+    """One die half: ``<name>.step`` (product ``name``, mm, press frame), ``<name>.stl`` (header
+    ``prebent-cad <version> die half <name> mm``) and ``<name>.glb`` from its tessellation
+    ``mesh`` (vertices mm, triangles); deterministic."""
+    _check_schema(step_schema)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(out_dir / f"{name}.step", [kernel.StepPart(name, shape)], _header(name, epoch, description), schema=step_schema)
+    verts, tris = _merged_mesh(*mesh)
+    write_stl(verts, tris, out_dir / f"{name}.stl", name, kind="die half")
+    write_glb(verts, tris, out_dir / f"{name}.glb", name)
+
+
+PAIR_SUFFIX = "-pair"
+
+
+def write_pair_assembly(pair: Any, path: str | Path, *, description: str, step_schema: StepSchemaName = "AP242",
+                        epoch: int | None = None) -> None:
+    """``dies/<name>-pair.step``: one assembly product ``<name>-pair`` holding the upper and lower
+    halves (``<name>-upper``, ``<name>-lower``), the die curve as a wire (``<name>-die_curve``) and
+    the rod bent to it (``<name>-rod``: the rod's radius swept along the die curve), all in the
+    press frame (origin at the block's low corner; mm). Deterministic like the other files."""
+    from ..cad.rod import build_rod
+
+    _check_schema(step_schema)
+    rod = build_rod(pair.curve, 2.0 * pair.rod_radius_mm)
+    parts = [kernel.StepPart(f"{pair.name}-{h}", shape) for h, shape in zip(HALVES, pair.halves)]
+    parts += [kernel.StepPart(f"{pair.name}-die_curve", rod.centre_wire), kernel.StepPart(f"{pair.name}-rod", rod.solid)]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    kernel.write_step(path, parts, _header(f"{pair.name}{PAIR_SUFFIX}", epoch, description), schema=step_schema,
+                      assembly_name=f"{pair.name}{PAIR_SUFFIX}")
+
+
+def marking(pair: Any, material_name: str) -> str:
+    """The text each half carries: the standard rod's name, the material and where the sacral
+    end is (the end stop's side of the block), e.g. ``S1 Ti-6Al-4V sacral end -y``."""
+    start = pair.curve(pair.curve.domain[0])
+    faces = np.concatenate([start[:2] - pair.lo_mm[:2], pair.hi_mm[:2] - start[:2]])  # -x, -y, +x, +y
+    k = int(np.argmin(faces))
+    return f"{pair.name} {material_name} sacral end {'--++'[k]}{'xyxy'[k]}"
+
+
+def check_die_file(path: Path) -> Any:
+    """``prebent check`` on a die: ``standard_rods/<name>-die.json`` or ``dies/<name>-die.step``.
+
+    The die curve is read from the file (for a STEP: its B-spline edge, which must match the JSON
+    beside the run's standard rods), the standard curve from ``standard_rods/<standard_rod>.json``
+    and the material and press direction from the die JSON; then the die checks run again.
+    Bad input raises ``StudyError``. Returns a ``CheckReport``.
+    """
+    from .checks import check_die_curve
+
+    path = Path(path)
+    if path.suffix.lower() in (".step", ".stp"):
+        json_path = path.parent.parent / "standard_rods" / f"{path.stem}.json"
+        if not json_path.is_file():
+            raise StudyError(path, None, f"a die STEP is checked with its die JSON, not found: {json_path}")
+        contents = read_step_file(path)
+        edges = [e for s in contents.shapes for e in kernel.subshapes(s, "edge")]
+        splines = [kernel.edge_bspline(e) for e in edges]
+        if len(edges) != 1 or splines[0] is None:
+            raise StudyError(path, None, f"expected the die curve as one B-spline edge, found {len(edges)} edge(s)")
+        step_points = kernel.edge_points_mm(edges[0], 200)
+    else:
+        json_path, step_points = path, None
+    die_curve = StandardCurve.load(json_path)
+    data, config, diameter, standard_name = read_die_settings(json_path)
+    material, press = config.material, np.asarray(config.press_direction)
+    if step_points is not None:
+        ts = np.linspace(*die_curve.domain, 200)
+        gap = float(np.linalg.norm(step_points - die_curve(ts), axis=1).max())
+        if gap > 1e-3:
+            raise StudyError(path, None, f"the STEP curve differs from {json_path.name} by {gap:.3g} mm")
+    standard = StandardCurve.load(json_path.parent / f"{standard_name}.json")
+    die = verify(die_curve, standard, material, 0.5 * diameter)
+    return check_die_curve(die_curve.name, die, press, min_draft_deg=config.min_draft_deg)
+
+
+def check_die_half_file(path: Path) -> Any:
+    """``prebent check dies/<name>-upper.step`` (or ``-lower``): the die pair checks on the two
+    half STEP files beside each other, against the design rebuilt from ``standard_rods/<name>-die.json``
+    (die curve, press direction, rod diameter, clearance and margin; the parting surface and the
+    block follow from them). Bad input raises ``StudyError``. Returns a ``CheckReport``.
+    """
+    from .blocks import build_die_pair
+    from .checks import check_die_pair
+
+    path = Path(path)
+    name, _, _ = path.stem.rpartition("-")
+    json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
+    if not json_path.is_file():
+        raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
+    data, config, diameter, _ = read_die_settings(json_path)
+    press, radius = np.asarray(config.press_direction), 0.5 * diameter
+    clearance, margin = config.clearance_mm, config.block_margin_mm
+    try:
+        block = np.asarray([data["die_pair"]["block_min_mm"], data["die_pair"]["block_max_mm"]], dtype=float).reshape(2, 3)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StudyError(json_path, "die_pair.block_min_mm/block_max_mm", f"missing or invalid: {exc}") from None
+    if not np.all(np.isfinite(block)):
+        raise StudyError(json_path, "die_pair.block_min_mm/block_max_mm", "NaN or infinite values")
+    halves = []
+    for half in HALVES:
+        file = path.parent / f"{name}-{half}{path.suffix}"  # the other half saved like this one (.step, .stp, .STEP)
+        if not file.is_file():
+            raise StudyError(path, None, f"the other die half is needed too, not found: {file}")
+        contents = read_step_file(file)
+        items = [(n, s) for n, s in zip(contents.names, contents.shapes) if kernel.subshapes(s, "solid")]
+        if len(items) != 1 or items[0][0] != f"{name}-{half}":
+            raise StudyError(file, None, f"expected one solid product named {name}-{half}, found {[n for n, _ in items]}")
+        halves.append(items[0][1])
+    pair = build_die_pair(StandardCurve.load(json_path), press, radius, clearance_mm=clearance, block_margin_mm=margin, name=name)
+    gap = float(np.abs(np.stack([pair.lo_mm, pair.hi_mm]) - block).max())
+    if gap > 1e-3:
+        raise StudyError(json_path, "die_pair.block_min_mm", f"the block rebuilt from the die curve differs from the file's by {gap:.3g} mm")
+    return check_die_pair(name, halves[0], halves[1], pair, min_draft_deg=config.min_draft_deg)
+
+
+#: The die JSON's fields that hold a [die] table's settings: JSON field -> [die] key.
+_DIE_TABLE_FIELDS = {"press_direction": "press_direction", "min_draft_deg": "min_draft_deg",
+                     "clearance_mm": "clearance_mm", "block_margin_mm": "block_margin_mm"}
+_MATERIAL_FIGURES = ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation")
+
+
+def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
+    """A die JSON read back for ``prebent check``, validated with the rules of a study's [die]
+    table (``study.load_material`` and the press direction, draft, clearance and margin), the rod
+    diameter as a study's, and the standard rod's name as an id: (the JSON, a ``DieConfig``, the
+    rod diameter mm, the standard rod's name). StudyError names the JSON's field."""
+    from ..cad.export import _diameter_in_range
+    from ..study import _check_positive, _load_die, is_safe_id, read_json
+    from .springback import Material
+
+    data = read_json(json_path)
+    if not isinstance(data, dict):
+        raise StudyError(json_path, None, "must hold a JSON object")
+    material = data.get("material")
+    if not isinstance(material, dict):
+        raise StudyError(json_path, "material", "missing or not a JSON object")
+    for key in ("youngs_modulus_gpa", "yield_strength_mpa"):
+        if key not in material:
+            raise StudyError(json_path, f"material.{key}", "missing")
+    table = {key: material[key] for key in _MATERIAL_FIGURES if key in material and material[key] is not None}
+    table.update({key: data[field] for field, key in _DIE_TABLE_FIELDS.items() if field in data})
+    if not isinstance(table.get("press_direction"), list):  # the file holds the direction used, never "auto"
+        raise StudyError(json_path, "press_direction", f"must be a non-zero vector [x, y, z], got {table.get('press_direction')!r}")
+    try:
+        config = _load_die(table, json_path)
+    except StudyError as exc:  # "die.clearance_mm" -> "clearance_mm", "die.yield_strength_mpa" -> "material.yield_strength_mpa"
+        key = (exc.field or "").removeprefix("die.")
+        field = f"material.{key}" if key in _MATERIAL_FIGURES else key
+        raise StudyError(json_path, field, exc.reason) from None
+    if not isinstance(material.get("name", ""), str):
+        raise StudyError(json_path, "material.name", "must be a string")
+    named = Material(material.get("name", config.material.name), config.material.youngs_modulus_gpa,
+                     config.material.yield_strength_mpa, config.material.hardening_modulus_gpa,
+                     str(material.get("source", "")), config.material.elongation)
+    config = replace(config, material=named)
+    diameter = _check_positive(json_path, "rod_diameter_mm", data.get("rod_diameter_mm"))
+    _diameter_in_range(json_path, "rod_diameter_mm", diameter)
+    standard_name = data.get("standard_rod")
+    if not is_safe_id(standard_name):  # it names a file beside the die JSON
+        raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, S2, ...), got {standard_name!r}")
+    return data, config, diameter, standard_name
+
+
+def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None) -> Any:
+    """``prebent check PATH``: a die curve (``<name>-die.json`` / ``dies/<name>-die.step``) or a
+    die half (``dies/<name>-upper.step`` or ``-lower.step``, checked as a pair with the other
+    half) gets the die checks; every other file the rod checks of
+    ``prebent_cad.cad.export.check_path`` (which knows nothing of dies). Returns a ``CheckReport``."""
+    from ..cad.export import check_path as check_rod_path
+
+    p = Path(path)
+    if p.is_file() and p.stem.endswith(DIE_SUFFIX):
+        return check_die_file(p)
+    if p.is_file() and p.suffix.lower() in (".step", ".stp") and p.stem.endswith(tuple(f"-{h}" for h in HALVES)):
+        return check_die_half_file(p)
+    if p.is_file() and p.suffix.lower() in (".step", ".stp") and p.stem.endswith(PAIR_SUFFIX):
+        name = p.stem[: -len(PAIR_SUFFIX)]
+        raise StudyError(p, None, f"a die pair's assembly: check its halves instead, {name}-upper.step (with {name}-lower.step beside it)")
+    return check_rod_path(p, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
