@@ -44,6 +44,7 @@ class RodData:
     sha256: str
     diameter_mm: float | None = None  #: measured diameter when extracted from CT data
     warnings: tuple[str, ...] = ()
+    extraction: dict | None = None  #: post-operative CT: how the rod was separated (centreline.postop)
 
     @property
     def interval_length_mm(self) -> float:
@@ -173,7 +174,8 @@ def load_rods(study: Study, progress: Progress | None = None, jobs: int | None =
             ex = extracted[entry.id]
             pts, sha, diameter, warnings = ex.points, ex.source_sha256, ex.diameter_mm, tuple(ex.warnings)
         ordered, interval = _interval_of(study, entry, pts, entry.source)
-        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings)
+        extraction = None if entry.source_kind == "centreline" else extracted[entry.id].extraction
+        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings, extraction)
     progress.end()
     return [rods[e.id] for e in study.rods]
 
@@ -293,6 +295,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
                 "measured_diameter_mm": None if r.diameter_mm is None else _f(r.diameter_mm),
                 "warnings": list(r.warnings),
                 "cluster": int(lab),
+                **({"extraction": r.extraction} if r.extraction is not None else {}),
             }
             for r, lab in zip(rods, clusters.labels)
         },

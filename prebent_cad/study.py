@@ -59,7 +59,7 @@ _STUDY_KEYS = {
     "name", "units", "rod_diameter_mm", "tolerance_mm", "min_cluster_size",
     "landmark_tolerance_mm", "min_interval_points",
     "ct_threshold_hu", "proximal_extension_mm", "min_bend_radius_mm",
-    "step_schema", "source_date_epoch",
+    "step_schema", "source_date_epoch", "ct_extraction",
 }
 _FIT_KEYS = {"degree", "control_points", "knots", "max_iterations"}
 _SELECT_KEYS = {"method", "max_deviation_mm", "leave_one_out"}
@@ -124,6 +124,10 @@ class Study:
     rods: tuple[RodEntry, ...] = field(default_factory=tuple)
     die: "DieConfig | None" = None  #: the [die] table; None: no die stage
     select: SelectSettings = field(default_factory=SelectSettings)
+    #: how rods are taken from CT volumes: "bare" (one piece of metal per rod, as scanned after
+    #: bending), "postop" (rods among screws, tulip heads and cross-links, centreline/postop.py)
+    #: or "auto" (post-op for a scan whose metal is not one tube per rod)
+    ct_extraction: Literal["auto", "bare", "postop"] = "auto"
 
     @property
     def folder(self) -> Path:
@@ -291,6 +295,9 @@ def load_study(path: str | Path) -> Study:
     min_interval_points = _get(st, "min_interval_points", int, 10, file, "study.min_interval_points")
     if min_interval_points < 4:
         raise StudyError(file, "study.min_interval_points", f"must be at least 4, got {min_interval_points}")
+    ct_extraction = _get(st, "ct_extraction", str, "auto", file, "study.ct_extraction")
+    if ct_extraction not in ("auto", "bare", "postop"):
+        raise StudyError(file, "study.ct_extraction", f"must be 'auto', 'bare' or 'postop', got {ct_extraction!r}")
     step_schema = _get(st, "step_schema", str, "AP242", file, "study.step_schema")
     if step_schema not in ("AP242", "AP214"):
         raise StudyError(file, "study.step_schema", f"must be 'AP242' or 'AP214', got {step_schema!r}")
@@ -371,7 +378,7 @@ def load_study(path: str | Path) -> Study:
         ct_threshold_hu=float(ct_threshold_hu), proximal_extension_mm=float(proximal_extension_mm),
         min_bend_radius_mm=min_bend_radius_mm, step_schema=step_schema,
         source_date_epoch=source_date_epoch, fit=fit, rods=tuple(rods), select=select,
-        die=_load_die(data["die"], file) if "die" in data else None,
+        die=_load_die(data["die"], file) if "die" in data else None, ct_extraction=ct_extraction,
     )
 
 

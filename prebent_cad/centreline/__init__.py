@@ -3,7 +3,10 @@
 Steps (method paper, section 3.2, made sub-voxel): isosurface (``volume.py``), connected
 components and isotropic re-meshing to ~1 mm edges (``mesh.py``), medial axis by Laplacian
 mesh contraction and longest path (``contraction.py``), section-centroid refinement,
-end-face extension and arc-length resampling (``refine.py``).
+end-face extension and arc-length resampling (``refine.py``). Rods in post-operative CT,
+among screws, tulip heads and cross-links, take another route (``postop.py``): a minimal
+path through the metal between the landmarks, the sections that show the rod alone, and
+the spans between them bridged.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+import SimpleITK as sitk
 import trimesh
 from joblib import Parallel, delayed, effective_n_jobs
 
@@ -21,6 +25,7 @@ from ..study import RodEntry, Study, file_sha256
 from .contraction import initial_axis
 from .mesh import (Component, assign_components, check_diameter, probe_mesh, read_mesh, remesh_isotropic,
                    split_components)
+from .postop import PostopError, extract_postop_rod, metal_crop, postop_reason
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
 from .volume import ScanBox, probe_volume, read_volume, value_warnings, volume_surface
 
@@ -41,6 +46,9 @@ class ExtractedCentreline:
     diameter_mm: float  #: mean section diameter
     warnings: tuple[str, ...]  #: things the user should look at; empty when all is well
     source_sha256: str  #: hash of the mesh file or CT volume (all files of a DICOM folder)
+    #: post-operative CT only: how the rod was separated from the other metal (summary.json's
+    #: rods[id].extraction); None for bare rods and meshes
+    extraction: dict | None = None
 
 
 def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float,
@@ -122,13 +130,13 @@ def _extract_one(task: _Task, rod_diameter_mm: float, scale_to_mm: float) -> Ext
     return ExtractedCentreline(points, float(refined.diameter_mm), tuple(warnings), task.sha256)
 
 
-def _read_surface(study: Study, kind: str, source: Path,
-                  field: str) -> tuple[trimesh.Trimesh, ScanBox | None, tuple[str, ...]]:
+def _read_surface(study: Study, kind: str, source: Path, field: str,
+                  image=None) -> tuple[trimesh.Trimesh, ScanBox | None, tuple[str, ...]]:
     """The whole surface of one source file, mm, and for CT the scan's geometry and the
-    warnings about its values."""
+    warnings about its values (``image``: the CT volume when it is read already)."""
     if kind == "mesh":
         return read_mesh(source, scale_to_mm=study.scale_to_mm, field=field), None, ()
-    image = read_volume(source, field=field)
+    image = read_volume(source, field=field) if image is None else image
     mesh = volume_surface(image, study.ct_threshold_hu, file=source, field=field)
     if study.scale_to_mm != 1.0:
         mesh.apply_scale(study.scale_to_mm)
@@ -140,10 +148,62 @@ def _fields(entries: list[RodEntry]) -> str:
     return ", ".join(r.field_prefix for r in entries)
 
 
-def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[_Task]:
-    """Read one source file, split its surface and give each of its entries its component."""
-    surface, scan, scan_warnings = _read_surface(study, kind, source, _fields(entries))
+@dataclass(frozen=True)
+class _PostopTask:
+    """The rods of one post-operative CT volume (all of them: they share its metal)."""
+
+    rods: list[RodEntry]
+    values: np.ndarray  #: (K, J, I) HU, the volume (z, y, x)
+    scan: ScanBox  #: its geometry, in mm (file coordinates × scale_to_mm)
+    sha256: str
+    reason: str  #: why the post-op extraction, for summary.json
+    scan_warnings: tuple[str, ...] = ()
+
+
+def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, reason: str) -> _PostopTask:
+    box = ScanBox.of(image)
+    scale = study.scale_to_mm
+    box = ScanBox(tuple(scale * v for v in box.origin), tuple(scale * v for v in box.spacing), box.direction, box.size)
+    return _PostopTask(entries, sitk.GetArrayFromImage(image), box, file_sha256(source), reason, value_warnings(image))
+
+
+def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline]:
+    """The centre lines of a post-op volume's rods, each from its own landmarks."""
+    source, fields = task.rods[0].source, _fields(task.rods)
+    crop = metal_crop(task.values, task.scan, study.ct_threshold_hu)
+    if crop is None:
+        raise StudyError(source, fields, f"no voxel above ct_threshold_hu = {study.ct_threshold_hu:g} HU "
+                         f"(maximum {float(np.nanmax(task.values)):g} HU): is this the rod scan, or is the threshold too high?")
+    out = []
+    for rod in task.rods:
+        try:
+            found = extract_postop_rod(crop, rod.sacral_point, rod.t10_point, rod_diameter_mm=study.rod_diameter_mm,
+                                       landmark_tolerance_mm=study.landmark_tolerance_mm, step_mm=STEP_MM)
+        except PostopError as exc:
+            raise StudyError(source, rod.field_prefix, str(exc)) from None
+        warnings = list(task.scan_warnings) + list(found.warnings)
+        edge_mm = task.scan.edge_distance_mm(found.points[[0, -1]])
+        for which, gap in zip(("sacral", "far"), edge_mm):
+            if gap < 1.5 * max(task.scan.spacing):
+                warnings.append(f"the {which} end lies at the edge of the scan: the rod may be cut off there")
+        out.append(ExtractedCentreline(found.points, found.diameter_mm, tuple(warnings), task.sha256,
+                                       {"method": "postop", "reason": task.reason, **found.summary()}))
+    return out
+
+
+def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[_Task | _PostopTask]:
+    """Read one source file, split its surface and give each of its entries its component
+    (or, for a post-operative CT volume, all its entries one post-op task)."""
+    image = read_volume(source, field=_fields(entries)) if kind == "ct" else None
+    if kind == "ct" and study.ct_extraction == "postop":
+        return [_postop_task(study, source, entries, image, 'ct_extraction = "postop"')]
+    surface, scan, scan_warnings = _read_surface(study, kind, source, _fields(entries), image)
     components = split_components(surface)
+    if kind == "ct" and study.ct_extraction == "auto":
+        reason = postop_reason(components, entries, rod_diameter_mm=study.rod_diameter_mm,
+                               landmark_tolerance_mm=study.landmark_tolerance_mm)
+        if reason is not None:
+            return [_postop_task(study, source, entries, image, reason)]
     chosen = assign_components(components, entries, rod_diameter_mm=study.rod_diameter_mm,
                                scale_to_mm=study.scale_to_mm,
                                landmark_tolerance_mm=study.landmark_tolerance_mm, file=source)
@@ -151,14 +211,20 @@ def _source_tasks(study: Study, kind: str, source: Path, entries: list[RodEntry]
     return [_Task(rod, components[chosen[rod.id]], digest, scan, scan_warnings) for rod in entries]
 
 
-def _extract_tasks(tasks: list[_Task], rod_diameter_mm: float, scale_to_mm: float) -> list[ExtractedCentreline]:
-    """:func:`_extract_one` of each task, in order."""
-    return [_extract_one(task, rod_diameter_mm, scale_to_mm) for task in tasks]
+def _extract_tasks(tasks: list[_Task | _PostopTask], study: Study) -> list[ExtractedCentreline]:
+    """:func:`_extract_one` (or :func:`_extract_postop`) of each task, in order."""
+    out: list[ExtractedCentreline] = []
+    for task in tasks:
+        if isinstance(task, _PostopTask):
+            out.extend(_extract_postop(task, study))
+        else:
+            out.append(_extract_one(task, study.rod_diameter_mm, study.scale_to_mm))
+    return out
 
 
 def _extract_source(study: Study, kind: str, source: Path, entries: list[RodEntry]) -> list[ExtractedCentreline]:
     """The centre lines of one source file's entries, in their order (one worker's task)."""
-    return _extract_tasks(_source_tasks(study, kind, source, entries), study.rod_diameter_mm, study.scale_to_mm)
+    return _extract_tasks(_source_tasks(study, kind, source, entries), study)
 
 
 def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = None,
@@ -210,7 +276,7 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
         # In this process, or fewer files than workers (a patient's scan holding both rods):
         # the files are read here, and the rods shared by the workers.
         tasks = [task for (kind, source), entries in groups.items() for task in _source_tasks(study, kind, source, entries)]
-        units = [([task.rod], delayed(_extract_tasks)([task], study.rod_diameter_mm, study.scale_to_mm))
+        units = [(task.rods if isinstance(task, _PostopTask) else [task.rod], delayed(_extract_tasks)([task], study))
                  for task in tasks]
     results: dict[str, ExtractedCentreline] = {}
     outputs = Parallel(n_jobs=workers, return_as="generator")(call for _, call in units)
