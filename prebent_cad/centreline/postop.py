@@ -61,8 +61,9 @@ SECTION_STEP_MM = 0.2
 CLEAR_MM = 3.5
 #: A clean section's area-equivalent diameter is within this of the rod's apparent one, mm.
 DIAMETER_MATCH_MM = 0.35
-#: Smoothing of the clean centroids' spline (make_smoothing_spline's lam, stations 1 mm apart).
-SMOOTHING = 5.0
+#: Smoothing of the clean centroids' spline (make_smoothing_spline's lam, mm³ for stations 1 mm apart:
+#: it passes bends longer than about 2π lam^¼ ≈ 20 mm, a rod's are 100 mm and more).
+SMOOTHING = 100.0
 #: A piece of metal holds more than one tube when the tube of its volume and area is longer
 #: than this many times its principal box's diagonal (a bare rod: about 1.0-1.3).
 MAX_TUBE_LENGTH_RATIO = 1.6
@@ -72,8 +73,16 @@ END_SPAN_MM = 3.0
 #: Warn when bridged spans cover more than this fraction of I_e.
 BRIDGED_WARNING_FRACTION = 0.5
 #: Longest run followed without a clean section beyond the landmarks, mm (a tulip head at a
-#: rod's end is 12-15 mm long).
-MAX_END_BRIDGE_MM = 25.0
+#: rod's end is 12-15 mm long, a cross-link's connector beside it 10 more).
+MAX_END_BRIDGE_MM = 40.0
+#: A rod's end is followed on the curve of this much of its clean stations, mm.
+END_FIT_MM = 30.0
+#: Longest stretch followed beyond the landmarks, mm.
+MAX_EXTENSION_MM = 400.0
+#: A section is the rod alone when at most this much other metal lies within its clearance, mm².
+OUTER_MM2 = 0.5
+#: The apparent diameter a section is compared with is the median of those within this, mm.
+LOCAL_MM = 20.0
 
 
 @dataclass(frozen=True)
@@ -367,48 +376,42 @@ def extract_postop_rod(crop: MetalCrop, sacral_point: np.ndarray, t10_point: np.
                           stations[-1:]]) if len(stations) > 2 else stations
     stations = resample(stations, STATION_MM)
 
-    diameter_app = rod_diameter_mm + 1.0  # blooming: a first guess, measured below
+    # Blooming widens the metal beyond the rod: its apparent diameter is measured on the
+    # sections with nothing else near, starting from a guess.
+    sec = _sections(crop, stations, _tangents(stations), 0.5 * rod_diameter_mm + 2.0, 0.5 * rod_diameter_mm + 2.0 + CLEAR_MM)
+    alone = sec.outer_mm2 <= OUTER_MM2
+    if np.count_nonzero(alone) < 8:
+        raise PostopError("no section along the path is a rod alone: nowhere between the levels is the metal a disc "
+                          "of rod_diameter_mm with nothing else near (is ct_threshold_hu above bone, is the "
+                          "diameter right?)")
+    diameter_app = float(np.median(sec.diameter_mm[alone]))
     for iteration in range(4):
         reach = 0.5 * diameter_app + 1.0
-        tangents = _tangents(stations)
-        sec = _sections(crop, stations, tangents, reach, reach + CLEAR_MM)
-        alone = sec.outer_mm2 <= 0.5
-        if iteration == 0:
-            if np.count_nonzero(alone) < 8:
-                raise PostopError("no section along the path is a rod alone: nowhere between the levels is the "
-                                  "metal a disc of rod_diameter_mm (is ct_threshold_hu above bone, is the "
-                                  "diameter right?)")
-            diameter_app = float(np.median(sec.diameter_mm[alone]))
-            reach = 0.5 * diameter_app + 1.0
-            sec = _sections(crop, stations, tangents, reach, reach + CLEAR_MM)
-            alone = sec.outer_mm2 <= 0.5
-        clean = alone & (np.abs(sec.diameter_mm - diameter_app) <= DIAMETER_MATCH_MM)
+        sec = _sections(crop, stations, _tangents(stations), reach, reach + CLEAR_MM)
+        clean, reference = _clean(sec)
         if np.count_nonzero(clean) < 8:
             raise PostopError(f"only {np.count_nonzero(clean)} sections along the rod fit a circle of its "
                               f"diameter alone (apparent diameter {diameter_app:.2f} mm): the rod cannot be told "
                               "from the metal around it")
-        centroids = stations + sec.offset_mm
-        s = arc_length(stations)
-        stations = _fit_axis(s, centroids, clean)
+        stations = _fit_axis(arc_length(stations), stations + sec.offset_mm, clean)
         diameter_app = float(np.median(sec.diameter_mm[clean]))
         if iteration == 1:
             # The path's ends lie in the landmarks' tulip heads, maybe in a screw: the rod
             # goes on from its outermost clean sections, followed section by section.
             index = np.flatnonzero(clean)
-            stations = _extend(crop, stations[index[0]:index[-1] + 1], diameter_app)
+            stations = _extend(crop, stations[index[0]:index[-1] + 1], reference[index[[0, -1]]])
             stations = resample(stations, STATION_MM)
     # The final fit: the clean centroids and the curve carried over the bridged spans.
-    tangents = _tangents(stations)
     reach = 0.5 * diameter_app + 1.0
-    sec = _sections(crop, stations, tangents, reach, reach + CLEAR_MM)
-    clean = (sec.outer_mm2 <= 0.5) & (np.abs(sec.diameter_mm - diameter_app) <= DIAMETER_MATCH_MM)
+    sec = _sections(crop, stations, _tangents(stations), reach, reach + CLEAR_MM)
+    clean, reference = _clean(sec)
     centroids = stations + sec.offset_mm
     s = arc_length(stations)
     axis = _fit_axis(s, centroids, clean)
     residual = np.linalg.norm(centroids[clean] - axis[clean], axis=1)
-    bloom = max(0.5 * (diameter_app - rod_diameter_mm), 0.0)
-    first = _end_point(crop, axis[0], axis[0] - axis[min(3, len(axis) - 1)], diameter_app, bloom)
-    last = _end_point(crop, axis[-1], axis[-1] - axis[max(len(axis) - 4, 0)], diameter_app, bloom)
+    bloom = np.maximum(0.5 * (reference[[0, -1]] - rod_diameter_mm), 0.0)  # at each end
+    first = _end_point(crop, axis[0], axis[0] - axis[min(3, len(axis) - 1)], diameter_app, bloom[0])
+    last = _end_point(crop, axis[-1], axis[-1] - axis[max(len(axis) - 4, 0)], diameter_app, bloom[1])
     full = np.vstack([first, axis, last])
     s_full = arc_length(full)
     spans = _runs(~clean, s_full)
@@ -461,39 +464,83 @@ def _interval_fraction(points: np.ndarray, spans: Sequence[tuple[float, float]],
     return covered / (hi - lo)
 
 
-def _extend(crop: MetalCrop, stations: np.ndarray, diameter_app: float) -> np.ndarray:
-    """Follow the rod beyond both ends of the (M, 3) stations until its metal ends."""
+def _clean(sec: _Sections) -> tuple[np.ndarray, np.ndarray]:
+    """Which (M,) stations' sections are the rod alone, and the (M,) local apparent diameter, mm.
+
+    Alone: no other metal within the clearance (``OUTER_MM2`` at most). Clean: alone, next to
+    sections alone (the end of a tulip head's blooming), and the area-equivalent diameter within ``DIAMETER_MATCH_MM`` of the median of the sections alone
+    within ``LOCAL_MM`` (blooming changes along a rod with its angle to the slices).
+    """
+    alone = sec.outer_mm2 <= OUTER_MM2
+    index = np.flatnonzero(alone)
+    if len(index) == 0:
+        return alone, np.full(len(alone), np.nan)
+    half = int(round(LOCAL_MM / STATION_MM))
+    positions = np.arange(len(alone))
+    lo = np.searchsorted(index, positions - half)
+    hi = np.searchsorted(index, positions + half, side="right")
+    d = sec.diameter_mm[index]
+    overall = float(np.median(d))
+    reference = np.array([np.median(d[a:b]) if b > a else overall for a, b in zip(lo, hi)])
+    # A section next to one with other metal sees that metal's blooming on one side.
+    beside = np.zeros_like(alone)
+    beside[1:] |= ~alone[:-1]
+    beside[:-1] |= ~alone[1:]
+    return alone & ~beside & (np.abs(sec.diameter_mm - reference) <= DIAMETER_MATCH_MM), reference
+
+
+def _ahead(chain: np.ndarray, distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Point (3,) and unit direction (3,) ``distance_mm`` beyond the end of the (M, 3) ``chain``,
+    on the quadratic in arc length through its last ``END_FIT_MM`` (the rod's curvature
+    carries over a tulip head at its end; a straight line would leave the rod)."""
+    tail = chain[-int(END_FIT_MM / STATION_MM) - 1:]
+    s = arc_length(tail)
+    coef = np.polyfit(s, tail, deg=2 if len(tail) >= 8 else 1)
+    at = s[-1] + distance_mm
+    point = np.array([np.polyval(coef[:, k], at) for k in range(3)])
+    slope = np.array([np.polyval(np.polyder(coef[:, k]), at) for k in range(3)])
+    return point, slope / np.linalg.norm(slope)
+
+
+def _extend(crop: MetalCrop, stations: np.ndarray, diameters_mm: np.ndarray) -> np.ndarray:
+    """Follow the rod beyond both ends of the (M, 3) clean stations until its metal ends.
+
+    ``diameters_mm`` (2,) is the rod's apparent diameter at the first and the last station.
+    Each step goes ``STATION_MM`` on along the curve of the clean stations so far
+    (:func:`_ahead`); a clean section there (or on the centroid of the metal there) is a new
+    clean station, another (a tulip head, a connector) is passed over. The rod ends where
+    less than half its section is metal, or after ``MAX_END_BRIDGE_MM`` without a clean
+    section (then at the last clean one).
+    """
     out = stations
     for side in (0, 1):
         chain = out[::-1] if side == 0 else out
-        tip = chain[-1]
-        direction = chain[-1] - chain[-4] if len(chain) >= 4 else chain[-1] - chain[0]
-        direction /= np.linalg.norm(direction)
-        added, unclean_mm = [], 0.0
-        reach = 0.5 * diameter_app + 1.0
-        full = np.pi * (0.5 * diameter_app) ** 2
-        while len(added) < 400:
-            guess = tip + STATION_MM * direction
+        diameter = float(diameters_mm[0 if side == 0 else 1])
+        reach = 0.5 * diameter + 1.0
+        full = np.pi * (0.5 * diameter) ** 2
+        passed: list[np.ndarray] = []  # stations since the last clean one
+        while len(chain) + len(passed) < len(stations) + MAX_EXTENSION_MM / STATION_MM:
+            guess, direction = _ahead(chain, (len(passed) + 1) * STATION_MM)
             sec = _sections(crop, guess[None], direction[None], reach, reach + CLEAR_MM)
-            area = np.pi * (0.5 * sec.diameter_mm[0]) ** 2
-            if area < 0.5 * full:
+            if np.pi * (0.5 * sec.diameter_mm[0]) ** 2 < 0.5 * full:
                 break
-            if sec.outer_mm2[0] <= 0.5 and abs(sec.diameter_mm[0] - diameter_app) <= DIAMETER_MATCH_MM:
-                new = guess + sec.offset_mm[0]
-                unclean_mm = 0.0
-            else:
-                new = guess
-                unclean_mm += STATION_MM
-                if unclean_mm > MAX_END_BRIDGE_MM:
-                    added = added[: len(added) - int(unclean_mm / STATION_MM) + 1]
+            for _ in range(2):  # the section there, then the one on its metal's centroid
+                clean = sec.outer_mm2[0] <= OUTER_MM2 and abs(sec.diameter_mm[0] - diameter) <= DIAMETER_MATCH_MM
+                if clean or np.linalg.norm(sec.offset_mm[0]) > 0.5 * diameter:
                     break
-            step = new - tip
-            direction = 0.8 * direction + 0.2 * step / np.linalg.norm(step)
-            direction /= np.linalg.norm(direction)
-            tip = new
-            added.append(new)
-        if added:
-            chain = np.vstack([chain, added])
+                guess = guess + sec.offset_mm[0]
+                sec = _sections(crop, guess[None], direction[None], reach, reach + CLEAR_MM)
+            if clean:
+                chain = np.vstack([chain, passed, [guess + sec.offset_mm[0]]]) if passed else \
+                    np.vstack([chain, [guess + sec.offset_mm[0]]])
+                passed = []
+            else:
+                passed.append(guess)
+                if len(passed) * STATION_MM > MAX_END_BRIDGE_MM:
+                    passed = []
+                    break
+        if passed:  # the rod ends inside a tulip head: its metal ends there
+            chain = np.vstack([chain, passed])
         out = chain[::-1] if side == 0 else chain
     return out
 
