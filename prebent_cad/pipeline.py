@@ -45,6 +45,7 @@ class RodData:
     diameter_mm: float | None = None  #: measured diameter when extracted from CT data
     warnings: tuple[str, ...] = ()
     extraction: dict | None = None  #: post-operative CT: how the rod was separated (centreline.postop)
+    metal_views: Any = None  #: post-operative CT: centreline.postop.MetalViews, drawn as extraction/<id>.png
 
     @property
     def interval_length_mm(self) -> float:
@@ -174,8 +175,9 @@ def load_rods(study: Study, progress: Progress | None = None, jobs: int | None =
             ex = extracted[entry.id]
             pts, sha, diameter, warnings = ex.points, ex.source_sha256, ex.diameter_mm, tuple(ex.warnings)
         ordered, interval = _interval_of(study, entry, pts, entry.source)
-        extraction = None if entry.source_kind == "centreline" else extracted[entry.id].extraction
-        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings, extraction)
+        ex = None if entry.source_kind == "centreline" else extracted[entry.id]
+        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings, ex and ex.extraction,
+                                 ex and ex.metal_views)
     progress.end()
     return [rods[e.id] for e in study.rods]
 
@@ -241,6 +243,10 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
         _write_points_csv(tmp / "intervals" / f"{r.entry.id}.csv", r.interval)  # I_e, for the report
+        if r.metal_views is not None:  # post-op CT: the metal around the rod, the screws left out
+            from .report.figures import postop_extraction
+
+            postop_extraction(r.entry.id, r.metal_views, r.points, r.extraction, tmp / r.extraction["figure"])
     with open(tmp / "dissimilarity.csv", "w", encoding="utf-8") as fh:
         fh.write("rod_id," + ",".join(ids) + "\n")
         for i, rid in enumerate(ids):

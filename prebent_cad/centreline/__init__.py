@@ -25,7 +25,7 @@ from ..study import RodEntry, Study, file_sha256
 from .contraction import initial_axis
 from .mesh import (Component, assign_components, check_diameter, probe_mesh, read_mesh, remesh_isotropic,
                    split_components)
-from .postop import PostopError, extract_postop_rod, metal_crop, postop_reason
+from .postop import MetalViews, PostopError, extract_postop_rod, metal_crop, metal_views, postop_reason
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
 from .volume import ScanBox, probe_volume, read_volume, value_warnings, volume_surface
 
@@ -49,6 +49,7 @@ class ExtractedCentreline:
     #: post-operative CT only: how the rod was separated from the other metal (summary.json's
     #: rods[id].extraction); None for bare rods and meshes
     extraction: dict | None = None
+    metal_views: "MetalViews | None" = None  #: post-operative CT: the metal around the rod, for the report
 
 
 def _centreline(mesh: trimesh.Trimesh, *, target_edge_mm: float,
@@ -186,8 +187,12 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
         for which, gap in zip(("sacral", "far"), edge_mm):
             if gap < 1.5 * max(task.scan.spacing):
                 warnings.append(f"the {which} end lies at the edge of the scan: the rod may be cut off there")
+        landmarks = {"sacral_point": [round(float(v), 3) for v in rod.sacral_point],
+                     "t10_point": [round(float(v), 3) for v in rod.t10_point]}
         out.append(ExtractedCentreline(found.points, found.diameter_mm, tuple(warnings), task.sha256,
-                                       {"method": "postop", "reason": task.reason, **found.summary()}))
+                                       {"method": "postop", "reason": task.reason, **found.summary(),
+                                        "landmarks_mm": landmarks, "figure": f"extraction/{rod.id}.png"},
+                                       metal_views(crop, found.points)))
     return out
 
 

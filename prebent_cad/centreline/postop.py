@@ -48,7 +48,8 @@ from .mesh import MIN_COMPONENT_VOLUME_MM3, Component
 from .refine import _tangents, resample_curve
 from .volume import ScanBox
 
-__all__ = ["PostopRod", "PostopError", "MetalCrop", "metal_crop", "extract_postop_rod", "postop_reason",
+__all__ = ["PostopRod", "PostopError", "MetalCrop", "MetalViews", "metal_crop", "metal_views",
+           "extract_postop_rod", "postop_reason",
            "BRIDGED_WARNING_FRACTION", "MAX_TUBE_LENGTH_RATIO"]
 
 #: Blocks of the grid the minimal path is found on are about this size, mm.
@@ -566,3 +567,46 @@ def _end_point(crop: MetalCrop, tip: np.ndarray, outward: np.ndarray, diameter_a
     frac = (values[k] - crop.threshold_hu) / (values[k] - values[k + 1])
     along = t[k] + frac * (t[k + 1] - t[k]) - bloom_mm
     return tip + max(along, 0.0) * outward if along > 0 else tip
+
+
+@dataclass(frozen=True, eq=False)
+class MetalViews:
+    """Two maximum-intensity projections of the metal around one rod, for the report.
+
+    The frame: ``axes`` rows e1 (along the rod's chord), e2 (its main bend), e3; a point p
+    (LPS mm) is at ``(p - origin) @ axes.T`` in it. ``images[0]`` looks along e3 (x: e1,
+    y: e2), ``images[1]`` along e2 (x: e1, y: e3); pixel (row i, column j) is at
+    ``pixel_mm * (j, i)`` from the origin; 255 metal, 0 none.
+    """
+
+    images: np.ndarray  #: (2, H, W) uint8
+    origin: np.ndarray  #: (3,) mm LPS
+    axes: np.ndarray  #: (3, 3) unit rows
+    pixel_mm: float
+
+
+def metal_views(crop: MetalCrop, points: np.ndarray, *, margin_mm: float = 20.0) -> MetalViews:
+    """The metal voxels within ``margin_mm`` of a rod's (N, 3) centre points, projected in two
+    views (pixels as large as the scan's largest spacing, so that the views have no holes)."""
+    e1 = points[-1] - points[0]
+    e1 /= np.linalg.norm(e1)
+    rel = points - points[0]
+    across = rel - np.outer(rel @ e1, e1)
+    _, _, vt = np.linalg.svd(across, full_matrices=False)
+    e2 = vt[0] - (vt[0] @ e1) * e1
+    e2 /= np.linalg.norm(e2)
+    axes = np.stack([e1, e2, np.cross(e1, e2)])
+    pixel = float(max(crop.scan.spacing))
+    voxels = crop.to_mm(np.argwhere(crop.metal).astype(float))
+    distance, _ = cKDTree(points).query(voxels, distance_upper_bound=margin_mm)
+    voxels = voxels[np.isfinite(distance)]
+    local = rel @ axes.T
+    half = float(np.abs(local[:, 1:]).max()) + margin_mm  # across, both views alike
+    lo = np.array([local[:, 0].min() - margin_mm, -half, -half])
+    origin = points[0] + lo @ axes
+    n = np.ceil((np.array([local[:, 0].max() + margin_mm, half, half]) - lo) / pixel).astype(int) + 1
+    ijk = np.clip(np.rint((voxels - origin) @ axes.T / pixel).astype(int), 0, n - 1)
+    images = np.zeros((2, n[1], n[0]), dtype=np.uint8)
+    images[0, ijk[:, 1], ijk[:, 0]] = 255
+    images[1, ijk[:, 2], ijk[:, 0]] = 255
+    return MetalViews(images, origin, axes, pixel)

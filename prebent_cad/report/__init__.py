@@ -199,6 +199,8 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "planarity_source": inp.planarity_source,
         "rods": [{"id": rid, **{k: rods[rid].get(k) for k in ("patient", "side", "cluster", "interval_length_mm",
                                                                 "chord_mm", "interval_points", "warnings")},
+                  "extraction": rods[rid]["extraction"] if isinstance(rods[rid].get("extraction"), dict) and
+                  (out_dir / str(rods[rid]["extraction"].get("figure"))).is_file() else None,
                   "planarity_max": rods[rid].get("planarity_mm", {}).get("max"),
                   "planarity_median": rods[rid].get("planarity_mm", {}).get("median"),
                   "colour": figures.cluster_colour(inp.labels[rid])} for rid in inp.ids],

@@ -342,3 +342,44 @@ def member_distances(methods: dict[str, dict[str, float]], tolerance_mm: float, 
     ax.legend(loc="upper right", frameon=False)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)
+
+
+def postop_extraction(rod_id: str, views, points: np.ndarray, extraction: dict, path: Path) -> Path:
+    """A rod from post-operative CT: the metal around it in two views, its centre line, the
+    bridged spans and the landmarks, so that a reviewer sees that the screws were left out.
+
+    ``views``: ``centreline.postop.MetalViews``; ``points`` (N, 3) mm, the centre line from
+    the sacral end; ``extraction``: its summary.json ``extraction`` (``bridged_spans_mm``: arc
+    lengths along ``points``; ``landmarks_mm``).
+    """
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    bridged = np.zeros(len(s), dtype=bool)
+    for a, b in extraction["bridged_spans_mm"]:
+        bridged |= (s >= a) & (s <= b)
+    local = (points - views.origin) @ views.axes.T
+    marks = np.array([extraction["landmarks_mm"]["sacral_point"], extraction["landmarks_mm"]["t10_point"]])
+    marks = (marks - views.origin) @ views.axes.T
+    height, width = views.images.shape[1:]
+    extent = (0.0, width * views.pixel_mm, 0.0, height * views.pixel_mm)
+    rows = [np.flatnonzero(image.any(axis=1)) for image in views.images]  # the views' occupied rows
+    spans_mm = [((r[0] - 8) * views.pixel_mm, (r[-1] + 8) * views.pixel_mm) if len(r) else extent[2:] for r in rows]
+    tall_mm = max(b - a for a, b in spans_mm)
+    fig = _figure(9.0, 1.2 + 2 * 8.0 * tall_mm / extent[1])
+    axes = fig.subplots(2, 1)
+    for ax, image, across, label, ylim in zip(axes, views.images, (1, 2), ("looking across the bend",
+                                                                          "looking onto the bend"), spans_mm):
+        ax.imshow(image, cmap="Greys", vmin=0, vmax=400, origin="lower", extent=extent, interpolation="nearest")
+        ax.set_ylim(*ylim)
+        line = np.where(bridged, np.nan, local[:, across])
+        ax.plot(local[:, 0], line, color="#1f77b4", lw=2.0)
+        ax.plot(local[:, 0], np.where(bridged, local[:, across], np.nan), color="#ff7f0e", lw=1.8)
+        ax.plot(marks[:, 0], marks[:, across], "o", color=BEYOND, ms=5, mfc="none", mew=1.5)
+        ax.set_aspect("equal")
+        ax.set_ylabel("mm")
+        ax.set_title(f"{rod_id}: metal within 20 mm of the rod, {label}", fontsize=9, loc="left")
+    axes[1].set_xlabel("mm along the rod's chord")
+    axes[0].legend(handles=[Line2D([], [], color="#1f77b4", label="centre line (clean sections)"),
+                            Line2D([], [], color="#ff7f0e", label="bridged (tulip heads, connectors)"),
+                            Line2D([], [], ls="", marker="o", color=BEYOND, mfc="none", label="landmarks")],
+                   fontsize=7, loc="upper right", ncol=3, frameon=False)
+    return _save(fig, path)

@@ -1,0 +1,98 @@
+"""Rods from post-operative CT: time per scan and accuracy, beside today's bare-rod CT figure.
+
+Post-op: full-size scans (512 x 512 pixels, at least 400 slices) from
+``prebent_cad.testing.postop.make_postop_phantom(full_size=True)`` (both rods, a screw with its
+tulip head and set screw per side at every level, cross-links, bone, blooming clipped at
+3071 HU, streaks, noise), written as NIfTI; each scan's two rods are extracted as
+``prebent run`` does (``prebent_cad.centreline.extract_rods``: reading the volume, the
+automatic choice of the path, the post-op extraction of both rods), and the wall time per
+scan is printed with the I_e errors against the true axis (mean, max) and D to the true I_e.
+The target is 10 s per scan on 2 cores.
+
+Bare rods, the baseline: the same for a scan of a patient's two bare rods
+(``prebent_cad.testing.phantoms.write_scan_study``, NIfTI), which takes today's path
+(marching cubes, components, contraction, section refinement).
+
+Run: ``python benchmarks/bench_postop.py [--scans N] [--jobs 1]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from prebent_cad.centreline import extract_rods
+from prebent_cad.curves import cut_interval
+from prebent_cad.registration import dissimilarity
+from prebent_cad.study import load_study
+from prebent_cad.testing import phantoms as ph
+from prebent_cad.testing.phantoms import axis_errors
+from prebent_cad.testing.postop import make_postop_cohort, write_postop_study
+from prebent_cad.testing.synthetic import make_cohort
+
+
+def _time_study(study_path: Path, jobs: int | None) -> tuple[float, dict]:
+    study = load_study(study_path)
+    start = time.perf_counter()
+    found = extract_rods(study, study.rods, jobs=jobs)
+    return time.perf_counter() - start, found
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=3, help="post-op scans (patients)")
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes of extract_rods (1: this process)")
+    args = parser.parse_args()
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.2f} at the start")
+    header = f"{'case':<34} {'voxels':>16} {'s/scan':>7} {'Ie mean':>8} {'Ie max':>7} {'D':>6}  path"
+    print(header)
+    print("-" * len(header), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # Bare rods, today's path: one scan of a patient's two rods.
+        rods = make_cohort(seed=3, lateral_mm=40.0)
+        pair = [r for r in rods if r.patient == rods[0].patient]
+        bare = ph.write_scan_study(tmp / "bare", pair, source="nifti", seed=3)
+        seconds, found = _time_study(bare, args.jobs)
+        errors = []
+        for rod in pair:
+            interval = cut_interval(found[rod.id].points, rod.sacral_point, rod.t10_point).points
+            truth = cut_interval(rod.true_curve, rod.sacral_point, rod.t10_point).points
+            errors.append((*axis_errors(interval, rod.true_curve)[:2], dissimilarity(interval, truth).rms_mm))
+        size = "x".join(str(n) for n in __import__("SimpleITK").ReadImage(
+            str(tmp / "bare" / "scans" / f"{pair[0].patient}.nii.gz")).GetSize())
+        e = np.max(errors, axis=0)
+        print(f"{'bare rods, 2 per scan':<34} {size:>16} {seconds:>7.2f} {e[0]:>8.4f} {e[1]:>7.4f} {e[2]:>6.3f}  bare", flush=True)
+
+        times = []
+        for number in range(args.scans):
+            (phantom,) = make_postop_cohort(1, seed=900 + number, full_size=True)
+            folder = tmp / f"postop{number}"
+            study = write_postop_study(folder, [phantom], source="nifti")
+            seconds, found = _time_study(study, args.jobs)
+            times.append(seconds)
+            errors = []
+            for rod in phantom.rods:
+                interval = cut_interval(found[rod.id].points, rod.sacral_point, rod.t10_point).points
+                errors.append((*axis_errors(interval, rod.axis)[:2], dissimilarity(interval, rod.interval).rms_mm))
+            e = np.max(errors, axis=0)
+            size = "x".join(str(n) for n in phantom.image.GetSize())
+            spacing = "x".join(f"{v:.2f}" for v in phantom.image.GetSpacing())
+            method = found[phantom.rods[0].id].extraction["method"] if found[phantom.rods[0].id].extraction else "bare"
+            print(f"{'post-op ' + spacing + ' mm':<34} {size:>16} {seconds:>7.2f} {e[0]:>8.4f} {e[1]:>7.4f} "
+                  f"{e[2]:>6.3f}  {method}", flush=True)
+        print()
+        print(f"post-op: {np.mean(times):.2f} s per scan (worst {max(times):.2f} s; target 10 s on 2 cores); "
+              "the errors are the worse of the scan's two rods (targets: 0.10 mm mean, 0.50 mm max, D 0.15 mm)")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes slow the wall times)")
+
+
+if __name__ == "__main__":
+    main()
