@@ -156,6 +156,10 @@ def run(
         out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
                   f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
                   f"{len(sel['uncovered'])} rod(s) uncovered")
+        postop = [rid for rid, r in s["rods"].items() if isinstance(r.get("extraction"), dict)]
+        if postop:
+            out.print(f"post-operative CT: {len(postop)} rod(s) separated from screws, tulip heads and cross-links "
+                      "(summary.json rods[].extraction, figures in extraction/)", markup=False)
     out.print(f"results: {result.out}")
     raise typer.Exit(result.exit_code)
 

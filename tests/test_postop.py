@@ -126,9 +126,14 @@ def one_patient(tmp_path_factory, coarse_phantom):
 
 def test_pipeline_takes_both_rods_of_one_scan(one_patient, tmp_path):
     """Two [[rods]] on one post-op scan (one piece of metal): the run goes on (it stopped with
-    'takes component 0, already taken'), and summary.json says which path each rod took."""
-    result = run_study(one_patient / "study.toml", tmp_path / "out", cad=False, report=False)
+    'takes component 0, already taken'), summary.json says which path each rod took, and the
+    report shows the metal around each rod with its centre line."""
+    result = run_study(one_patient / "study.toml", tmp_path / "out", cad=False)
     rods = result.summary["rods"]
+    page = (tmp_path / "out" / "report.html").read_text()
+    for rod in ("P01-L", "P01-R"):  # the extraction figure, in the report
+        assert (tmp_path / "out" / "extraction" / f"{rod}.png").stat().st_size > 5000
+        assert f'src="extraction/{rod}.png"' in page
     assert set(rods) == {"P01-L", "P01-R"}
     for entry in rods.values():
         ex = entry["extraction"]

@@ -61,6 +61,7 @@ CASES = {
     "bad landmark": (lambda d: _edit(d, "sacral_point = [", "sacral_point = [1, "), r"sacral_point: must be three numbers"),
     "ct threshold above clipping": (lambda d: _edit(d, "min_cluster_size = 2", "min_cluster_size = 2\nct_threshold_hu = 4000"), r"ct_threshold_hu: must be at most 3071"),
     "ct threshold below the CT scale": (lambda d: _edit(d, "min_cluster_size = 2", "min_cluster_size = 2\nct_threshold_hu = -1e300"), r"ct_threshold_hu: must be above -1024"),
+    "ct extraction unknown": (lambda d: _edit(d, "min_cluster_size = 2", "min_cluster_size = 2\nct_extraction = \"postoperative\""), r"ct_extraction: must be 'auto', 'bare' or 'postop'"),
     "bad units": (lambda d: _edit(d, 'units = "mm"', 'units = "furlong"'), r"study\.units: must be one of"),
 }
 

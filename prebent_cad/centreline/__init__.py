@@ -25,7 +25,7 @@ from ..study import RodEntry, Study, file_sha256
 from .contraction import initial_axis
 from .mesh import (Component, assign_components, check_diameter, probe_mesh, read_mesh, remesh_isotropic,
                    split_components)
-from .postop import MetalViews, PostopError, extract_postop_rod, metal_crop, metal_views, postop_reason
+from .postop import MetalCrop, MetalViews, PostopError, extract_postop_rod, metal_crop, metal_views, postop_reason
 from .refine import RefinedAxis, SectionError, refine_axis, resample_curve
 from .volume import ScanBox, probe_volume, read_volume, value_warnings, volume_surface
 
@@ -154,8 +154,7 @@ class _PostopTask:
     """The rods of one post-operative CT volume (all of them: they share its metal)."""
 
     rods: list[RodEntry]
-    values: np.ndarray  #: (K, J, I) HU, the volume (z, y, x)
-    scan: ScanBox  #: its geometry, in mm (file coordinates × scale_to_mm)
+    crop: MetalCrop  #: the volume's metal (its bounding box), mm (file coordinates × scale_to_mm)
     sha256: str
     reason: str  #: why the post-op extraction, for summary.json
     scan_warnings: tuple[str, ...] = ()
@@ -165,16 +164,17 @@ def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, rea
     box = ScanBox.of(image)
     scale = study.scale_to_mm
     box = ScanBox(tuple(scale * v for v in box.origin), tuple(scale * v for v in box.spacing), box.direction, box.size)
-    return _PostopTask(entries, sitk.GetArrayFromImage(image), box, file_sha256(source), reason, value_warnings(image))
+    values = sitk.GetArrayViewFromImage(image)  # (z, y, x), no copy: the crop is one
+    crop = metal_crop(values, box, study.ct_threshold_hu)
+    if crop is None:
+        raise StudyError(source, _fields(entries), f"no voxel above ct_threshold_hu = {study.ct_threshold_hu:g} HU "
+                         f"(maximum {float(np.nanmax(values)):g} HU): is this the rod scan, or is the threshold too high?")
+    return _PostopTask(entries, crop, file_sha256(source), reason, value_warnings(image))
 
 
 def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline]:
     """The centre lines of a post-op volume's rods, each from its own landmarks."""
-    source, fields = task.rods[0].source, _fields(task.rods)
-    crop = metal_crop(task.values, task.scan, study.ct_threshold_hu)
-    if crop is None:
-        raise StudyError(source, fields, f"no voxel above ct_threshold_hu = {study.ct_threshold_hu:g} HU "
-                         f"(maximum {float(np.nanmax(task.values)):g} HU): is this the rod scan, or is the threshold too high?")
+    source, crop = task.rods[0].source, task.crop
     out = []
     for rod in task.rods:
         try:
@@ -183,9 +183,9 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
         except PostopError as exc:
             raise StudyError(source, rod.field_prefix, str(exc)) from None
         warnings = list(task.scan_warnings) + list(found.warnings)
-        edge_mm = task.scan.edge_distance_mm(found.points[[0, -1]])
+        edge_mm = crop.scan.edge_distance_mm(found.points[[0, -1]])
         for which, gap in zip(("sacral", "far"), edge_mm):
-            if gap < 1.5 * max(task.scan.spacing):
+            if gap < 1.5 * max(crop.scan.spacing):
                 warnings.append(f"the {which} end lies at the edge of the scan: the rod may be cut off there")
         landmarks = {"sacral_point": [round(float(v), 3) for v in rod.sacral_point],
                      "t10_point": [round(float(v), 3) for v in rod.t10_point]}

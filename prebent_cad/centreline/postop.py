@@ -13,16 +13,16 @@ cross-section is a disc of that diameter and nothing else.
 2. **Clean sections.** At each station the CT values are sampled on the plane normal to the
    axis (trilinear, 0.2 mm grid) and cut at ``ct_threshold_hu``. A section is *clean* when
    the metal within the rod's reach is one disc of the rod's (apparent) diameter and nothing
-   else is within 3.5 mm of it: no screw, tulip head, set screw or connector. The station
-   moves onto the clean section's area centroid (sub-voxel), and the axis is refitted, three
-   times.
+   else is within 3.5 mm of it, nor in the neighbouring sections: no screw, tulip head, set
+   screw or connector. The stations move onto the clean sections' area centroids (sub-voxel)
+   and the axis is refitted, four times.
 3. **Bridged spans.** Stations whose section is not clean (inside a tulip head or a
    connector, or where a screw leaves the rod) take the curve of the clean ones: a cubic
    smoothing spline in arc length through the clean centroids
    (``scipy.interpolate.make_smoothing_spline``), which also carries the centre line over
    the spans.
-4. **Ends.** Beyond the landmarks the rod is followed section by section until its metal
-   ends; the end face is where the CT values along the axis cross the threshold, moved back
+4. **Ends.** Beyond the landmarks the rod is followed section by section, on the curve of its
+   clean sections over the tulip heads and connectors at its ends, until its metal ends; the end face is where the CT values along the axis cross the threshold, moved back
    by the blooming (half the apparent diameter's excess over ``rod_diameter_mm``).
 
 The work is done on the metal's bounding box (a crop of the volume), so a 512 × 512 × 400
@@ -38,9 +38,8 @@ from typing import Sequence
 import numpy as np
 from scipy.interpolate import make_smoothing_spline
 from scipy.ndimage import binary_dilation, distance_transform_edt, map_coordinates
-from skimage.graph import MCP_Geometric
-
 from scipy.spatial import cKDTree
+from skimage.graph import MCP_Geometric
 
 from ..curves import arc_length, project_to_polyline, resample
 from ..study import RodEntry
@@ -192,7 +191,7 @@ def metal_crop(arr: np.ndarray, scan: ScanBox, threshold_hu: float, *, margin_mm
         hi.append(min(int(hit[-1]) + margin[ax] + 1, arr.shape[ax]))
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
     values = np.nan_to_num(np.asarray(arr[box], dtype=np.float32), nan=-1024.0)
-    metal = above[box]
+    metal = np.ascontiguousarray(above[box])  # a copy: the whole volume's mask is let go
     # The path needs the metal's middle only roughly (the sections find the axis): a grid of
     # blocks about COARSE_MM across takes an eighth of the time on a 0.8 mm scan.
     factor = np.maximum(np.rint(COARSE_MM / spacing_zyx), 1).astype(int)
