@@ -4,6 +4,7 @@ screws, tulip spacing, blooming, the clip), files read back to the same LPS geom
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -19,7 +20,7 @@ from prebent_cad.testing.synthetic import RodShape
 
 #: Short constructs (S1 to "T10" over 100-130 mm) keep the volumes small.
 SHORT = (RodShape(lordosis_deg=35, kyphosis_deg=10, coronal_lumbar_deg=8, interval_mm=115, proximal_mm=18),
-         RodShape(lordosis_deg=20, kyphosis_deg=25, coronal_thoracic_deg=-12, interval_mm=100, proximal_mm=30))
+         RodShape(lordosis_deg=20, kyphosis_deg=25, coronal_thoracic_deg=-12, interval_mm=110, proximal_mm=30))
 THRESHOLD_HU = 1500.0
 
 
@@ -36,8 +37,9 @@ def phantom():
 
 @pytest.fixture(scope="module")
 def other():
-    """Another shape, random spacing, extended HU, two cross-links."""
-    return _phantom(seed=5, family=1, patient="P02", pixel_mm=None, slice_mm=None, hu_scale="extended", crosslinks=2)
+    """Another shape, random spacing, extended HU, two cross-links, 5 levels S1-T10, flatter screws."""
+    return _phantom(seed=5, family=1, patient="P02", pixel_mm=None, slice_mm=None, hu_scale="extended", crosslinks=2,
+                    levels=5, convergence_deg=(8.0, 12.0))
 
 
 def _array(image):
@@ -91,8 +93,9 @@ def test_screws_converge_medially_into_metal(name, request):
             head_off = abs((s.head - mid) @ lat)
             tip_off = abs((s.tip - mid) @ lat)
             assert tip_off < head_off - 5.0  # converging
-            assert tip_off >= 3.9
-            assert 5.0 <= s.convergence_deg <= 25.0
+            assert tip_off >= 2.5
+            low, high = (8.0, 12.0) if name == "other" else (10.0, 25.0)
+            assert low - 1e-9 <= s.convergence_deg <= high + 1e-9
             assert 40.0 <= s.length_mm <= 50.0
             # the shank is metal in the volume, 3 mm short of the tip
             k = _index(ph.image, [s.tip - 3.0 * s.direction])[0]
@@ -111,10 +114,17 @@ def test_tulips_are_25_to_40_mm_apart_and_spans_cover_them(name, request):
         widths = np.array([sp.s_end_mm - sp.s_start_mm for sp in tulips])
         assert np.all((widths >= 12.0) & (widths <= 13.0))
         assert np.isclose(centres[0], rod.sacral_s_mm) and np.any(np.isclose(centres, rod.t10_s_mm))
+        if name == "other":  # levels=5: five tulips from S1 to T10 (the default makes four)
+            assert np.sum(centres <= rod.t10_s_mm + 1e-6) == 5
         connectors = [sp for sp in rod.spans if sp.kind == "connector"]
         assert len(connectors) == len(ph.crosslinks)
         for c in connectors:  # between tulips, not over one
             assert all(c.s_end_mm <= t.s_start_mm or c.s_start_mm >= t.s_end_mm for t in tulips)
+
+
+def test_levels_too_close_are_refused():
+    with pytest.raises(ValueError, match="outside level_spacing_mm"):
+        _phantom(levels=8)
 
 
 def test_clip_at_3071_or_extended_scale(phantom, other):
@@ -203,11 +213,22 @@ def test_study_nifti_and_dicom_read_back_to_the_same_lps_geometry(tmp_path, phan
         rows = list(csv.reader(fh))
     assert rows[0] == ["x", "y", "z"]
     assert np.allclose(np.array(rows[1:], dtype=float), other.rods[0].axis, atol=1e-6)
-    doc = json.loads((tmp_path / "st" / "truth" / "P02.json").read_text())
+    doc = po.read_truth(tmp_path / "st" / "truth", "P02")
     assert [s["kind"] for s in doc["rods"][0]["spans"]].count("connector") == 2
+    assert np.allclose(doc["rods"][1]["interval"], other.rods[1].interval, atol=1e-6)
+    assert np.allclose(doc["rods"][1]["t10_point"], other.rods[1].t10_point, atol=1e-6)
     marks = json.loads((tmp_path / "st" / "landmarks" / "P01.mrk.json").read_text())
     labels = [cp["label"] for cp in marks["markups"][0]["controlPoints"]]
     assert labels == ["S1-L", "T10-L", "S1-R", "T10-R"]
+
+
+def test_study_has_one_rod_diameter(tmp_path, phantom):
+    thicker = dataclasses.replace(phantom, patient="P02",
+                                  rods=tuple(dataclasses.replace(r, diameter_mm=6.0) for r in phantom.rods))
+    with pytest.raises(ValueError, match="one rod diameter"):
+        po.write_postop_study(tmp_path / "st", [phantom, thicker])
+    text = po.write_postop_study(tmp_path / "st6", [thicker]).read_text()
+    assert "rod_diameter_mm = 6.0" in text
 
 
 @pytest.mark.parametrize("system", ["LPS", "RAS"])
@@ -231,3 +252,33 @@ def test_fcsv_states_its_coordinate_system(tmp_path, system):
     rows = [r for r in csv.reader(lines) if not r[0].startswith("#")]
     expected = ["-1.000000", "-2.000000", "3.000000"] if system == "RAS" else ["1.000000", "2.000000", "3.000000"]
     assert rows[0][1:4] == expected and rows[0][11] == "S1-R"
+
+
+def _slice_crossing(rod, z):
+    """(x, y) mm where the rod's axis crosses the axial plane at z."""
+    i = np.searchsorted(rod.axis[:, 2], z)
+    a, b = rod.axis[i - 1], rod.axis[i]
+    return (a + (z - a[2]) / (b[2] - a[2]) * (b - a))[:2]
+
+
+def test_dark_bands_cross_between_the_rods_between_tulips(phantom):
+    """Beam hardening: soft tissue on the line joining the rods is darker than beside it."""
+    hu = _array(phantom.image).astype(float)
+    origin = np.array(phantom.image.GetOrigin())
+    sx, _, sz = phantom.image.GetSpacing()
+    left, right = phantom.rods
+    drops = []
+    for s in _clean_sections(left, 4.0):
+        z = point_at_arc_length(left.axis, np.array([s]))[0][2]
+        k = int(round((z - origin[2]) / sz))
+        zk = origin[2] + k * sz
+        a, b = _slice_crossing(left, zk), _slice_crossing(right, zk)
+        for lam in (0.3, 0.7):  # between the rods, off the midline (spinous process)
+            on = a + lam * (b - a)
+            normal = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
+            beside = [on + 8.0 * normal, on - 8.0 * normal]
+            value = lambda p: np.median(hu[k, int(round((p[1] - origin[1]) / sx)) - 1:int(round((p[1] - origin[1]) / sx)) + 2,  # noqa: E731
+                                          int(round((p[0] - origin[0]) / sx)) - 1:int(round((p[0] - origin[0]) / sx)) + 2])
+            drops.append(min(value(p) for p in beside) - value(on))
+    assert len(drops) >= 6
+    assert np.median(drops) > 100.0  # HU darker on the line joining the rods

@@ -21,7 +21,6 @@ Nothing here is used by the pipeline; it is test data, like :mod:`prebent_cad.te
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +39,7 @@ from .synthetic import DEMO_FAMILIES, RodShape, make_cohort, write_centreline_cs
 
 __all__ = [
     "Span", "Screw", "PostopRod", "PostopPhantom", "make_postop_phantom", "make_postop_cohort",
-    "write_postop_study", "write_truth", "write_markups", "landmark_points",
+    "write_postop_study", "write_truth", "read_truth", "write_markups", "landmark_points",
 ]
 
 #: Lowest value of the CT scale, HU (air).
@@ -145,14 +144,24 @@ def _cylinder_sdf(p: np.ndarray, a: np.ndarray, w: np.ndarray, length: float, ra
     return np.hypot(np.maximum(d0, 0.0), np.maximum(d1, 0.0)) + np.minimum(np.maximum(d0, d1), 0.0)
 
 
-def _tapered_cylinder_sdf(p, a, w, length, radius, taper_mm):
-    """Cylinder whose radius falls linearly to 0.3 mm over the last ``taper_mm`` (a screw tip)."""
+def _screw_shank_sdf(p, a, w, length, radius, taper_mm, thread_mm=0.0, pitch_mm=2.8):
+    """A screw's shank from ``a`` along unit ``w``: outer radius ``radius`` with a single
+    helical thread ``thread_mm`` deep (triangular profile, ``pitch_mm``), its radius falling
+    linearly to 0.3 mm over the last ``taper_mm`` (the tip)."""
     rel = p - a
     h = rel @ w
-    rho = np.linalg.norm(rel - h[:, None] * w, axis=1)
+    radial = rel - h[:, None] * w
+    rho = np.linalg.norm(radial, axis=1)
     r = radius - (radius - 0.3) * np.clip((h - (length - taper_mm)) / taper_mm, 0.0, 1.0)
-    slope = np.hypot(1.0, (radius - 0.3) / taper_mm)
-    d0 = (rho - r) / slope
+    slope = (radius - 0.3) / taper_mm
+    if thread_mm > 0.0:
+        e1 = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        phi = np.arctan2(radial @ np.cross(w, e1), radial @ e1)
+        turn = h / pitch_mm + phi / (2.0 * np.pi)
+        r = r - thread_mm * np.abs(2.0 * (turn - np.floor(turn)) - 1.0)
+        slope += 2.0 * thread_mm / pitch_mm
+    d0 = (rho - r) / np.hypot(1.0, slope)
     d1 = np.abs(h - 0.5 * length) - 0.5 * length
     return np.hypot(np.maximum(d0, 0.0), np.maximum(d1, 0.0)) + np.minimum(np.maximum(d0, d1), 0.0)
 
@@ -278,7 +287,7 @@ def _tulip_group(c, t, u, r, tulip_radius, head_radius, screw_dir, screw_len, sc
         _box_part(tulip, c + 0.5 * (top - bottom) * uu, fr, np.array([tulip_radius, 0.5 * (top + bottom), tulip_radius]), pad),
         _line_part(set_screw, c + (r - 0.2) * uu, c + top * uu, r + 1.0, pad),
         _Part(lambda p: np.linalg.norm(p - head, axis=1) - head_radius, head[None], np.array([head_radius + pad])),
-        _line_part(lambda p: _tapered_cylinder_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0), head, tip, screw_radius, pad),
+        _line_part(lambda p: _screw_shank_sdf(p, head, screw_dir, screw_len, screw_radius, 5.0, 0.7), head, tip, screw_radius, pad),
     ]
     return _Solid(parts), head, tip
 
@@ -334,17 +343,25 @@ def _bone_group(m, fr, a, b, half_h, pedicles, lamina):
 
 
 def _level_positions(s0: float, s1: float, total: float, rng: np.random.Generator,
-                     levels: int | None, spacing_mm: tuple[float, float]) -> np.ndarray:
-    """Arc lengths of the levels: S1 at ``s0``, T10 at ``s1``, evenly between (jittered), and on
-    above T10 while the rod lasts (at least 8 mm of rod beyond the last tulip)."""
+                     levels: int | None, spacing_mm: tuple[float, float], other_interval_mm: float) -> np.ndarray:
+    """Arc lengths of the levels on one rod: S1 at ``s0``, T10 at ``s1``, evenly between
+    (jittered), and on above T10 while the rod lasts (at least 8 mm of rod beyond the last
+    tulip). The other rod takes the same levels over its own interval ``other_interval_mm``:
+    the spacing must suit both."""
     interval = s1 - s0
     if levels is None:
-        levels = int(np.clip(round(interval / 32.0), np.ceil(interval / spacing_mm[1]), np.floor(interval / spacing_mm[0]))) + 1
+        mean = 0.5 * (interval + other_interval_mm)
+        levels = int(np.clip(round(mean / 32.0), np.ceil(mean / spacing_mm[1]), np.floor(mean / spacing_mm[0]))) + 1
     if levels < 2:
         raise ValueError(f"levels must be at least 2 (S1 and T10), got {levels}")
-    step = interval / (levels - 1)
-    s = s0 + step * np.arange(levels)
-    jitter = rng.uniform(-1.0, 1.0, levels) * max(0.0, min(3.0, step - spacing_mm[0], spacing_mm[1] - step) / 2.0)
+    steps = np.array([interval, other_interval_mm]) / (levels - 1)
+    if steps.min() < spacing_mm[0] - 1e-9 or steps.max() > spacing_mm[1] + 1e-9:
+        raise ValueError(f"{levels} levels over intervals of {interval:.1f} and {other_interval_mm:.1f} mm are "
+                         f"{steps.min():.1f}-{steps.max():.1f} mm apart, outside level_spacing_mm {spacing_mm}")
+    s = s0 + steps[0] * np.arange(levels)
+    # jitter (the same share on both rods) that keeps both rods' spacing in range
+    room = min(3.0, steps.min() - spacing_mm[0], spacing_mm[1] - steps.max()) / 2.0
+    jitter = rng.uniform(-1.0, 1.0, levels) * max(0.0, room) / steps.max() * steps[0]
     jitter[[0, -1]] = 0.0
     s = s + jitter
     above = []
@@ -440,7 +457,10 @@ def _metal_fraction(grid: _Grid, solid: _Solid, rng: np.random.Generator, supers
 
 def _smooth_fraction(sdf: np.ndarray, sigma_mm: float) -> np.ndarray:
     """Inside fraction of a surface blurred by a Gaussian of ``sigma_mm`` (a half-space edge)."""
-    return 0.5 * erfc(sdf / (np.sqrt(2.0) * sigma_mm))
+    out = (sdf < 0).astype(float)
+    band = np.abs(sdf) < 6.0 * sigma_mm  # beyond, erfc is 0 or 2 to 1e-9
+    out[band] = 0.5 * erfc(sdf[band] / (np.sqrt(2.0) * sigma_mm))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -518,10 +538,11 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         patient frame (+x left, +y anterior, +z cranial), the sacral and T10 points on it.
     seed : random seed; the same arguments give the same phantom (and the same voxels).
     levels : number of instrumented levels from S1 to T10 (both included), default from the
-        interval so that they are 25-40 mm apart; more levels follow above T10 while the rod lasts.
+        interval so that they are about 32 mm apart; more levels follow above T10 while the rod
+        lasts. ValueError if they would not be ``level_spacing_mm`` apart.
     level_spacing_mm : allowed spacing of the levels along the rod, mm.
     convergence_deg : range of the screws' medial angles, deg (each screw draws one; limited so
-        that a tip stays 4 mm off the midline).
+        that a tip stays about 3 mm off the midline).
     screw_length_mm : range of the shank lengths, mm (6.5 mm diameter).
     crosslinks : number of cross-links (default: 1 or 2 at random), each at a random gap between
         two tulips.
@@ -562,7 +583,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         sides[rod.side] = (rod, curve, arc_length(curve), s0, s0 + float(rod.shape.interval_mm))
     lrod, lcurve, ls, l_s0, l_s1 = sides["left"]
     rrod, rcurve, rs, r_s0, r_s1 = sides["right"]
-    s_levels_l = _level_positions(l_s0, l_s1, ls[-1], rng, levels, level_spacing_mm)
+    s_levels_l = _level_positions(l_s0, l_s1, ls[-1], rng, levels, level_spacing_mm, r_s1 - r_s0)
     n_int = int(np.sum(s_levels_l <= l_s1 + 1e-9))
     frac = (s_levels_l[:n_int] - l_s0) / (l_s1 - l_s0)
     s_levels_r = np.concatenate([r_s0 + frac * (r_s1 - r_s0), s_levels_l[n_int:] - l_s1 + r_s1])
@@ -599,9 +620,9 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         pedicles = []
         for side, c, tan, s_here, medial in (("left", cl, tl, sl, -lat), ("right", cr, tr, sr, lat)):
             length = float(rng.uniform(*screw_length_mm))
-            # the medial angle, limited so that the tip stays 4 mm off the midline
+            # the medial angle, limited so that the tip stays about 3 mm off the midline
             reach = r + head_radius + length
-            limit = np.degrees(np.arcsin(np.clip((half_sep - 5.0) / reach, 0.0, 1.0)))
+            limit = np.degrees(np.arcsin(np.clip((half_sep - 3.0) / reach, 0.0, 1.0)))
             conv = min(float(rng.uniform(*convergence_deg)), float(limit))
             tilt = np.radians(float(rng.uniform(-5.0, 5.0)))  # cranio-caudal
             ant = -post * np.cos(tilt) + t * np.sin(tilt)
@@ -645,14 +666,12 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         spans["right"].append(("connector", sr - 0.5 * length, sr + 0.5 * length))
         crosslinks.append(float(sl))
 
-    rod_axes = {}
-    for side, curve in (("left", lcurve), ("right", rcurve)):
+    for curve in (lcurve, rcurve):
         ax = TubeAxis.from_polyline(curve, 2.0 * r)
         tree = cKDTree(ax.samples)
         solid = _Solid([_Part(lambda p, a=ax.samples, tr=tree: _tube_sdf(a, tr, r, p), ax.samples[::10],
                               np.full(len(ax.samples[::10]), r + _METAL_PAD_MM))])
         metal_solids.append((solid, rod_hu))
-        rod_axes[side] = ax
 
     # Pose in the scanner and the grid.
     pose = Rotation.from_euler("xyz", rng.uniform(-4.0, 4.0, 3), degrees=True).as_matrix()
@@ -664,7 +683,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     hi = (anchors + reach).max(axis=0) + margin_mm
     size = np.ceil((hi - lo) / spacing).astype(int) + 1
     if full_size:
-        target = np.array([512, 512, max(400, int(size[2]))])
+        target = np.maximum(size, [512, 512, 400])
         lo = lo - 0.5 * (target - size) * spacing
         size = target
     grid = _Grid(lo, spacing, size, pose, offset)
@@ -687,7 +706,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
         yc = np.interp(p[:, 2], zz, yy) + skin - semi_b
         q = np.stack([p[:, 0], p[:, 1] - yc], axis=1)
         val = np.full(len(p), AIR_HU)
-        for a, b, hu_in, hu_out in ((semi_a, semi_b, -100.0, AIR_HU), (semi_a - fat, semi_b - fat, tissue_hu, -100.0)):
+        for a, b, hu_in in ((semi_a, semi_b, -100.0), (semi_a - fat, semi_b - fat, tissue_hu)):  # fat, then muscle
             rho = np.sqrt((q[:, 0] / a) ** 2 + (q[:, 1] / b) ** 2)
             grad = np.sqrt((q[:, 0] / a**2) ** 2 + (q[:, 1] / b**2) ** 2) / np.maximum(rho, 1e-9)
             f = _smooth_fraction((rho - 1.0) / np.maximum(grad, 1e-9), sigma)
@@ -733,22 +752,34 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     band_hu = float(rng.uniform(150.0, 450.0))
     angles = np.concatenate([rng.normal(0.0, 0.25, 3), rng.uniform(0.0, np.pi, 5)])
     amps = rng.uniform(60.0, 160.0, len(angles)) * rng.choice([-1.0, 1.0], len(angles))
+    # Streaks are computed within 80 mm of the metal (beyond, they have faded to a few HU).
+    reach = [int(np.ceil(80.0 / pixel))] * 2
+    win = tuple(slice(max(bx.start - w, 0), min(bx.stop + w, n)) for bx, w, n in zip(box[1:], reach, shape[1:]))
+    metal_area = frac.sum(axis=(1, 2)) * pixel**2  # mm^2 per slice of the metal box
     if streaks:
-        xs = grid.origin[0] + np.arange(size[0]) * pixel
-        ys = grid.origin[1] + np.arange(size[1]) * pixel
+        xs = grid.origin[0] + np.arange(win[1].start, win[1].stop) * pixel
+        ys = grid.origin[1] + np.arange(win[0].start, win[0].stop) * pixel
         X, Y = np.meshgrid(xs, ys, indexing="xy")
-        metal = np.zeros(shape[1:], dtype=np.float32)
+        metal = np.zeros(X.shape, dtype=np.float32)
+        inner = (slice(box[1].start - win[0].start, box[1].stop - win[0].start),
+                 slice(box[2].start - win[1].start, box[2].stop - win[1].start))
         for k in range(box[0].start, box[0].stop):
-            metal[box[1], box[2]] = frac[k - box[0].start]
+            metal[inner] = frac[k - box[0].start]
             streak = _slice_streaks(metal, (X, Y), pixel, band_hu, angles, amps)
             if streak is not None:
-                vol[k] += streak
+                vol[k][win] += streak
 
-    # Noise, slightly correlated in-plane as from a reconstruction kernel.
+    # Noise, slightly correlated in-plane as from a reconstruction kernel, stronger in slices
+    # through much metal (photon starvation): up to 1.8 x in the slices of the tulips.
     noise_rng = np.random.default_rng([seed, 21])
+    delta_img = np.zeros((9, 9))
+    delta_img[4, 4] = 1.0
+    gain = float(np.linalg.norm(gaussian_filter(delta_img, 0.5)))  # std of filtered unit white noise
     for k in range(shape[0]):
+        area = metal_area[k - box[0].start] if box[0].start <= k < box[0].stop else 0.0
+        factor = 1.0 + 0.8 * min(1.0, area / 200.0)
         n = gaussian_filter(noise_rng.standard_normal(shape[1:]).astype(np.float32), 0.5)
-        vol[k] += n * (noise / 0.56)  # 0.56: std of white noise after the 0.5-pixel filter
+        vol[k] += n * (noise * factor / gain)
     top = METAL_HU if hu_scale == "clipped" else EXTENDED_MAX_HU
     hu16 = np.clip(np.rint(vol), AIR_HU, top).astype(np.int16)
     del vol
@@ -868,7 +899,8 @@ def _fmt(p) -> str:
 def write_truth(folder: str | Path, phantom: PostopPhantom) -> list[Path]:
     """Write the known answers of one patient under ``folder``.
 
-    ``<rod id>.csv`` the true axis (x, y, z LPS mm, caudal end first) per rod, and
+    ``<rod id>.csv`` the true axis (x, y, z LPS mm, caudal end first) per rod,
+    ``<rod id>.interval.csv`` its true I_e (the axis from the S1 point to the T10 point), and
     ``<patient>.json`` the landmarks, I_e length, diameter, bridged spans, screws, cross-links
     and scan settings (sorted keys, fixed decimals).
     """
@@ -881,10 +913,11 @@ def write_truth(folder: str | Path, phantom: PostopPhantom) -> list[Path]:
     for rod in phantom.rods:
         path = folder / f"{rod.id}.csv"
         write_centreline_csv(path, rod.axis)
-        paths.append(path)
+        write_centreline_csv(folder / f"{rod.id}.interval.csv", rod.interval)
+        paths += [path, folder / f"{rod.id}.interval.csv"]
         doc["rods"].append({
             "id": rod.id, "side": rod.side, "family": rod.family, "diameter_mm": rod.diameter_mm,
-            "axis_csv": path.name, "sacral_point": r6(rod.sacral_point), "t10_point": r6(rod.t10_point),
+            "axis_csv": path.name, "interval_csv": f"{rod.id}.interval.csv", "sacral_point": r6(rod.sacral_point), "t10_point": r6(rod.t10_point),
             "sacral_s_mm": round(rod.sacral_s_mm, 6), "t10_s_mm": round(rod.t10_s_mm, 6),
             "interval_length_mm": round(float(arc_length(rod.interval)[-1]), 6),
             "length_mm": round(float(arc_length(rod.axis)[-1]), 6),
@@ -898,6 +931,24 @@ def write_truth(folder: str | Path, phantom: PostopPhantom) -> list[Path]:
     path.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     paths.append(path)
     return paths
+
+
+def read_truth(folder: str | Path, patient: str) -> dict:
+    """The known answers :func:`write_truth` wrote for one patient, as numpy arrays.
+
+    Returns
+    -------
+    The ``<patient>.json`` document, with each rod's ``axis`` (N, 3) and ``interval`` (M, 3)
+    read from its CSV files and its points as (3,) arrays (LPS mm).
+    """
+    folder = Path(folder)
+    doc = json.loads((folder / f"{patient}.json").read_text(encoding="utf-8"))
+    for rod in doc["rods"]:
+        for key, name in (("axis", rod["axis_csv"]), ("interval", rod["interval_csv"])):
+            rod[key] = np.loadtxt(folder / name, delimiter=",", skiprows=1, ndmin=2)
+        for key in ("sacral_point", "t10_point"):
+            rod[key] = np.asarray(rod[key], dtype=float)
+    return doc
 
 
 def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, int, int]] | Sequence[PostopPhantom] = 3,
@@ -922,7 +973,10 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
         phantoms = make_postop_cohort(patients, seed=seed, **options)
     else:
         phantoms = list(patients)
-    diameter = phantoms[0].rods[0].diameter_mm if phantoms else float(options.get("rod_diameter_mm", 5.5))
+    diameters = {rod.diameter_mm for ph in phantoms for rod in ph.rods}
+    if len(diameters) != 1:
+        raise ValueError(f"a study has one rod diameter; the phantoms have {sorted(diameters)} mm")
+    diameter = diameters.pop()
     lines = ["# Generated by prebent_cad.testing.postop: post-operative CT phantoms with known answers",
              "# (true axes and spans in truth/).", "[study]", f'name = "{name}"', 'units = "mm"',
              f"rod_diameter_mm = {diameter}", f"tolerance_mm = {tolerance_mm}", "min_cluster_size = 2",
