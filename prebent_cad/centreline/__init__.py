@@ -238,7 +238,11 @@ def extract_rods(study: Study, rods: Sequence[RodEntry], *, jobs: int | None = N
 
     Entries sharing one source file are read once; the file's surface is split into
     connected components, specks are dropped, and each entry takes its component (the
-    one nearest its ``sacral_point`` or ``component = N``).
+    one nearest its ``sacral_point`` or ``component = N``). A post-operative CT volume
+    (``study.ct_extraction``: "postop", or "auto" and :func:`postop.postop_reason` finds its
+    rods on one piece of metal or a rod's piece not a single tube) gives each entry the rod
+    through its own landmarks among the other metal instead (:mod:`.postop`); its result
+    carries ``extraction`` and ``metal_views``.
 
     Parameters
     ----------
