@@ -200,7 +200,8 @@ def _context(out_dir: Path, inp: ReportInputs, fig_dir: Path) -> dict[str, Any]:
         "rods": [{"id": rid, **{k: rods[rid].get(k) for k in ("patient", "side", "cluster", "interval_length_mm",
                                                                 "chord_mm", "interval_points", "warnings")},
                   "extraction": rods[rid]["extraction"] if isinstance(rods[rid].get("extraction"), dict) and
-                  (out_dir / str(rods[rid]["extraction"].get("figure"))).is_file() else None,
+                  rods[rid]["extraction"].get("figure") == f"extraction/{rid}.png" and
+                  (out_dir / "extraction" / f"{rid}.png").is_file() else None,  # post-op CT (centreline.postop)
                   "planarity_max": rods[rid].get("planarity_mm", {}).get("max"),
                   "planarity_median": rods[rid].get("planarity_mm", {}).get("median"),
                   "colour": figures.cluster_colour(inp.labels[rid])} for rid in inp.ids],
