@@ -44,6 +44,33 @@ def _time_study(study_path: Path, jobs: int | None) -> tuple[float, dict]:
     return time.perf_counter() - start, found
 
 
+def _stages(study_path: Path) -> dict[str, float]:
+    """Wall time of the post-op path's stages on a study's first scan, run again one by one."""
+    import SimpleITK as sitk
+
+    from prebent_cad.centreline.mesh import split_components
+    from prebent_cad.centreline.postop import extract_postop_rod, metal_crop, metal_views, postop_reason
+    from prebent_cad.centreline.volume import ScanBox, read_volume, volume_surface
+
+    study = load_study(study_path)
+    rods = [r for r in study.rods if r.source == study.rods[0].source]
+    out, start = {}, time.perf_counter()
+    image = read_volume(rods[0].source)
+    out["read"], start = time.perf_counter() - start, time.perf_counter()
+    components = split_components(volume_surface(image, study.ct_threshold_hu))
+    postop_reason(components, rods, rod_diameter_mm=study.rod_diameter_mm, landmark_tolerance_mm=study.landmark_tolerance_mm)
+    out["auto choice (surface, components)"], start = time.perf_counter() - start, time.perf_counter()
+    crop = metal_crop(sitk.GetArrayViewFromImage(image), ScanBox.of(image), study.ct_threshold_hu)
+    out["metal crop"], start = time.perf_counter() - start, time.perf_counter()
+    found = [extract_postop_rod(crop, r.sacral_point, r.t10_point, rod_diameter_mm=study.rod_diameter_mm,
+                                landmark_tolerance_mm=study.landmark_tolerance_mm) for r in rods]
+    out["rods"], start = time.perf_counter() - start, time.perf_counter()
+    for f in found:
+        metal_views(crop, f.points)
+    out["figure views"] = time.perf_counter() - start
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=3, help="post-op scans (patients)")
@@ -88,6 +115,7 @@ def main() -> None:
             method = found[phantom.rods[0].id].extraction["method"] if found[phantom.rods[0].id].extraction else "bare"
             print(f"{'post-op ' + spacing + ' mm':<34} {size:>16} {seconds:>7.2f} {e[0]:>8.4f} {e[1]:>7.4f} "
                   f"{e[2]:>6.3f}  {method}", flush=True)
+            print("    stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in _stages(study).items()), flush=True)
         print()
         print(f"post-op: {np.mean(times):.2f} s per scan (worst {max(times):.2f} s; target 10 s on 2 cores); "
               "the errors are the worse of the scan's two rods (targets: 0.10 mm mean, 0.50 mm max, D 0.15 mm)")

@@ -73,8 +73,8 @@ END_SPAN_MM = 3.0
 #: Warn when bridged spans cover more than this fraction of I_e.
 BRIDGED_WARNING_FRACTION = 0.5
 #: Longest run followed without a clean section beyond the landmarks, mm (a tulip head at a
-#: rod's end is 12-15 mm long, a cross-link's connector beside it 10 more).
-MAX_END_BRIDGE_MM = 40.0
+#: rod's end is 12-15 mm long; two of them with a cross-link's connector between, 45).
+MAX_END_BRIDGE_MM = 60.0
 #: A rod's end is followed on the curve of this much of its clean stations, mm.
 END_FIT_MM = 30.0
 #: Longest stretch followed beyond the landmarks, mm.
