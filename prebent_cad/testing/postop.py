@@ -54,6 +54,8 @@ class Span:
 
     ``kind`` is "tulip" or "connector"; ``s_start_mm`` < ``s_end_mm`` are arc lengths along the
     rod's true axis from its caudal end; ``start`` and ``end`` the (3,) LPS mm points there.
+    The span is the implant's own extent along the rod (a tulip's width, a clamp's length);
+    in the scan its blooming reaches a millimetre or two beyond.
     """
 
     kind: str
@@ -699,19 +701,22 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     yy = np.maximum(lcurve[:, 1], np.interp(zz, rcurve[:, 2], rcurve[:, 1]))
     tissue_hu = float(rng.uniform(35.0, 50.0))
     vol = np.empty(shape, dtype=np.float32)
-    ii, jj = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="xy")
+    # body-frame coordinates of a slice's voxel centres: an affine map of (i, j, k)
+    ii, jj = np.meshgrid(np.arange(size[0], dtype=np.float32), np.arange(size[1], dtype=np.float32), indexing="xy")
+    base = (grid.origin - offset) @ pose
+    step = spacing[:, None] * pose  # row c: one voxel along LPS axis c, in the body frame
+    plane = [base[c] + ii * step[0, c] + jj * step[1, c] for c in range(3)]
     for k in range(shape[0]):
-        ijk = np.stack([ii.ravel(), jj.ravel(), np.full(ii.size, k)], axis=1).astype(float)
-        p = grid.body(ijk)
-        yc = np.interp(p[:, 2], zz, yy) + skin - semi_b
-        q = np.stack([p[:, 0], p[:, 1] - yc], axis=1)
-        val = np.full(len(p), AIR_HU)
+        bx, by, bz = (plane[c] + k * step[2, c] for c in range(3))
+        qx = bx
+        qy = by - (np.interp(bz, zz, yy) + skin - semi_b)
+        val = np.full(qx.shape, AIR_HU, dtype=np.float32)
         for a, b, hu_in in ((semi_a, semi_b, -100.0), (semi_a - fat, semi_b - fat, tissue_hu)):  # fat, then muscle
-            rho = np.sqrt((q[:, 0] / a) ** 2 + (q[:, 1] / b) ** 2)
-            grad = np.sqrt((q[:, 0] / a**2) ** 2 + (q[:, 1] / b**2) ** 2) / np.maximum(rho, 1e-9)
+            rho = np.sqrt((qx / a) ** 2 + (qy / b) ** 2)
+            grad = np.sqrt((qx / a**2) ** 2 + (qy / b**2) ** 2) / np.maximum(rho, 1e-9)
             f = _smooth_fraction((rho - 1.0) / np.maximum(grad, 1e-9), sigma)
-            val = np.where(f > 0, val * (1 - f) + hu_in * f, val)
-        vol[k] = val.reshape(size[1], size[0])
+            val = val * (1 - f) + hu_in * f
+        vol[k] = val
 
     # Bone: cortical shell and cancellous core, blurred edges.
     for solid, cortical, cancellous, shell in bone_solids:
@@ -959,8 +964,10 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
 
     Layout under ``folder``: ``study.toml`` (two [[rods]] per scan, ``ct`` source, landmarks as
     LPS numbers), ``scans/<patient>.nii.gz`` or ``scans/<patient>/slice_NNNN.dcm``,
-    ``truth/<rod id>.csv`` (true axes) and ``truth/<patient>.json``, and with ``markups``
-    ``landmarks/<patient>.mrk.json`` (LPS or RAS) or ``landmarks/<patient>.fcsv``.
+    ``truth/<rod id>.csv`` (true axes), ``truth/<rod id>.interval.csv`` (true I_e) and
+    ``truth/<patient>.json`` (see :func:`write_truth`), and with ``markups``
+    ``landmarks/<patient>.mrk.json`` (in LPS or RAS) or ``landmarks/<patient>.fcsv`` (in RAS),
+    labels "S1-L", "T10-L", "S1-R", "T10-R".
 
     ``patients`` is a count, (id, left family, right family) tuples, or ready phantoms;
     ``options`` go to :func:`make_postop_cohort` / :func:`make_postop_phantom`. The study's
@@ -973,6 +980,8 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
         phantoms = make_postop_cohort(patients, seed=seed, **options)
     else:
         phantoms = list(patients)
+    if not phantoms:
+        raise ValueError("write_postop_study needs at least one patient")
     diameters = {rod.diameter_mm for ph in phantoms for rod in ph.rods}
     if len(diameters) != 1:
         raise ValueError(f"a study has one rod diameter; the phantoms have {sorted(diameters)} mm")
