@@ -224,6 +224,10 @@ def run(
         out.print(f"selection: {sel['method']}; linkage {sel['linkage_standard_rods']}, cover "
                   f"{sel['cover_standard_rods']} standard rods (lower bound {sel['lower_bound']}); "
                   f"{len(sel['uncovered'])} rod(s) uncovered; {escape(beyond_tolerance_text(s))}")
+        postop = [rid for rid, r in s["rods"].items() if isinstance(r.get("extraction"), dict)]
+        if postop:
+            out.print(f"post-operative CT: {len(postop)} rod(s) separated from screws, tulip heads and cross-links "
+                      "(summary.json rods[].extraction, figures in extraction/)", markup=False)
     out.print(f"results: {printable(str(result.out))}", markup=False, highlight=False)
     raise typer.Exit(result.exit_code)
 

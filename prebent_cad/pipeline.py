@@ -44,6 +44,8 @@ class RodData:
     sha256: str
     diameter_mm: float | None = None  #: measured diameter when extracted from CT data
     warnings: tuple[str, ...] = ()
+    extraction: dict | None = None  #: post-operative CT: how the rod was separated (centreline.postop)
+    metal_views: Any = None  #: post-operative CT: centreline.postop.MetalViews, drawn as extraction/<id>.png
 
     @property
     def interval_length_mm(self) -> float:
@@ -175,7 +177,9 @@ def load_rods(study: Study, progress: Progress | None = None, jobs: int | None =
             ex = extracted[entry.id]
             pts, sha, diameter, warnings = ex.points, ex.source_sha256, ex.diameter_mm, tuple(ex.warnings)
         ordered, interval = _interval_of(study, entry, pts, entry.source)
-        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings)
+        ex = None if entry.source_kind == "centreline" else extracted[entry.id]
+        rods[entry.id] = RodData(entry, ordered, interval, sha, diameter, warnings, ex and ex.extraction,
+                                 ex and ex.metal_views)
     progress.end()
     return [rods[e.id] for e in study.rods]
 
@@ -241,6 +245,10 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
         _write_points_csv(tmp / "intervals" / f"{r.entry.id}.csv", r.interval)  # I_e, for the report
+        if r.metal_views is not None:  # post-op CT: the metal around the rod, the screws left out
+            from .report.figures import postop_extraction
+
+            postop_extraction(r.entry.id, r.metal_views, r.points, r.extraction, tmp / r.extraction["figure"])
     with open(tmp / "dissimilarity.csv", "w", encoding="utf-8") as fh:
         fh.write("rod_id," + ",".join(ids) + "\n")
         for i, rid in enumerate(ids):
@@ -296,6 +304,7 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
                 "measured_diameter_mm": None if r.diameter_mm is None else _f(r.diameter_mm),
                 "warnings": list(r.warnings),
                 "cluster": int(lab),
+                **({"extraction": r.extraction} if r.extraction is not None else {}),
             }
             for r, lab in zip(rods, clusters.labels)
         },
