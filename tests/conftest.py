@@ -48,3 +48,18 @@ def random_rotation(rng: np.random.Generator, max_angle_deg: float = 180.0) -> n
     axis /= np.linalg.norm(axis)
     angle = np.radians(rng.uniform(0, max_angle_deg))
     return Rotation.from_rotvec(axis * angle).as_matrix()
+
+
+@pytest.fixture(autouse=True)
+def _locale_kept(request):
+    """A test (or a library it calls) that changes the process's C locale would make every later
+    ``read_text()`` without an encoding ASCII: put it back, and say which test changed it."""
+    import locale
+    import warnings
+
+    before = locale.setlocale(locale.LC_CTYPE)
+    yield
+    after = locale.setlocale(locale.LC_CTYPE)
+    if after != before:
+        locale.setlocale(locale.LC_CTYPE, before)
+        warnings.warn(f"{request.node.nodeid} changed LC_CTYPE from {before!r} to {after!r} (put back)")
