@@ -69,10 +69,11 @@ FOREGROUND = (
     (_fit_kernels, "foot_points", (_F1, _F2, _I, _F2, _F1, _B1, _F, _F, _I, _F)),
     (_fit_kernels, "normal_equations", (_F1, _I, _I, _F1, _F2, _F2)),
     (_kernels, "_kabsch", (_F2, _F2, _F2)),
+    (_fit_kernels, "evaluate", (_F1, _F2, _I, _F1)),
 )
 #: What a warm run must find in the cache: every entry point the run calls (_kabsch is
 #: align_batch's callee, compiled into it).
-ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND[:3]
+ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND[:3] + FOREGROUND[4:]
 
 
 def background_signatures() -> list[tuple[object, str, tuple]]:

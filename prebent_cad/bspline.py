@@ -255,7 +255,7 @@ def initial_parameters(points: np.ndarray, domain: tuple[float, float],
     return domain[0] + u * (domain[1] - domain[0])
 
 
-def _least_squares_control_points(points, t, knots, degree, tangents=None, damping=0.0, previous=None):
+def _least_squares_control_points(points, t, knots, degree, tangents=None, damping=0.0, previous=None, gram=None):
     """Control points (n, 3) minimising squared errors at fixed parameters t.
 
     Plain form (``tangents`` None): the method's equation 3.3, solved with lstsq (SVD),
@@ -272,6 +272,8 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
     """
     if tangents is None:
         basis = BSpline.design_matrix(t, knots, degree).toarray()  # (K, n)
+        if gram is not None:  # with a bending term (n, n) added to the normal equations
+            return np.linalg.solve(basis.T @ basis + gram, basis.T @ points)
         cp, *_ = np.linalg.lstsq(basis, points, rcond=None)
         return cp
     from ._fit_kernels import normal_equations
@@ -282,6 +284,8 @@ def _least_squares_control_points(points, t, knots, degree, tangents=None, dampi
                                    np.ascontiguousarray(tangents, dtype=float),
                                    np.ascontiguousarray(points, dtype=float))
     normal[np.diag_indices(3 * n)] += damping
+    if gram is not None:
+        normal += np.kron(gram, np.eye(3))  # unknowns ordered (control point, coordinate)
     x = np.linalg.solve(normal, rhs + damping * previous.ravel())
     return x.reshape(n, 3)
 
@@ -302,7 +306,8 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
                 knots: KnotMode = "uniform", start_points: np.ndarray | None = None,
                 end_points: np.ndarray | None = None, start_parameter: float | None = None,
                 rel_tolerance: float = 1e-6, max_iterations: int = 200,
-                initial: StandardCurve | None = None) -> CurveFit:
+                initial: StandardCurve | None = None, reach_mm: np.ndarray | None = None,
+                bending: float = 0.0) -> CurveFit:
     """Fit one B-spline to points (K, 3) mm (section 3.5).
 
     Steps: principal-axis line for the initial parameters; least squares for the control
@@ -323,6 +328,16 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
     So the points given by index in ``start_points`` keep the parameter ``start_parameter``
     (default: the domain start; for a cluster: every member's start point, which coincide)
     and those in ``end_points`` the domain end.
+
+    ``reach_mm`` (K,) mm: each point's foot point stays within this arc length of the curve
+    from S(``start_parameter``) (a point whose nearest curve point lies farther is held at that
+    arc length and its whole distance counts), so that a member of a cluster cannot slide
+    along the curve beyond its own length: for a cluster, each member's length plus a slack.
+
+    ``bending`` (default 0: the method's fit): the objective becomes the mean squared distance
+    plus ``bending`` times the bending energy of the curve, the integral of |S''(t)|^2 over
+    [start parameter, domain end] (mm^2 per unit of parameter^3), and ``rms_mm`` is still the
+    RMS distance. A cusp (the curve stalling and turning back) has a large bending energy.
     """
     points = np.asarray(points, dtype=float)
     kv = knot_vector(degree, control_points, knots)
@@ -340,11 +355,20 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
     def project(curve: StandardCurve, t: np.ndarray | None):
         if t is None:
             t, _ = project_to_curve(curve, points)
-        return _foot_points(curve, points, np.where(fixed, fixed_t, t), 8, fixed)
+        t, dist, tangents = _foot_points(curve, points, np.where(fixed, fixed_t, t), 8, fixed)
+        if reach_mm is not None:
+            t, dist, tangents = _within_reach(curve, points, t, dist, tangents, start_t, reach_mm)
+        return t, dist, tangents
+
+    gram = None if bending <= 0 else bending * len(points) * _bending_gram(kv, degree, (start_t, domain[1]))
+
+    def score(dist: np.ndarray, cp: np.ndarray) -> float:  # the RMS distance when bending is 0
+        energy = 0.0 if gram is None else float(np.sum(cp * (gram @ cp))) / len(points)
+        return float(np.sqrt(np.mean(dist**2) + energy))
 
     if initial is None:
         t = np.where(fixed, fixed_t, initial_parameters(points, (start_t, domain[1]), start_points))
-        cp = _least_squares_control_points(points, t, kv, degree)
+        cp = _least_squares_control_points(points, t, kv, degree, gram=gram)
     else:
         if initial.degree != degree or not np.array_equal(initial.knots, kv):
             raise ValueError("initial must be a curve of the same degree and knot vector")
@@ -352,7 +376,7 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         t = None
     curve = StandardCurve(degree, kv, cp, domain)
     t, dist, tangents = project(curve, t)
-    rms = float(np.sqrt(np.mean(dist**2)))
+    rms = score(dist, cp)
     converged = False
     iteration = 1
     damping = 1e-3 * len(points)
@@ -360,10 +384,10 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         iteration += 1
         at_end = (t <= domain[0] + 1e-12) | (t >= domain[1] - 1e-12) | fixed
         tangents[at_end] = 0.0  # a foot point at an end or anchored: the whole distance counts
-        cp_new = _least_squares_control_points(points, t, kv, degree, tangents, damping, cp)
+        cp_new = _least_squares_control_points(points, t, kv, degree, tangents, damping, cp, gram)
         curve_new = StandardCurve(degree, kv, cp_new, domain)
         t_new, dist_new, tangents_new = project(curve_new, t)
-        rms_new = float(np.sqrt(np.mean(dist_new**2)))
+        rms_new = score(dist_new, cp_new)
         if rms_new >= rms:
             damping *= 4.0  # rejected: a shorter step next time
             if damping > 1e12 * len(points):
@@ -376,7 +400,56 @@ def fit_bspline(points: np.ndarray, *, degree: int = 3, control_points: int = 5,
         if change < rel_tolerance:
             converged = True
             break
-    return CurveFit(curve, t, dist, rms, iteration, converged)
+    return CurveFit(curve, t, dist, float(np.sqrt(np.mean(dist**2))), iteration, converged)
+
+
+def _bending_gram(knots: np.ndarray, degree: int, interval: tuple[float, float]) -> np.ndarray:
+    """(n, n) G with cp_c^T G cp_c summed over the coordinates c the integral of |S''(t)|^2
+    over ``interval``: Gauss-Legendre on each knot span (exact: the integrand is a polynomial
+    of degree 2 (degree - 2) on a span)."""
+    n = len(knots) - degree - 1
+    cuts = np.unique(np.clip(knots, *interval))
+    x, w = np.polynomial.legendre.leggauss(max(degree, 2))
+    a, b = cuts[:-1, None], cuts[1:, None]
+    nodes = (0.5 * (b - a) * x + 0.5 * (a + b)).ravel()
+    weights = (0.5 * (b - a) * w).ravel()
+    second = np.stack([BSpline(knots, np.eye(n)[i], degree).derivative(2)(nodes) for i in range(n)], axis=1)
+    return second.T @ (weights[:, None] * second)
+
+
+def _points(curve: StandardCurve, t: np.ndarray) -> np.ndarray:
+    """S(t) (K, 3) mm at parameters t (K,) inside the domain (the fit's compiled evaluation)."""
+    from ._fit_kernels import evaluate
+
+    return evaluate(np.ascontiguousarray(curve.knots, dtype=float), np.ascontiguousarray(curve.control_points, dtype=float),
+                    int(curve.degree), np.ascontiguousarray(t, dtype=float))[0]
+
+
+def parameters_at_arc_length(curve: StandardCurve, start_t: float, s_mm: np.ndarray,
+                             samples: int = 257) -> np.ndarray:
+    """Parameters (K,) at arc lengths ``s_mm`` (K,) mm along the curve from S(start_t), from the
+    chords of ``samples`` points to the domain end (arc lengths beyond it give the domain end).
+    A standard curve turns by less than 3 rad, so 256 chords are short of its arc length by
+    less than 1e-5 of it (relative error (turn per chord)^2 / 24)."""
+    ts = np.linspace(start_t, curve.domain[1], samples)
+    step = np.diff(_points(curve, ts), axis=0)
+    arc = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("ij,ij->i", step, step)))])
+    return np.interp(s_mm, arc, ts)
+
+
+def _within_reach(curve: StandardCurve, points: np.ndarray, t: np.ndarray, dist: np.ndarray,
+                  tangents: np.ndarray, start_t: float, reach_mm: np.ndarray):
+    """Foot points (t, dist, tangents) with each point's parameter held at most at arc length
+    ``reach_mm`` from S(start_t); held points get a zero tangent (their whole distance counts)."""
+    cap = parameters_at_arc_length(curve, start_t, reach_mm)
+    over = t > cap
+    if not over.any():
+        return t, dist, tangents
+    t, dist, tangents = t.copy(), dist.copy(), tangents.copy()
+    t[over] = cap[over]
+    dist[over] = np.linalg.norm(_points(curve, t[over]) - points[over], axis=1)
+    tangents[over] = 0.0
+    return t, dist, tangents
 
 
 def fit_bspline_joint(points: np.ndarray, *, degree: int = 3, control_points: int = 5,

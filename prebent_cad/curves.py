@@ -138,6 +138,23 @@ def point_at_arc_length(polyline: np.ndarray, s: np.ndarray | float) -> np.ndarr
     return np.stack([np.interp(s, sv, polyline[:, j]) for j in range(3)], axis=-1)
 
 
+def head(polyline: np.ndarray, length_mm: float) -> np.ndarray:
+    """The polyline's first ``length_mm`` of arc length (M, 3) mm: its vertices before that
+    arc length and the point at it; the whole polyline when it is not longer."""
+    s = arc_length(polyline)
+    if length_mm >= s[-1]:
+        return polyline
+    k = int(np.searchsorted(s, length_mm, side="left"))  # vertices 0..k-1 lie before length_mm
+    return np.concatenate([polyline[:k], point_at_arc_length(polyline, length_mm)[None]])
+
+
+def reach_fall(points: np.ndarray) -> np.ndarray:
+    """(N,) mm: how far each point of a polyline (N, 3) is nearer its first point than the
+    farthest point before it; all zero when the distance from the start only grows."""
+    distance = np.linalg.norm(points - points[0], axis=1)
+    return np.maximum.accumulate(distance) - distance
+
+
 def resample(polyline: np.ndarray, step_mm: float) -> np.ndarray:
     """Resample a polyline at a fixed arc-length step, keeping both end points exactly."""
     total = arc_length(polyline)[-1]

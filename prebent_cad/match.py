@@ -15,7 +15,7 @@ from .errors import StudyError
 from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve_out
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
-from .selection import CURVE_SAMPLES, distances_to_curve
+from .selection import CURVE_SAMPLES, CUT_SLACK_MM, distances_to_curve
 from .study import UNITS_TO_MM, Study, _check_positive, _check_tolerance, load_study
 
 
@@ -40,6 +40,7 @@ class MatchResult:
     matches: list[RodMatch]
     units: str = "mm"  #: the new study's units (its files' coordinates); the output is mm
     warnings: tuple[str, ...] = ()  #: about the whole match (the rods' own are on each RodMatch)
+    slack_mm: float = CUT_SLACK_MM  #: each standard curve is cut at the rod's length plus this
 
     @property
     def within(self) -> list[bool]:
@@ -76,18 +77,32 @@ def load_standard_rods(run_out: Path) -> tuple[dict[str, StandardCurve], float, 
     return curves, tolerance, diameter
 
 
-def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve], where: str = "rods"
-               ) -> list[RodMatch]:
-    """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run);
-    ``where`` starts the rods' warnings (the study file)."""
+def run_slack_mm(run_out: Path) -> float:
+    """The slack mm of the cut to length of a finished run (its summary.json's
+    ``parameters.landmark_tolerance_mm``; the default where an older summary lacks it)."""
+    path = Path(run_out) / "summary.json"
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))["parameters"].get("landmark_tolerance_mm", CUT_SLACK_MM)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise StudyError(path, "parameters", "missing or malformed") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+        raise StudyError(path, "parameters.landmark_tolerance_mm", f"must be a positive number of mm, got {value!r}")
+    return float(value)
+
+
+def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve], where: str = "rods",
+               *, slack_mm: float = CUT_SLACK_MM) -> list[RodMatch]:
+    """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run:
+    each standard curve cut to the rod's length plus ``slack_mm``, the run's
+    ``landmark_tolerance_mm``); ``where`` starts the rods' warnings (the study file)."""
     ids = list(intervals)
     prepared = [prepare_curve(intervals[i]) for i in ids]
     names = list(curves)
     samples = {n: curves[n].sample(CURVE_SAMPLES) for n in names}
-    results = {n: distances_to_curve(samples[n], prepared) for n in names}
+    results = {n: distances_to_curve(samples[n], prepared, slack_mm=slack_mm) for n in names}
     # landmarks swapped: I_e from T10 to the sacrum; reversed, it would be much nearer a standard rod
     backwards = [prepare_curve(intervals[i][::-1]) for i in ids]
-    reversed_d = np.min([distances_to_curve(samples[n], backwards)[0] for n in names], axis=0)
+    reversed_d = np.min([distances_to_curve(samples[n], backwards, slack_mm=slack_mm)[0] for n in names], axis=0)
     out = []
     for j, rod_id in enumerate(ids):
         d = {n: float(results[n][0][j]) for n in names}
@@ -117,6 +132,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     rod over its standard rod), atomically. The tolerance is the run's unless given.
     """
     curves, run_tolerance, diameter = load_standard_rods(Path(against))
+    slack_mm = run_slack_mm(Path(against))
     tolerance = run_tolerance if tolerance_mm is None else float(tolerance_mm)
     if not isinstance(new_study, Study):
         new_study = load_study(new_study)
@@ -134,10 +150,10 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     try:
         rods = load_rods(new_study, progress, jobs)
         compile_missing(background=background_for(jobs))  # a cold numba cache: as `prebent run`
-        matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path))
+        matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path), slack_mm=slack_mm)
         matches = [replace(m, warnings=tuple(f"{r.entry.id}: {w}" for w in r.warnings) + m.warnings)
                    for m, r in zip(matches, rods)]  # the centre lines' warnings, as `prebent run` gives them
-        result = MatchResult(folder.given, tolerance, matches, new_study.units, warnings)
+        result = MatchResult(folder.given, tolerance, matches, new_study.units, warnings, slack_mm)
         try:
             _write_match(folder.tmp, result, curves, Path(against))
         except OSError as exc:
@@ -160,10 +176,13 @@ def _write_match(tmp: Path, result: MatchResult, curves: dict[str, StandardCurve
     data: dict[str, Any] = {
         "against": against.absolute().as_posix(),
         "tolerance_mm": _f(result.tolerance_mm),
-        "d_rms": "start-anchored D_rms as members_fit d_rms_mm: the rod's I_e is the source, the standard curve "
-                 f"({CURVE_SAMPLES} points) the target, also where the rod is the longer (not the matrix's "
-                 "longer-chord rule); a rod longer than its standard rod counts its part beyond the standard "
-                 "rod's end, a shorter one is measured on the standard rod's first part",
+        "d_rms": "start-anchored D_rms as members_fit d_rms_mm, the standard rod cut to length: the rod's I_e "
+                 "(L mm of arc length) is the source, the standard curve's first L + "
+                 f"{result.slack_mm:g} mm of arc length (the run's landmark_tolerance_mm; {CURVE_SAMPLES} points "
+                 "on the whole curve) the target, start points coincident, the best rotation about them, "
+                 "RMS of the closest-point distances; also where the rod is the longer (not the matrix's "
+                 "longer-chord rule); a rod longer than its standard rod is measured against the whole curve "
+                 "and counts its part beyond the curve's end",
         "units": result.units,
         "warnings": list(result.warnings),
         "placement": "x_rod = rotation @ x_standard + translation: the chosen standard rod (its frame, "

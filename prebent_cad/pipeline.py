@@ -201,14 +201,19 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, study: Study,
-                      d_rms_mm: dict[str, float] | None = None) -> dict[str, Any]:
+                      d_rms_mm: dict[str, float] | None = None, d_max_mm: dict[str, float] | None = None
+                      ) -> dict[str, Any]:
     """The standard rod file: the clamped curve (as in the STEP) and the method's form, in the rod frame (mm).
 
-    ``d_rms_mm``: each member's start-anchored D_rms to the curve (written as ``members_fit[id].d_rms_mm``).
+    ``d_rms_mm``: each member's start-anchored D_rms to the curve cut to the member's length
+    (written as ``members_fit[id].d_rms_mm``); ``d_max_mm``: its largest point distance after
+    that alignment (``members_fit[id].max_mm``, and ``beyond_tolerance`` when above the
+    tolerance; without it, the fit's own distance of the aligned member from the curve).
     """
     c = fit.curve
     d_rms_mm = d_rms_mm or {}
-    flagged = [i for i, m in zip(ids, fit.members) if m.max_mm > study.tolerance_mm]
+    max_mm = {i: (d_max_mm or {}).get(i, m.max_mm) for i, m in zip(ids, fit.members)}
+    flagged = [i for i in ids if max_mm[i] > study.tolerance_mm]
     return {
         "name": name,
         "cluster": number,
@@ -223,8 +228,8 @@ def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, 
         "fit_rms_mm": _f(fit.rms_mm),
         "fit_iterations": int(fit.iterations),
         "fit_converged": bool(fit.converged),
-        "members_fit": {i: {"rms_mm": _f(m.rms_mm), "max_mm": _f(m.max_mm),
-                            "beyond_tolerance": bool(m.max_mm > study.tolerance_mm),
+        "members_fit": {i: {"rms_mm": _f(m.rms_mm), "max_mm": _f(max_mm[i]),
+                            "beyond_tolerance": bool(max_mm[i] > study.tolerance_mm),
                             **({"d_rms_mm": _f(d_rms_mm[i])} if i in d_rms_mm else {})}
                         for i, m in zip(ids, fit.members)},
         "members_beyond_tolerance": flagged,
@@ -234,7 +239,7 @@ def standard_rod_json(name: str, number: int, ids: list[str], fit: StandardFit, 
 def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering,
                    fits: dict[int, tuple[str, StandardFit]], checks: dict[str, dict], epoch: int,
                    z: np.ndarray | None = None, d_rms_mm: dict[str, dict[str, float]] | None = None,
-                   extra: dict[str, Any] | None = None) -> dict:
+                   extra: dict[str, Any] | None = None, d_max_mm: dict[str, dict[str, float]] | None = None) -> dict:
     ids = [r.entry.id for r in rods]
     for r in rods:
         _write_points_csv(tmp / "centrelines" / f"{r.entry.id}.csv", r.points)
@@ -255,7 +260,8 @@ def _write_outputs(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     standard = {}
     for number, (name, fit) in fits.items():
         members = [ids[i] for i in clusters.members(number)]
-        data = standard_rod_json(name, number, members, fit, study, (d_rms_mm or {}).get(name))
+        data = standard_rod_json(name, number, members, fit, study, (d_rms_mm or {}).get(name),
+                                 (d_max_mm or {}).get(name))
         data["checks"] = checks.get(name)
         _write_json(tmp / "standard_rods" / f"{name}.json", data)
         for rid, pts in zip(members, fit.aligned):
@@ -410,7 +416,7 @@ def _write_matrix_only(tmp: Path, study: Study, rods: list[RodData], matrix: np.
 
 def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndarray, clusters: Clustering | None,
                    fits: dict[int, tuple[str, StandardFit]], summary: dict | None, failure: dict[str, str],
-                   epoch: int, before: set[str], *, cad: bool, extra: tuple = (None, None, None)) -> dict:
+                   epoch: int, before: set[str], *, cad: bool, extra: tuple = (None, None, None, None)) -> dict:
     """After a stage failed: drop what it half wrote, write what is complete, record the failure."""
     stage = failure["stage"]
     try:
@@ -493,11 +499,11 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
         ids = [r.entry.id for r in rods]
         stage, clusters, checks, summary, before = "selection", None, {}, None, set()
         fits: dict[int, tuple[str, StandardFit]] = {}
-        linkage, d_rms, selection = None, None, None
+        linkage, d_rms, selection, d_max = None, None, None, None
         try:
             linkage = cluster(matrix, study.tolerance_mm, ids).linkage
             selected = sel.run_selection(study, matrix, [r.interval for r in rods], ids, progress)
-            clusters, fits, d_rms = selected.clusters, selected.fits, selected.d_rms_mm
+            clusters, fits, d_rms, d_max = selected.clusters, selected.fits, selected.d_rms_mm, selected.d_max_mm
             lap("standard curves")
             if study.select.leave_one_out:
                 stage = "leave-one-out"
@@ -523,7 +529,8 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
                 progress.end()
                 lap("dies")
             stage = "outputs"
-            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch, linkage, d_rms, selection)
+            summary = _write_outputs(tmp, study, rods, matrix, clusters, fits, checks, epoch, linkage, d_rms, selection,
+                                     d_max)
             if study.die is not None:
                 _add_die_summary(summary, study, die_checks)
             lap("outputs")
@@ -540,7 +547,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             progress.end()
             failure = {"stage": stage, "error": _error_line(exc)}
             summary = _keep_complete(tmp, study, rods, matrix, clusters, fits, summary, failure, epoch,
-                                     before, cad=cad, extra=(linkage, d_rms, selection))
+                                     before, cad=cad, extra=(linkage, d_rms, selection, d_max))
         try:
             hashes = file_sha256_map(tmp)
             hashes.pop(TMP_MARK, None)

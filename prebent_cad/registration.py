@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _kernels
-from .curves import chord_length, point_at_arc_length, project_to_polyline, resample
+from .curves import arc_length, chord_length, head, point_at_arc_length, project_to_polyline, resample
 
 #: Arc-length step mm at which source curves are resampled before alignment.
 SOURCE_STEP_MM = 1.0
@@ -107,6 +107,7 @@ class PreparedCurve:
     mirrored: np.ndarray  #: (2L - 1, 3) the line and its reflection through the start
     fine: np.ndarray  #: (F, 3) resampled at SOURCE_STEP_MM, as a source
     coarse: np.ndarray  #: (C, 3) resampled at COARSE_STEP_MM, for the search over starts
+    length_mm: float = float("nan")  #: arc length of the curve as given (its vertices)
 
 
 #: Step mm of the target polyline (closest points are taken on its segments).
@@ -119,7 +120,8 @@ def prepare_curve(curve: np.ndarray) -> PreparedCurve:
     """Resample an ordered curve (N, 3) mm for :func:`align_prepared`."""
     curve = _prepare(curve)
     line, mirrored, fine, coarse = _kernels.prepare(curve, TARGET_STEP_MM, SOURCE_STEP_MM, COARSE_STEP_MM)
-    return PreparedCurve(curve[0].copy(), chord_length(curve), line, mirrored, fine, coarse)
+    return PreparedCurve(curve[0].copy(), chord_length(curve), line, mirrored, fine, coarse,
+                         float(arc_length(curve)[-1]))
 
 
 def _kabsch_batch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -156,6 +158,35 @@ def align_prepared(target: PreparedCurve, sources: list[PreparedCurve]) -> tuple
     fine, fine_start = stacked([s.fine for s in sources])
     rotations, rms, largest, _ = _kernels.align_batch(target.mirrored, len(target.line) - 1, coarse, coarse_start,
                                                       fine, fine_start)
+    return rotations, rms, largest
+
+
+def align_cut_to_length(curve: np.ndarray, sources: list[PreparedCurve], slack_mm: float | None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align sources onto a curve cut to each source's length, as a surgeon cuts a rod.
+
+    Parameters
+    ----------
+    curve : (M, 3) mm, the target (a standard curve sampled densely) ordered from its start.
+    sources : prepared rods (:func:`prepare_curve`); source j of arc length L_j meets the
+        curve's first L_j + ``slack_mm`` of arc length, or the whole curve when it is not
+        longer (a rod longer than the curve then counts its part beyond the curve's end).
+        ``slack_mm`` None: every source meets the whole curve.
+
+    Start points coincident, best rotation about them (:func:`align_prepared`: a cut target is
+    a shorter target polyline). Sources with the same cut share one call. Same returns as
+    :func:`align_prepared`.
+    """
+    curve = np.asarray(curve, dtype=float)
+    total_mm = float(arc_length(curve)[-1])
+    cuts = [total_mm if slack_mm is None else min(s.length_mm + slack_mm, total_mm) for s in sources]
+    rotations, rms, largest = np.empty((len(sources), 3, 3)), np.empty(len(sources)), np.empty(len(sources))
+    by_cut: dict[float, list[int]] = {}
+    for j, cut in enumerate(cuts):
+        by_cut.setdefault(cut, []).append(j)
+    for cut, js in sorted(by_cut.items()):
+        target = prepare_curve(head(curve, cut))
+        rotations[js], rms[js], largest[js] = align_prepared(target, [sources[j] for j in js])
     return rotations, rms, largest
 
 

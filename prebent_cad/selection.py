@@ -30,7 +30,7 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_array
 
 from .clustering import cluster
-from .registration import PreparedCurve, align_prepared, prepare_curve
+from .registration import PreparedCurve, align_cut_to_length, prepare_curve
 from .standard import StandardFit, fit_standard_curve
 
 Method = Literal["linkage", "cover"]
@@ -43,6 +43,9 @@ LAWSON_ROUNDS = 3
 _MAX_WEIGHT = 8.0
 #: Rounds of "solve the cover, fit, repair" before the members still beyond are left uncovered.
 _COVER_ROUNDS = 10
+#: Slack mm of the cut to length by default: a rod of I_e length L meets a standard curve's
+#: first L + CUT_SLACK_MM (the study's default ``landmark_tolerance_mm``).
+CUT_SLACK_MM = 5.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -54,15 +57,19 @@ def curve_target(curve_points: np.ndarray) -> PreparedCurve:
     return prepare_curve(np.asarray(curve_points, dtype=float))
 
 
-def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve]
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Start-anchored D of rods to one standard curve.
+def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve], *,
+                       slack_mm: float | None = CUT_SLACK_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start-anchored D of rods to one standard curve cut to each rod's length.
 
     Parameters
     ----------
     curve_points : (M, 3) mm, the standard curve sampled from its start point (any frame).
     rods : prepared I_e of the rods (:func:`prebent_cad.registration.prepare_curve`), the
         sources: each is moved so its start point lies on the curve's and rotated about it.
+    slack_mm : a rod whose I_e is L mm long meets the curve's first L + slack_mm of arc length
+        (the surgeon's cut; the study's ``landmark_tolerance_mm``), or the whole curve when it
+        is shorter (:func:`prebent_cad.registration.align_cut_to_length`). None: the whole
+        curve for every rod.
 
     Returns
     -------
@@ -72,7 +79,7 @@ def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve]
     """
     if not len(rods):
         return np.zeros(0), np.zeros(0), np.zeros((0, 3, 3))
-    rotations, rms, largest = align_prepared(curve_target(curve_points), list(rods))
+    rotations, rms, largest = align_cut_to_length(curve_points, list(rods), slack_mm)
     return rms, largest, rotations
 
 
@@ -107,6 +114,7 @@ class CurveFitter:
     max_deviation_mm: float | None = None
     fit_options: dict = field(default_factory=dict)
     fit_function: Callable[..., StandardFit] = fit_standard_curve
+    slack_mm: float | None = CUT_SLACK_MM  #: D to a curve cut to each rod's length (:func:`distances_to_curve`)
     fits: int = 0
     _prepared: list[PreparedCurve] = field(default_factory=list, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
@@ -133,7 +141,8 @@ class CurveFitter:
         key = (members, weights)
         if key not in self._cache:
             fit = self.fit_function([self.intervals[i] for i in members], weights=weights, **self.fit_options)
-            rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared)
+            rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared,
+                                                 slack_mm=self.slack_mm)
             self._cache[key] = FittedGroup(members, weights, fit, rms, largest)
             self.fits += 1
         return self._cache[key]
@@ -765,6 +774,12 @@ class SelectionRun:
         return {f"S{k}": {self.ids[i]: float(g.d_rms_mm[i]) for i in g.members}
                 for k, g in enumerate(self.exported.groups, start=1)}
 
+    @property
+    def d_max_mm(self) -> dict[str, dict[str, float]]:
+        """Per exported standard rod, each member's largest point distance after that alignment."""
+        return {f"S{k}": {self.ids[i]: float(g.d_max_mm[i]) for i in g.members}
+                for k, g in enumerate(self.exported.groups, start=1)}
+
     def leave_one_out(self, progress=None, jobs: int | None = None) -> None:
         """Leave-one-out (above LEAVE_ONE_OUT_MAX_RODS rods: patient-grouped folds) for both
         methods (progress: the pipeline's Progress; jobs: processes)."""
@@ -839,7 +854,9 @@ def run_selection(study, matrix: np.ndarray, intervals: Sequence[np.ndarray], id
     """Both selections of a study (the pipeline's stage): fits shared through one cache."""
     fitter = CurveFitter(intervals, study.tolerance_mm, study.select.max_deviation_mm,
                          {"degree": study.fit.degree, "control_points": study.fit.control_points,
-                          "knots": study.fit.knots, "max_iterations": study.fit.max_iterations})
+                          "knots": study.fit.knots, "max_iterations": study.fit.max_iterations,
+                          "slack_mm": study.landmark_tolerance_mm},
+                         slack_mm=study.landmark_tolerance_mm)
     ids = list(ids)
     if progress:
         progress.start("standard curves", len(METHODS))

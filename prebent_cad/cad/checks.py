@@ -9,6 +9,8 @@ A rod is released only when every check passes. The checks, in report order:
 ``volume``             within 0.1 % of pi r^2 L (L: centre length incl. the extension)
 ``curvature``          minimum radius of curvature of the centre curve > r + margin
 ``global_radius``      half the shortest chord normal to the curve at both ends > r + margin
+``reach``              the distance from the start point grows along the rod: it never falls by more than
+                       0.5 mm below the most it has reached (a curve that turns back forms a hook no patient uses)
 ``min_bend_radius``    (only with the study's ``min_bend_radius_mm``) minimum radius >= it
 ``mesh_manifold``      manifold3d: the merged tessellation is a manifold of genus 0
 ``mesh_overlap``       manifold3d: segments' volumes sum to their union's (no overlap)
@@ -38,6 +40,7 @@ MESH_ANGULAR_DEFLECTION_RAD = 0.3
 SEGMENT_LENGTH_MM = 10.0  # mesh overlap check: length of one tube segment
 MIN_GAP_SEARCH_MM = 3.0  # mesh clearance measured with min_gap below this, estimated above
 OVERLAP_TOLERANCE = 1e-4  # relative: (sum of segment volumes - union volume) / union volume
+REACH_TOLERANCE_MM = 0.5  # the ``reach`` check: largest fall of the distance from the start point
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,25 @@ def global_radius(pts: np.ndarray, arc: np.ndarray) -> tuple[float, float, float
         return math.inf, math.nan, math.nan
     k = int(np.argmin(d[i, j]))
     return 0.5 * float(d[i[k], j[k]]), float(arc[i[k]]), float(arc[j[k]])
+
+
+def reach_check(centre: Centre, count: int = 2000) -> Check:
+    """``reach``: the distance of the centre points from the start point never falls by more
+    than REACH_TOLERANCE_MM below the most it has reached before (every spinal rod's grows from
+    the sacrum to T10). Value: the largest fall, mm."""
+    from ..curves import reach_fall
+
+    pts, arc, _ = centre.points(count)
+    distance = np.linalg.norm(pts - pts[0], axis=1)
+    fall = reach_fall(pts)
+    k = int(np.argmax(fall))
+    worst = float(fall[k])
+    if worst <= 0.0:
+        text = f"the distance from the start point grows all along the rod, to {distance[-1]:.1f} mm"
+    else:
+        text = (f"the distance from the start point falls by at most {worst:.3f} mm (at {arc[k]:.1f} mm along the rod, "
+                f"from {distance[:k + 1].max():.1f} mm); allowed {REACH_TOLERANCE_MM:g} mm")
+    return Check("reach", worst <= REACH_TOLERANCE_MM, text, worst)
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,12 +443,14 @@ def run_checks(
         else:
             text = "no double-normal chord: the rod never comes back towards itself"
         checks.append(Check("global_radius", half > limit, text, half))
+        checks.append(reach_check(centre))
         if min_bend_radius_mm is not None:
             checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
         watch.lap("check global_radius")
     else:
         checks.append(Check("curvature", None, "skipped: no centre curve"))
         checks.append(Check("global_radius", None, "skipped: no centre curve"))
+        checks.append(Check("reach", None, "skipped: no centre curve"))
         if min_bend_radius_mm is not None:
             checks.append(Check("min_bend_radius", None, "skipped: no centre curve"))
 
@@ -456,6 +480,7 @@ def sweep_failure_report(name: str, centre: Centre, reason: str, *, min_bend_rad
     checks = [
         Check("sweep", False, f"no solid: {reason}"),
         Check("curvature", bend_r > limit, f"min radius of curvature {bend_r:.3f} mm at {bend_pos:.1f} mm from the sacral end; needs > r + margin = {limit:.3f} mm", bend_r),
+        reach_check(centre),
     ]
     if min_bend_radius_mm is not None:
         checks.append(Check("min_bend_radius", bend_r >= min_bend_radius_mm, f"min bend radius {bend_r:.3f} mm, study minimum {min_bend_radius_mm:.3f} mm", bend_r))
@@ -464,7 +489,7 @@ def sweep_failure_report(name: str, centre: Centre, reason: str, *, min_bend_rad
 
 #: Names of the checks :func:`run_checks` makes, in report order (``min_bend_radius`` only with a minimum).
 ROD_CHECK_NAMES = ("brep_valid", "self_intersection", "one_closed_solid", "volume", "curvature", "global_radius",
-                   "min_bend_radius", "mesh_manifold", "mesh_overlap")
+                   "reach", "min_bend_radius", "mesh_manifold", "mesh_overlap")
 
 
 def size_failure_report(name: str, diameter_mm: float, low_mm: float, high_mm: float, *, min_bend_radius_mm: float | None = None) -> CheckReport:
