@@ -35,6 +35,7 @@ import json
 import os
 import platform
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -47,9 +48,10 @@ MESH_DEMO = ROOT / "fixtures" / "demo"  # the bundled demo: 26 rods in 13 CT-lik
 
 
 def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
-        env: dict[str, str] | None = None) -> tuple[float, float, dict, str]:
+        env: dict[str, str] | None = None, timeout_s: float | None = None) -> tuple[float, float, dict, str]:
     """(wall s, peak resident MB of the run's processes, summary.json, the run's timings line)
-    of one `prebent run` of the package in ``root``, with these extra environment variables."""
+    of one `prebent run` of the package in ``root``, with these extra environment variables
+    (``subprocess.TimeoutExpired`` after ``timeout_s``)."""
     code = ("import resource, subprocess, sys; p = subprocess.run(sys.argv[1:]); "
             "s = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
             "c = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss; "
@@ -57,14 +59,22 @@ def run(study: Path, out: Path, jobs: str, root: Path = ROOT,
     cmd = [sys.executable, "-c", code, sys.executable, "-m", "prebent_cad.cli", "run", str(study), "-o", str(out),
            "--jobs", jobs]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=root,  # -m puts the working folder first
-                          env={**os.environ, "PYTHONPATH": str(root), "COLUMNS": "500", **(env or {})})
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=root,  # -m puts the working folder first
+                            env={**os.environ, "PYTHONPATH": str(root), "COLUMNS": "500", **(env or {})},
+                            start_new_session=True)  # its own process group: stopped whole on a timeout
+    try:
+        _, stderr = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 1):
-        raise SystemExit(f"prebent run {study} failed ({proc.returncode}):\n{proc.stderr}")
+        raise SystemExit(f"prebent run {study} failed ({proc.returncode}):\n{stderr}")
     # the wrapper's children are the run and its workers: the largest resident set of any of them
-    peak_kb = int(proc.stderr.strip().splitlines()[-1].split()[1])
-    timings = next((t for t in proc.stderr.splitlines() if t.startswith("timings:")), "timings: -")
+    peak_kb = int(stderr.strip().splitlines()[-1].split()[1])
+    timings = next((t for t in stderr.splitlines() if t.startswith("timings:")), "timings: -")
     return wall, peak_kb / 1024.0, json.loads((out / "summary.json").read_text()), timings
 
 

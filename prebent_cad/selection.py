@@ -233,10 +233,11 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
 
     Solved with ``scipy.optimize.milp`` (HiGHS) in two stages: first the most rods covered,
     then the fewest centres (one objective, weighted lexicographically), then the smallest
-    sum of D at that optimum. Without the tie-break, the plain covering problem is tried
-    first (:func:`_plain_cover`): it has one variable per rod instead of one per pair within
-    the tolerance (tens of thousands on a few hundred rods), and when its cover can be
-    assigned into groups of the minimum size it is also optimal here.
+    sum of D at that optimum. The plain covering problem is tried first (:func:`_plain_cover`):
+    it has one variable per rod instead of one per pair within the tolerance (tens of
+    thousands on a few hundred rods), and when its cover can be assigned into groups of the
+    minimum size it is also optimal here; with the tie-break, it is taken when its sum of D
+    meets a lower bound (:func:`_least_total`), as for identical rods.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
     r = len(rods)
@@ -246,9 +247,9 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
     # coefficient of a huge one ("Model error" at study.min_cluster_size = 2**63 - 1).
     min_group_size = min(min_group_size, r + 1)
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
-    if not tie_break and not forbidden:
+    if not forbidden:
         plain = _plain_cover(sub, tolerance_mm, min_group_size)
-        if plain is not None:
+        if plain is not None and (not tie_break or _least_total(sub, tolerance_mm, min_group_size, plain)):
             centres, assignment, unassigned, total = plain
             return Cover(tuple(rods[b] for b in centres), {rods[a]: rods[b] for a, b in assignment.items()},
                          tuple(rods[a] for a in unassigned), total)
@@ -305,6 +306,23 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
     return Cover(centres, assignment, unassigned, float(total))
 
 
+def _least_total(sub: np.ndarray, tolerance_mm: float, min_group_size: int, plain) -> bool:
+    """Whether a cover of :func:`_plain_cover` has the least sum of D of all covers with as many
+    centres: each of the n - k members (n rods covered, k centres) is at least its nearest
+    possible centre's D from its own, so the n - k smallest of those bound the sum from below.
+    Identical rods (D = 0: re-scans, rods bent on one template) meet the bound at once, where
+    the tie-break's MILP, with a variable per pair within the tolerance, all of them tied,
+    took minutes on a few hundred rods."""
+    centres, assignment, _, total = plain
+    within = sub <= tolerance_mm
+    np.fill_diagonal(within, False)
+    heads = (within.sum(axis=0) + 1) >= min_group_size
+    nearest = np.where(within & heads[None, :], sub, np.inf).min(axis=1)
+    members = len(assignment) - len(centres)
+    bound = float(np.sort(nearest[sorted(assignment)])[:members].sum()) if members else 0.0
+    return total <= bound + 1e-9
+
+
 def _plain_cover(sub: np.ndarray, tolerance_mm: float, min_group_size: int):
     """The set cover of :func:`set_cover` without its assignment variables, or None.
 
@@ -356,10 +374,16 @@ def lower_bound(matrix: np.ndarray, tolerance_mm: float, rods: Sequence[int] | N
     start-anchored ICP and is only nearly a metric, so this is a bound in practice, not a proof.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
-    r = len(rods)
-    if r == 0:
+    if len(rods) == 0:
         return 0
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
+    # Copies of a rod (equal rows: identical rods) are within 2 x tolerance of each other and
+    # of the same rods: at most one of them counts, any one. One of each keeps the problem small
+    # (with 400 identical rods it had 79,800 tied constraints, slow to branch on).
+    _, first = np.unique(sub, axis=0, return_index=True)
+    first = np.sort(first)
+    sub = sub[np.ix_(first, first)]
+    r = len(sub)
     a_idx, b_idx = np.nonzero(np.triu(sub <= 2.0 * tolerance_mm, k=1))
     constraints = []
     if len(a_idx):

@@ -147,6 +147,31 @@ def test_set_cover_without_tie_break_equals_brute_force(seed):
         assert min((list(c.assignment.values()).count(b) for b in c.centres), default=size) >= size
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_set_cover_with_duplicate_rods_equals_brute_force(seed):
+    """Rods that are copies of others (D = 0 between them), at sizes of 1 and 2."""
+    rng = np.random.default_rng(50 + seed)
+    pts = rng.uniform(0, 20, size=(5, 2))
+    pts = pts[rng.integers(0, 5, size=8)] + (rng.uniform(0, 1, size=(8, 2)) < 0.3) * rng.normal(size=(8, 2))
+    m = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    for size in (1, 2):
+        c = selection.set_cover(m, 6.0, min_group_size=size)
+        unassigned, k, total = brute_force_cover(m, 6.0, size)
+        assert (len(c.unassigned), len(c.centres)) == (unassigned, k)
+        assert c.total_d_mm == pytest.approx(total, abs=1e-9)
+
+
+def test_set_cover_of_identical_rods_is_quick():
+    """300 copies of one rod: one centre, every rod assigned. The tie-break's MILP (a variable
+    per pair, all tied at D = 0) took 162 s on 200 such rods; the plain cover meets its bound."""
+    import time
+
+    t0 = time.perf_counter()
+    c = selection.set_cover(np.zeros((300, 300)), 6.0, min_group_size=2)
+    assert len(c.centres) == 1 and len(c.assignment) == 300 and c.total_d_mm == 0.0
+    assert time.perf_counter() - t0 < 20.0
+
+
 @pytest.mark.parametrize("tie_break", [True, False])
 def test_set_cover_with_a_minimum_size_above_the_rods_assigns_none(tie_break):
     """study.min_cluster_size = 9223372036854775807 failed the selection stage ("HiGHS Status 2:
@@ -185,6 +210,24 @@ def test_lower_bound_equals_brute_force_and_bounds_the_cover():
             lb = selection.lower_bound(m, tol)
             assert lb == best
             assert lb <= len(selection.set_cover(m, tol).centres)  # a metric: a true bound
+
+
+def test_lower_bound_with_copies_of_rods_equals_brute_force():
+    """Copies of a rod (equal rows) among the rods, subsets of the rods given."""
+    for seed in range(5):
+        rng = np.random.default_rng(70 + seed)
+        pts = rng.uniform(0, 20, size=(6, 2))[rng.integers(0, 6, size=11)]
+        m = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        rods = sorted(rng.choice(11, size=9, replace=False))
+        for tol in (1.5, 3.0, 5.0):
+            best = max(len(s) for k in range(10) for s in itertools.combinations(rods, k)
+                       if all(m[a, b] > 2 * tol for a, b in itertools.combinations(s, 2)))
+            assert selection.lower_bound(m, tol, rods) == best
+    import time
+
+    t0 = time.perf_counter()
+    assert selection.lower_bound(np.zeros((400, 400)), 6.0) == 1  # 400 identical rods
+    assert time.perf_counter() - t0 < 3.0  # 12.8 s before copies were merged (loaded machine)
 
 
 def test_cover_vs_tolerance_is_monotone(small):
@@ -314,12 +357,19 @@ def test_wilson_interval():
 
 
 def test_distance_to_curve_is_the_dissimilarity(small):
-    """D to a standard curve is the same start-anchored D as dissimilarity.csv."""
+    """D to a whole standard curve is the same start-anchored D as dissimilarity.csv; cut to
+    length, it is that D against the curve's first L + slack."""
     from prebent_cad import dissimilarity
+    from prebent_cad.curves import head
 
     _, intervals, _ = small
     a, b = sorted((intervals[0], intervals[5]), key=chord_length)  # b the target, as in D
-    rms, largest, rot = selection.distances_to_curve(b, [prepare_curve(a)])
+    rms, largest, _ = selection.distances_to_curve(b, [prepare_curve(a)], slack_mm=2.0)
+    cut = head(b, arc_length(a)[-1] + 2.0)
+    assert chord_length(cut) > chord_length(a)  # the cut curve is still the target
+    assert rms[0] == pytest.approx(dissimilarity(a, cut).rms_mm, abs=1e-6)
+    assert largest[0] == pytest.approx(dissimilarity(a, cut).max_mm, abs=1e-6)
+    rms, largest, rot = selection.distances_to_curve(b, [prepare_curve(a)], slack_mm=None)
     assert rms[0] == pytest.approx(dissimilarity(a, b).rms_mm, abs=1e-6)
     assert largest[0] == pytest.approx(dissimilarity(a, b).max_mm, abs=1e-6)
     moved = (a - a[0]) @ rot[0].T + b[0]

@@ -138,7 +138,7 @@ def test_cold_runs_with_a_failing_or_no_background_give_the_same_outputs_and_a_w
     cache = tmp_path / "cache"
     cache.mkdir()
     cold = run_in(cache, "failing", study, tmp_path / "cold")
-    assert set(cold["missing"]) == {"align_batch", "prepare", "foot_points", "normal_equations"}
+    assert set(cold["missing"]) == {"align_batch", "prepare", "foot_points", "normal_equations", "evaluate"}
     assert len(cold["compiled"]) == 1 and cold["compiled"][0]["background_status"] == 3.0
     warm = run_in(cache, "none", study, tmp_path / "warm")  # the failed background left it complete
     assert warm["missing"] == [] and warm["compiled"] == [{}]
