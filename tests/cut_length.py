@@ -1,14 +1,16 @@
 """An independent computation of D to a standard rod cut to length (for the tests only).
 
 Nothing here uses the package's registration: the cut is linear interpolation along the
-curve's arc length, the rotation about the common start point is found by scipy's minimiser
-on the mean squared distance to a densely resampled target (scipy's cKDTree), from a few starts.
+curve's arc length, the rotation about the common start point is found by plain ICP (closest
+points on a target resampled every 0.02 mm with scipy's cKDTree, then scipy's best rotation onto
+them), from a few starts.
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
-from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -33,20 +35,31 @@ def cut_to_length_d(curve: np.ndarray, interval: np.ndarray, slack_mm: float) ->
     source = at_arc(interval, np.linspace(0.0, length, int(np.ceil(length - 1e-9)) + 1)) - interval[0]
     tree = cKDTree(target)
 
-    def mean_square(rotvec: np.ndarray) -> float:
-        d, _ = tree.query(Rotation.from_rotvec(rotvec).apply(source))
-        return float(np.mean(d**2))
+    def icp(rotation: Rotation) -> tuple[float, Rotation]:
+        """Closest points, then the best rotation about the origin onto them, until D settles."""
+        previous = np.inf
+        for _ in range(500):
+            d, idx = tree.query(rotation.apply(source))
+            rms = float(np.sqrt(np.mean(d**2)))
+            if previous - rms < 1e-10:
+                break
+            previous = rms
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                rotation = Rotation.align_vectors(target[idx], source)[0]
+        return rms, rotation
 
     # starts: the identity, and the rotation taking the source's points onto the target's at
     # the same and at proportional arc lengths
-    starts = [np.zeros(3)]
+    starts = [Rotation.identity()]
     s_src = arc(source)
     for scale in (1.0, cut / max(length, 1e-9)):
         same = at_arc(target, np.clip(s_src * scale, 0.0, cut))
-        starts.append(Rotation.align_vectors(same[1:], source[1:])[0].as_rotvec())
-    best = min((minimize(mean_square, x0, method="Powell", options={"xtol": 1e-7, "ftol": 1e-12})
-                for x0 in starts), key=lambda r: r.fun)
-    d, _ = tree.query(Rotation.from_rotvec(best.x).apply(source))
+        with warnings.catch_warnings():  # a straight source: the rotation about its line is free
+            warnings.simplefilter("ignore", UserWarning)
+            starts.append(Rotation.align_vectors(same[1:], source[1:])[0])
+    _, best = min((icp(r) for r in starts), key=lambda x: x[0])
+    d, _ = tree.query(best.apply(source))
     return float(np.sqrt(np.mean(d**2))), float(d.max())
 
 

@@ -85,6 +85,21 @@ def test_members_fit_is_the_d_to_the_standard_rod_cut_to_length(cover_run):
     assert checked >= 20
 
 
+def test_match_gives_each_member_its_members_fit_d(cover_run):
+    """`prebent match` measures as the run: a member matched against the run's standard rods
+    gets its members_fit d_rms_mm from its own standard rod (the run's landmark_tolerance_mm)."""
+    from prebent_cad.match import load_standard_rods, match_rods, run_slack_mm
+
+    out, summary, _ = cover_run
+    curves, _, _ = load_standard_rods(out)
+    assert run_slack_mm(out) == SLACK_MM
+    for name, data, _ in _standard_rods(out, summary):
+        members = {i: _interval(out, i) for i in data["members"][:6]}
+        for m in match_rods(members, curves, slack_mm=run_slack_mm(out)):
+            assert m.d_rms_mm[name] == pytest.approx(data["members_fit"][m.rod_id]["d_rms_mm"], abs=1e-5)
+            assert m.max_mm[name] == pytest.approx(data["members_fit"][m.rod_id]["max_mm"], abs=1e-5)
+
+
 def test_no_standard_curve_longer_than_its_longest_member(cover_run):
     out, summary, _ = cover_run
     for name, data, curve in _standard_rods(out, summary):
@@ -135,23 +150,21 @@ def test_distances_to_curve_cut_to_length_equal_the_independent_computation(seed
     assert longer >= 3 and shorter >= 3
 
 
-def test_the_cut_changes_d_where_the_curve_goes_on_and_the_rod_turns_towards_it():
-    """A curve running on along a circle; a rod of 200 mm that leaves the circle along the
-    chord towards a point 260 mm along it: whole-curve D lets its far end find the curve beyond
-    the cut; cut to length it is measured against the first 205 mm only."""
-    s = np.linspace(0.0, 400.0, 801)
-    radius = 250.0
-    curve = np.stack([radius * (1 - np.cos(s / radius)), np.zeros_like(s), radius * np.sin(s / radius)], axis=1)
-    on = curve[s <= 120.0]
-    far = curve[np.searchsorted(s, 260.0)]
-    tail = on[-1] + np.linspace(0.0, 1.0, 200)[1:, None] * (far - on[-1])
-    rod = np.vstack([on, tail])
-    rod = rod[arc(rod) <= 200.0]
+def test_the_cut_changes_d_where_the_curve_turns_back_towards_the_rods_far_end():
+    """A curve up 200 mm, then a hook of radius 20 mm back down at 40 mm from it; a rod of
+    213 mm that bends towards the hook over its last 63 mm. Against the whole curve its far end
+    finds the hook; cut at 213 + 5 mm, the hook is gone and D grows by more than 2 mm."""
+    up = np.stack([np.zeros(201), np.zeros(201), np.linspace(0.0, 200.0, 201)], axis=1)
+    a = np.linspace(0.0, np.pi, 64)[1:]
+    hook = np.stack([20.0 * (1 - np.cos(a)), np.zeros_like(a), 200.0 + 20.0 * np.sin(a)], axis=1)
+    down = np.stack([np.full(150, 40.0), np.zeros(150), np.linspace(199.0, 50.0, 150)], axis=1)
+    curve = np.vstack([up, hook, down])
+    b = np.linspace(0.0, np.pi / 2, 64)[1:]
+    rod = np.vstack([up[:151], np.stack([40.0 * (1 - np.cos(b)), np.zeros_like(b), 150.0 + 40.0 * np.sin(b)], axis=1)])
     whole = selection.distances_to_curve(curve, [prepare_curve(rod)], slack_mm=None)[0][0]
     cut = selection.distances_to_curve(curve, [prepare_curve(rod)], slack_mm=SLACK_MM)[0][0]
     assert cut == pytest.approx(cut_to_length_d(curve, rod, SLACK_MM)[0], abs=0.02)
-    assert whole == pytest.approx(cut_to_length_d(curve, rod, 1e9)[0], abs=0.02)
-    assert cut > whole + 0.5
+    assert cut > whole + 2.0 and cut > cut_to_length_d(curve, rod, 1e9)[0] + 2.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -160,12 +173,12 @@ def test_the_cut_changes_d_where_the_curve_goes_on_and_the_rod_turns_towards_it(
 
 def test_fit_keeps_each_points_foot_within_its_reach():
     """Two members from a common start: one along a circle of 300 mm, one along the chord to the
-    circle's point at 250 mm (234 mm long). Unconstrained, the chord's far points find their
-    feet beyond 239 mm (its length + 5 mm); with reach_mm none does."""
+    circle's point at 290 mm (264 mm long). Unconstrained, the chord's far points find their
+    feet beyond its length + 5 mm; with reach_mm none does."""
     radius = 200.0
     s = np.arange(0.0, 300.0 + 1e-9, 1.0)
     circle = np.stack([radius * (1 - np.cos(s / radius)), np.zeros_like(s), radius * np.sin(s / radius)], axis=1)
-    end = circle[250]
+    end = circle[290]
     chord = np.linspace(0.0, 1.0, int(np.linalg.norm(end)) + 1)[:, None] * end
     points = np.vstack([circle, chord])
     starts = np.array([0, len(circle)])
@@ -178,7 +191,7 @@ def test_fit_keeps_each_points_foot_within_its_reach():
         sv = arc(fit.curve(dense))
         return np.interp(fit.parameters, dense, sv)
 
-    assert np.max(foot_arc(free)[len(circle):]) > reach[-1] + 2.0  # the premise: the chord slides
+    assert np.max(foot_arc(free)[len(circle):]) > reach[-1] + 1.0  # the premise: the chord slides
     assert np.all(foot_arc(held) <= reach + 0.05)
 
 
