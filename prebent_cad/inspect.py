@@ -16,7 +16,6 @@ short shows in the deviation measured both ways (rod -> nominal and nominal -> r
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence

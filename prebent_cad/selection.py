@@ -30,7 +30,7 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_array
 
 from .clustering import cluster
-from .registration import PreparedCurve, align_prepared, prepare_curve
+from .registration import PreparedCurve, align_cut_to_length, prepare_curve
 from .standard import StandardFit, fit_standard_curve
 
 Method = Literal["linkage", "cover"]
@@ -43,6 +43,9 @@ LAWSON_ROUNDS = 3
 _MAX_WEIGHT = 8.0
 #: Rounds of "solve the cover, fit, repair" before the members still beyond are left uncovered.
 _COVER_ROUNDS = 10
+#: Slack mm of the cut to length by default: a rod of I_e length L meets a standard curve's
+#: first L + CUT_SLACK_MM (the study's default ``landmark_tolerance_mm``).
+CUT_SLACK_MM = 5.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -54,15 +57,19 @@ def curve_target(curve_points: np.ndarray) -> PreparedCurve:
     return prepare_curve(np.asarray(curve_points, dtype=float))
 
 
-def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve]
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Start-anchored D of rods to one standard curve.
+def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve], *,
+                       slack_mm: float | None = CUT_SLACK_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start-anchored D of rods to one standard curve cut to each rod's length.
 
     Parameters
     ----------
     curve_points : (M, 3) mm, the standard curve sampled from its start point (any frame).
     rods : prepared I_e of the rods (:func:`prebent_cad.registration.prepare_curve`), the
         sources: each is moved so its start point lies on the curve's and rotated about it.
+    slack_mm : a rod whose I_e is L mm long meets the curve's first L + slack_mm of arc length
+        (the surgeon's cut; the study's ``landmark_tolerance_mm``), or the whole curve when it
+        is shorter (:func:`prebent_cad.registration.align_cut_to_length`). None: the whole
+        curve for every rod.
 
     Returns
     -------
@@ -72,7 +79,7 @@ def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve]
     """
     if not len(rods):
         return np.zeros(0), np.zeros(0), np.zeros((0, 3, 3))
-    rotations, rms, largest = align_prepared(curve_target(curve_points), list(rods))
+    rotations, rms, largest = align_cut_to_length(curve_points, list(rods), slack_mm)
     return rms, largest, rotations
 
 
@@ -107,6 +114,7 @@ class CurveFitter:
     max_deviation_mm: float | None = None
     fit_options: dict = field(default_factory=dict)
     fit_function: Callable[..., StandardFit] = fit_standard_curve
+    slack_mm: float | None = CUT_SLACK_MM  #: D to a curve cut to each rod's length (:func:`distances_to_curve`)
     fits: int = 0
     _prepared: list[PreparedCurve] = field(default_factory=list, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
@@ -133,7 +141,8 @@ class CurveFitter:
         key = (members, weights)
         if key not in self._cache:
             fit = self.fit_function([self.intervals[i] for i in members], weights=weights, **self.fit_options)
-            rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared)
+            rms, largest, _ = distances_to_curve(fit.curve.sample(CURVE_SAMPLES), self._prepared,
+                                                 slack_mm=self.slack_mm)
             self._cache[key] = FittedGroup(members, weights, fit, rms, largest)
             self.fits += 1
         return self._cache[key]
@@ -224,10 +233,11 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
 
     Solved with ``scipy.optimize.milp`` (HiGHS) in two stages: first the most rods covered,
     then the fewest centres (one objective, weighted lexicographically), then the smallest
-    sum of D at that optimum. Without the tie-break, the plain covering problem is tried
-    first (:func:`_plain_cover`): it has one variable per rod instead of one per pair within
-    the tolerance (tens of thousands on a few hundred rods), and when its cover can be
-    assigned into groups of the minimum size it is also optimal here.
+    sum of D at that optimum. The plain covering problem is tried first (:func:`_plain_cover`):
+    it has one variable per rod instead of one per pair within the tolerance (tens of
+    thousands on a few hundred rods), and when its cover can be assigned into groups of the
+    minimum size it is also optimal here; with the tie-break, it is taken when its sum of D
+    meets a lower bound (:func:`_least_total`), as for identical rods.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
     r = len(rods)
@@ -237,9 +247,9 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
     # coefficient of a huge one ("Model error" at study.min_cluster_size = 2**63 - 1).
     min_group_size = min(min_group_size, r + 1)
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
-    if not tie_break and not forbidden:
+    if not forbidden:
         plain = _plain_cover(sub, tolerance_mm, min_group_size)
-        if plain is not None:
+        if plain is not None and (not tie_break or _least_total(sub, tolerance_mm, min_group_size, plain)):
             centres, assignment, unassigned, total = plain
             return Cover(tuple(rods[b] for b in centres), {rods[a]: rods[b] for a, b in assignment.items()},
                          tuple(rods[a] for a in unassigned), total)
@@ -296,6 +306,23 @@ def set_cover(matrix: np.ndarray, tolerance_mm: float, *, min_group_size: int = 
     return Cover(centres, assignment, unassigned, float(total))
 
 
+def _least_total(sub: np.ndarray, tolerance_mm: float, min_group_size: int, plain) -> bool:
+    """Whether a cover of :func:`_plain_cover` has the least sum of D of all covers with as many
+    centres: each of the n - k members (n rods covered, k centres) is at least its nearest
+    possible centre's D from its own, so the n - k smallest of those bound the sum from below.
+    Identical rods (D = 0: re-scans, rods bent on one template) meet the bound at once, where
+    the tie-break's MILP, with a variable per pair within the tolerance, all of them tied,
+    took minutes on a few hundred rods."""
+    centres, assignment, _, total = plain
+    within = sub <= tolerance_mm
+    np.fill_diagonal(within, False)
+    heads = (within.sum(axis=0) + 1) >= min_group_size
+    nearest = np.where(within & heads[None, :], sub, np.inf).min(axis=1)
+    members = len(assignment) - len(centres)
+    bound = float(np.sort(nearest[sorted(assignment)])[:members].sum()) if members else 0.0
+    return total <= bound + 1e-9
+
+
 def _plain_cover(sub: np.ndarray, tolerance_mm: float, min_group_size: int):
     """The set cover of :func:`set_cover` without its assignment variables, or None.
 
@@ -347,10 +374,16 @@ def lower_bound(matrix: np.ndarray, tolerance_mm: float, rods: Sequence[int] | N
     start-anchored ICP and is only nearly a metric, so this is a bound in practice, not a proof.
     """
     rods = list(range(len(matrix))) if rods is None else sorted(int(i) for i in rods)
-    r = len(rods)
-    if r == 0:
+    if len(rods) == 0:
         return 0
     sub = np.asarray(matrix, dtype=float)[np.ix_(rods, rods)]
+    # Copies of a rod (equal rows: identical rods) are within 2 x tolerance of each other and
+    # of the same rods: at most one of them counts, any one. One of each keeps the problem small
+    # (with 400 identical rods it had 79,800 tied constraints, slow to branch on).
+    _, first = np.unique(sub, axis=0, return_index=True)
+    first = np.sort(first)
+    sub = sub[np.ix_(first, first)]
+    r = len(sub)
     a_idx, b_idx = np.nonzero(np.triu(sub <= 2.0 * tolerance_mm, k=1))
     constraints = []
     if len(a_idx):
@@ -765,6 +798,12 @@ class SelectionRun:
         return {f"S{k}": {self.ids[i]: float(g.d_rms_mm[i]) for i in g.members}
                 for k, g in enumerate(self.exported.groups, start=1)}
 
+    @property
+    def d_max_mm(self) -> dict[str, dict[str, float]]:
+        """Per exported standard rod, each member's largest point distance after that alignment."""
+        return {f"S{k}": {self.ids[i]: float(g.d_max_mm[i]) for i in g.members}
+                for k, g in enumerate(self.exported.groups, start=1)}
+
     def leave_one_out(self, progress=None, jobs: int | None = None) -> None:
         """Leave-one-out (above LEAVE_ONE_OUT_MAX_RODS rods: patient-grouped folds) for both
         methods (progress: the pipeline's Progress; jobs: processes)."""
@@ -839,7 +878,9 @@ def run_selection(study, matrix: np.ndarray, intervals: Sequence[np.ndarray], id
     """Both selections of a study (the pipeline's stage): fits shared through one cache."""
     fitter = CurveFitter(intervals, study.tolerance_mm, study.select.max_deviation_mm,
                          {"degree": study.fit.degree, "control_points": study.fit.control_points,
-                          "knots": study.fit.knots, "max_iterations": study.fit.max_iterations})
+                          "knots": study.fit.knots, "max_iterations": study.fit.max_iterations,
+                          "slack_mm": study.landmark_tolerance_mm},
+                         slack_mm=study.landmark_tolerance_mm)
     ids = list(ids)
     if progress:
         progress.start("selections", len(METHODS))  # linkage, cover: the bar counts them

@@ -4,7 +4,6 @@ deterministically like the rod files (``prebent_cad.cad.export``)."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any

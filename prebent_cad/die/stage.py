@@ -14,7 +14,6 @@ are written by ``files.py``, the checks are ``checks.py``'s. Runs only when the 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
