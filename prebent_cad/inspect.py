@@ -39,6 +39,9 @@ NOMINAL_STEP_MM = 0.1
 CT_THRESHOLD_HU = 1500.0
 #: Points per curve of the arc-length correspondences that start the fit.
 _START_POINTS = 64
+#: A scanned rod's mean diameter this far (mm) from the standard rod's is warned about: rods come
+#: in 5.5, 6.0 and 6.35 mm (0.35 mm or more apart); a mesh's mean section diameter is within 0.05 mm.
+SCAN_DIAMETER_WARNING_MM = 0.2
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 _VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".mhd", ".dcm")
 
@@ -245,6 +248,22 @@ def scan_kind(path: Path) -> str:
                      "(DICOM folder, NIfTI, NRRD, MHA) or a centre-line CSV (x,y,z)")
 
 
+def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float) -> None:
+    """StudyError when a scanned rod's estimated diameter is far from the standard rod's: a wrong
+    part, or a scan in other units than mm (the line says which units would fit)."""
+    from .centreline.mesh import FAR_DIAMETER_RATIO
+    from .study import UNITS_TO_MM
+
+    ratio = diameter_mm / rod_diameter_mm
+    if 1.0 / FAR_DIAMETER_RATIO <= ratio <= FAR_DIAMETER_RATIO:
+        return
+    hint = next((f"; the scan looks like it is in {units} (as mm its diameter would be {diameter_mm * scale:.3g} mm): "
+                 f"inspect reads mm, scale the scan by {scale:g}" for units, scale in UNITS_TO_MM.items()
+                 if scale != 1.0 and abs(diameter_mm * scale / rod_diameter_mm - 1.0) < 0.3), "")
+    raise StudyError(path, None, f"the rod has a diameter of {diameter_mm:.4g} mm, far from the standard rod's "
+                     f"rod_diameter_mm = {rod_diameter_mm:g}{hint}")
+
+
 def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
     """The centre line of one produced rod, taken as `prebent run` takes it.
 
@@ -255,7 +274,7 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
     standard rod's) catches a wrong part or wrong units. StudyError for bad input.
     """
     from .centreline import DIAMETER_WARNING_MM, STEP_MM, centreline_from_mesh
-    from .centreline.mesh import MIN_COMPONENT_VOLUME_MM3, check_diameter, read_mesh, split_components
+    from .centreline.mesh import MIN_COMPONENT_VOLUME_MM3, read_mesh, split_components
     from .centreline.refine import SectionError
     from .curves import order_points
     from .pipeline import read_centreline_csv
@@ -277,12 +296,15 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
         surface = volume_surface(image, CT_THRESHOLD_HU, file=path)
         warnings += value_warnings(image)
         box = ScanBox.of(image)
-    pieces = [c for c in split_components(surface) if c.volume_mm3 >= MIN_COMPONENT_VOLUME_MM3]
+    components = split_components(surface)
+    pieces = [c for c in components if c.volume_mm3 >= MIN_COMPONENT_VOLUME_MM3]
+    if not pieces and components:  # a whole rod below the volume of a speck: a scan in cm, m or inches?
+        _check_scan_diameter(path, max(components, key=lambda c: c.volume_mm3).diameter_estimate_mm, rod_diameter_mm)
     if not pieces:
         raise StudyError(path, None, f"no piece of the surface is larger than {MIN_COMPONENT_VOLUME_MM3:g} mm³: not a rod")
     if len(pieces) > 1:
         warnings.append(f"the surface has {len(pieces)} pieces: the largest is taken as the rod")
-    check_diameter(pieces[0].diameter_estimate_mm, rod_diameter_mm, 1.0, file=path, field=None, what="the rod")
+    _check_scan_diameter(path, pieces[0].diameter_estimate_mm, rod_diameter_mm)
     try:
         points, diameter = centreline_from_mesh(pieces[0].mesh, step_mm=STEP_MM)
     except SectionError as exc:
@@ -293,6 +315,10 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
     if abs(diameter - rod_diameter_mm) > DIAMETER_WARNING_MM:
         warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
                         f"by more than {DIAMETER_WARNING_MM:g} mm")
+    elif abs(diameter - rod_diameter_mm) > SCAN_DIAMETER_WARNING_MM:
+        warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
+                        f"by more than {SCAN_DIAMETER_WARNING_MM:g} mm: another rod size (5.5, 6.0 and 6.35 mm "
+                        "rods differ by 0.35 mm or more)?")
     return ScanCentreline(path, kind, points, float(diameter), tuple(warnings))
 
 
@@ -337,6 +363,14 @@ class InspectResult:
 def load_standard(path: str | Path) -> tuple[StandardCurve, float, float]:
     """A standard rod's JSON (``standard_rods/<name>.json`` of a run): the curve, its rod
     diameter mm and its proximal extension mm (0 when the file does not say)."""
+    from .study import read_json
+
+    data = read_json(path)
+    if isinstance(data, dict) and "standard_rod" in data:  # a die JSON or a bend JSON names its standard rod
+        kind = "bend program" if "bends" in data or "table" in data else "die curve"
+        rod = data["standard_rod"] if isinstance(data["standard_rod"], str) else "<name>"
+        raise StudyError(path, "standard_rod", f"is the {kind} JSON of standard rod {rod!r}, not a standard rod: "
+                         f"give --against standard_rods/{rod}.json" + (" (and this file with --die)" if kind == "die curve" else ""))
     curve = StandardCurve.load(path)
     values = []
     for key, default in (("rod_diameter_mm", None), ("proximal_extension_mm", 0.0)):
