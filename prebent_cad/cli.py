@@ -267,7 +267,7 @@ def init(
         rods, notes = find_rods(scans)
         if not rods:
             raise StudyError(scans, "--scans", "no scan with a markups file of its name labelling S1 and T10 of a rod"
-                             + (f" ({len(notes)} scan(s) left out: {notes[0]})" if notes else " (no scan found)"))
+                             + (f" ({len(notes)} scan(s) or rod(s) left out: {notes[0]})" if notes else " (no scan found)"))
         folder_abs = folder.resolve() if folder.exists() else Path.cwd() / folder
         text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, folder_abs)
     else:
@@ -291,7 +291,7 @@ def init(
                   f"run it with: prebent run {printable(str(folder))}", markup=False, highlight=False)
     elif scans is not None:
         out.print(f"wrote {printable(str(target))}: {len(rods)} rods from {printable(str(scans))}"
-                  + (f", {len(notes)} scan(s) left out (above)" if notes else ""), markup=False, highlight=False)
+                  + (f", {len(notes)} scan(s) or rod(s) left out (above)" if notes else ""), markup=False, highlight=False)
     else:
         out.print(f"wrote {printable(str(target))}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under "
                   f"{printable(str(folder / 'rods'))}", markup=False, highlight=False)

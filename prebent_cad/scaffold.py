@@ -3,8 +3,8 @@
 ``prebent init STUDY --scans FOLDER`` pairs every scan under FOLDER with the markups file of
 the same name (``P01.nii.gz`` with ``P01.mrk.json`` or ``P01.fcsv``, anywhere under FOLDER) and
 writes one rod per side whose two landmarks are labelled in it: ``S1-L`` and ``T10-L`` for the
-left rod, ``S1-R`` and ``T10-R`` for the right (case does not matter; ``-``, ``_``, a space or
-nothing between; ``LEFT``/``RIGHT`` for ``L``/``R``; ``SACRAL`` or ``SACRUM`` for ``S1``).
+left rod, ``S1-R`` and ``T10-R`` for the right (case does not matter; ``-``, ``_``, spaces or
+nothing between, spaces around ``-`` or ``_``; ``LEFT``/``RIGHT`` for ``L``/``R``; ``SACRAL`` or ``SACRUM`` for ``S1``).
 Scans without such a pair are listed, not guessed.
 """
 
@@ -24,7 +24,7 @@ __all__ = ["ScaffoldRod", "find_rods", "rods_toml", "study_toml"]
 _VOLUME_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 _MARKUPS_SUFFIXES = (".mrk.json", ".fcsv", ".json")
-_LABEL = re.compile(r"^(?P<level>S1|SACRAL|SACRUM|T10)[-_ ]?(?P<side>L|R|LEFT|RIGHT)$", re.IGNORECASE)
+_LABEL = re.compile(r"^(?P<level>S1|SACRAL|SACRUM|T10)\s*[-_]?\s*(?P<side>L|R|LEFT|RIGHT)$", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -116,13 +116,14 @@ def find_rods(folder: str | Path) -> tuple[list[ScaffoldRod], list[str]]:
             notes.append(f"{path}: {len(candidates)} markups files named {stem}: " + ", ".join(str(c) for c in candidates))
             continue
         labels: dict[tuple[str, str], list[str]] = {}
-        for label in markups_labels(candidates[0]):
+        in_file = markups_labels(candidates[0])
+        for label in in_file:
             m = _LABEL.match(label.strip())
             if m:
                 level = "t10" if m["level"].upper() == "T10" else "s1"
                 side = "left" if m["side"].upper() in ("L", "LEFT") else "right"
                 labels.setdefault((level, side), []).append(label)
-        sides = 0
+        sides, partial = 0, False
         for side in ("left", "right"):
             s1, t10 = labels.get(("s1", side), []), labels.get(("t10", side), [])
             if len(s1) > 1 or len(t10) > 1:
@@ -133,7 +134,13 @@ def find_rods(folder: str | Path) -> tuple[list[ScaffoldRod], list[str]]:
             if s1 and t10:
                 rods.append(ScaffoldRod(f"{stem}-{side[0].upper()}", stem, side, kind, path, candidates[0], s1[0], t10[0]))
                 sides += 1
-        if not sides:
+            elif s1 or t10:  # half a pair: say so, even when the other side is complete
+                letter = side[0].upper()
+                missing = f"T10-{letter}" if s1 else f"S1-{letter}"
+                notes.append(f"{path}: the {side} rod {stem}-{letter}: {candidates[0].name} labels {(s1 + t10)[0]!r} "
+                             f"but no {missing} (labels in the file: {', '.join(repr(x) for x in in_file)})")
+                partial = True
+        if not sides and not partial:
             notes.append(f"{path}: {candidates[0].name} has no S1-L/T10-L or S1-R/T10-R pair of labels")
     ids = [r.id for r in rods]
     for rod_id in sorted({i for i in ids if ids.count(i) > 1}):

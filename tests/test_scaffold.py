@@ -99,7 +99,7 @@ def test_init_scans_on_the_command_line(scan_folder, tmp_path, capsys):
     study_dir = tmp_path / "new-study"
     assert main(["init", str(study_dir), "--scans", str(scan_folder)]) == 0
     captured = capsys.readouterr()
-    assert "24 rods from" in captured.out and "1 scan(s) left out" in captured.out
+    assert "24 rods from" in captured.out and "1 scan(s) or rod(s) left out" in captured.out
     assert "note: left out" in captured.err and "P13.ply" in captured.err
     assert len(load_study(study_dir).rods) == 24
     assert not (study_dir / "rods").exists()
@@ -129,3 +129,28 @@ def test_init_demo_copies_the_bundled_demo_study(tmp_path, capsys):
     assert "choose a new folder" in capsys.readouterr().err
     assert main(["init", str(tmp_path / "x"), "--demo", "--scans", str(tmp_path)]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_init_scans_notes_a_half_labelled_side_and_reads_spaced_labels(scan_folder):
+    """P03's right T10 mislabelled ('T10 R ight'): the right rod was dropped without a word while
+    the left was complete. Spaces around the separator ('T10 - L', 'S1 _ R') are read."""
+    path = scan_folder / "landmarks" / "P03.mrk.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    cps = data["markups"][0]["controlPoints"]
+    right_t10 = next(c for c in cps if c["label"].lower().startswith("t10") and c["label"].lower().endswith("r"))
+    right_t10["label"] = "T10 R ight"
+    path.write_text(json.dumps(data), encoding="utf-8")
+    path = scan_folder / "landmarks" / "P04.mrk.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    relabel = {"S1-L": "S1 - L", "T10-L": "T10 -L", "S1-R": "s1 _ right", "T10-R": "T10_ R"}
+    for c in data["markups"][0]["controlPoints"]:
+        c["label"] = relabel.get(c["label"], c["label"])
+    path.write_text(json.dumps(data), encoding="utf-8")
+    rods, notes = find_rods(scan_folder)
+    ids = [r.id for r in rods]
+    assert "P03-L" in ids and "P03-R" not in ids
+    half = [n for n in notes if "P03" in n]
+    assert len(half) == 1 and "the right rod P03-R" in half[0] and "no T10-R" in half[0] and "'T10 R ight'" in half[0]
+    assert {"P04-L", "P04-R"} <= set(ids)
+    p04 = {r.id: r for r in rods if r.patient == "P04"}
+    assert (p04["P04-L"].sacral_label, p04["P04-R"].t10_label) == ("S1 - L", "T10_ R")  # the file's own labels
