@@ -975,6 +975,8 @@ def write_postop_study(folder: str | Path, patients: int | Sequence[tuple[str, i
     """
     if source not in ("nifti", "dicom", "mixed"):
         raise ValueError(f"source must be nifti, dicom or mixed, got {source!r}")
+    if markups not in (None, "LPS", "RAS", "fcsv"):  # before minutes of phantoms, not after the first scan is written
+        raise ValueError(f"markups must be None, 'LPS', 'RAS' or 'fcsv', got {markups!r}")
     folder = Path(folder)
     if isinstance(patients, (int, np.integer)) or (len(patients) and not isinstance(patients[0], PostopPhantom)):
         phantoms = make_postop_cohort(patients, seed=seed, **options)
