@@ -42,6 +42,7 @@ _START_POINTS = 64
 #: A scanned rod's mean diameter this far (mm) from the standard rod's is warned about: rods come
 #: in 5.5, 6.0 and 6.35 mm (0.35 mm or more apart); a mesh's mean section diameter is within 0.05 mm.
 SCAN_DIAMETER_WARNING_MM = 0.2
+_UNIT_NAMES = {"in": "inches"}
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 _VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".mhd", ".dcm")
 
@@ -257,11 +258,26 @@ def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float)
     ratio = diameter_mm / rod_diameter_mm
     if 1.0 / FAR_DIAMETER_RATIO <= ratio <= FAR_DIAMETER_RATIO:
         return
-    hint = next((f"; the scan looks like it is in {units} (as mm its diameter would be {diameter_mm * scale:.3g} mm): "
+    hint = next((f"; the scan looks like it is in {_UNIT_NAMES.get(units, units)} (as mm its diameter would be {diameter_mm * scale:.3g} mm): "
                  f"inspect reads mm, scale the scan by {scale:g}" for units, scale in UNITS_TO_MM.items()
                  if scale != 1.0 and abs(diameter_mm * scale / rod_diameter_mm - 1.0) < 0.3), "")
     raise StudyError(path, None, f"the rod has a diameter of {diameter_mm:.4g} mm, far from the standard rod's "
                      f"rod_diameter_mm = {rod_diameter_mm:g}{hint}")
+
+
+def _check_scan_length(scan: "ScanCentreline", nominal_length_mm: float) -> None:
+    """StudyError when a scan's centre line is so much shorter or longer than the nominal that a
+    length unit explains it (a centre-line CSV in cm, m or inches: a CSV has no diameter to tell)."""
+    from .study import UNITS_TO_MM
+
+    length_mm = float(arc_length(scan.points)[-1])
+    if 0.2 <= length_mm / nominal_length_mm <= 5.0:
+        return
+    for units, scale in UNITS_TO_MM.items():
+        if scale != 1.0 and abs(length_mm * scale / nominal_length_mm - 1.0) < 0.3:
+            raise StudyError(scan.path, None, f"the rod's centre line is {length_mm:.4g} mm long against the standard rod's "
+                             f"{nominal_length_mm:.4g} mm: the scan looks like it is in {_UNIT_NAMES.get(units, units)} (as mm "
+                             f"{length_mm * scale:.4g} mm): inspect reads mm, scale the scan by {scale:g}")
 
 
 def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
@@ -431,6 +447,9 @@ def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Pat
     try:
         nominal = nominal_centreline(curve, extension_mm)
         centrelines = [read_scan(path, diameter_mm) for path in scans]
+        for centreline in centrelines:
+            if centreline.diameter_mm is None:  # a mesh's or CT's units are told by its diameter (read_scan)
+                _check_scan_length(centreline, float(arc_length(nominal)[-1]))
         inspections = inspect_scans(centrelines, nominal, tolerance_mm)
         correction = None
         if die_input is not None:

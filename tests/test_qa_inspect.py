@@ -43,7 +43,7 @@ def test_a_die_or_bend_json_given_as_the_standard_rod_is_refused(tmp_path, capsy
     assert main(["inspect", str(scan), "--against", str(std), "-o", str(out)]) == 0
 
 
-@pytest.mark.parametrize("units, scale", [("cm", 0.1), ("in", 1 / 25.4)])
+@pytest.mark.parametrize("units, scale", [("cm", 0.1), ("inches", 1 / 25.4)])
 def test_a_mesh_scan_in_other_units_names_them(tmp_path, capsys, units, scale):
     """A rod scanned in cm is 1000 times smaller in volume than a speck: the line said "not a
     rod". It must say which units the scan looks to be in."""
@@ -59,6 +59,24 @@ def test_a_mesh_scan_in_other_units_names_them(tmp_path, capsys, units, scale):
     line = _one_error_line(capsys)
     assert "rod.stl" in line and f"looks like it is in {units}" in line and "[study]" not in line
     assert not out.exists() and scan.read_bytes() == before
+
+
+@pytest.mark.parametrize("units, scale", [("cm", 0.1), ("inches", 1 / 25.4), ("m", 1e-3)])
+def test_a_centreline_csv_in_other_units_names_them(tmp_path, capsys, units, scale):
+    """A CSV has no diameter: in cm it was inspected as a 27 mm rod, 239 mm off (exit 1). Its
+    length against the nominal's tells the units. A short piece of a rod in mm is not refused."""
+    curve = family_standard(3)
+    std = write_standard(tmp_path, curve)
+    axis = every(dense_nominal(curve), 25)
+    scan = write_csv(tmp_path / "rod.csv", axis * scale)
+    out = tmp_path / "out"
+    assert main(["inspect", str(scan), "--against", str(std), "-o", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "rod.csv" in line and f"looks like it is in {units}" in line
+    assert not out.exists()
+    piece = write_csv(tmp_path / "piece.csv", axis[: len(axis) // 3])  # a third of the rod, in mm
+    assert main(["inspect", str(piece), "--against", str(std), "-o", str(out)]) == 1
+    assert "error" not in capsys.readouterr().err
 
 
 def test_a_rod_of_the_next_size_is_warned_about(tmp_path, capsys):
