@@ -442,3 +442,37 @@ def test_bend_stage_failure_keeps_the_rest(tmp_path, monkeypatch):
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["failed_stage"] == {"stage": "bend programs", "error": "RuntimeError: bend crashed"}
     assert (out / "standard_rods" / "S1.json").is_file() and not list((out / "standard_rods").glob("*-bend.*"))
+
+
+def _set(path: str, value):
+    def edit(data: dict) -> None:
+        *parents, key = path.split(".")
+        target = data
+        for p in parents:
+            target = target[p]
+        target[key] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("rod_diameter_mm", "5.5"), "rod_diameter_mm"),  # a string was read by float()
+    (_set("rod_diameter_mm", 0.5), "rod_diameter_mm"),
+    (_set("material.yield_strength_mpa", 1e9), "material.yield_strength_mpa"),  # was checked, exit 1
+    (_set("material.elongation", 10), "material.elongation"),  # 10 % as a percentage
+    (_set("min_feed_mm", -1), "min_feed_mm"),  # was accepted, exit 0
+    (_set("max_bend_deg", 0), "max_bend_deg"),
+    (_set("grip_mm", float("nan")), "grip_mm"),
+    (_set("proximal_extension_mm", None), "proximal_extension_mm"),  # the line named seven fields
+    (_set("standard_rod", "../S1"), "standard_rod"),  # read ../S1.json, outside the folder
+])
+def test_prebent_check_refuses_bad_bend_json_values(run_out, tmp_path, capsys, edit, field):
+    """The bend JSON is validated with a study's [bend] rules, one line naming the field."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    shutil.copy(run_out / "standard_rods" / "S1.json", tmp_path / "S1.json")  # what "../S1" would reach
+    json_path = csv_path.with_suffix(".json")
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    edit(data)
+    json_path.write_text(json.dumps(data), encoding="utf-8")
+    assert main(["check", str(csv_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"S1-bend.json: {field}: " in err, err

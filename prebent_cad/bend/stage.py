@@ -152,15 +152,28 @@ def read_bend_csv(path: Path) -> np.ndarray:
 
 
 def _material(data: dict, json_path: Path) -> Any:
-    from ..die.springback import Material
+    """The bend JSON's material, checked with the rules of a study's [bend] table (naming
+    ``material.<figure>``), with the JSON's name and source."""
+    from dataclasses import replace
 
-    try:
-        m = data["material"]
-        elongation = m.get("elongation")
-        return Material(str(m["name"]), float(m["youngs_modulus_gpa"]), float(m["yield_strength_mpa"]),
-                        float(m["hardening_modulus_gpa"]), str(m.get("source", "")), None if elongation is None else float(elongation))
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise StudyError(json_path, "material", f"missing or invalid: {exc}") from None
+    from ..study import load_material
+
+    m = data.get("material")
+    if not isinstance(m, dict) or not isinstance(m.get("name"), str):
+        raise StudyError(json_path, "material", "missing or invalid: must be an object with a name and the figures")
+    figures = {k: m[k] for k in ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation")
+               if k in m and m[k] is not None}
+    return replace(load_material(figures, json_path, "material"), name=m["name"], source=str(m.get("source", "")))
+
+
+def _json_number(data: dict, key: str, json_path: Path, low: float, high: float, *, low_open: bool = False) -> float:
+    """A number of the bend JSON in [low, high] (or (low, high]): the ranges of a study's [bend] table."""
+    value = data.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not (
+            (value > low if low_open else value >= low) and value <= high):
+        raise StudyError(json_path, key, f"must be a number {'above' if low_open else 'at least'} {low:g} and at most "
+                         f"{high:g}, got {value!r}")
+    return float(value)
 
 
 def check_bend_file(path: Path) -> Any:
@@ -185,17 +198,17 @@ def check_bend_file(path: Path) -> Any:
     material = _material(data, json_path)
     if material.elongation is None:
         raise StudyError(json_path, "material.elongation", "missing: the strain limit is 0.9 x the elongation")
-    try:
-        diameter = float(data["rod_diameter_mm"])
-        extension = float(data["proximal_extension_mm"])
-        die_radius = float(data["die_radius_mm"])
-        limits = Limits(float(data["min_feed_mm"]), float(data["max_bend_deg"]), float(data["grip_mm"]))
-        standard_name = str(data["standard_rod"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(json_path, "rod_diameter_mm/proximal_extension_mm/die_radius_mm/min_feed_mm/max_bend_deg/grip_mm/standard_rod",
-                         f"missing or invalid: {exc}") from None
-    if not (diameter > 0 and die_radius > 0.5 * diameter and extension >= 0):
-        raise StudyError(json_path, "die_radius_mm", f"must exceed the rod radius {0.5 * diameter:g} mm, got {die_radius:g}")
+    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM, SAFE_ID
+
+    diameter = _json_number(data, "rod_diameter_mm", json_path, MIN_ROD_DIAMETER_MM, MAX_ROD_DIAMETER_MM)
+    extension = _json_number(data, "proximal_extension_mm", json_path, 0.0, 500.0)
+    die_radius = _json_number(data, "die_radius_mm", json_path, 0.5 * diameter, 10_000.0, low_open=True)
+    limits = Limits(_json_number(data, "min_feed_mm", json_path, 0.0, 1000.0),
+                    _json_number(data, "max_bend_deg", json_path, 0.0, 180.0, low_open=True),
+                    _json_number(data, "grip_mm", json_path, 0.0, 1000.0))
+    standard_name = data.get("standard_rod")
+    if not isinstance(standard_name, str) or not SAFE_ID.fullmatch(standard_name):  # names a file beside the JSON
+        raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, ...), got {standard_name!r}")
     table = read_bend_csv(path)
     bends = table[:-1]
     odd = np.flatnonzero(bends[:, 5] != die_radius)
