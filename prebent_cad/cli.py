@@ -388,17 +388,18 @@ def inspect(
     _print_warnings(result.warnings)
     if not _state["quiet"]:
         for s in result.scans:
-            out.print(f"{s.name}: {s.fit.max_deviation_mm:.3f} mm largest deviation, {s.fit.rms_deviation_mm:.3f} mm RMS "
-                      f"({'within' if s.within else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
+            out.print(f"{printable(s.name)}: {s.fit.max_deviation_mm:.3f} mm largest deviation, {s.fit.rms_deviation_mm:.3f} mm RMS "
+                      f"({'within' if s.within else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False, highlight=False)
         c = result.correction
         if c is not None:
             m = c.material
-            out.print(f"die {c.die.path.name}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
+            out.print(f"die {printable(c.die.path.name)}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
                       f"E {m.youngs_modulus_gpa:g} GPa{'' if c.e_determined else ' (held: the shapes give only yield / E)'}; "
                       f"residual {c.rms_after_mm:.3f} mm RMS, {c.max_after_mm:.3f} mm max (before {c.max_before_mm:.3f} mm); "
                       f"corrected die {c.corrected.curve.name}: checks "
-                      f"{'passed' if result.die_checks_passed else 'FAILED (see its JSON)'}", markup=False)
-    out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: {result.out}")
+                      f"{'passed' if result.die_checks_passed else 'FAILED (see its JSON)'}", markup=False, highlight=False)
+    out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: "
+              f"{printable(str(result.out))}", markup=False, highlight=False)
     raise typer.Exit(result.exit_code)
 
 

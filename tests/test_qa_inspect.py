@@ -97,3 +97,16 @@ def test_a_rod_of_the_next_size_is_warned_about(tmp_path, capsys):
     assert any("another rod size" in w for w in scans["thick.stl"]["warnings"])
     assert not any("another rod size" in w for w in scans["right.stl"]["warnings"])
     assert abs(scans["right.stl"]["diameter_mm"] - DIAMETER) < 0.1
+
+
+def test_result_lines_are_printed_as_they_are(tmp_path, capsys):
+    """The results line went through rich markup (an OUT named 'o[red]x' printed as 'ox') and a
+    newline in OUT split it; the scans' lines too. Printed whole, with escapes, as `run` does."""
+    curve = family_standard(2)
+    std = write_standard(tmp_path, curve)
+    scan = write_csv(tmp_path / "rod[bold].csv", every(dense_nominal(curve), 25))
+    out = tmp_path / "o[red]x\nz"
+    assert main(["inspect", str(scan), "--against", str(std), "-o", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1].endswith("results: " + str(tmp_path / "o[red]x\\nz")), lines
+    assert lines[-2].startswith("rod[bold].csv: "), lines
