@@ -411,7 +411,9 @@ def test_prebent_check_on_a_bend_csv(run_out, tmp_path, capsys):
     (lambda p: p.write_text(HEADER + "\n2,2.0,0.0,1.0,1.0,25.5,27.0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.write_text(HEADER + "\n1,2.0,0.0,1.0,1.0,40.0,47.0\n2,1.0,0,0,0,0,0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.with_suffix(".json").unlink(), "checked with its bend JSON, not found"),
-    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), "S1-bend.json: not a readable JSON file"),
+    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), "S1-bend.json: not valid JSON"),
+    (lambda p: p.with_suffix(".json").write_text("[" * 100_000, encoding="utf-8"), "S1-bend.json: JSON nested too deeply"),
+    (lambda p: p.with_suffix(".json").write_bytes(b"\xff\xfe{}"), "S1-bend.json: not a UTF-8 text file"),
     (lambda p: (p.parent / "S1.json").unlink(), "S1.json: file not found"),
 ])
 def test_prebent_check_bad_bend_files_one_line_exit_2(run_out, tmp_path, capsys, damage, field):

@@ -187,12 +187,11 @@ def check_bend_file(path: Path) -> Any:
     json_path = path.with_suffix(".json")
     if not path.is_file():
         raise StudyError(path, None, "file not found")
-    if not json_path.is_file():
+    if not json_path.exists():
         raise StudyError(path, None, f"a bend program is checked with its bend JSON, not found: {json_path}")
-    try:
-        data = json.loads(json_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StudyError(json_path, None, f"not a readable JSON file: {exc}") from None
+    from ..study import read_json
+
+    data = read_json(json_path)  # a folder, too large, not UTF-8, not JSON, nested too deeply: one line naming it
     if not isinstance(data, dict):
         raise StudyError(json_path, None, "must hold a JSON object")
     material = _material(data, json_path)
