@@ -95,6 +95,18 @@ def _markups_files(folder: Path) -> dict[str, list[Path]]:
     return out
 
 
+def _other_json(path: Path) -> bool:
+    """A plain ``.json`` file (not ``.mrk.json``) that is not a markups file: other data beside
+    the scans (a truth or report JSON), not a candidate."""
+    if not path.name.lower().endswith(".json") or path.name.lower().endswith(".mrk.json"):
+        return False
+    try:
+        markups_labels(path)
+    except StudyError:
+        return True
+    return False
+
+
 def find_rods(folder: str | Path) -> tuple[list[ScaffoldRod], list[str]]:
     """The rods of the scans under ``folder`` whose markups name both landmarks of a side.
 
@@ -108,7 +120,7 @@ def find_rods(folder: str | Path) -> tuple[list[ScaffoldRod], list[str]]:
     markups = _markups_files(folder)
     rods, notes = [], []
     for stem, kind, path in _scans(folder):
-        candidates = markups.get(stem, [])
+        candidates = [c for c in markups.get(stem, []) if not _other_json(c)]
         if not candidates:
             notes.append(f"{path}: no markups file named {stem}.mrk.json or {stem}.fcsv")
             continue

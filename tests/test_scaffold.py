@@ -154,3 +154,18 @@ def test_init_scans_notes_a_half_labelled_side_and_reads_spaced_labels(scan_fold
     assert {"P04-L", "P04-R"} <= set(ids)
     p04 = {r.id: r for r in rods if r.patient == "P04"}
     assert (p04["P04-L"].sacral_label, p04["P04-R"].t10_label) == ("S1 - L", "T10_ R")  # the file's own labels
+
+
+def test_init_scans_ignores_a_plain_json_that_is_not_markups(scan_folder):
+    """Other data named after the patient (a truth file, as testing.postop writes truth/P01.json)
+    made '2 markups files named P01' and left the scan out; alone, it stopped init."""
+    (scan_folder / "truth").mkdir()
+    (scan_folder / "truth" / "P01.json").write_text(json.dumps({"patient": "P01", "rods": {}}), encoding="utf-8")
+    (scan_folder / "truth" / "P13.json").write_text(json.dumps({"patient": "P13"}), encoding="utf-8")
+    rods, notes = find_rods(scan_folder)
+    assert {"P01-L", "P01-R"} <= {r.id for r in rods}
+    assert not any("P01" in n for n in notes)
+    assert any("P13.ply" in n and "no markups file" in n for n in notes)
+    # a markups file saved as plain .json is still one
+    (scan_folder / "landmarks" / "P02.mrk.json").rename(scan_folder / "landmarks" / "P02.json")
+    assert {"P02-L", "P02-R"} <= {r.id for r in find_rods(scan_folder)[0]}
