@@ -39,7 +39,7 @@ NOMINAL_STEP_MM = 0.1
 CT_THRESHOLD_HU = 1500.0
 #: Points per curve of the arc-length correspondences that start the fit.
 _START_POINTS = 64
-#: A scanned rod's mean diameter this far (mm) from the standard rod's is warned about: rods come
+#: A mesh scan's mean diameter this far (mm) from the standard rod's is warned about (not CT's: metal blooms): rods come
 #: in 5.5, 6.0 and 6.35 mm (0.35 mm or more apart); a mesh's mean section diameter is within 0.05 mm.
 SCAN_DIAMETER_WARNING_MM = 0.2
 _UNIT_NAMES = {"in": "inches"}
@@ -331,7 +331,7 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
     if abs(diameter - rod_diameter_mm) > DIAMETER_WARNING_MM:
         warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
                         f"by more than {DIAMETER_WARNING_MM:g} mm")
-    elif abs(diameter - rod_diameter_mm) > SCAN_DIAMETER_WARNING_MM:
+    elif kind == "mesh" and abs(diameter - rod_diameter_mm) > SCAN_DIAMETER_WARNING_MM:  # CT: metal blooms
         warnings.append(f"measured diameter {diameter:.2f} mm differs from the standard rod's {rod_diameter_mm:g} mm "
                         f"by more than {SCAN_DIAMETER_WARNING_MM:g} mm: another rod size (5.5, 6.0 and 6.35 mm "
                         "rods differ by 0.35 mm or more)?")
