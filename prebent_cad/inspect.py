@@ -39,8 +39,9 @@ NOMINAL_STEP_MM = 0.1
 CT_THRESHOLD_HU = 1500.0
 #: Points per curve of the arc-length correspondences that start the fit.
 _START_POINTS = 64
-#: A mesh scan's mean diameter this far (mm) from the standard rod's is warned about (not CT's: metal blooms): rods come
-#: in 5.5, 6.0 and 6.35 mm (0.35 mm or more apart); a mesh's mean section diameter is within 0.05 mm.
+#: A mesh scan's mean diameter this far (mm) from the standard rod's is warned about (not a CT's: metal
+#: blooms): rods come in 5.5, 6.0 and 6.35 mm (0.35 mm or more apart); a mesh's mean section diameter is
+#: within 0.05 mm.
 SCAN_DIAMETER_WARNING_MM = 0.2
 _UNIT_NAMES = {"in": "inches"}
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
