@@ -250,18 +250,25 @@ def scan_kind(path: Path) -> str:
                      "(DICOM folder, NIfTI, NRRD, MHA) or a centre-line CSV (x,y,z)")
 
 
+def _other_units(measured_mm: float, expected_mm: float) -> tuple[str, float] | None:
+    """(name, factor to mm) of the length unit that brings ``measured_mm`` (read as mm) within
+    30 % of ``expected_mm``: a scan in cm, m or inches; None when none does."""
+    from .study import UNITS_TO_MM
+
+    return next(((_UNIT_NAMES.get(units, units), scale) for units, scale in UNITS_TO_MM.items()
+                 if scale != 1.0 and abs(measured_mm * scale / expected_mm - 1.0) < 0.3), None)
+
+
 def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float) -> None:
     """StudyError when a scanned rod's estimated diameter is far from the standard rod's: a wrong
     part, or a scan in other units than mm (the line says which units would fit)."""
     from .centreline.mesh import FAR_DIAMETER_RATIO
-    from .study import UNITS_TO_MM
 
-    ratio = diameter_mm / rod_diameter_mm
-    if 1.0 / FAR_DIAMETER_RATIO <= ratio <= FAR_DIAMETER_RATIO:
+    if 1.0 / FAR_DIAMETER_RATIO <= diameter_mm / rod_diameter_mm <= FAR_DIAMETER_RATIO:
         return
-    hint = next((f"; the scan looks like it is in {_UNIT_NAMES.get(units, units)} (as mm its diameter would be {diameter_mm * scale:.3g} mm): "
-                 f"inspect reads mm, scale the scan by {scale:g}" for units, scale in UNITS_TO_MM.items()
-                 if scale != 1.0 and abs(diameter_mm * scale / rod_diameter_mm - 1.0) < 0.3), "")
+    other = _other_units(diameter_mm, rod_diameter_mm)
+    hint = "" if other is None else (f"; the scan looks like it is in {other[0]} (as mm its diameter would be "
+                                     f"{diameter_mm * other[1]:.3g} mm): inspect reads mm, scale the scan by {other[1]:g}")
     raise StudyError(path, None, f"the rod has a diameter of {diameter_mm:.4g} mm, far from the standard rod's "
                      f"rod_diameter_mm = {rod_diameter_mm:g}{hint}")
 
@@ -269,16 +276,12 @@ def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float)
 def _check_scan_length(scan: "ScanCentreline", nominal_length_mm: float) -> None:
     """StudyError when a scan's centre line is so much shorter or longer than the nominal that a
     length unit explains it (a centre-line CSV in cm, m or inches: a CSV has no diameter to tell)."""
-    from .study import UNITS_TO_MM
-
     length_mm = float(arc_length(scan.points)[-1])
-    if 0.2 <= length_mm / nominal_length_mm <= 5.0:
-        return
-    for units, scale in UNITS_TO_MM.items():
-        if scale != 1.0 and abs(length_mm * scale / nominal_length_mm - 1.0) < 0.3:
-            raise StudyError(scan.path, None, f"the rod's centre line is {length_mm:.4g} mm long against the standard rod's "
-                             f"{nominal_length_mm:.4g} mm: the scan looks like it is in {_UNIT_NAMES.get(units, units)} (as mm "
-                             f"{length_mm * scale:.4g} mm): inspect reads mm, scale the scan by {scale:g}")
+    other = None if 0.2 <= length_mm / nominal_length_mm <= 5.0 else _other_units(length_mm, nominal_length_mm)
+    if other is not None:
+        raise StudyError(scan.path, None, f"the rod's centre line is {length_mm:.4g} mm long against the standard rod's "
+                         f"{nominal_length_mm:.4g} mm: the scan looks like it is in {other[0]} (as mm "
+                         f"{length_mm * other[1]:.4g} mm): inspect reads mm, scale the scan by {other[1]:g}")
 
 
 def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
