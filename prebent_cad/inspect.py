@@ -390,7 +390,8 @@ def load_standard(path: str | Path) -> tuple[StandardCurve, float, float]:
         kind = "bend program" if "bends" in data or "table" in data else "die curve"
         rod = data["standard_rod"] if isinstance(data["standard_rod"], str) else "<name>"
         raise StudyError(path, "standard_rod", f"is the {kind} JSON of standard rod {rod!r}, not a standard rod: "
-                         f"give --against standard_rods/{rod}.json" + (" (and this file with --die)" if kind == "die curve" else ""))
+                         f"give --against standard_rods/{rod}.json"
+                         + (" (and this file with --die)" if kind == "die curve" else ""))
     curve = StandardCurve.load(path)
     values = []
     for key, default in (("rod_diameter_mm", None), ("proximal_extension_mm", 0.0)):
