@@ -213,3 +213,26 @@ def test_sensitivity_spans_the_hardening_where_one_is_given(designed):
     # the die was designed for H = 0: released with 1 or 3 GPa of hardening its rod moves off the standard curve
     hard = {r["value"]: r["max_same_arc_length_mm"] for r in sens["one_at_a_time"] if r["varied"] == "hardening_modulus_gpa"}
     assert min(hard.values()) > 0.1
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d["material"].update(yield_strength_mpa=1e9), "material.yield_strength_mpa"),  # was exit 4, a traceback
+    (lambda d: d.update(press_direction=[0, 0, 0]), "press_direction"),
+    (lambda d: d.update(clearance_mm=-3), "clearance_mm"),
+    (lambda d: d.pop("press_direction"), "press_direction"),  # a standard rod or bend JSON given as the die
+])
+def test_inspect_refuses_a_bad_die_json_with_one_line(designed, tmp_path, capsys, edit, field):
+    """--die validates the die JSON as `prebent check` does (a study's [die] rules)."""
+    root, curve, std, die_json = designed
+    data = json.loads(die_json.read_text(encoding="utf-8"))
+    edit(data)
+    bad = tmp_path / "S1-die.json"
+    bad.write_text(json.dumps(data), encoding="utf-8")
+    rod = tmp_path / "rod.csv"
+    points = curve(np.linspace(*curve.domain, 200))
+    rod.write_text("x,y,z\n" + "\n".join(f"{x:.6f},{y:.6f},{z:.6f}" for x, y, z in points) + "\n", encoding="utf-8")
+    out = tmp_path / "out"
+    assert main(["inspect", str(rod), "--against", str(std), "--die", str(bad), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"S1-die.json: {field}: " in err[0], err
+    assert not out.exists()

@@ -63,18 +63,18 @@ class DieInput:
 
 def load_die(path: Path, standard: StandardCurve) -> DieInput:
     """Read a die JSON and check that it is the die of ``standard`` (from ``--against``)."""
+    from ..study import read_json
+    from .stage import read_die_settings
+
+    raw = read_json(path)
+    if not isinstance(raw, dict) or "press_direction" not in raw or "material" not in raw:  # a standard rod or bend JSON
+        raise StudyError(path, "press_direction", "missing: not a die JSON of `prebent run` (give --die "
+                         "standard_rods/<name>-die.json)")
     die_curve = StandardCurve.load(path)
-    data = json.loads(path.read_text(encoding="utf-8"))
-    try:
-        material = Material.from_dict(data["material"])
-        radius = 0.5 * float(data["rod_diameter_mm"])
-        press = np.asarray(data["press_direction"], dtype=float).reshape(3)
-        name = str(data["standard_rod"])
-        for key in ("min_draft_deg", "clearance_mm", "block_margin_mm"):
-            float(data[key])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StudyError(path, "material/rod_diameter_mm/press_direction/standard_rod/clearance_mm",
-                         f"missing or invalid: not a die JSON of `prebent run` ({exc})") from None
+    # validated as `prebent check` validates a die JSON (a study's [die] rules, naming the field)
+    data, config, diameter, name = read_die_settings(path)
+    material, radius = config.material, 0.5 * diameter
+    press = np.asarray(data["press_direction"], dtype=float).reshape(3)
     if name != standard.name:
         raise StudyError(path, "standard_rod", f"is the die of {name!r}, not of the standard rod {standard.name!r} given with --against")
     std_diameter = standard.meta.get("rod_diameter_mm")
