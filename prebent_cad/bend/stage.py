@@ -197,7 +197,7 @@ def check_bend_file(path: Path) -> Any:
     material = _material(data, json_path)
     if material.elongation is None:
         raise StudyError(json_path, "material.elongation", "missing: the strain limit is 0.9 x the elongation")
-    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM, SAFE_ID
+    from ..study import MAX_ROD_DIAMETER_MM, MIN_ROD_DIAMETER_MM, is_safe_id
 
     diameter = _json_number(data, "rod_diameter_mm", json_path, MIN_ROD_DIAMETER_MM, MAX_ROD_DIAMETER_MM)
     extension = _json_number(data, "proximal_extension_mm", json_path, 0.0, 500.0)
@@ -206,7 +206,7 @@ def check_bend_file(path: Path) -> Any:
                     _json_number(data, "max_bend_deg", json_path, 0.0, 180.0, low_open=True),
                     _json_number(data, "grip_mm", json_path, 0.0, 1000.0))
     standard_name = data.get("standard_rod")
-    if not isinstance(standard_name, str) or not SAFE_ID.fullmatch(standard_name):  # names a file beside the JSON
+    if not is_safe_id(standard_name):  # it names a file beside the JSON
         raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, ...), got {standard_name!r}")
     table = read_bend_csv(path)
     bends = table[:-1]
