@@ -271,7 +271,7 @@ def init(
         rods, notes = find_rods(scans)
         if not rods:
             raise StudyError(scans, "--scans", "no scan with a markups file of its name labelling S1 and T10 of a rod"
-                             + (f" ({len(notes)} scan(s) left out: {notes[0]})" if notes else " (no scan found)"))
+                             + (f" ({len(notes)} scan(s) or rod(s) left out: {notes[0]})" if notes else " (no scan found)"))
         folder_abs = folder.resolve() if folder.exists() else Path.cwd() / folder
         text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, folder_abs)
     else:
@@ -295,7 +295,7 @@ def init(
                   f"run it with: prebent run {printable(str(folder))}", markup=False, highlight=False)
     elif scans is not None:
         out.print(f"wrote {printable(str(target))}: {len(rods)} rods from {printable(str(scans))}"
-                  + (f", {len(notes)} scan(s) left out (above)" if notes else ""), markup=False, highlight=False)
+                  + (f", {len(notes)} scan(s) or rod(s) left out (above)" if notes else ""), markup=False, highlight=False)
     else:
         out.print(f"wrote {printable(str(target))}; put the rods' centre lines (CSV x,y,z), meshes or CT volumes under "
                   f"{printable(str(folder / 'rods'))}", markup=False, highlight=False)
@@ -393,17 +393,18 @@ def inspect(
     _print_warnings(result.warnings)
     if not _state["quiet"]:
         for s in result.scans:
-            out.print(f"{s.name}: {s.fit.max_deviation_mm:.3f} mm largest deviation, {s.fit.rms_deviation_mm:.3f} mm RMS "
-                      f"({'within' if s.within else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False)
+            out.print(f"{printable(s.name)}: {s.fit.max_deviation_mm:.3f} mm largest deviation, {s.fit.rms_deviation_mm:.3f} mm RMS "
+                      f"({'within' if s.within else 'BEYOND'} {result.tolerance_mm:g} mm)", markup=False, highlight=False)
         c = result.correction
         if c is not None:
             m = c.material
-            out.print(f"die {c.die.path.name}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
+            out.print(f"die {printable(c.die.path.name)}: lot fitted to {c.scans} rod(s): yield {m.yield_strength_mpa:.1f} MPa, "
                       f"E {m.youngs_modulus_gpa:g} GPa{'' if c.e_determined else ' (held: the shapes give only yield / E)'}; "
                       f"residual {c.rms_after_mm:.3f} mm RMS, {c.max_after_mm:.3f} mm max (before {c.max_before_mm:.3f} mm); "
                       f"corrected die {c.corrected.curve.name}: checks "
-                      f"{'passed' if result.die_checks_passed else 'FAILED (see its JSON)'}", markup=False)
-    out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: {result.out}")
+                      f"{'passed' if result.die_checks_passed else 'FAILED (see its JSON)'}", markup=False, highlight=False)
+    out.print(f"{sum(s.within for s in result.scans)} of {len(result.scans)} rods within the tolerance; results: "
+              f"{printable(str(result.out))}", markup=False, highlight=False)
     raise typer.Exit(result.exit_code)
 
 

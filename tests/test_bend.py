@@ -411,7 +411,9 @@ def test_prebent_check_on_a_bend_csv(run_out, tmp_path, capsys):
     (lambda p: p.write_text(HEADER + "\n2,2.0,0.0,1.0,1.0,25.5,27.0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.write_text(HEADER + "\n1,2.0,0.0,1.0,1.0,40.0,47.0\n2,1.0,0,0,0,0,0\n", encoding="utf-8"), "row 1"),
     (lambda p: p.with_suffix(".json").unlink(), "checked with its bend JSON, not found"),
-    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), "S1-bend.json: not a readable JSON file"),
+    (lambda p: p.with_suffix(".json").write_text("{not json", encoding="utf-8"), "S1-bend.json: not valid JSON"),
+    (lambda p: p.with_suffix(".json").write_text("[" * 100_000, encoding="utf-8"), "S1-bend.json: JSON nested too deeply"),
+    (lambda p: p.with_suffix(".json").write_bytes(b"\xff\xfe{}"), "S1-bend.json: not a UTF-8 text file"),
     (lambda p: (p.parent / "S1.json").unlink(), "S1.json: file not found"),
 ])
 def test_prebent_check_bad_bend_files_one_line_exit_2(run_out, tmp_path, capsys, damage, field):
@@ -442,3 +444,37 @@ def test_bend_stage_failure_keeps_the_rest(tmp_path, monkeypatch):
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["failed_stage"] == {"stage": "bend programs", "error": "RuntimeError: bend crashed"}
     assert (out / "standard_rods" / "S1.json").is_file() and not list((out / "standard_rods").glob("*-bend.*"))
+
+
+def _set(path: str, value):
+    def edit(data: dict) -> None:
+        *parents, key = path.split(".")
+        target = data
+        for p in parents:
+            target = target[p]
+        target[key] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("rod_diameter_mm", "5.5"), "rod_diameter_mm"),  # a string was read by float()
+    (_set("rod_diameter_mm", 0.5), "rod_diameter_mm"),
+    (_set("material.yield_strength_mpa", 1e9), "material.yield_strength_mpa"),  # was checked, exit 1
+    (_set("material.elongation", 10), "material.elongation"),  # 10 % as a percentage
+    (_set("min_feed_mm", -1), "min_feed_mm"),  # was accepted, exit 0
+    (_set("max_bend_deg", 0), "max_bend_deg"),
+    (_set("grip_mm", float("nan")), "grip_mm"),
+    (_set("proximal_extension_mm", None), "proximal_extension_mm"),  # the line named seven fields
+    (_set("standard_rod", "../S1"), "standard_rod"),  # read ../S1.json, outside the folder
+])
+def test_prebent_check_refuses_bad_bend_json_values(run_out, tmp_path, capsys, edit, field):
+    """The bend JSON is validated with a study's [bend] rules, one line naming the field."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    shutil.copy(run_out / "standard_rods" / "S1.json", tmp_path / "S1.json")  # what "../S1" would reach
+    json_path = csv_path.with_suffix(".json")
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    edit(data)
+    json_path.write_text(json.dumps(data), encoding="utf-8")
+    assert main(["check", str(csv_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"S1-bend.json: {field}: " in err, err
