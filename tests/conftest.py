@@ -50,16 +50,23 @@ def random_rotation(rng: np.random.Generator, max_angle_deg: float = 180.0) -> n
     return Rotation.from_rotvec(axis * angle).as_matrix()
 
 
+import locale as _locale
+
+#: The C locale the test process started with (Python sets LC_CTYPE from the environment).
+_START_CTYPE = _locale.setlocale(_locale.LC_CTYPE)
+
+
 @pytest.fixture(autouse=True)
 def _locale_kept(request):
     """A test (or a library it calls) that changes the process's C locale would make every later
-    ``read_text()`` without an encoding ASCII: put it back, and say which test changed it."""
-    import locale
+    ``read_text()`` without an encoding follow it (ASCII under "C"): before and after each test,
+    LC_CTYPE is put back to the one the process started with, and a warning names the test."""
     import warnings
 
-    before = locale.setlocale(locale.LC_CTYPE)
+    if _locale.setlocale(_locale.LC_CTYPE) != _START_CTYPE:
+        _locale.setlocale(_locale.LC_CTYPE, _START_CTYPE)
     yield
-    after = locale.setlocale(locale.LC_CTYPE)
-    if after != before:
-        locale.setlocale(locale.LC_CTYPE, before)
-        warnings.warn(f"{request.node.nodeid} changed LC_CTYPE from {before!r} to {after!r} (put back)")
+    after = _locale.setlocale(_locale.LC_CTYPE)
+    if after != _START_CTYPE:
+        _locale.setlocale(_locale.LC_CTYPE, _START_CTYPE)
+        warnings.warn(f"{request.node.nodeid} changed LC_CTYPE from {_START_CTYPE!r} to {after!r} (put back)")

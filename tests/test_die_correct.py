@@ -166,11 +166,12 @@ def test_inspect_die_writes_the_corrected_die(designed, tmp_path, capsys):
     for half in ("upper", "lower"):
         for ext in ("step", "stl", "glb"):
             assert (out / "dies" / f"S1-die-corrected-{half}.{ext}").is_file()
+    assert (out / "dies" / "S1-die-corrected-pair.step").is_file()  # the pair's assembly, as the die stage writes it
     assert data["checks"]["passed"] is True and "die_pair" in data  # the corrected die passes the die stage's checks
     summary = json.loads((out / "inspection.json").read_text())
     assert summary["die_correction"]["fitted_material"]["yield_strength_mpa"] == data["material"]["yield_strength_mpa"]
     files = summary["die_correction"]["files"]
-    assert set(files) <= set(summary["files"]) and "S1-die-corrected.json" in files and len(files) == 8
+    assert set(files) <= set(summary["files"]) and "S1-die-corrected.json" in files and len(files) == 9
     assert summary["die_correction"]["checks_passed"] is True
     assert "yield 83" in capsys.readouterr().out
 

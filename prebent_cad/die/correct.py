@@ -64,7 +64,7 @@ class DieInput:
 def load_die(path: Path, standard: StandardCurve) -> DieInput:
     """Read a die JSON and check that it is the die of ``standard`` (from ``--against``)."""
     from ..study import read_json
-    from .stage import read_die_settings
+    from .files import read_die_settings
 
     raw = read_json(path)
     if not isinstance(raw, dict) or "press_direction" not in raw or "material" not in raw:  # a standard rod or bend JSON
