@@ -82,3 +82,16 @@ def test_nifti_round_trip_keeps_lps_geometry(short_volume, tmp_path):
     assert np.allclose(back.GetOrigin(), image.GetOrigin(), atol=1e-3)
     assert np.allclose(back.GetDirection(), image.GetDirection(), atol=1e-5)
     assert np.array_equal(sitk.GetArrayViewFromImage(back), sitk.GetArrayViewFromImage(image).astype(np.float32))
+
+
+def test_writing_a_dicom_series_keeps_the_process_locale(tmp_path):
+    """GDCM's DICOM writer sets the C locale to "C"; after it, Python's text files without an
+    encoding would be ASCII. The writer puts the locale back."""
+    import locale
+
+    import SimpleITK as sitk
+
+    before = locale.setlocale(locale.LC_CTYPE)
+    image = sitk.Image(8, 8, 3, sitk.sitkInt16)
+    ph.write_dicom_series(image, tmp_path / "series")
+    assert locale.setlocale(locale.LC_CTYPE) == before

@@ -6,6 +6,7 @@ SimpleITK use them. Volumes are SimpleITK images of signed 16-bit Hounsfield uni
 
 from __future__ import annotations
 
+import locale
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -275,7 +276,11 @@ def write_dicom_series(image: sitk.Image, folder: str | Path, *, uid_root: str =
         sl.SetMetaData("0018|0050", f"{image.GetSpacing()[2]:.6f}")
         path = folder / f"slice_{k:04d}.dcm"
         writer.SetFileName(str(path))
-        writer.Execute(sl)
+        ctype = locale.setlocale(locale.LC_CTYPE)
+        try:
+            writer.Execute(sl)
+        finally:  # GDCM's writer leaves the process in the "C" locale (ASCII text I/O after it)
+            locale.setlocale(locale.LC_CTYPE, ctype)
         paths.append(path)
     return paths
 
