@@ -10,7 +10,7 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .errors import StudyError
-from .study import MAX_COORDINATE_MM, read_json
+from .study import MAX_COORDINATE_MM, read_json_object
 
 KnotMode = Literal["uniform", "clamped"]
 
@@ -123,9 +123,7 @@ class StandardCurve:
     @staticmethod
     def load(path: str | Path) -> "StandardCurve":
         path = Path(path)
-        data = read_json(path)
-        if not isinstance(data, dict):
-            raise StudyError(path, None, "must hold a JSON object")
+        data = read_json_object(path)
         return StandardCurve.from_json_dict(data, path)
 
 

@@ -424,7 +424,7 @@ def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Pat
     ``standard_rods/<name>-die.json``, whose die pressed the scanned rods) also the fitted bar
     lot and the corrected die (:mod:`prebent_cad.die.correct`). StudyError for bad input.
     """
-    from .outfolder import OutputFolder
+    from .outfolder import OutputFolder, write_error
     from .study import _check_tolerance
 
     _check_tolerance(None, "--tolerance", tolerance_mm)
@@ -470,7 +470,7 @@ def run_inspect(scans: Sequence[str | Path], against: str | Path, out: str | Pat
                 result = replace(result, die_checks_passed=bool(write_correction(folder.tmp, correction)["passed"]))
             _write_manifest(folder.tmp, result, against, die)
         except OSError as exc:
-            raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
+            raise write_error(folder.out, exc) from None
         folder.commit()
     finally:
         folder.close()

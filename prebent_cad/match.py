@@ -11,7 +11,7 @@ import numpy as np
 from ._warmup import background_for, compile_missing
 from .bspline import StandardCurve
 from .errors import StudyError
-from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve_out
+from .outfolder import TMP_MARK, OutputFolder, _inside, file_sha256_map, resolve_out, write_error
 from .pipeline import Progress, _f, _write_json, load_rods
 from .registration import prepare_curve
 from .selection import CURVE_SAMPLES, CUT_SLACK_MM, distances_to_curve
@@ -160,7 +160,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
         try:
             _write_match(folder.tmp, result, curves, Path(against))
         except OSError as exc:
-            raise StudyError(folder.out, None, f"cannot write the output: {exc.strerror or exc}") from None
+            raise write_error(folder.out, exc) from None
         folder.commit()
     finally:
         folder.close()

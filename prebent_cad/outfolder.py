@@ -134,6 +134,14 @@ def no_space_error(out: Path, exc: BaseException, writing: str = "") -> StudyErr
                                  f"{free}; nothing was written to it ({hint})")
 
 
+def write_error(out: Path, exc: OSError, writing: str = "") -> StudyError:
+    """The one line for an output that cannot be written (run, match, inspect): a full or
+    read-only disk names OUT as :func:`no_space_error` does; any other error says what failed."""
+    if out_of_space(exc):
+        return no_space_error(out, exc, writing)
+    return StudyError(out, None, f"cannot write the output: {exc.strerror or exc}; nothing was written")
+
+
 def umask() -> int:
     """The process's umask (read by setting and restoring it)."""
     mask = os.umask(0o022)

@@ -21,7 +21,7 @@ from .clustering import Clustering, check_scheduler, cluster, dissimilarity_matr
 from .curves import arc_length, chord_length, cut_interval, order_points, planarity
 from . import selection as sel
 from .errors import StageFailed, StudyError
-from .outfolder import KNOWN_FOLDERS, TMP_MARK, OutputFolder, file_sha256_map, no_space_error, out_of_space
+from .outfolder import KNOWN_FOLDERS, TMP_MARK, OutputFolder, file_sha256_map, no_space_error, out_of_space, write_error
 from .standard import StandardFit
 from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, UNITS_TO_MM, RodEntry, Study, csv_number, file_sha256, load_study
 
@@ -438,13 +438,6 @@ def planned_paths(study: Study) -> tuple[list[str], list[str]]:
     return folders, files
 
 
-def _write_error(out: Path, exc: OSError, writing: str) -> StudyError:
-    """The one line for an output that cannot be written: a full disk names OUT (exit 2)."""
-    if out_of_space(exc):
-        return no_space_error(out, exc, writing)
-    return StudyError(out, None, f"cannot write the output: {exc.strerror or exc}; nothing was written")
-
-
 def _error_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
@@ -514,7 +507,7 @@ def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
             if stage != "report" and (cad or stage == "selection"):
                 summary["checks_passed"] = False  # the checks did not run: nothing is released
     except OSError as exc:
-        raise _write_error(tmp.parent, exc, f"what was complete before the {stage} stage failed") from None
+        raise write_error(tmp.parent, exc, f"what was complete before the {stage} stage failed") from None
     summary["failed_stage"] = failure
     return summary
 
@@ -658,7 +651,7 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             summary["file_sha256"] = hashes
             _write_json(tmp / "summary.json", summary)
         except OSError as exc:
-            raise _write_error(folder.given, exc, "summary.json") from None
+            raise write_error(folder.given, exc, "summary.json") from None
         folder.commit()
     finally:
         folder.close()

@@ -182,6 +182,14 @@ def is_safe_id(text: object) -> bool:
 MAX_JSON_BYTES = 256 * 2**20
 
 
+def read_json_object(path: str | Path, max_bytes: int | None = None) -> dict:
+    """:func:`read_json` of a file that must hold a JSON object (every file the tool writes does)."""
+    data = read_json(path, max_bytes)
+    if not isinstance(data, dict):
+        raise StudyError(Path(path), None, "must hold a JSON object")
+    return data
+
+
 def read_json(path: str | Path, max_bytes: int | None = None) -> Any:
     """The content of a JSON file the tool wrote (summary.json, a standard rod or die JSON);
     anything that stops it being read (missing, a folder, larger than ``max_bytes``, default

@@ -28,6 +28,18 @@ def family_curves():
     return out
 
 
+#: Two patients of two shape families: the smallest study with two standard rods' worth of rods.
+TWO_PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
+
+
+def one_line(text: str) -> str:
+    """The single non-blank line of an error output (asserted: one line, no traceback)."""
+    lines = [line for line in text.splitlines() if line.strip()]
+    assert len(lines) == 1, text
+    assert "Traceback" not in text
+    return lines[0]
+
+
 def small_study(folder: Path, patients=None, seed: int = 3, **kwargs) -> Path:
     """A small synthetic study (default: 3 families, 6 patients, 12 rods)."""
     patients = patients or (("P01", 0, 0), ("P02", 0, 0), ("P03", 1, 1), ("P04", 1, 1), ("P05", 2, 2), ("P06", 2, 2))

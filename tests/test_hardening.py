@@ -22,17 +22,7 @@ from prebent_cad.outfolder import OutputFolder
 from prebent_cad.pipeline import read_centreline_csv
 from prebent_cad.study import load_study
 
-from conftest import small_study
-
-TWO_PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
-
-
-def _one_line(text: str) -> str:
-    lines = [line for line in text.splitlines() if line.strip()]
-    assert len(lines) == 1, text
-    assert "Traceback" not in text
-    return lines[0]
-
+from conftest import one_line as _one_line, small_study, TWO_PATIENTS
 
 def _files(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}

@@ -22,17 +22,9 @@ from prebent_cad.cli import main
 from prebent_cad.errors import StudyError
 from prebent_cad.study import load_study
 
-from conftest import small_study
+from conftest import one_line as _one_line, small_study, TWO_PATIENTS
 
-TWO_PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
 REPO = Path(__file__).resolve().parent.parent
-
-
-def _one_line(text: str) -> str:
-    lines = [line for line in text.splitlines() if line.strip()]
-    assert len(lines) == 1, text
-    assert "Traceback" not in text
-    return lines[0]
 
 
 def _edit_json(path: Path, change) -> None:

@@ -17,17 +17,7 @@ from prebent_cad import run_study
 from prebent_cad.cli import main
 from prebent_cad.outfolder import LOCK_SUFFIX, NAME_MAX, TMP_INFIX, TMP_MARK, OutputFolder
 
-from conftest import small_study
-
-TWO_PATIENTS = (("P01", 0, 0), ("P02", 1, 1))
-
-
-def _one_line(text: str) -> str:
-    lines = [line for line in text.splitlines() if line.strip()]
-    assert len(lines) == 1, text
-    assert "Traceback" not in text
-    return lines[0]
-
+from conftest import one_line as _one_line, small_study, TWO_PATIENTS
 
 def _state(folder: Path) -> dict[str, tuple]:
     """Every entry under ``folder``: kind, content, inode and modification time (a file rewritten

@@ -189,11 +189,9 @@ def check_bend_file(path: Path) -> Any:
         raise StudyError(path, None, "file not found")
     if not json_path.exists():
         raise StudyError(path, None, f"a bend program is checked with its bend JSON, not found: {json_path}")
-    from ..study import read_json
+    from ..study import read_json_object
 
-    data = read_json(json_path)  # a folder, too large, not UTF-8, not JSON, nested too deeply: one line naming it
-    if not isinstance(data, dict):
-        raise StudyError(json_path, None, "must hold a JSON object")
+    data = read_json_object(json_path)  # a folder, too large, not UTF-8, not JSON, nested too deeply: one line naming it
     material = _material(data, json_path)
     if material.elongation is None:
         raise StudyError(json_path, "material.elongation", "missing: the strain limit is 0.9 x the elongation")

@@ -296,11 +296,9 @@ def _diameter_in_range(file: Path | None, name: str, value: float) -> None:
 
 def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
     """The fields of a standard rod JSON that `prebent check` uses, each named with the file."""
-    from ..study import MAX_PROXIMAL_EXTENSION_MM, read_json
+    from ..study import MAX_PROXIMAL_EXTENSION_MM, read_json_object
 
-    data = read_json(path)
-    if not isinstance(data, dict):
-        raise StudyError(path, None, "must hold a JSON object")
+    data = read_json_object(path)
 
     def number(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

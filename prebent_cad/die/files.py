@@ -240,12 +240,10 @@ def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
     diameter as a study's, and the standard rod's name as an id: (the JSON, a ``DieConfig``, the
     rod diameter mm, the standard rod's name). StudyError names the JSON's field."""
     from ..cad.export import _diameter_in_range
-    from ..study import _check_positive, _load_die, is_safe_id, read_json
+    from ..study import _check_positive, _load_die, is_safe_id, read_json_object
     from .springback import Material
 
-    data = read_json(json_path)
-    if not isinstance(data, dict):
-        raise StudyError(json_path, None, "must hold a JSON object")
+    data = read_json_object(json_path)
     material = data.get("material")
     if not isinstance(material, dict):
         raise StudyError(json_path, "material", "missing or not a JSON object")

@@ -13,7 +13,7 @@ import numpy as np
 from ..bspline import StandardCurve
 from ..curves import planarity
 from ..errors import StudyError
-from ..study import csv_number, is_safe_id, read_json
+from ..study import csv_number, is_safe_id, read_json, read_json_object
 
 
 def read_summary(out_dir: Path) -> dict[str, Any]:
@@ -158,9 +158,7 @@ def read_die_json(path: Path) -> dict[str, Any]:
     """``standard_rods/<name>-die.json`` as the report reads it: every field it shows checked
     (the curvature profile's four arrays finite and of one length, the springback figures, the
     material, the checks, the die pair); StudyError names the first bad field."""
-    data = read_json(path)
-    if not isinstance(data, dict):
-        raise StudyError(path, None, "must hold a JSON object")
+    data = read_json_object(path)
     profile = data.get("curvature_profile")
     if not isinstance(profile, dict):
         raise StudyError(path, "curvature_profile", "missing or not a JSON object")
