@@ -52,11 +52,6 @@ CUT_SLACK_MM = 5.0
 # D to a standard curve
 
 
-def curve_target(curve_points: np.ndarray) -> PreparedCurve:
-    """A standard curve sampled densely, (M, 3) mm from its start point, as an alignment target."""
-    return prepare_curve(np.asarray(curve_points, dtype=float))
-
-
 def distances_to_curve(curve_points: np.ndarray, rods: Sequence[PreparedCurve], *,
                        slack_mm: float | None = CUT_SLACK_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Start-anchored D of rods to one standard curve cut to each rod's length.
