@@ -488,7 +488,7 @@ def load_study(path: str | Path) -> Study:
 
 
 _DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation",
-             "press_direction", "min_draft_deg", "clearance_mm", "block_margin_mm"}
+             "press_direction", "min_draft_deg", "clearance_mm", "block_margin_mm", "edge_break_mm"}
 
 
 @dataclass(frozen=True)
@@ -496,13 +496,15 @@ class DieConfig:
     """The [die] table: the rod material (a preset or explicit figures), the press direction
     ("auto": normal of the die curve's best-fit plane, or a unit vector in the rod frame) and the
     smallest draft angle between the die curve's tangent and the press direction (degrees); the
-    die pair's groove clearance over the rod radius and the block's margin around the die curve (mm)."""
+    die pair's groove clearance over the rod radius, the block's margin around the die curve and
+    the chamfer where the groove meets the parting surface (mm; 0: a sharp edge)."""
 
     material: Any  #: prebent_cad.die.springback.Material
     press_direction: Literal["auto"] | tuple[float, float, float] = "auto"
     min_draft_deg: float = 5.0
     clearance_mm: float = 0.1
     block_margin_mm: float = 15.0
+    edge_break_mm: float = 0.5
 
 
 def load_material(table: dict, file: Path, where: str) -> Any:
@@ -567,7 +569,10 @@ def _load_die(table: Any, file: Path) -> DieConfig:
     margin = _get(table, "block_margin_mm", (int, float), 15.0, file, "die.block_margin_mm")
     if not (math.isfinite(margin) and 0 < margin <= 500):
         raise StudyError(file, "die.block_margin_mm", f"must be a positive number of millimetres up to 500, got {margin!r}")
-    return DieConfig(material, press, float(draft), float(clearance), float(margin))
+    edge_break = _get(table, "edge_break_mm", (int, float), 0.5, file, "die.edge_break_mm")
+    if not (math.isfinite(edge_break) and (edge_break == 0 or 0.2 <= edge_break <= 1.0)):
+        raise StudyError(file, "die.edge_break_mm", f"must be 0 (a sharp edge) or from 0.2 to 1 millimetre, got {edge_break!r}")
+    return DieConfig(material, press, float(draft), float(clearance), float(margin), float(edge_break))
 
 
 def _select_settings(table: Any, file: Path) -> SelectSettings:

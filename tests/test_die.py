@@ -32,9 +32,9 @@ def test_die_presets_and_explicit_figures(tmp_path):
     die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\n')).die
     assert die.material.name == "CoCr" and die.material.youngs_modulus_gpa == 230.0
     assert "ASTM F1537" in die.material.source and die.press_direction == "auto"
-    assert (die.clearance_mm, die.block_margin_mm) == (0.1, 15.0)
-    die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\nclearance_mm = 0.25\nblock_margin_mm = 20\n')).die
-    assert (die.clearance_mm, die.block_margin_mm) == (0.25, 20.0)
+    assert (die.clearance_mm, die.block_margin_mm, die.edge_break_mm) == (0.1, 15.0, 0.5)
+    die = load_study(study_with(tmp_path, '[die]\nmaterial = "CoCr"\nclearance_mm = 0.25\nblock_margin_mm = 20\nedge_break_mm = 0\n')).die
+    assert (die.clearance_mm, die.block_margin_mm, die.edge_break_mm) == (0.25, 20.0, 0.0)
     die = load_study(study_with(tmp_path, '[die]\nyoungs_modulus_gpa = 105\nyield_strength_mpa = 900\nhardening_modulus_gpa = 1.5\npress_direction = [0, 1, 0]\n')).die
     assert (die.material.youngs_modulus_gpa, die.material.yield_strength_mpa, die.material.hardening_modulus_gpa) == (105.0, 900.0, 1.5)
     assert die.press_direction == (0.0, 1.0, 0.0)
@@ -64,6 +64,9 @@ def test_die_presets_and_explicit_figures(tmp_path):
     ('[die]\nmaterial = "316L"\nclearance_mm = true\n', "die.clearance_mm"),
     ('[die]\nmaterial = "316L"\nblock_margin_mm = "wide"\n', "die.block_margin_mm"),
     ('[die]\nmaterial = "316L"\nblock_margin_mm = -15\n', "die.block_margin_mm"),
+    ('[die]\nmaterial = "316L"\nedge_break_mm = 0.1\n', "die.edge_break_mm"),
+    ('[die]\nmaterial = "316L"\nedge_break_mm = 2\n', "die.edge_break_mm"),
+    ('[die]\nmaterial = "316L"\nedge_break_mm = nan\n', "die.edge_break_mm"),
 ])
 def test_bad_die_table_names_file_and_field(tmp_path, table, field):
     with pytest.raises(StudyError) as err:

@@ -238,7 +238,7 @@ def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pai
     report = check_die_pair("T", *pair.halves, pair, meshes=meshes)  # self_intersection=True: prebent check's form
     assert report.passed, [c for c in report.checks if not c.passed]
     assert [c.name for c in report.checks] == ["upper_solid", "lower_solid", "groove_volume", "halves_overlap",
-                                               "rod_clear", "undercut", "thickness", "parting_slope"]
+                                               "rod_clear", "undercut", "thickness", "edge_break", "parting_slope"]
     assert report.checks[6].value == pytest.approx(15.0 - 2.85, abs=0.1)  # under the groove: the margin less R
     assert "with self-intersection test: 0 fault(s)" in report.checks[0].detail
     # the run's form leaves the self-intersection test out and says so in the detail
@@ -249,7 +249,7 @@ def test_short_pair_passes_every_check_with_the_self_intersection_test(short_pai
 
 def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short_pair):
     """A rod 0.05 mm thicker than the groove fails rod_clear (and nothing else); the plain box as
-    the upper half fails groove_volume, halves_overlap and rod_clear."""
+    the upper half fails groove_volume, halves_overlap, rod_clear and edge_break."""
     import dataclasses
 
     from prebent_cad.cad import kernel
@@ -262,7 +262,7 @@ def test_short_pair_checks_fail_on_a_thicker_rod_and_a_half_without_groove(short
     box = kernel.box_solid(pair.lo_mm, pair.hi_mm)
     box_mesh = kernel.tessellate(box, *DIE_FILE_MESH_DEFLECTION)
     report = check_die_pair("T", box, pair.halves[1], pair, meshes=(box_mesh, meshes[1]), self_intersection=False)
-    assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear"]
+    assert [c.name for c in report.failures] == ["groove_volume", "halves_overlap", "rod_clear", "edge_break"]
 
 
 def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):
@@ -273,13 +273,13 @@ def test_halves_volumes_integrate_the_shared_parting_faces_once(short_pair):
     pair, _ = short_pair
     alone = [kernel.volume_centre(h) for h in pair.halves]
     for v, (v_alone, _) in zip(pair.volumes_mm3, alone):
-        assert v == pytest.approx(v_alone, rel=1e-8)  # the adaptive rule works to 1e-7
+        assert v == pytest.approx(v_alone, rel=1e-7)  # the adaptive rule works to 1e-7 (epsilon)
     together = kernel.volume_centres(pair.halves, 0.5 * (pair.lo_mm + pair.hi_mm))
     for (v, c), (v_alone, c_alone) in zip(together, alone):
-        assert v == pytest.approx(v_alone, rel=1e-8) and np.abs(c - c_alone).max() < 1e-6
+        assert v == pytest.approx(v_alone, rel=1e-7) and np.abs(c - c_alone).max() < 1e-6
     # one shape twice: its faces are met again with the same orientation
     (v1, _), (v2, _) = kernel.volume_centres([pair.halves[0]] * 2, (0.0, 0.0, 0.0))
-    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-8)
+    assert v1 == v2 == pytest.approx(alone[0][0], rel=1e-7)
 
 
 def test_thickness_fails_on_a_parting_surface_that_runs_out_of_the_block(short_pair):
@@ -353,3 +353,106 @@ def test_pair_assembly_and_die_half_files(short_pair, tmp_path):
     write_die_half(pair.halves[0], meshes[0], tmp_path, "T-upper", description="test", epoch=0)
     header = (tmp_path / "T-upper.stl").read_bytes()[:80]
     assert header.startswith(b"prebent-cad ") and b" die half T-upper mm" in header
+
+
+# --------------------------------------------------------------------------------------------
+# The edge break where the groove meets the parting surface
+# --------------------------------------------------------------------------------------------
+
+
+def _dense_outline(vertices: np.ndarray, mids: np.ndarray, per_arc: int = 20000) -> np.ndarray:
+    """The profile's outline as a dense polygon (u, v): lines as they are, each arc by the circle
+    through its three points sampled ``per_arc`` times (an independent reading of the profile)."""
+    out = []
+    for i in range(len(vertices)):
+        a, b, m = vertices[i], vertices[(i + 1) % len(vertices)], mids[i]
+        if np.isnan(m).any():
+            out.append(a[None])
+            continue
+        # circumcentre of a, m, b
+        d = 2 * (a[0] * (m[1] - b[1]) + m[0] * (b[1] - a[1]) + b[0] * (a[1] - m[1]))
+        ux = ((a @ a) * (m[1] - b[1]) + (m @ m) * (b[1] - a[1]) + (b @ b) * (a[1] - m[1])) / d
+        uy = ((a @ a) * (b[0] - m[0]) + (m @ m) * (a[0] - b[0]) + (b @ b) * (m[0] - a[0])) / d
+        c = np.array([ux, uy])
+        angles = [math.atan2(*(p - c)[::-1]) for p in (a, m, b)]
+        start, mid, end = angles
+        sweep = (end - start) % (2 * math.pi)
+        if (mid - start) % (2 * math.pi) > sweep:  # the arc runs the other way round
+            sweep -= 2 * math.pi
+        phi = start + np.linspace(0.0, sweep, per_arc, endpoint=False)
+        out.append(c + np.linalg.norm(a - c) * np.stack([np.cos(phi), np.sin(phi)], axis=1))
+    return np.concatenate(out)
+
+
+def test_groove_profile_is_the_circle_with_a_chamfer_on_each_edge():
+    """The section: the groove circle of radius R, on each side and in each half a chamfer from
+    the wall at height c out to R + c on the parting line, stopped at the land; its area (used by
+    groove_volume) against a dense polygon of the outline."""
+    r, c = 2.85, 0.5
+    vertices, mids = blocks.groove_profile(r, c)
+    outline = _dense_outline(vertices, mids)
+    u, v = outline[:, 0], outline[:, 1]
+    area = 0.5 * np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v)
+    assert area == pytest.approx(blocks.groove_section_area_mm2(r, c), rel=1e-7)
+    assert blocks.groove_section_area_mm2(r, 0.0) == pytest.approx(math.pi * r * r)
+    assert area > math.pi * r * r  # the chamfers add to the groove
+    # every point of the outline is on the circle, or on one of the four chamfer lines through
+    # (+-sqrt(R^2 - c^2), +-c) and (+-(R + c), 0), or on a land |u| = const, |v| <= land
+    wall = np.array([math.sqrt(r * r - c * c), c])
+    foot = np.array([r + c, 0.0])
+    normal = np.array([-(foot - wall)[1], (foot - wall)[0]]) / np.linalg.norm(foot - wall)
+    on_circle = np.abs(np.hypot(u, v) - r) < 1e-9
+    folded = np.abs(outline)
+    on_chamfer = np.abs((folded - wall) @ normal) < 1e-9
+    land = blocks.EDGE_BREAK_LAND_MM
+    on_land = (folded[:, 1] <= land + 1e-12) & (np.abs(folded[:, 0] - folded[on_chamfer & (folded[:, 1] < land + 1e-9), 0].max()) < 1e-9)
+    assert (on_circle | on_chamfer | on_land).all()
+    assert folded[:, 0].max() == pytest.approx(wall[0] + (1 - land / c) * (foot - wall)[0])  # the land's u
+    assert folded[on_circle, 1].min() == pytest.approx(c)  # the circle stops at height c
+
+
+def test_short_pair_has_the_edge_break_and_a_sharp_pair_fails_its_check(short_pair):
+    """The halves' mesh cut normal to the die curve at three stations: near each groove edge the
+    section runs along the chamfer, and leaves the corner a sharp edge keeps empty. The pair
+    built with edge_break_mm = 0 fails edge_break (with the probes of 0.5 mm: material in every
+    broken corner), and its groove is smaller by the four chamfers' area times the length."""
+    import dataclasses
+
+    import trimesh
+
+    from prebent_cad.die import checks
+
+    pair, meshes = short_pair
+    c, r = pair.edge_break_mm, pair.groove_radius_mm
+    assert c == blocks.DEFAULT_EDGE_BREAK_MM == 0.5
+    assert checks.edge_break_check(meshes, pair).passed
+    wall = np.array([math.sqrt(r * r - c * c), c])
+    foot = np.array([r + c, 0.0])
+    normal = np.array([-(foot - wall)[1], (foot - wall)[0]]) / np.linalg.norm(foot - wall)
+    curve = pair.curve
+    for t in np.linspace(*curve.domain, 5)[1:-1]:
+        point, tangent = curve(t), curve(t, 1)
+        tangent = tangent / np.linalg.norm(tangent)
+        axes = blocks.groove_section_axes(tangent)
+        for k, (vertices, triangles) in enumerate(meshes):
+            lines = trimesh.intersections.mesh_plane(trimesh.Trimesh(vertices, triangles, process=False), tangent, point)
+            uv = (lines.reshape(-1, 3) - point) @ axes.T
+            near = np.hypot(*uv.T) < r + 2 * c
+            uv = uv[near] * [1.0, 1.0 if k == 0 else -1.0]  # the lower half mirrored onto the upper
+            folded = np.stack([np.abs(uv[:, 0]), uv[:, 1]], axis=1)  # both sides of the groove onto +u
+            # points of the section on the chamfer line, between the wall and the land
+            chamfer = (np.abs((folded - wall) @ normal) < 0.03) & (folded[:, 1] > blocks.EDGE_BREAK_LAND_MM + 0.02) & (folded[:, 1] < c - 0.02)
+            assert chamfer.sum() >= 2, (t, k)
+            # nothing of the half inside the corner triangle a sharp edge would keep (its inner
+            # part, 0.05 mm from its sides)
+            corner = (folded[:, 0] > r + 0.05) & (folded[:, 1] > 0.05) & ((folded - wall) @ normal < -0.05)
+            assert not corner.any(), (t, k, folded[corner][:3])
+    sharp = blocks.build_die_pair(_short_curve(), np.array([0.0, 0.0, 1.0]), 2.75, name="T", edge_break_mm=0.0)
+    sharp_meshes = checks.die_meshes(*sharp.halves, sharp)[0]
+    assert not checks.edge_break_check(sharp_meshes, sharp).passed  # "no edge break"
+    probed = checks.edge_break_check(sharp_meshes, dataclasses.replace(sharp, edge_break_mm=c))
+    n = blocks.edge_break_probes(sharp.curve, r, c)[0].shape[1]
+    assert not probed.passed and f"material left in the broken corner at {2 * n}," in probed.detail
+    removed = [p.block_volume_mm3 - sum(p.volumes_mm3) - p.hole_volume_mm3 for p in (pair, sharp)]
+    extra = (blocks.groove_section_area_mm2(r, c) - math.pi * r * r) * pair.groove_volume_mm3 / blocks.groove_section_area_mm2(r, c)
+    assert removed[0] - removed[1] == pytest.approx(extra, rel=2e-3)

@@ -19,7 +19,8 @@ from test_die import study_with
 
 pytestmark = pytest.mark.slow  # one demo run with the die stage, reused by every test here but the last two
 
-PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "thickness", "parting_slope"]
+PAIR_CHECKS = ["upper_solid", "lower_solid", "groove_volume", "halves_overlap", "rod_clear", "undercut", "thickness", "edge_break",
+               "parting_slope"]
 
 
 @pytest.fixture(scope="module")

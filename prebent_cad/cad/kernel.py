@@ -41,11 +41,14 @@ from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+from OCP.BRepFill import BRepFill_TypeOfContact
 from OCP.BRepGProp import BRepGProp, BRepGProp_Domain, BRepGProp_Face, BRepGProp_Vinert
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepOffsetAPI import BRepOffsetAPI_MakePipeShell
 from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder
 from OCP.BRepTools import BRepTools
+from OCP.GC import GC_MakeArcOfCircle
 from OCP.Geom import Geom_BSplineCurve, Geom_BSplineSurface
 from OCP.GeomAbs import GeomAbs_CurveType, GeomAbs_SurfaceType
 from OCP.GProp import GProp_GProps
@@ -61,7 +64,7 @@ from OCP.TCollection import TCollection_ExtendedString, TCollection_HAsciiString
 from OCP.TDataStd import TDataStd_Name
 from OCP.TDF import TDF_Label
 from OCP.TDocStd import TDocStd_Document
-from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
+from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation, TopAbs_State
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
@@ -225,8 +228,16 @@ def sweep_circle(
         axes = gp_Ax2(gp_Pnt(*map(float, start_mm)), gp_Dir(*map(float, t / np.linalg.norm(t))), gp_Dir(*map(float, seam_direction)))
     circle = gp_Circ(axes, float(radius_mm))
     profile = wire_from_edges([BRepBuilderAPI_MakeEdge(circle).Edge()])
+    return _pipe_solid(spine_wire, profile, mode == "frenet", max_degree, max_segments)
+
+
+def _pipe_solid(spine_wire: TopoDS_Shape, profile: TopoDS_Shape, mode, max_degree: int | None, max_segments: int | None
+                ) -> TopoDS_Shape:
+    """BRepOffsetAPI_MakePipeShell of ``profile`` along ``spine_wire`` closed into a solid;
+    ``mode``: the argument of ``SetMode`` (a bool: Frenet or corrected Frenet), or a tuple of
+    its arguments (a guide wire and its options). Raises ``SweepError``."""
     pipe = BRepOffsetAPI_MakePipeShell(TopoDS.Wire(spine_wire))
-    pipe.SetMode(mode == "frenet")
+    pipe.SetMode(*mode) if isinstance(mode, tuple) else pipe.SetMode(mode)
     if max_degree is not None:
         pipe.SetMaxDegree(int(max_degree))
     if max_segments is not None:
@@ -241,6 +252,54 @@ def sweep_circle(
     if not pipe.MakeSolid():
         raise SweepError("pipe-shell sweep did not close into a solid")
     return pipe.Shape()
+
+
+def sweep_profile(
+    spine_wire: TopoDS_Shape,
+    start_mm: Sequence[float],
+    axes: np.ndarray,
+    vertices_mm: np.ndarray,
+    arc_midpoints_mm: np.ndarray,
+    guide_wire: TopoDS_Shape,
+    *,
+    max_degree: int | None = None,
+    max_segments: int | None = None,
+) -> TopoDS_Shape:
+    """Solid swept by a closed profile of lines and circular arcs along ``spine_wire``, turned
+    about the spine by a guide.
+
+    The profile is given in the plane through ``start_mm`` (3,) spanned by the rows of ``axes``
+    (2, 3) (orthonormal, both normal to the spine's start tangent), in (u, v) mm: a point (u, v)
+    lies at start + u axes[0] + v axes[1]. Edge i runs from ``vertices_mm[i]`` to
+    ``vertices_mm[i + 1]`` (the last back to the first): a line where ``arc_midpoints_mm[i]``
+    (k, 2) is NaN, else the circular arc through that midpoint. The section stays normal to
+    the spine, and turns with the direction from the spine to ``guide_wire`` in that normal
+    plane (``SetMode(guide, False, BRepFill_NoContact)``: ``GeomFill_GuideTrihedronPlan``, the
+    guide point where the spine's normal plane cuts the guide), so a profile feature laid out
+    along that direction at the start stays along it. (``SetMode(gp_Dir)``, the constant
+    binormal, does not: it keeps the section's angle to that direction, so the section leaves
+    the spine's normal plane where the spine's slope changes, and a round groove comes out
+    elliptic and up to 9 % short in volume on a die curve.) ``max_degree`` / ``max_segments``
+    as in :func:`sweep_circle`. Raises ``SweepError``.
+    """
+    origin = np.asarray(start_mm, dtype=float)
+    rows = np.asarray(axes, dtype=float)
+
+    def point(uv) -> gp_Pnt:
+        return gp_Pnt(*map(float, origin + uv[0] * rows[0] + uv[1] * rows[1]))
+
+    vertices = np.asarray(vertices_mm, dtype=float)
+    mids = np.asarray(arc_midpoints_mm, dtype=float)
+    edges = []
+    for i in range(len(vertices)):
+        a, b = vertices[i], vertices[(i + 1) % len(vertices)]
+        if np.isnan(mids[i]).any():
+            edges.append(BRepBuilderAPI_MakeEdge(point(a), point(b)).Edge())
+        else:
+            edges.append(BRepBuilderAPI_MakeEdge(GC_MakeArcOfCircle(point(a), point(mids[i]), point(b)).Value()).Edge())
+    profile = wire_from_edges(edges)
+    return _pipe_solid(spine_wire, profile, (TopoDS.Wire(guide_wire), False, BRepFill_TypeOfContact.BRepFill_NoContact),
+                       max_degree, max_segments)
 
 
 def subshapes(shape: TopoDS_Shape, kind: str) -> list[TopoDS_Shape]:
@@ -284,6 +343,17 @@ def is_closed(shape: TopoDS_Shape) -> bool:
     """
     shells = subshapes(shape, "shell")
     return bool(shells) and all(BRep_Tool.IsClosed_s(s) for s in shells)
+
+
+def points_inside(shape: TopoDS_Shape, points_mm: np.ndarray, tolerance_mm: float = 1e-6) -> np.ndarray:
+    """(n,) bool: which of the points (n, 3) mm lie inside the solid ``shape``
+    (BRepClass3d_SolidClassifier; a point on the boundary counts as outside)."""
+    classifier = BRepClass3d_SolidClassifier(shape)
+    inside = []
+    for p in np.asarray(points_mm, dtype=float):
+        classifier.Perform(gp_Pnt(*map(float, p)), float(tolerance_mm))
+        inside.append(classifier.State() == TopAbs_State.TopAbs_IN)
+    return np.array(inside, dtype=bool)
 
 
 def volume_mm3(shape: TopoDS_Shape) -> float:

@@ -67,6 +67,8 @@ COUNTERBORE_MM = 1.0  # the bushing bore reaches this far into the lower half, b
 PIN_INSET_MM = 12.0  # pin axes this far inside the block's side faces
 PIN_GROOVE_WALL_MM = 5.0  # least wall between a bushing bore and the groove, in plan
 PIN_MAX_WIDEN_MM = 30.0  # the block grows in y by up to this on each side to make room for two pins
+DEFAULT_EDGE_BREAK_MM = 0.5  # chamfer where the groove meets the parting surface ([die] edge_break_mm)
+EDGE_BREAK_LAND_MM = 0.1  # the chamfer stops this far above (below) the parting line: a flat the parting surface crosses
 GROOVE_SWEEP_MAX_DEGREE = 5
 GROOVE_SWEEP_MAX_SEGMENTS = 200
 
@@ -499,6 +501,126 @@ class DiePair:
     pins_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     hole_volume_mm3: float = 0.0
     end_stops: tuple = (None, None)
+    edge_break_mm: float = 0.0
+
+
+def groove_section_axes(tangent: np.ndarray) -> np.ndarray:
+    """(2, 3): the groove section's axes at a spine point of unit ``tangent`` (3,), press frame:
+    u = (z x T) / |z x T|, horizontal, the line along which the parting surface cuts the section
+    (it holds the rulings along z x T through the curve), and v = T x u, upward (v . z > 0)."""
+    u = np.cross([0.0, 0.0, 1.0], tangent)
+    u = u / np.linalg.norm(u)
+    return np.stack([u, np.cross(tangent, u)])
+
+
+SECTION_GUIDE_OFFSET_MM = 10.0  # the groove sweep's guide runs this far beside the spine, along z x T
+SECTION_GUIDE_STEP_MM = 1.0  # its interpolation points along the spine
+
+
+def section_guide(curve: StandardCurve, start_mm: np.ndarray, end_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The guide that keeps the groove's section turned with u = z x T (:func:`groove_section_axes`)
+    along the spine start - die curve - end (press frame, mm; the spine's straight parts run
+    along the end tangents from ``start_mm`` to the curve and from the curve to ``end_mm``): the
+    spine's points moved ``SECTION_GUIDE_OFFSET_MM`` along u, every ``SECTION_GUIDE_STEP_MM``,
+    interpolated by one cubic B-spline (scipy, chord-length parameters). Each point lies in the
+    spine's normal plane there (u is normal to T), which is where the sweep looks for the
+    guide. Returns (control points (n, 3), full knot vector (n + 4,), degree 3) for
+    ``kernel.bspline_curve``."""
+    from scipy.interpolate import make_interp_spline
+
+    t = np.linspace(*curve.domain, max(int(curve.length_mm(2001) / SECTION_GUIDE_STEP_MM), 50) + 1)
+    points, tangents = curve(t), curve(t, 1)
+    tangents = tangents / np.linalg.norm(tangents, axis=1, keepdims=True)
+    parts_p, parts_t = [], []
+    for line_start, line_end, tangent in ((start_mm, points[0], tangents[0]), (points[-1], end_mm, tangents[-1])):
+        n = max(int(np.linalg.norm(line_end - line_start) / SECTION_GUIDE_STEP_MM), 2)
+        s = np.linspace(0.0, 1.0, n + 1)[:, None]
+        parts_p.append(line_start + s * (line_end - line_start))
+        parts_t.append(np.repeat(tangent[None], n + 1, axis=0))
+    path = np.concatenate([parts_p[0][:-1], points, parts_p[1][1:]])
+    path_t = np.concatenate([parts_t[0][:-1], tangents, parts_t[1][1:]])
+    u = np.cross([0.0, 0.0, 1.0], path_t)
+    guide = path + SECTION_GUIDE_OFFSET_MM * u / np.linalg.norm(u, axis=1, keepdims=True)
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(guide, axis=0), axis=1))])
+    spline = make_interp_spline(chord, guide, k=3)
+    return spline.c, spline.t, 3
+
+
+def groove_profile(groove_radius_mm: float, break_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The groove's section with the edge break, in the section's (u, v) mm
+    (:func:`groove_section_axes`; the parting line is v = 0): (vertices (10, 2), arc midpoints
+    (10, 2), NaN for a line), for ``kernel.sweep_profile``.
+
+    The circle of radius R = ``groove_radius_mm`` with, on each side and in each half, a chamfer
+    of c = ``break_mm``: a line from the wall at height c (u = sqrt(R^2 - c^2)) towards the
+    parting line at u = R + c, stopped ``EDGE_BREAK_LAND_MM`` above it, and a short flat
+    (the *land*, normal to the parting line) from there to the mirrored chamfer of the other
+    half. The parting surface crosses the groove's section only through these two flats, at
+    right angles and ``EDGE_BREAK_LAND_MM`` from their ends, not along the chamfer's tip or
+    tangent to the circle: a Boolean that splits an edge lying in a face is slow and fragile.
+    Each half's groove edge is then the chamfer and a ``EDGE_BREAK_LAND_MM`` step down to the
+    parting face, c + R - sqrt(R^2 - c^2) wide."""
+    r, c, land = float(groove_radius_mm), float(break_mm), EDGE_BREAK_LAND_MM
+    wall = np.array([math.sqrt(r * r - c * c), c])
+    tip = wall + (1.0 - land / c) * (np.array([r + c, 0.0]) - wall)  # on the chamfer line, at v = land
+    nan = np.full(2, np.nan)
+    # counter-clockwise from the right wall point of the upper half
+    vertices = [wall, wall * [-1, 1], tip * [-1, 1], tip * [-1, -1], wall * [-1, -1], wall * [1, -1], tip * [1, -1], tip]
+    mids = [np.array([0.0, r]), nan, nan, nan, np.array([0.0, -r]), nan, nan, nan]
+    return np.array(vertices), np.array(mids)
+
+
+EDGE_BREAK_PROBE_STEP_MM = 2.0  # stations of the edge-break check along the die curve
+EDGE_BREAK_PROBE_END_MM = 5.0  # the check leaves out this much of the die curve at each end (end stops, exits)
+
+
+def edge_break_probes(curve: StandardCurve, groove_radius_mm: float, break_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points that tell a groove edge with the break of ``break_mm`` from a sharp one, for each
+    half (press frame, mm): (``clear`` (2, n, 3), ``solid`` (2, n, 3)), half 0 the upper.
+
+    At stations every ``EDGE_BREAK_PROBE_STEP_MM`` along the die curve (``EDGE_BREAK_PROBE_END_MM``
+    left out at each end), on both sides of the groove, in the groove's section
+    (:func:`groove_section_axes`; the parting line v = 0): a *clear* point at the incentre of the
+    corner the break removes (the triangle of the sharp corner (R, 0), the chamfer's foot
+    (R + c, 0) and its top on the wall (sqrt(R^2 - c^2), c); 0.14 mm from its sides for
+    c = 0.5 mm: more than the meshes' deflection there), and a *solid* point at u = R + c + 0.5 mm, v = 0.5 mm, past the break, in the
+    half's material either way (R the groove radius, c = ``break_mm``; v negated for the lower
+    half). Stations where the die curve runs within 1 mm of vertical are left out."""
+    r, c = float(groove_radius_mm), float(break_mm)
+    corner, foot, wall = np.array([r, 0.0]), np.array([r + c, 0.0]), np.array([math.sqrt(r * r - c * c), c])
+    sides = np.array([np.linalg.norm(foot - wall), np.linalg.norm(corner - wall), np.linalg.norm(foot - corner)])
+    u_clear, v_clear = (sides @ np.stack([corner, foot, wall])) / sides.sum()  # the corner triangle's incentre
+    length = curve.length_mm(2001)
+    count = max(int((length - 2 * EDGE_BREAK_PROBE_END_MM) / EDGE_BREAK_PROBE_STEP_MM), 1) + 1
+    s = np.linspace(EDGE_BREAK_PROBE_END_MM, length - EDGE_BREAK_PROBE_END_MM, count)
+    t = curve.domain[0] + (curve.domain[1] - curve.domain[0]) * s / length  # near enough arc length for stations
+    points, tangents = curve(t), curve(t, 1)
+    tangents = tangents / np.linalg.norm(tangents, axis=1, keepdims=True)
+    keep = np.abs(tangents[:, 2]) < math.cos(math.radians(1.0))
+    points, tangents = points[keep], tangents[keep]
+    axes = np.stack([groove_section_axes(tt) for tt in tangents])  # (m, 2, 3)
+    clear, solid = [], []
+    for half in (1.0, -1.0):
+        cl, so = [], []
+        for side in (1.0, -1.0):
+            cl.append(points + side * u_clear * axes[:, 0] + half * v_clear * axes[:, 1])
+            so.append(points + side * (r + c + 0.5) * axes[:, 0] + half * 0.5 * axes[:, 1])
+        clear.append(np.concatenate(cl))
+        solid.append(np.concatenate(so))
+    return np.array(clear), np.array(solid)
+
+
+def groove_section_area_mm2(groove_radius_mm: float, break_mm: float) -> float:
+    """Area (mm^2) of :func:`groove_profile`'s section (pi R^2 for ``break_mm`` 0): the polygon of
+    its vertices plus the circle's segments over its two arcs."""
+    r = float(groove_radius_mm)
+    if break_mm <= 0:
+        return math.pi * r * r
+    vertices, _ = groove_profile(r, break_mm)
+    u, v = vertices[:, 0], vertices[:, 1]
+    polygon = 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+    theta = math.pi - 2 * math.asin(vertices[0, 1] / r)  # the angle each arc spans
+    return polygon + 2 * 0.5 * r * r * (theta - math.sin(theta))
 
 
 def end_stop_plane(end_mm: np.ndarray, outward: np.ndarray, rod_radius_mm: float, clearance_mm: float
@@ -547,7 +669,8 @@ def guide_pins(groove_path_mm: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray,
 
 def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_radius_mm: float, *,
                    clearance_mm: float = DEFAULT_CLEARANCE_MM, block_margin_mm: float = DEFAULT_BLOCK_MARGIN_MM,
-                   name: str | None = None, end_stop: bool = True, pins: bool = True) -> DiePair:
+                   name: str | None = None, end_stop: bool = True, pins: bool = True,
+                   edge_break_mm: float = DEFAULT_EDGE_BREAK_MM) -> DiePair:
     """Block, groove, parting surface and the two halves of a die curve (rod frame, mm).
 
     press_direction (3,): unit vector in the rod frame. The halves are ordered (upper, lower) by
@@ -560,6 +683,8 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     ``COUNTERBORE_MM`` into the lower, so that the bore's bottom is not on the parting surface);
     a block with no room for two of them clear of the groove grows in y (5 mm steps on each side,
     up to ``PIN_MAX_WIDEN_MM``).
+    ``edge_break_mm``: the chamfer where the groove meets the parting surface
+    (:func:`groove_profile`; 0: a sharp edge).
     """
     from ..cad import kernel
     from ..cad.rod import kernel_curves
@@ -585,7 +710,7 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
                       for ex, stop, (_, d) in zip(exits, stops, ends))
         path = np.concatenate([points, *(e + np.linspace(0.0, ex.length_mm + 2 * radius, 200)[:, None] * d
                                          for ex, (e, d) in zip(exits, ends))])
-        while pins and not datum and widen < PIN_MAX_WIDEN_MM and len(guide_pins(path, lo - [0, widen, 0], hi + [0, widen, 0], radius)) < 2:
+        while pins and not datum and widen < PIN_MAX_WIDEN_MM and len(guide_pins(path, lo - [0, widen, 0], hi + [0, widen, 0], radius + edge_break_mm)) < 2:
             widen += 5.0  # a block too narrow for two guide pins clear of the groove grows in y
         lo, hi = lo - [0.0, widen, 0.0], hi + [0.0, widen, 0.0]
         if not datum:  # the datum: the press frame's origin at the block's low corner (block_extent moves with it)
@@ -610,16 +735,23 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
     _, clamped = kernel_curves(curve)
     curve_edge = kernel.edge_from_curve(clamped)
     spine = kernel.wire_from_edges([kernel.line_edge(a, points[0]), curve_edge, kernel.line_edge(points[-1], b)])
-    groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve),
-                                 max_degree=GROOVE_SWEEP_MAX_DEGREE, max_segments=GROOVE_SWEEP_MAX_SEGMENTS)
-    for stop, (e, _), tip in zip(stops, ends, spine_ends):  # the tube's tail past a stop plane cut off: a box round the tail
+    if edge_break_mm > 0:  # the section with the edge break, its flats kept across the parting line (z x T)
+        guide = kernel.wire_from_edges([kernel.edge_from_curve(kernel.bspline_curve(*section_guide(curve, a, b)))])
+        groove = kernel.sweep_profile(spine, a, groove_section_axes(t0), *groove_profile(radius, edge_break_mm), guide,
+                                      max_degree=GROOVE_SWEEP_MAX_DEGREE, max_segments=GROOVE_SWEEP_MAX_SEGMENTS)
+    else:
+        groove = kernel.sweep_circle(spine, a, t0, radius, seam_direction=seam_direction(curve),
+                                     max_degree=GROOVE_SWEEP_MAX_DEGREE, max_segments=GROOVE_SWEEP_MAX_SEGMENTS)
+    tails = []  # the tube's tail past a stop plane cut off: a box round the tail
+    for stop, (e, _), tip in zip(stops, ends, spine_ends):
         if stop is not None:
             inward = -stop[0]
             rows = np.stack([inward, np.cross([0.0, 0.0, 1.0], inward), [0.0, 0.0, 1.0]])
             size = float(np.linalg.norm(tip - e)) + radius + 1.0
-            tail = kernel.box_in_frame(rows, e + stop[1] * stop[0], (-size, -radius - 1.0, -size), (0.0, radius + 1.0, size))
-            groove = kernel.cut(groove, tail)
-    pin_xy = guide_pins(path, lo, hi, radius) if pins else np.zeros((0, 2))
+            reach_y = radius + edge_break_mm + 1.0
+            tails.append(kernel.box_in_frame(rows, e + stop[1] * stop[0], (-size, -reach_y, -size), (0.0, reach_y, size)))
+    groove = kernel.cut_all(groove, tails) if tails else groove
+    pin_xy = guide_pins(path, lo, hi, radius + edge_break_mm) if pins else np.zeros((0, 2))
     tools, hole_volume = [groove], 0.0
     for xy in pin_xy:
         ring = xy + 0.5 * BUSHING_DIAMETER_MM * np.stack([np.cos(np.linspace(0, 2 * np.pi, 73)), np.sin(np.linspace(0, 2 * np.pi, 73))], 1)
@@ -640,7 +772,9 @@ def build_die_pair(die_curve: StandardCurve, press_direction: np.ndarray, rod_ra
         name=name or die_curve.name, frame=frame, curve=curve, lo_mm=lo, hi_mm=hi, rod_radius_mm=float(rod_radius_mm),
         groove_radius_mm=radius, exits=exits, surface=surface, groove=groove,
         halves=tuple(solids[i] for i in order), volumes_mm3=tuple(props[i][0] for i in order),
-        block_volume_mm3=float(np.prod(hi - lo)), groove_volume_mm3=math.pi * radius * radius * length_inside,
+        block_volume_mm3=float(np.prod(hi - lo)),
+        groove_volume_mm3=groove_section_area_mm2(radius, edge_break_mm) * length_inside,
+        edge_break_mm=float(edge_break_mm),
         pins_mm=pin_xy, hole_volume_mm3=float(hole_volume),
         end_stops=tuple(None if stop is None else (tuple(float(v) for v in stop[0]), float(stop[1])) for stop in stops),
     )

@@ -155,6 +155,8 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                        >= ``min_thickness_mm``: vertical lines every ``THICKNESS_GRID_MM`` through
                        each half's mesh (:func:`vertical_sections_mm`); a line that meets no
                        material of a half counts 0 mm (a half that runs out)
+    ``edge_break``     the chamfer where the groove meets the parting surface is there
+                       (:func:`edge_break_check`)
     ``parting_slope``  the parting surface's steepest slope over the block's plan at most
                        ``MAX_PARTING_SLOPE_DEG`` from the horizontal
 
@@ -208,11 +210,40 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
     checks.append(thickness_check(meshes, pair.lo_mm, pair.hi_mm, min_thickness_mm, exclude=pin_bores(pair),
                                   groove=(groove_centre_mm(pair), pair.groove_radius_mm)))
+    checks.append(edge_break_check(meshes, pair))
     slope, where = parting_slope_deg(pair.surface, pair.lo_mm, pair.hi_mm)
     checks.append(Check("parting_slope", slope <= MAX_PARTING_SLOPE_DEG,
                         f"steepest parting surface {slope:.1f} deg from the horizontal at x {where[0]:.1f}, y {where[1]:.1f} mm "
                         f"(limit {MAX_PARTING_SLOPE_DEG:g} deg)", slope))
     return CheckReport(name, tuple(checks), kind="die pair")
+
+
+def edge_break_check(meshes: tuple, pair: Any) -> Check:
+    """``edge_break``: the halves have the design's break of ``pair.edge_break_mm`` where the
+    groove meets the parting surface: at every probe of ``blocks.edge_break_probes`` the *clear*
+    point (inside the corner a sharp edge keeps) lies outside its half and the *solid* point
+    (past the break) inside it, on the halves' closed meshes (upper, lower) (vertices,
+    triangles) (trimesh's ray test; the groove's and the break's faces are meshed within
+    ``die_mesh_deflection_mm``). A pair designed with no break (``edge_break_mm`` 0) fails: the
+    groove meets the parting surface at a sharp edge."""
+    import trimesh
+
+    from .blocks import EDGE_BREAK_PROBE_STEP_MM, edge_break_probes
+
+    c = float(getattr(pair, "edge_break_mm", 0.0))
+    if c <= 0:
+        return Check("edge_break", False, "no edge break: the groove meets the parting surface at a sharp edge (die edge_break_mm = 0)", 0.0)
+    clear, solid = edge_break_probes(pair.curve, pair.groove_radius_mm, c)
+    bad_clear = bad_solid = 0
+    for k, (vertices, triangles) in enumerate(meshes):
+        mesh = trimesh.Trimesh(vertices, triangles, process=False)
+        bad_clear += int(mesh.contains(clear[k]).sum())
+        bad_solid += int((~mesh.contains(solid[k])).sum())
+    n = clear.shape[1]
+    return Check("edge_break", bad_clear == 0 and bad_solid == 0,
+                 f"chamfer {c:g} mm where the groove meets the parting surface: {n} probes per half (both sides, every "
+                 f"{EDGE_BREAK_PROBE_STEP_MM:g} mm along the die curve); material left in the broken corner at {bad_clear}, "
+                 f"material missing past it at {bad_solid}", float(bad_clear + bad_solid))
 
 
 def die_meshes(upper: Any, lower: Any, pair: Any) -> tuple[tuple, list]:

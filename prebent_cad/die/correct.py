@@ -217,7 +217,7 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     d, die = correction.die, correction.corrected
     name = die.curve.name
     config = DieConfig(correction.material, tuple(float(v) for v in d.press_direction), float(d.data["min_draft_deg"]),
-                       float(d.data["clearance_mm"]), float(d.data["block_margin_mm"]))
+                       float(d.data["clearance_mm"]), float(d.data["block_margin_mm"]), float(d.data.get("edge_break_mm", 0.0)))
     curve_report = check_die_curve(name, die, d.press_direction, min_draft_deg=config.min_draft_deg)
     data = die_json(die, d.name, d.press_direction, {}, config.min_draft_deg)
     # the pair and the STEP follow the die curve as published (rounded), as in the die stage
@@ -231,6 +231,7 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     data["checks"] = report.to_dict()
     data["clearance_mm"] = config.clearance_mm
     data["block_margin_mm"] = config.block_margin_mm
+    data["edge_break_mm"] = config.edge_break_mm
     data["correction"] = correction.summary()
     if pair is not None and len(pair.halves) == 2:
         data["die_pair"] = pair_json(pair, config)

@@ -15,7 +15,7 @@ from ..cad import kernel
 from ..cad.export import StepSchemaName, _check_schema, _header, _merged_mesh, read_step_file, write_glb, write_stl
 from ..cad.rod import kernel_curves
 from ..errors import StudyError
-from .blocks import BUSHING_DIAMETER_MM, COUNTERBORE_MM, PIN_DIAMETER_MM
+from .blocks import BUSHING_DIAMETER_MM, COUNTERBORE_MM, EDGE_BREAK_LAND_MM, PIN_DIAMETER_MM
 from .curve import DieCurve, verify
 
 HALVES = ("upper", "lower")
@@ -79,6 +79,10 @@ def pair_json(pair: Any, config: Any) -> dict[str, Any]:
         "block_margin_mm": config.block_margin_mm,
         "clearance_mm": config.clearance_mm,
         "groove_radius_mm": _f(pair.groove_radius_mm),
+        "edge_break": {"chamfer_mm": pair.edge_break_mm, "land_mm": EDGE_BREAK_LAND_MM if pair.edge_break_mm > 0 else 0.0,
+                       "note": "where the groove meets the parting surface, each half: a chamfer from the groove wall at "
+                               "chamfer_mm above the parting surface out to chamfer_mm beyond the groove's edge, ending "
+                               "land_mm above the parting surface in a step normal to it (0: a sharp edge)"},
         "groove_exits": [{"length_mm": _f(e.length_mm), "face": f"{'-+'[e.side > 0]}{'xyz'[e.axis]}" if stop is None else "end stop"}
                          for e, stop in zip(pair.exits, pair.end_stops)],
         "end_stops": {"stops": [x for x in stops if x is not None],
@@ -221,7 +225,8 @@ def check_die_half_file(path: Path) -> Any:
         if len(items) != 1 or items[0][0] != f"{name}-{half}":
             raise StudyError(file, None, f"expected one solid product named {name}-{half}, found {[n for n, _ in items]}")
         halves.append(items[0][1])
-    pair = build_die_pair(StandardCurve.load(json_path), press, radius, clearance_mm=clearance, block_margin_mm=margin, name=name)
+    pair = build_die_pair(StandardCurve.load(json_path), press, radius, clearance_mm=clearance, block_margin_mm=margin, name=name,
+                          edge_break_mm=config.edge_break_mm)
     gap = float(np.abs(np.stack([pair.lo_mm, pair.hi_mm]) - block).max())
     if gap > 1e-3:
         raise StudyError(json_path, "die_pair.block_min_mm", f"the block rebuilt from the die curve differs from the file's by {gap:.3g} mm")
@@ -230,7 +235,7 @@ def check_die_half_file(path: Path) -> Any:
 
 #: The die JSON's fields that hold a [die] table's settings: JSON field -> [die] key.
 _DIE_TABLE_FIELDS = {"press_direction": "press_direction", "min_draft_deg": "min_draft_deg",
-                     "clearance_mm": "clearance_mm", "block_margin_mm": "block_margin_mm"}
+                     "clearance_mm": "clearance_mm", "block_margin_mm": "block_margin_mm", "edge_break_mm": "edge_break_mm"}
 _MATERIAL_FIGURES = ("youngs_modulus_gpa", "yield_strength_mpa", "hardening_modulus_gpa", "elongation")
 
 
@@ -252,6 +257,7 @@ def read_die_settings(json_path: Path) -> tuple[dict, Any, float, str]:
             raise StudyError(json_path, f"material.{key}", "missing")
     table = {key: material[key] for key in _MATERIAL_FIGURES if key in material and material[key] is not None}
     table.update({key: data[field] for field, key in _DIE_TABLE_FIELDS.items() if field in data})
+    table.setdefault("edge_break_mm", 0.0)  # a die JSON of a version before the edge break: its halves have none
     if not isinstance(table.get("press_direction"), list):  # the file holds the direction used, never "auto"
         raise StudyError(json_path, "press_direction", f"must be a non-zero vector [x, y, z], got {table.get('press_direction')!r}")
     try:

@@ -35,7 +35,7 @@ def _pair_report(name: str, die: DieCurve, press: np.ndarray, config: Any, diame
 
     try:
         pair = build_die_pair(die.curve, press, 0.5 * diameter_mm, clearance_mm=config.clearance_mm,
-                              block_margin_mm=config.block_margin_mm, name=name)
+                              block_margin_mm=config.block_margin_mm, name=name, edge_break_mm=config.edge_break_mm)
     except (kernel.SweepError, RuntimeError) as exc:
         return [Check("die_pair", False, f"no die pair: {exc}")], None
     if len(pair.halves) != 2:
@@ -132,6 +132,7 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
     data["checks"] = checks
     data["clearance_mm"] = config.clearance_mm
     data["block_margin_mm"] = config.block_margin_mm
+    data["edge_break_mm"] = config.edge_break_mm
     if pair is not None and len(pair.halves) == 2:
         data["die_pair"] = pair_json(pair, config)
     data["sensitivity"] = sensitivity(rounded, curve, config.material, 0.5 * diameter_mm)
