@@ -41,7 +41,6 @@ from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeWire,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
-from OCP.BRepClass3d import BRepClass3d_SolidClassifier
 from OCP.BRepFill import BRepFill_TypeOfContact
 from OCP.BRepGProp import BRepGProp, BRepGProp_Domain, BRepGProp_Face, BRepGProp_Vinert
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
@@ -64,7 +63,7 @@ from OCP.TCollection import TCollection_ExtendedString, TCollection_HAsciiString
 from OCP.TDataStd import TDataStd_Name
 from OCP.TDF import TDF_Label
 from OCP.TDocStd import TDocStd_Document
-from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation, TopAbs_State
+from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_Orientation
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
@@ -343,17 +342,6 @@ def is_closed(shape: TopoDS_Shape) -> bool:
     """
     shells = subshapes(shape, "shell")
     return bool(shells) and all(BRep_Tool.IsClosed_s(s) for s in shells)
-
-
-def points_inside(shape: TopoDS_Shape, points_mm: np.ndarray, tolerance_mm: float = 1e-6) -> np.ndarray:
-    """(n,) bool: which of the points (n, 3) mm lie inside the solid ``shape``
-    (BRepClass3d_SolidClassifier; a point on the boundary counts as outside)."""
-    classifier = BRepClass3d_SolidClassifier(shape)
-    inside = []
-    for p in np.asarray(points_mm, dtype=float):
-        classifier.Perform(gp_Pnt(*map(float, p)), float(tolerance_mm))
-        inside.append(classifier.State() == TopAbs_State.TopAbs_IN)
-    return np.array(inside, dtype=bool)
 
 
 def volume_mm3(shape: TopoDS_Shape) -> float:
