@@ -150,7 +150,8 @@ def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path
                                       + entry.landmark_origin(name))
     if iv.end_s_mm < iv.start_s_mm:
         raise StudyError(study.path, f"{entry.field_prefix}.t10_point",
-                         "lies nearer the sacral end of the rod than sacral_point")
+                         "lies nearer the sacral end of the rod than sacral_point"
+                         + entry.landmark_origin("sacral_point", "t10_point"))
     if iv.samples_inside < study.min_interval_points:
         raise StudyError(study.path, entry.field_prefix,
                          f"only {iv.samples_inside} centre points inside the evaluation interval (need {study.min_interval_points}, study.min_interval_points)")

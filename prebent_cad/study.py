@@ -111,11 +111,15 @@ class RodEntry:
     #: relative to the study file, "label": ..., "coordinate_system": "RAS" or "LPS", "sha256": ...}}
     landmark_sources: dict = field(default_factory=dict)
 
-    def landmark_origin(self, name: str) -> str:
+    def landmark_origin(self, *names: str) -> str:
         """`` (markups FILE, label 'L', RAS)`` for a landmark read from a markups file, else ``""``:
-        appended to messages about the landmark so that the user knows which file to fix."""
-        src = self.landmark_sources.get(name)
-        return "" if src is None else f" (markups {src['markups']}, label {src['label']!r}, {src['coordinate_system']})"
+        appended to messages about the landmark so that the user knows which file to fix. For a
+        message about several landmarks, each one read from a markups file is named:
+        `` (sacral_point: markups FILE, label 'L', RAS; t10_point: ...)``."""
+        found = [(n, self.landmark_sources[n]) for n in names if n in self.landmark_sources]
+        text = [f"{n + ': ' if len(names) > 1 else ''}markups {src['markups']}, label {src['label']!r}, "
+                f"{src['coordinate_system']}" for n, src in found]
+        return f" ({'; '.join(text)})" if text else ""
 
 
 @dataclass(frozen=True)
@@ -468,10 +472,12 @@ def load_study(path: str | Path) -> Study:
                 raise StudyError(file, f"{where}.{key}", "missing landmark")
         sacral, sacral_source = _landmark(rod["sacral_point"], file, f"{where}.sacral_point", scale)
         t10, t10_source = _landmark(rod["t10_point"], file, f"{where}.t10_point", scale)
-        if np.linalg.norm(t10 - sacral) < 10.0:
-            raise StudyError(file, f"{where}.t10_point", "less than 10 mm from sacral_point: the evaluation interval is empty")
         sources = {k: v for k, v in (("sacral_point", sacral_source), ("t10_point", t10_source)) if v is not None}
-        rods.append(RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where, sources))
+        entry = RodEntry(rod_id, patient, side, kind, source, sacral, t10, component, where, sources)
+        if np.linalg.norm(t10 - sacral) < 10.0:
+            raise StudyError(file, f"{where}.t10_point", "less than 10 mm from sacral_point: the evaluation interval is empty"
+                             + entry.landmark_origin("sacral_point", "t10_point"))
+        rods.append(entry)
 
     die = _load_die(data["die"], file) if "die" in data else None
     return Study(

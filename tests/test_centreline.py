@@ -348,6 +348,48 @@ def test_landmark_far_from_every_component(tmp_path, short_mesh):
     expect_error(tmp_path, rods, "rods[id=B].sacral_point", "from the nearest rod surface")
 
 
+def _markups_file(path: Path, points: dict[str, np.ndarray]) -> None:
+    """A Slicer 5 markups file (LPS) holding ``points`` by label."""
+    import json
+
+    cps = [{"id": str(n + 1), "label": label, "position": [float(v) for v in p], "positionStatus": "defined"}
+           for n, (label, p) in enumerate(points.items())]
+    path.write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                             "coordinateUnits": "mm", "controlPoints": cps}]}), encoding="utf-8")
+
+
+def _with_markups_landmark(study_file: Path, rod_id: str, name: str, label: str) -> None:
+    """Replace rod ``rod_id``'s typed ``name`` by a reference to label ``label`` of lm.mrk.json."""
+    import re
+
+    blocks = study_file.read_text(encoding="utf-8").split("[[rods]]")
+    k = next(i for i, b in enumerate(blocks) if f'id = "{rod_id}"' in b)
+    blocks[k] = re.sub(rf"^{name} = \[[^\]]*\]$", f'{name} = {{ markups = "lm.mrk.json", label = "{label}" }}',
+                       blocks[k], flags=re.M)
+    study_file.write_text("[[rods]]".join(blocks), encoding="utf-8")
+
+
+@pytest.mark.parametrize("far", [True, False])
+def test_landmark_messages_name_the_markups_file_and_label(tmp_path, short_mesh, far):
+    """A landmark from a markups file that is far from every surface, or that puts two rods on
+    one: the message named the study field only, not the markups file and label to fix."""
+    short_mesh.export(tmp_path / "a.stl")
+    rods = short_pair("mesh", "a.stl")
+    rods[1]["mesh"] = "a.stl"
+    point = SHORT[0] + [0.0, 100.0, 0.0] if far else SHORT[5]
+    _markups_file(tmp_path / "lm.mrk.json", {"S1-B": point})
+    study_file = write_study(tmp_path, rods)
+    _with_markups_landmark(study_file, "B", "sacral_point", "S1-B")
+    study = load_study(study_file)
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    err = info.value
+    assert err.field == ("rods[id=B].sacral_point" if far else "rods[id=B]"), str(err)
+    assert Path(err.file).name == "a.stl", str(err)
+    assert ("from the nearest rod surface" if far else "already taken") in err.reason, str(err)
+    assert "markups lm.mrk.json, label 'S1-B', LPS" in err.reason, str(err)
+
+
 def test_two_entries_on_one_component(tmp_path, short_mesh):
     short_mesh.export(tmp_path / "a.stl")
     rods = short_pair("mesh", "a.stl")

@@ -209,3 +209,16 @@ def test_bad_markups_inputs_give_one_line_naming_the_file_and_the_label(tmp_path
     assert "sacral_point" in lines[0]
     if ref is None:
         assert f"lm{suffix}" in lines[0] and repr(label) in lines[0]
+
+
+def test_landmarks_too_close_name_the_markups_file(tmp_path, capsys):
+    """sacral_point from a markups file 3 mm from t10_point: the line named the study field only."""
+    folder = tmp_path / "s"
+    small_study(folder, patients=(("P01", 0, 0),))
+    t10 = json.loads(NUMBERS.findall((folder / "study.toml").read_text(encoding="utf-8"))[1][1].join("[]"))
+    study = _one_rod_study(tmp_path, _markups_json({"S1-L": np.add(t10, [3.0, 0.0, 0.0])}, "RAS"))
+    code = main(["run", str(study), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "rods[id=P01-L].t10_point: less than 10 mm from sacral_point" in err, err
+    assert "(sacral_point: markups lm.mrk.json, label 'S1-L', RAS)" in err, err

@@ -176,6 +176,27 @@ def test_postop_bad_inputs(one_patient, tmp_path):
         extract_rods(study, study.rods)
 
 
+def test_postop_landmark_messages_name_the_markups_file_and_label(one_patient, tmp_path):
+    """A post-op rod's landmark from a markups file, off the metal: the message named the rod
+    entry, not the markups file and label to fix."""
+    text = (one_patient / "study.toml").read_text().replace("[study]\n", '[study]\nct_extraction = "postop"\n', 1)
+    folder = tmp_path / "lm"
+    folder.mkdir()
+    (folder / "scans").symlink_to(one_patient / "scans")
+    lines = text.splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("sacral_point"))
+    lines[k] = 'sacral_point = { markups = "lm.mrk.json", label = "S1-L" }'
+    (folder / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                        "controlPoints": [{"label": "S1-L", "position": [500.0, 500.0, 500.0]}]}]}))
+    (folder / "study.toml").write_text("\n".join(lines) + "\n")
+    study = load_study(folder / "study.toml")
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    err = info.value
+    assert err.field == "rods[id=P01-L].sacral_point" and "sacral_point is farther" in err.reason, str(err)
+    assert "markups lm.mrk.json, label 'S1-L', LPS" in err.reason, str(err)
+
+
 def _clusters(out: Path) -> dict[str, int]:
     with open(out / "clusters.csv", newline="") as fh:
         return {row["rod_id"]: int(row["cluster"]) for row in csv.DictReader(fh)}

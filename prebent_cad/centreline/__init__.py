@@ -181,7 +181,8 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
             found = extract_postop_rod(crop, rod.sacral_point, rod.t10_point, rod_diameter_mm=study.rod_diameter_mm,
                                        landmark_tolerance_mm=study.landmark_tolerance_mm, step_mm=STEP_MM)
         except PostopError as exc:
-            raise StudyError(source, rod.field_prefix, str(exc)) from None
+            named = f".{exc.landmarks[0]}" if len(exc.landmarks) == 1 else ""
+            raise StudyError(source, rod.field_prefix + named, str(exc) + rod.landmark_origin(*exc.landmarks)) from None
         warnings = list(task.scan_warnings) + list(found.warnings)
         edge_mm = crop.scan.edge_distance_mm(found.points[[0, -1]])
         for which, gap in zip(("sacral", "far"), edge_mm):

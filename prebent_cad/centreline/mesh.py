@@ -199,11 +199,12 @@ def assign_components(components: Sequence[Component], rods: Sequence[RodEntry],
             raise StudyError(file, f"{rod.field_prefix}.sacral_point",
                              f"{dist:.1f} mm from the nearest rod surface (component {k}); "
                              "landmarks must be in the file's coordinates (LPS mm for CT)"
-                             + _landmark_hint(rod.sacral_point, trees, limit_mm))
+                             + _landmark_hint(rod.sacral_point, trees, limit_mm) + rod.landmark_origin("sacral_point"))
         if k in taken:
             raise StudyError(file, rod.field_prefix, f"takes component {k}, already taken by {taken[k]}: "
                              "move sacral_point onto its own rod or give `component = N` (if the rods touch "
-                             "or a cross-link joins them, they are one piece and must be separated first)")
+                             "or a cross-link joins them, they are one piece and must be separated first)"
+                             + rod.landmark_origin("sacral_point"))
         taken[k] = rod.field_prefix
         comp = components[kept[k]]
         check_diameter(comp.diameter_estimate_mm, rod_diameter_mm, scale_to_mm, file=file,

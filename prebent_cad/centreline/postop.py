@@ -228,7 +228,14 @@ class PostopRod:
 
 
 class PostopError(ValueError):
-    """The rod cannot be separated (landmark off the metal, no path, no clean section)."""
+    """The rod cannot be separated (landmark off the metal, no path, no clean section).
+
+    ``landmarks`` names the landmarks the sentence is about ("sacral_point", "t10_point"), so
+    that the caller can say where they came from (the study file or a markups file)."""
+
+    def __init__(self, reason: str, landmarks: tuple[str, ...] = ()):
+        super().__init__(reason)
+        self.landmarks = landmarks
 
 
 def _frame(tangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -362,14 +369,14 @@ def extract_postop_rod(crop: MetalCrop, sacral_point: np.ndarray, t10_point: np.
         snapped = _snap(crop, np.asarray(point, dtype=float), limit)
         if snapped is None:
             raise PostopError(f"{name} is farther than {limit:.1f} mm (landmark_tolerance_mm + the rod's radius) "
-                              "from any metal of the scan; landmarks must be in the file's coordinates (LPS mm)")
+                              "from any metal of the scan; landmarks must be in the file's coordinates (LPS mm)", (name,))
         ends.append(snapped)
     path = _path(crop, ends[0], ends[1])
     if path is None:
         raise PostopError("no path through the metal joins sacral_point and t10_point: the rod is broken "
-                          "in the scan, or the landmarks are on different pieces of metal")
+                          "in the scan, or the landmarks are on different pieces of metal", ("sacral_point", "t10_point"))
     if len(path) < 4 or arc_length(path)[-1] < 10.0:
-        raise PostopError("sacral_point and t10_point lie on the same spot of the metal")
+        raise PostopError("sacral_point and t10_point lie on the same spot of the metal", ("sacral_point", "t10_point"))
     # A first axis: the path, straightened over about a rod's diameter.
     stations = resample(path, 2.0)
     stations = np.vstack([stations[:1], 0.25 * stations[:-2] + 0.5 * stations[1:-1] + 0.25 * stations[2:],
