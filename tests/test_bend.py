@@ -478,3 +478,52 @@ def test_prebent_check_refuses_bad_bend_json_values(run_out, tmp_path, capsys, e
     assert main(["check", str(csv_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"S1-bend.json: {field}: " in err, err
+
+
+def _edit_cell(csv_path: Path, row: int, column: int, value: str) -> None:
+    lines = csv_path.read_text(encoding="utf-8").splitlines()
+    cells = lines[row].split(",")
+    cells[column] = value
+    lines[row] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+@pytest.mark.parametrize("where", ["turned by 360", "181", "-180", "final straight"])
+def test_prebent_check_fails_a_rotation_outside_its_range(run_out, tmp_path, capsys, where):
+    """A rotation outside (-180, 180] (or one on the final straight) bends the same rod, so the
+    program passed every check; a controller may refuse it or turn the long way round."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    rows = csv_path.read_text(encoding="utf-8").splitlines()
+    if where == "final straight":
+        row, value = len(rows) - 1, "90.0000"
+    elif where == "turned by 360":
+        row = 7
+        r = float(rows[row].split(",")[2])
+        value = f"{r + 360.0 if r <= 0 else r - 360.0:.4f}"
+    else:
+        row, value = 3, f"{float(where):.4f}"
+    _edit_cell(csv_path, row, 2, value)
+    assert main(["check", str(csv_path), "--json"]) == 1
+    failed = [c for c in json.loads(capsys.readouterr().out)["checks"] if not c["passed"]]
+    limits = next(c for c in failed if c["name"] == "bend_machine_limits")
+    assert f"row {row}'s rotation_deg {value}" in limits["detail"], limits
+
+
+@pytest.mark.parametrize("edit, file, field", [
+    (lambda csv_path, data: data.update(bends=data["bends"] - 1, table=data["table"][1:]), "S1-bend.csv", "rows"),
+    (lambda csv_path, data: data.update(bends=float(data["bends"])), "S1-bend.json", "bends"),
+    (lambda csv_path, data: data.update(table=data["table"][1:]), "S1-bend.json", "table"),
+    (lambda csv_path, data: _edit_cell(csv_path, len(data["table"]), 5, "25.0000"), "S1-bend.csv", "row {last}"),
+])
+def test_prebent_check_refuses_a_csv_and_json_that_disagree(run_out, tmp_path, capsys, edit, file, field):
+    """The CSV's row count against the JSON's bends and table, and the final straight's die
+    radius: each was not read, and the check passed."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    json_path = csv_path.with_suffix(".json")
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    last = len(data["table"])
+    edit(csv_path, data)
+    json_path.write_text(json.dumps(data), encoding="utf-8")
+    assert main(["check", str(csv_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{file}: {field.format(last=last)}: " in err, err

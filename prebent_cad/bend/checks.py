@@ -9,7 +9,9 @@ their conjunction.
                          best rotation about them
 ``bend_strain``          every bend's strain r_rod / R_die within 0.9 x the minimum elongation
 ``bend_machine_limits``  every feed before a bend >= min_feed_mm, the final straight >= 0,
-                         every bend angle in (0, max_bend_deg]
+                         every bend angle in (0, max_bend_deg], every rotation in (-180, 180]
+                         (a hand-edited 181 turns the rod as -179 does, but a controller may
+                         refuse it or turn the long way round), the final straight's rotation 0
 """
 
 from __future__ import annotations
@@ -86,10 +88,12 @@ def check_program(program: BendProgram, released_radius: np.ndarray, curve: Stan
     radius_gap = np.abs(released_radius[bends] / r_model - 1.0) if math.isfinite(r_model) else np.full(n, np.inf)
     bad = np.flatnonzero((angle_gap > RELEASED_ANGLE_TOLERANCE_DEG + 1e-6 * np.abs(expected))
                          | (radius_gap > RELEASED_RADIUS_TOLERANCE))
-    tail_bad = program.released_angle_deg[n] != 0.0 or released_radius[n] != 0.0 or program.bend_angle_deg[n] != 0.0
+    tail = {"bend_angle_deg": program.bend_angle_deg[n], "released_angle_deg": program.released_angle_deg[n],
+            "released_radius_mm": released_radius[n]}
+    tail_bad = [f"{k} {v:g}" for k, v in tail.items() if v != 0.0]
     if bad.size or tail_bad:
         where = f"bend {bad[0] + 1}: released {rel[bad[0]]:.6f}° r {released_radius[bad[0]]:.6f} mm" if bad.size else \
-            "the final straight has non-zero angles or radii"
+            f"row {n + 1} (the final straight) has {', '.join(tail_bad)}, not 0"
         checks.append(Check("bend_springback", False, f"{where}; the model gives {expected[bad[0]] if bad.size else 0:.6f}° "
                             f"r {r_model:.6f} mm on the {program.die_radius_mm:g} mm die ({material.name})", float(bad.size)))
     else:
@@ -122,6 +126,12 @@ def check_program(program: BendProgram, released_radius: np.ndarray, curve: Stan
     big = np.flatnonzero((a <= 0) | (a > limits.max_bend_deg))
     if big.size:
         problems.append(f"bend {big[0] + 1}'s angle {a[big[0]]:.4f}° outside (0, {limits.max_bend_deg:g}]")
+    rotations = program.rotation_deg
+    turned = np.flatnonzero((rotations[bends] <= -180.0) | (rotations[bends] > 180.0))
+    if turned.size:
+        problems.append(f"row {turned[0] + 1}'s rotation_deg {rotations[turned[0]]:.4f} outside (-180, 180]")
+    if rotations[n] != 0.0:
+        problems.append(f"row {n + 1}'s rotation_deg {rotations[n]:.4f} is not 0 (the final straight has no bend)")
     span = f"feeds {feeds[bends].min():.3f}-{feeds[bends].max():.3f} mm, bend angles up to {a.max():.3f}°" if n else "no bends"
     checks.append(Check("bend_machine_limits", not problems,
                         "; ".join(problems) if problems else f"{span} (min_feed_mm {limits.min_feed_mm:g}, max_bend_deg {limits.max_bend_deg:g})",

@@ -176,6 +176,23 @@ def _json_number(data: dict, key: str, json_path: Path, low: float, high: float,
     return float(value)
 
 
+def _check_row_count(data: dict, json_path: Path, csv_path: Path, rows: int) -> None:
+    """The bend JSON's ``bends`` (an integer, its ``table`` that many rows and the final straight)
+    and the CSV's ``rows`` must agree: else the two files are of different programs, and the
+    JSON's material and limits may not be the CSV's."""
+    count = data.get("bends")
+    if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count < MAX_ROWS:
+        raise StudyError(json_path, "bends", f"must be the number of bends, an integer from 0 to {MAX_ROWS - 1}, got {count!r}")
+    table = data.get("table")
+    if not isinstance(table, list) or len(table) != count + 1:
+        raise StudyError(json_path, "table", f"must be a list of {count + 1} rows (bends = {count} and the final straight), "
+                         f"got {len(table) if isinstance(table, list) else repr(type(table).__name__)}")
+    if rows != count + 1:
+        raise StudyError(csv_path, "rows", f"{rows} rows, but {json_path.name} has bends = {count} (and the final "
+                         "straight): the CSV and its JSON are of different programs; write both again, or check the CSV "
+                         "with the JSON it was written with")
+
+
 def check_bend_file(path: Path) -> Any:
     """``prebent check standard_rods/<name>-bend.csv``: the bend checks again, on the CSV as it
     is, with the bend JSON beside it (material, rod diameter, extension, limits) and the standard
@@ -207,11 +224,15 @@ def check_bend_file(path: Path) -> Any:
     if not is_safe_id(standard_name):  # it names a file beside the JSON
         raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, ...), got {standard_name!r}")
     table = read_bend_csv(path)
+    _check_row_count(data, json_path, path, len(table))
     bends = table[:-1]
     odd = np.flatnonzero(bends[:, 5] != die_radius)
     if odd.size:
         raise StudyError(path, f"row {odd[0] + 1}", f"die_radius_mm {bends[odd[0], 5]:g} is not the program's "
                          f"{die_radius:g} mm ({json_path.name}): one bend die per program")
+    if table[-1, 5] != 0.0:
+        raise StudyError(path, f"row {len(table)}", f"die_radius_mm {table[-1, 5]:g} on the final straight (the last "
+                         "row, no bend): must be 0")
     curve = StandardCurve.load(path.parent / f"{standard_name}.json")
     tangent = curve(curve.domain[0], 1)
     tangent = tangent / np.linalg.norm(tangent)
