@@ -224,7 +224,6 @@ def check_bend_file(path: Path) -> Any:
     if not is_safe_id(standard_name):  # it names a file beside the JSON
         raise StudyError(json_path, "standard_rod", f"must be a standard rod's name (S1, ...), got {standard_name!r}")
     table = read_bend_csv(path)
-    _check_row_count(data, json_path, path, len(table))
     bends = table[:-1]
     odd = np.flatnonzero(bends[:, 5] != die_radius)
     if odd.size:
@@ -233,6 +232,7 @@ def check_bend_file(path: Path) -> Any:
     if table[-1, 5] != 0.0:
         raise StudyError(path, f"row {len(table)}", f"die_radius_mm {table[-1, 5]:g} on the final straight (the last "
                          "row, no bend): must be 0")
+    _check_row_count(data, json_path, path, len(table))
     curve = StandardCurve.load(path.parent / f"{standard_name}.json")
     tangent = curve(curve.domain[0], 1)
     tangent = tangent / np.linalg.norm(tangent)
