@@ -12,7 +12,6 @@ nothing is written to OUT.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import sys
 import traceback
@@ -276,16 +275,11 @@ def init(
         text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, folder_abs)
     else:
         text = resources.study_template().read_text(encoding="utf-8")  # before creating anything
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        if demo:
-            shutil.copytree(resources.demo_study().parent / "scans", extra)
-        elif scans is None:
-            extra.mkdir(exist_ok=True)
-        # O_NOFOLLOW: a link put there since the test above is refused, not followed
-        fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)
-        with open(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+    from .scaffold import write_study_folder
+
+    try:  # all or nothing: built in a temporary folder, then moved into place
+        write_study_folder(folder, text, scans_from=resources.demo_study().parent / "scans" if demo else None,
+                           rods_folder=not demo and scans is None)
     except OSError as exc:  # a file in place of a parent folder, a read-only disk
         raise StudyError(folder, None, f"cannot write the study here: {exc.strerror or exc}") from None
     for note in notes:

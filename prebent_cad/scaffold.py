@@ -10,8 +10,11 @@ Scans without such a pair are listed, not guessed.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +22,7 @@ from .errors import StudyError
 from .landmarks import markups_labels
 from .study import SAFE_ID
 
-__all__ = ["ScaffoldRod", "find_rods", "rods_toml", "study_toml"]
+__all__ = ["ScaffoldRod", "find_rods", "rods_toml", "study_toml", "write_study_folder"]
 
 _VOLUME_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
 _MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
@@ -195,3 +198,68 @@ def study_toml(template: str, rods: list[ScaffoldRod], study_folder: str | Path)
     tail = next((i for i in range(start, len(lines)) if lines[i].startswith("# Optional")), len(lines))
     head = "".join(lines[:start]) + "# One [[rods]] table per rod, found by prebent init --scans.\n"
     return head + rods_toml(rods, study_folder) + "\n" + "".join(lines[tail:])
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """The folders from ``folder`` up that do not exist yet, outermost first."""
+    missing, p = [], Path(os.path.abspath(folder))
+    while not os.path.lexists(p) and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    return missing[::-1]
+
+
+def write_study_folder(folder: str | Path, text: str, *, scans_from: Path | None = None, rods_folder: bool = False) -> None:
+    """Write ``folder/study.toml`` (``text``) and, with ``scans_from``, a copy of that folder as
+    ``folder/scans``; with ``rods_folder``, an empty ``folder/rods`` when there is none. All or nothing.
+
+    Everything is written first into a temporary folder on the same file system: beside
+    ``folder`` when it does not exist yet (then renamed to it), else hidden inside it (then its
+    entries are renamed into place, study.toml last, with ``os.replace``: an existing one is
+    replaced whole and never followed if it is a link). An error or Ctrl-C before the end takes
+    back what this call wrote (the moved entries, the temporary folder, the missing parent
+    folders it created) and nothing else; the caller has refused a ``folder/scans`` that exists.
+    Raises the ``OSError`` (or ``KeyboardInterrupt``) met.
+    """
+    from .outfolder import TMP_INFIX, apply_umask, lock_stem
+
+    folder = Path(folder)
+    new = not os.path.lexists(folder)
+    created = _missing_folders(folder.parent)
+    tmp: Path | None = None
+    moved: list[str] = []
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{lock_stem(folder.name)}{TMP_INFIX}", dir=folder.parent if new else folder))
+        if scans_from is not None:
+            shutil.copytree(scans_from, tmp / "scans")
+        if rods_folder and not (folder / "rods").is_dir():
+            (tmp / "rods").mkdir()
+        with open(tmp / "study.toml", "w", encoding="utf-8") as fh:
+            fh.write(text)
+        apply_umask(tmp)  # mkdtemp's folder is private (0700); the copy keeps the package's modes
+        if new:
+            os.rename(tmp, folder)
+            tmp = None
+        else:
+            for name in ("scans", "rods"):
+                if (tmp / name).exists():
+                    if os.path.lexists(folder / name):
+                        raise FileExistsError(errno.EEXIST, "exists", str(folder / name))
+                    os.rename(tmp / name, folder / name)
+                    moved.append(name)
+            os.replace(tmp / "study.toml", folder / "study.toml")
+            moved = []
+            tmp.rmdir()
+            tmp = None
+    except BaseException:
+        for name in reversed(moved):
+            os.rename(folder / name, tmp / name)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        for path in reversed(created):
+            try:
+                path.rmdir()
+            except OSError:
+                pass
+        raise

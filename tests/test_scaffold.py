@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -169,3 +170,63 @@ def test_init_scans_ignores_a_plain_json_that_is_not_markups(scan_folder):
     # a markups file saved as plain .json is still one
     (scan_folder / "landmarks" / "P02.mrk.json").rename(scan_folder / "landmarks" / "P02.json")
     assert {"P02-L", "P02-R"} <= {r.id for r in find_rods(scan_folder)[0]}
+
+
+def _failing_copy(monkeypatch, error: BaseException) -> None:
+    """shutil.copytree copies the whole tree, then fails (a full disk at the last file, Ctrl-C)."""
+    real = shutil.copytree
+
+    def copy_then_fail(*args, **kwargs):
+        real(*args, **kwargs)
+        raise error
+
+    monkeypatch.setattr(shutil, "copytree", copy_then_fail)
+
+
+def _tree(folder: Path) -> dict[str, bytes | None]:
+    return {p.relative_to(folder).as_posix(): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
+
+
+@pytest.mark.parametrize("error, code", [(OSError(28, "No space left on device"), 2), (KeyboardInterrupt(), 130)])
+def test_init_demo_is_all_or_nothing_in_a_new_folder(tmp_path, monkeypatch, capsys, error, code):
+    """A failure after the scans were copied and before study.toml was written left the scans
+    (and the folders made for them) behind: a second --demo then refused the folder."""
+    from prebent_cad.cli import main
+
+    _failing_copy(monkeypatch, error)
+    assert main(["init", str(tmp_path / "new" / "deeper" / "demo"), "--demo"]) == code
+    assert list(tmp_path.iterdir()) == [], _tree(tmp_path)
+    monkeypatch.undo()
+    assert main(["init", str(tmp_path / "new" / "deeper" / "demo"), "--demo"]) == 0
+    assert len(load_study(tmp_path / "new" / "deeper" / "demo").rods) == 26
+
+
+def test_init_demo_failure_keeps_an_existing_folder_as_it_was(tmp_path, monkeypatch, capsys):
+    """Into an existing folder (with a study.toml and --force, and a file of the user's): a
+    failure leaves both as they were, and no temporary folder."""
+    from prebent_cad.cli import main
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine", encoding="utf-8")
+    (folder / "study.toml").write_text("# my old study\n", encoding="utf-8")
+    before = _tree(tmp_path)
+    _failing_copy(monkeypatch, OSError(28, "No space left on device"))
+    assert main(["init", str(folder), "--demo", "--force"]) == 2
+    assert "cannot write the study here" in capsys.readouterr().err
+    assert _tree(tmp_path) == before
+    # the last step failing (study.toml moved into place) takes the moved scans back
+    monkeypatch.undo()
+    real = os.replace
+
+    def refuse_study(src, dst, *args, **kwargs):
+        if Path(dst).name == "study.toml":
+            raise PermissionError(13, "Permission denied", str(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", refuse_study)
+    assert main(["init", str(folder), "--demo", "--force"]) == 2
+    assert _tree(tmp_path) == before
+    monkeypatch.undo()
+    assert main(["init", str(folder), "--demo", "--force"]) == 0
+    assert (folder / "notes.txt").read_text(encoding="utf-8") == "mine" and len(load_study(folder).rods) == 26
