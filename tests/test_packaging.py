@@ -82,3 +82,23 @@ def test_the_pipeline_never_imports_the_test_data():
             for name in names:
                 assert "testing" not in name.split(".") and name not in ("synthetic", "phantoms"), \
                     f"{path.relative_to(ROOT)} imports {name}"
+
+
+def test_the_study_template_points_only_to_what_an_install_has():
+    """`prebent init` writes the template for a pip user, who has no docs/ folder (the wheel does
+    not ship it): it named docs/guide/postop.md and docs/guide/bend.md. It names the README's
+    sections instead (the README is the package's description, in every install), and each
+    section it names is one of the README's headings or bold paragraph titles."""
+    import re
+
+    text = resources.study_template().read_text(encoding="utf-8")
+    assert "docs/" not in text and ".md" not in text
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    titles = [m.group(1).strip() for m in re.finditer(r"^#+ (.+)$", readme, re.M)]
+    titles += re.findall(r"^\*\*([^*]+?)\.\*\*", readme, re.M)
+    named = re.findall(r'README: "([^"]+)"', text)
+    assert len(named) >= 3, named
+    for section in named:
+        if section == "X":  # the header's explanation
+            continue
+        assert any(t.startswith(section) for t in titles), f"the template names README section {section!r}, not in {titles}"
