@@ -298,7 +298,7 @@ def init(
 @app.command()
 def check(
     path: Path = typer.Argument(..., help="A standard rod's .step or .json file, a die curve (dies/S1-die.step, "
-                                          "standard_rods/S1-die.json), a die half (dies/S1-upper.step) or a bend program (standard_rods/S1-bend.csv)."),
+                                          "standard_rods/S1-die.json, a try-out's S1-die-corrected.json), a die half (dies/S1-upper.step) or a bend program (standard_rods/S1-bend.csv)."),
     as_json: bool = typer.Option(False, "--json", help="Print the checks as JSON."),
     diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (default: a .json's rod_diameter_mm, a .step's from the area of its two end caps)."),
     min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),

@@ -146,7 +146,7 @@ def test_one_correction_brings_rods_of_another_lot_back(designed, tmp_path):
 
 
 @pytest.mark.slow
-def test_inspect_die_writes_the_corrected_die(designed, tmp_path, capsys):
+def test_inspect_die_writes_the_corrected_die(designed, tmp_path, capsys, monkeypatch):
     """`prebent inspect --die`: the corrected die JSON (the die JSON's schema, the fitted lot),
     its STEP and its die halves in OUT (the halves take most of the time: slow)."""
     root, curve, std, die_json = designed
@@ -174,6 +174,34 @@ def test_inspect_die_writes_the_corrected_die(designed, tmp_path, capsys):
     assert set(files) <= set(summary["files"]) and "S1-die-corrected.json" in files and len(files) == 9
     assert summary["die_correction"]["checks_passed"] is True
     assert "yield 83" in capsys.readouterr().out
+
+    # prebent check on the try-out's files (it looked for standard_rods/ beside dies/): the
+    # corrected die curve against the standard rod of --against (from inspection.json), the
+    # halves against the corrected die JSON above dies/; the checks the try-out recorded, passed.
+    # The halves' BRepAlgoAPI self-intersection test is left out, as `prebent run` leaves it out
+    # (a minute per pair on a busy machine; test_die_pair runs it on a run's halves).
+    import functools
+
+    from prebent_cad.die import checks as die_checks
+
+    monkeypatch.setattr(die_checks, "check_die_pair", functools.partial(die_checks.check_die_pair, self_intersection=False))
+    checked = {}
+    for file in ("S1-die-corrected.json", "S1-die-corrected.step", "dies/S1-die-corrected-upper.step"):
+        assert main(["check", str(out / file), "--json"]) == 0, (file, capsys.readouterr())
+        checked.update({c["name"]: c["passed"] for c in json.loads(capsys.readouterr().out)["checks"]})
+    assert checked == {c["name"]: True for c in data["checks"]["checks"]}
+    # copied elsewhere: the standard rod beside it, or else one line naming inspection.json's against
+    elsewhere = tmp_path / "copied"
+    elsewhere.mkdir()
+    (elsewhere / "S1-die-corrected.json").write_bytes((out / "S1-die-corrected.json").read_bytes())
+    assert main(["check", str(elsewhere / "S1-die-corrected.json")]) == 2
+    assert "inspection.json" in capsys.readouterr().err
+    (elsewhere / "inspection.json").write_text(json.dumps({"against": str(tmp_path / "gone" / "S1.json")}), encoding="utf-8")
+    assert main(["check", str(elsewhere / "S1-die-corrected.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "inspection.json: against: " in err and "not found" in err, err
+    (elsewhere / "S1.json").write_bytes(std.read_bytes())
+    assert main(["check", str(elsewhere / "S1-die-corrected.json")]) == 0
 
 
 def test_die_json_carries_the_sensitivity_and_it_matches_this_test_model(designed):

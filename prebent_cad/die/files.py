@@ -152,19 +152,61 @@ def marking(pair: Any, material_name: str) -> str:
     return f"{pair.name} {material_name} sacral end {'--++'[k]}{'xyxy'[k]}"
 
 
-def check_die_file(path: Path) -> Any:
-    """``prebent check`` on a die: ``standard_rods/<name>-die.json`` or ``dies/<name>-die.step``.
+def _corrected(name: str) -> bool:
+    """A try-out's corrected die (``prebent inspect --die``): ``<name>-die-corrected``."""
+    from .correct import CORRECTED_SUFFIX
 
-    The die curve is read from the file (for a STEP: its B-spline edge, which must match the JSON
-    beside the run's standard rods), the standard curve from ``standard_rods/<standard_rod>.json``
-    and the material and press direction from the die JSON; then the die checks run again.
-    Bad input raises ``StudyError``. Returns a ``CheckReport``.
+    return name.endswith(CORRECTED_SUFFIX)
+
+
+def _die_json_path(path: Path, die_name: str) -> Path:
+    """The die JSON of a die file ``path`` (its curve STEP or a half) whose die is ``die_name``.
+
+    A run writes ``dies/<name>-die.step`` and ``standard_rods/<name>-die.json``; a try-out
+    (``prebent inspect --die``) writes ``<name>-die-corrected.json`` and ``.step`` in OUT and the
+    halves in ``OUT/dies/``."""
+    if not _corrected(die_name):
+        return path.parent.parent / "standard_rods" / f"{die_name}.json"
+    return (path.parent if path.stem == die_name else path.parent.parent) / f"{die_name}.json"
+
+
+def _standard_json_path(json_path: Path, standard_name: str) -> Path:
+    """The standard rod JSON a die JSON is checked against: ``<standard_rod>.json`` beside it (a
+    run's ``standard_rods/``), else, for a try-out's corrected die, the ``--against`` file that
+    the try-out's ``inspection.json`` beside it records."""
+    from ..study import read_json_object
+
+    beside = json_path.parent / f"{standard_name}.json"
+    if beside.is_file() or not _corrected(json_path.stem):
+        return beside
+    manifest = json_path.parent / "inspection.json"
+    if not manifest.is_file():
+        raise StudyError(json_path, "standard_rod", f"a corrected die is checked against its standard rod: {beside.name} is not "
+                         "beside it, nor the try-out's inspection.json (whose `against` names it)")
+    against = read_json_object(manifest).get("against")
+    if not isinstance(against, str) or not against:
+        raise StudyError(manifest, "against", f"must be the path of the standard rod JSON, got {against!r}")
+    if not Path(against).is_file():
+        raise StudyError(manifest, "against", f"the standard rod the try-out was inspected against is not found: {against} "
+                         f"(copy it beside {json_path.name} as {beside.name})")
+    return Path(against)
+
+
+def check_die_file(path: Path) -> Any:
+    """``prebent check`` on a die: ``standard_rods/<name>-die.json`` or ``dies/<name>-die.step``, or
+    a try-out's corrected die ``<name>-die-corrected.json`` or ``.step`` (``prebent inspect --die``).
+
+    The die curve is read from the file (for a STEP: its B-spline edge, which must match the die
+    JSON: beside the run's standard rods, or beside a corrected die's STEP), the standard curve
+    from ``<standard_rod>.json`` beside the die JSON (for a corrected die without one: the try-out's
+    ``--against`` file, from its inspection.json) and the material and press direction from the
+    die JSON; then the die checks run again. Bad input raises ``StudyError``. Returns a ``CheckReport``.
     """
     from .checks import check_die_curve
 
     path = Path(path)
     if path.suffix.lower() in (".step", ".stp"):
-        json_path = path.parent.parent / "standard_rods" / f"{path.stem}.json"
+        json_path = _die_json_path(path, path.stem)
         if not json_path.is_file():
             raise StudyError(path, None, f"a die STEP is checked with its die JSON, not found: {json_path}")
         contents = read_step_file(path)
@@ -183,7 +225,10 @@ def check_die_file(path: Path) -> Any:
         gap = float(np.linalg.norm(step_points - die_curve(ts), axis=1).max())
         if gap > 1e-3:
             raise StudyError(path, None, f"the STEP curve differs from {json_path.name} by {gap:.3g} mm")
-    standard = StandardCurve.load(json_path.parent / f"{standard_name}.json")
+    standard_path = _standard_json_path(json_path, standard_name)
+    standard = StandardCurve.load(standard_path)
+    if standard.name != standard_name:
+        raise StudyError(standard_path, "name", f"is the standard rod {standard.name!r}, but {json_path.name} is the die of {standard_name!r}")
     die = verify(die_curve, standard, material, 0.5 * diameter)
     return check_die_curve(die_curve.name, die, press, min_draft_deg=config.min_draft_deg)
 
@@ -191,7 +236,8 @@ def check_die_file(path: Path) -> Any:
 def check_die_half_file(path: Path) -> Any:
     """``prebent check dies/<name>-upper.step`` (or ``-lower``): the die pair checks on the two
     half STEP files beside each other, against the design rebuilt from ``standard_rods/<name>-die.json``
-    (die curve, press direction, rod diameter, clearance and margin; the parting surface and the
+    (for a try-out's ``dies/<name>-die-corrected-upper.step``: ``<name>-die-corrected.json`` above
+    ``dies/``) (die curve, press direction, rod diameter, clearance and margin; the parting surface and the
     block follow from them). Bad input raises ``StudyError``. Returns a ``CheckReport``.
     """
     from .blocks import build_die_pair
@@ -199,7 +245,7 @@ def check_die_half_file(path: Path) -> Any:
 
     path = Path(path)
     name, _, _ = path.stem.rpartition("-")
-    json_path = path.parent.parent / "standard_rods" / f"{name}{DIE_SUFFIX}.json"
+    json_path = _die_json_path(path, name if _corrected(name) else f"{name}{DIE_SUFFIX}")
     if not json_path.is_file():
         raise StudyError(path, None, f"a die half is checked with its die JSON, not found: {json_path}")
     data, config, diameter, _ = read_die_settings(json_path)
@@ -282,7 +328,7 @@ def check_path(path: str | Path, *, diameter_mm: float | None = None, min_bend_r
     from ..cad.export import check_path as check_rod_path
 
     p = Path(path)
-    if p.is_file() and p.stem.endswith(DIE_SUFFIX):
+    if p.is_file() and (p.stem.endswith(DIE_SUFFIX) or _corrected(p.stem)):
         return check_die_file(p)
     if p.is_file() and p.suffix.lower() in (".step", ".stp") and p.stem.endswith(tuple(f"-{h}" for h in HALVES)):
         return check_die_half_file(p)
