@@ -16,8 +16,7 @@ import SimpleITK as sitk
 
 from prebent_cad.centreline import extract_rods
 from prebent_cad.centreline.mesh import split_components
-from prebent_cad.centreline.postop import (BRIDGED_WARNING_FRACTION, extract_postop_rod, metal_crop,
-                                           postop_reason)
+from prebent_cad.centreline.postop import MAX_BRIDGED_SPAN_MM, extract_postop_rod, metal_crop, postop_reason
 from prebent_cad.centreline.volume import ScanBox, volume_surface
 from prebent_cad.curves import cut_interval
 from prebent_cad.errors import StudyError
@@ -91,6 +90,41 @@ def test_bridged_spans_are_the_tulips_and_connectors(coarse_phantom):
         assert found.clean_sections > 0.3 * found.sections and found.fit_rms_mm < 0.1
 
 
+def _extracted(phantom):
+    image = phantom.image
+    crop = metal_crop(sitk.GetArrayViewFromImage(image), ScanBox.of(image), 1500.0)
+    return [extract_postop_rod(crop, rod.sacral_point, rod.t10_point, rod_diameter_mm=rod.diameter_mm,
+                               landmark_tolerance_mm=5.0) for rod in phantom.rods]
+
+
+@pytest.mark.parametrize("seed", [104, 110])
+def test_a_normal_postop_rod_gets_no_bridged_span_warning(coarse_phantom, seed):
+    """Tulip heads 25-40 mm apart and cross-links: more than half of I_e is bridged (the old
+    warning, on the fraction, fired on nearly every rod), but no span is long and the centre
+    line is within 0.2 mm of the true axis: no warning."""
+    phantom = coarse_phantom if seed == 104 else make_postop_cohort(1, seed=seed, **COARSE)[0]
+    for rod, found in zip(phantom.rods, _extracted(phantom)):
+        assert found.interval_bridged_fraction > 0.5
+        assert 16.0 < found.longest_span_mm <= MAX_BRIDGED_SPAN_MM, found.bridged_mm
+        assert not any("bridged span" in w or "bridged spans" in w for w in found.warnings), found.warnings
+        assert found.summary()["longest_bridged_span_mm"] == round(found.longest_span_mm, 3)
+        interval = cut_interval(found.points, rod.sacral_point, rod.t10_point).points
+        assert axis_errors(interval, rod.axis)[1] < 0.2
+
+
+def test_a_long_hidden_stretch_warns():
+    """A 45 mm side-by-side connector: about 50 mm of each rod with no clean section, the
+    centre line there the spline's guess: the warning names the span."""
+    (phantom,) = make_postop_cohort(1, seed=109, crosslinks=1, connector_length_mm=(45.0, 45.0), **COARSE)
+    for rod, found in zip(phantom.rods, _extracted(phantom)):
+        (connector,) = [s for s in rod.spans if s.kind == "connector"]
+        assert found.longest_span_mm > 45.0
+        a, b = max(found.bridged_mm, key=lambda ab: ab[1] - ab[0])
+        assert a - 1.0 <= connector.s_start_mm and connector.s_end_mm <= b + 1.0  # it holds the connector
+        (warning,) = [w for w in found.warnings if "bridged span" in w]
+        assert f"a bridged span of {b - a:.0f} mm reaches into I_e" in warning, warning
+
+
 def test_auto_routing_bare_and_postop(coarse_phantom):
     """A bare-rod scan stays on the bare path; a post-op scan (one piece of metal, or a rod with
     screws that is not a single tube) goes to the post-op extraction."""
@@ -141,8 +175,8 @@ def test_pipeline_takes_both_rods_of_one_scan(one_patient, tmp_path):
         assert ex["bridged_spans_mm"] and all(a < b for a, b in ex["bridged_spans_mm"])
         assert 0 < ex["clean_sections"] <= ex["sections"] and ex["clean_fit_rms_mm"] < 0.1
         assert 0.0 < ex["interval_bridged_fraction"] < 1.0
-        fraction_warned = any("bridged spans cover" in w for w in entry["warnings"])
-        assert fraction_warned == (ex["interval_bridged_fraction"] > BRIDGED_WARNING_FRACTION)
+        span_warned = any("bridged span of" in w for w in entry["warnings"])
+        assert span_warned == (ex["longest_bridged_span_mm"] > MAX_BRIDGED_SPAN_MM)
 
 
 def test_explicit_bare_keeps_the_protection(one_patient, tmp_path):

@@ -49,7 +49,7 @@ from .volume import ScanBox
 
 __all__ = ["PostopRod", "PostopError", "MetalCrop", "MetalViews", "metal_crop", "metal_views",
            "extract_postop_rod", "postop_reason",
-           "BRIDGED_WARNING_FRACTION", "MAX_TUBE_LENGTH_RATIO"]
+           "MAX_BRIDGED_SPAN_MM", "MAX_TUBE_LENGTH_RATIO"]
 
 #: Blocks of the grid the minimal path is found on are about this size, mm.
 COARSE_MM = 1.6
@@ -70,8 +70,11 @@ MAX_TUBE_LENGTH_RATIO = 1.6
 #: A bridged span at a rod's end longer than this hides the end (the end face's own
 #: blooming spoils the last millimetre or two), mm.
 END_SPAN_MM = 3.0
-#: Warn when bridged spans cover more than this fraction of I_e.
-BRIDGED_WARNING_FRACTION = 0.5
+#: Warn when a bridged span reaching into I_e is longer than this, mm. Over a span the centre
+#: line is the smoothing spline of the clean sections on either side: on the demo families'
+#: curves (benchmarks/postop_bridging.py) its error stays within about 0.2 mm up to 40 mm
+#: and reaches 0.5-1 mm at 40-60 mm. A tulip head hides 16-18 mm, a cross-link's clamp 27-30.
+MAX_BRIDGED_SPAN_MM = 40.0
 #: Longest run followed without a clean section beyond the landmarks, mm (a tulip head at a
 #: rod's end is 12-15 mm long; two of them with a cross-link's connector between, 45).
 MAX_END_BRIDGE_MM = 60.0
@@ -216,12 +219,14 @@ class PostopRod:
     fit_rms_mm: float  #: RMS distance of the clean section centroids from the centre line
     fit_max_mm: float  #: largest such distance
     interval_bridged_fraction: float  #: part of I_e (between the landmarks' foot points) that is bridged
+    longest_span_mm: float  #: the longest bridged span reaching into I_e (its whole length), mm; 0 if none
     warnings: tuple[str, ...] = field(default=())
 
     def summary(self) -> dict:
         """The figures summary.json gives (lengths mm, rounded to 0.001 mm)."""
         return {"bridged_spans_mm": [[a, b] for a, b in self.bridged_mm],
                 "interval_bridged_fraction": round(self.interval_bridged_fraction, 4),
+                "longest_bridged_span_mm": round(self.longest_span_mm, 3),
                 "clean_sections": self.clean_sections, "sections": self.sections, "station_mm": STATION_MM,
                 "clean_fit_rms_mm": round(self.fit_rms_mm, 4), "clean_fit_max_mm": round(self.fit_max_mm, 4),
                 "apparent_diameter_mm": round(self.diameter_mm, 3)}
@@ -427,12 +432,14 @@ def extract_postop_rod(crop: MetalCrop, sacral_point: np.ndarray, t10_point: np.
         points, clean = points[::-1].copy(), clean[::-1]
         spans = [(s_full[-1] - b, s_full[-1] - a) for a, b in spans[::-1]]
     spans = tuple((round(float(a), 3), round(float(b), 3)) for a, b in spans)
-    fraction = _interval_fraction(points, spans, sacral_point, t10_point)
+    fraction, longest = _interval_spans(points, spans, sacral_point, t10_point)
     warnings = []
-    if fraction > BRIDGED_WARNING_FRACTION:
-        warnings.append(f"bridged spans cover {100 * fraction:.0f} % of I_e (more than "
-                        f"{100 * BRIDGED_WARNING_FRACTION:.0f} %): few sections show the rod alone, its centre line "
-                        "there follows the curve of the clean ones")
+    if longest is not None and longest[1] - longest[0] > MAX_BRIDGED_SPAN_MM:
+        a, b = longest
+        warnings.append(f"a bridged span of {b - a:.0f} mm reaches into I_e (from {a:.0f} to {b:.0f} mm along the rod; "
+                        f"longer than {MAX_BRIDGED_SPAN_MM:g} mm): no section there shows the rod alone (tulip heads "
+                        "or connectors side by side), its centre line there is the curve of the clean sections on either "
+                        "side and may be off by 0.5 mm or more; look at the extraction figure")
     length = float(arc_length(points)[-1])
     for which, hidden in (("sacral", spans and spans[0][0] <= 0.0 and spans[0][1] > END_SPAN_MM),
                           ("far", spans and spans[-1][1] >= length - 1e-3 and length - spans[-1][0] > END_SPAN_MM)):
@@ -440,7 +447,8 @@ def extract_postop_rod(crop: MetalCrop, sacral_point: np.ndarray, t10_point: np.
             warnings.append(f"the {which} end lies inside a tulip head or connector: its position along the rod "
                             "is uncertain (I_e is not affected)")
     return PostopRod(points, diameter_app, spans, int(np.count_nonzero(clean)), len(clean),
-                     float(np.sqrt(np.mean(residual ** 2))), float(residual.max()), fraction, tuple(warnings))
+                     float(np.sqrt(np.mean(residual ** 2))), float(residual.max()), fraction,
+                     0.0 if longest is None else longest[1] - longest[0], tuple(warnings))
 
 
 def _runs(mask: np.ndarray, s_full: np.ndarray) -> list[tuple[float, float]]:
@@ -460,15 +468,18 @@ def _runs(mask: np.ndarray, s_full: np.ndarray) -> list[tuple[float, float]]:
     return runs
 
 
-def _interval_fraction(points: np.ndarray, spans: Sequence[tuple[float, float]], sacral_point: np.ndarray,
-                       t10_point: np.ndarray) -> float:
-    """Part of I_e (between the landmarks' foot points on ``points``) covered by ``spans``."""
+def _interval_spans(points: np.ndarray, spans: Sequence[tuple[float, float]], sacral_point: np.ndarray,
+                    t10_point: np.ndarray) -> tuple[float, tuple[float, float] | None]:
+    """The part of I_e (between the landmarks' foot points on ``points``) covered by ``spans``
+    ((start, end) arc lengths, mm), and the longest span that reaches into I_e (or None)."""
     s, _, _ = project_to_polyline(points, np.stack([sacral_point, t10_point]))
     lo, hi = sorted((float(s[0]), float(s[1])))
+    inside = [(a, b) for a, b in spans if a < hi and b > lo]
+    longest = max(inside, key=lambda ab: ab[1] - ab[0], default=None)
     if hi <= lo:
-        return 0.0
-    covered = sum(max(0.0, min(b, hi) - max(a, lo)) for a, b in spans)
-    return covered / (hi - lo)
+        return 0.0, longest
+    covered = sum(min(b, hi) - max(a, lo) for a, b in inside)
+    return covered / (hi - lo), longest
 
 
 def _clean(sec: _Sections) -> tuple[np.ndarray, np.ndarray]:

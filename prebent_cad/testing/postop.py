@@ -526,7 +526,8 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
                         level_spacing_mm: tuple[float, float] = (25.0, 40.0),
                         convergence_deg: tuple[float, float] = (10.0, 25.0),
                         screw_length_mm: tuple[float, float] = (40.0, 50.0),
-                        crosslinks: int | None = None, pixel_mm: float | None = None,
+                        crosslinks: int | None = None, connector_length_mm: tuple[float, float] = (8.0, 10.0),
+                        pixel_mm: float | None = None,
                         slice_mm: float | None = None, hu_scale: Literal["clipped", "extended"] = "clipped",
                         rod_diameter_mm: float = 5.5, psf_sigma_mm: float | None = None,
                         noise_hu: float | None = None, streaks: bool = True, full_size: bool = False,
@@ -548,6 +549,9 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     screw_length_mm : range of the shank lengths, mm (6.5 mm diameter).
     crosslinks : number of cross-links (default: 1 or 2 at random), each at a random gap between
         two tulips.
+    connector_length_mm : range of a cross-link clamp's length along each rod, mm (a long
+        side-by-side connector, 40 mm and more, reaches over the tulips on either side: a long
+        stretch of rod with no clean section).
     pixel_mm, slice_mm : in-plane pixel and slice spacing, mm (default: uniform in 0.6-1.0 and
         0.6-1.25).
     hu_scale : "clipped" (12-bit CT: clipped to [-1024, 3071] HU) or "extended" (no clip at 3071).
@@ -650,7 +654,7 @@ def make_postop_phantom(left, right, *, seed: int = 0, levels: int | None = None
     gaps = rng.permutation(np.arange(1, max(1, len(s_levels_l) - 1)))[:n_cross]
     crosslinks = []
     for g in sorted(int(x) for x in gaps):
-        length = float(rng.uniform(8.0, 10.0))
+        length = float(rng.uniform(*connector_length_mm))
         free = min(s_levels_l[g + 1] - s_levels_l[g], s_levels_r[g + 1] - s_levels_r[g]) - 2.0 * tulip_radius
         shift = float(rng.uniform(-1.0, 1.0)) * max(0.0, 0.5 * (free - length) - 0.5)
         sl = float(0.5 * (s_levels_l[g] + s_levels_l[g + 1]) + shift)
