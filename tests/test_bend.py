@@ -527,3 +527,13 @@ def test_prebent_check_refuses_a_csv_and_json_that_disagree(run_out, tmp_path, c
     assert main(["check", str(csv_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"{file}: {field.format(last=last)}: " in err, err
+
+
+def test_a_rotation_that_rounds_to_minus_180_is_published_as_180():
+    """-179.99996 degrees is inside (-180, 180] but rounds to -180.0000: published so, the
+    run's own program would fail bend_machine_limits."""
+    from prebent_cad.bend.program import _published
+
+    program = _published("S1-bend", np.array([10.0, 20.0, 30.0]), np.array([-179.99996, 179.99996]), np.array([5.0, 5.0]),
+                         30.0, 35.0, np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    assert list(program.rotation_deg) == [180.0, 180.0, 0.0]

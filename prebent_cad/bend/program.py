@@ -250,7 +250,8 @@ def _published(name: str, feeds: np.ndarray, rotations_deg: np.ndarray, released
         feed, rotation = 0.0, 0.0
     keep_feed.append(feed + feeds[-1])
     rot = np.array(keep_rot + [0.0])
-    rot = -((-rot + 180.0) % 360.0 - 180.0)  # into (-180, 180]
+    rot = np.round(-((-rot + 180.0) % 360.0 - 180.0), MACHINE_DECIMALS)  # into (-180, 180], as published
+    rot[rot <= -180.0] += 360.0  # -179.99996 rounds to -180: published as 180
     a = np.array(keep_a + [0.0])
     released = np.round(a * die_radius_mm / r_released, RELEASED_DECIMALS)
     return BendProgram(name, np.round(np.array(keep_feed), MACHINE_DECIMALS) + 0.0, np.round(rot, MACHINE_DECIMALS) + 0.0,
