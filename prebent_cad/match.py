@@ -94,10 +94,11 @@ def run_slack_mm(run_out: Path) -> float:
 
 
 def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve], where: str = "rods",
-               *, slack_mm: float = CUT_SLACK_MM) -> list[RodMatch]:
+               *, slack_mm: float = CUT_SLACK_MM, origins: dict[str, str] | None = None) -> list[RodMatch]:
     """Every rod's I_e (K, 3) mm against every standard curve (start-anchored D, as in the run:
     each standard curve cut to the rod's length plus ``slack_mm``, the run's
-    ``landmark_tolerance_mm``); ``where`` starts the rods' warnings (the study file)."""
+    ``landmark_tolerance_mm``); ``where`` starts the rods' warnings (the study file), ``origins``
+    ({rod id: text}, ``RodEntry.landmark_origin``) ends those about its landmarks."""
     ids = list(intervals)
     prepared = [prepare_curve(intervals[i]) for i in ids]
     names = list(curves)
@@ -118,7 +119,8 @@ def match_rods(intervals: dict[str, np.ndarray], curves: dict[str, StandardCurve
         warnings = ()
         if reversed_d[j] < d[best] / 2:
             warnings = (f"{where}: rods[id={rod_id}]: its I_e reversed is {reversed_d[j]:.2f} mm from a standard rod, "
-                        f"{d[best]:.2f} mm as given: are sacral_point and t10_point swapped?",)
+                        f"{d[best]:.2f} mm as given: are sacral_point and t10_point swapped?"
+                        + (origins or {}).get(rod_id, ""),)
         out.append(RodMatch(rod_id, d, {n: float(results[n][1][j]) for n in names}, best,
                             rotation, start - rotation @ c0, placed, warnings))
     return out
@@ -153,7 +155,8 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     try:
         rods = load_rods(new_study, progress, jobs)
         compile_missing(background=background_for(jobs), progress=progress)  # a cold numba cache: as `prebent run`
-        matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path), slack_mm=slack_mm)
+        matches = match_rods({r.entry.id: r.interval for r in rods}, curves, str(new_study.path), slack_mm=slack_mm,
+                             origins={r.entry.id: r.entry.landmark_origin("sacral_point", "t10_point") for r in rods})
         matches = [replace(m, warnings=tuple(f"{r.entry.id}: {w}" for w in r.warnings) + m.warnings)
                    for m, r in zip(matches, rods)]  # the centre lines' warnings, as `prebent run` gives them
         result = MatchResult(folder.given, tolerance, matches, new_study.units, warnings, slack_mm)

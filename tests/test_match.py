@@ -216,9 +216,11 @@ def test_match_placement_of_a_study_in_cm_says_the_translation_is_mm(finished, t
         assert np.linalg.norm((r @ start + t) - rods[rod_id].interval[0]) < 1e-3  # mm
 
 
-def test_match_swapped_landmarks_get_a_warning(finished, tmp_path, capsys):
+@pytest.mark.parametrize("given", ["typed", "markups"])
+def test_match_swapped_landmarks_get_a_warning(finished, tmp_path, capsys, given):
     """sacral_point and t10_point swapped: I_e runs from T10 to the sacrum and was matched
-    without a word (the demo's rods at 3.3-5.8 mm, within 6 mm, instead of 0.3-1.1 mm)."""
+    without a word (the demo's rods at 3.3-5.8 mm, within 6 mm, instead of 0.3-1.1 mm). From a
+    markups file, the warning names it and the labels (it named the study's fields only)."""
     import re
     import shutil
 
@@ -227,13 +229,22 @@ def test_match_swapped_landmarks_get_a_warning(finished, tmp_path, capsys):
     swapped = tmp_path / "swapped"
     shutil.copytree(new, swapped)
     text = (swapped / "study.toml").read_text()
-    text = re.sub(r'(id = "N01-L"(?:.|\n)*?)sacral_point = (\[.*?\])\nt10_point = (\[.*?\])',
-                  r"\1sacral_point = \3\nt10_point = \2", text, count=1)
+    pattern = r'(id = "N01-L"(?:.|\n)*?)sacral_point = (\[.*?\])\nt10_point = (\[.*?\])'
+    if given == "typed":
+        text = re.sub(pattern, r"\1sacral_point = \3\nt10_point = \2", text, count=1)
+    else:
+        sacral, t10 = (json.loads(v) for v in re.search(pattern, text).groups()[1:])
+        points = [{"label": "S1-L", "position": t10}, {"label": "T10-L", "position": sacral}]
+        (swapped / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                                                       "controlPoints": points}]}))
+        text = re.sub(pattern, r'\1sacral_point = { markups = "lm.mrk.json", label = "S1-L" }\n'
+                               r't10_point = { markups = "lm.mrk.json", label = "T10-L" }', text, count=1)
     (swapped / "study.toml").write_text(text)
     capsys.readouterr()
     main(["match", str(swapped), "--against", str(out), "-o", str(tmp_path / "m"), "--tolerance", "100"])
     err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(err) == 1 and "N01-L" in err[0] and "swapped" in err[0], err
+    assert ("markups lm.mrk.json, label 'S1-L'" in err[0]) == (given == "markups"), err
     data = json.loads((tmp_path / "m" / "matches.json").read_text())
     assert len(data["rods"]["N01-L"]["warnings"]) == 1 and not data["rods"]["N01-R"]["warnings"]
 
