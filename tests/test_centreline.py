@@ -552,6 +552,22 @@ def test_landmarks_in_ras_or_other_units_say_so(far_scan, given, words):
     assert "from the nearest rod surface" in err.reason
 
 
+def test_markups_in_the_wrong_frame_say_which_file(far_scan):
+    """A markups file whose coordinateSystem says LPS over RAS positions: "negate their x and
+    y" was the advice (the numbers are not typed), and the file was not named."""
+    rods = [dict(id=rod_id, ct="far.nii.gz", sacral_point=arc[0] + FAR_MM, t10_point=arc[-1] + FAR_MM)
+            for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
+    _markups_file(far_scan / "lm.mrk.json", {"S1-A": (SHORT[0] + FAR_MM) * [-1.0, -1.0, 1.0]})
+    study_file = write_study(far_scan, rods)
+    _with_markups_landmark(study_file, "A", "sacral_point", "S1-A")
+    study = load_study(study_file)
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    err = info.value
+    assert err.field == "rods[id=A].sacral_point" and "coordinateSystem looks wrong" in err.reason, str(err)
+    assert "negate their" not in err.reason and "(markups lm.mrk.json, label 'S1-A', LPS)" in err.reason, str(err)
+
+
 def test_volume_without_its_rescale_intercept_is_flagged(tmp_path, short_image):
     """An unsigned 16-bit volume of raw scanner values 0..4095 (HU + 1024, the intercept not
     applied): the threshold cut 1024 HU lower, the rods came out 6.4 mm thick, and the only

@@ -121,12 +121,16 @@ def _units_hint(diameter_mm: float, rod_diameter_mm: float) -> str:
     return ""
 
 
-def _landmark_hint(point_mm: np.ndarray, trees: Sequence[cKDTree], limit_mm: float) -> str:
+def _landmark_hint(point_mm: np.ndarray, trees: Sequence[cKDTree], limit_mm: float, markups: bool = False) -> str:
     """What would put a landmark ((3,) mm) that is far from every component on one: x and y
-    negated (RAS given for LPS), or a factor of the units (cm or m given for mm, ...)."""
+    negated (RAS given for LPS; for a landmark of a markups file: its coordinateSystem wrong),
+    or a factor of the units (cm or m given for mm, ...)."""
     ras_mm = np.asarray(point_mm, dtype=float) * [-1.0, -1.0, 1.0]
     for k, tree in enumerate(trees):
         if tree.query(ras_mm)[0] <= limit_mm:
+            if markups:
+                return (f"; with x and y negated it lies on component {k}: the markups file's coordinateSystem looks "
+                        "wrong (RAS positions in a file that says LPS, or the reverse)")
             return (f"; with x and y negated it lies on component {k}: the landmarks look like RAS "
                     "coordinates (as 3D Slicer shows them), negate their x and y")
     factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
@@ -199,7 +203,8 @@ def assign_components(components: Sequence[Component], rods: Sequence[RodEntry],
             raise StudyError(file, f"{rod.field_prefix}.sacral_point",
                              f"{dist:.1f} mm from the nearest rod surface (component {k}); "
                              "landmarks must be in the file's coordinates (LPS mm for CT)"
-                             + _landmark_hint(rod.sacral_point, trees, limit_mm) + rod.landmark_origin("sacral_point"))
+                             + _landmark_hint(rod.sacral_point, trees, limit_mm, "sacral_point" in rod.landmark_sources)
+                             + rod.landmark_origin("sacral_point"))
         if k in taken:
             raise StudyError(file, rod.field_prefix, f"takes component {k}, already taken by {taken[k]}: "
                              "move sacral_point onto its own rod or give `component = N` (if the rods touch "
