@@ -12,7 +12,6 @@ nothing is written to OUT.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import sys
 import traceback
@@ -276,16 +275,11 @@ def init(
         text = study_toml(resources.study_template().read_text(encoding="utf-8"), rods, folder_abs)
     else:
         text = resources.study_template().read_text(encoding="utf-8")  # before creating anything
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        if demo:
-            shutil.copytree(resources.demo_study().parent / "scans", extra)
-        elif scans is None:
-            extra.mkdir(exist_ok=True)
-        # O_NOFOLLOW: a link put there since the test above is refused, not followed
-        fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)
-        with open(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+    from .scaffold import write_study_folder
+
+    try:  # all or nothing: built in a temporary folder, then moved into place
+        write_study_folder(folder, text, scans_from=resources.demo_study().parent / "scans" if demo else None,
+                           rods_folder=not demo and scans is None)
     except OSError as exc:  # a file in place of a parent folder, a read-only disk
         raise StudyError(folder, None, f"cannot write the study here: {exc.strerror or exc}") from None
     for note in notes:
@@ -304,7 +298,7 @@ def init(
 @app.command()
 def check(
     path: Path = typer.Argument(..., help="A standard rod's .step or .json file, a die curve (dies/S1-die.step, "
-                                          "standard_rods/S1-die.json), a die half (dies/S1-upper.step) or a bend program (standard_rods/S1-bend.csv)."),
+                                          "standard_rods/S1-die.json, a try-out's S1-die-corrected.json), a die half (dies/S1-upper.step) or a bend program (standard_rods/S1-bend.csv)."),
     as_json: bool = typer.Option(False, "--json", help="Print the checks as JSON."),
     diameter: Optional[float] = typer.Option(None, "--diameter", help="Rod diameter mm (default: a .json's rod_diameter_mm, a .step's from the area of its two end caps)."),
     min_bend_radius: Optional[float] = typer.Option(None, "--min-bend-radius", help="Fail below this bend radius (mm)."),

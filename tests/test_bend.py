@@ -478,3 +478,62 @@ def test_prebent_check_refuses_bad_bend_json_values(run_out, tmp_path, capsys, e
     assert main(["check", str(csv_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"S1-bend.json: {field}: " in err, err
+
+
+def _edit_cell(csv_path: Path, row: int, column: int, value: str) -> None:
+    lines = csv_path.read_text(encoding="utf-8").splitlines()
+    cells = lines[row].split(",")
+    cells[column] = value
+    lines[row] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+@pytest.mark.parametrize("where", ["turned by 360", "181", "-180", "final straight"])
+def test_prebent_check_fails_a_rotation_outside_its_range(run_out, tmp_path, capsys, where):
+    """A rotation outside (-180, 180] (or one on the final straight) bends the same rod, so the
+    program passed every check; a controller may refuse it or turn the long way round."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    rows = csv_path.read_text(encoding="utf-8").splitlines()
+    if where == "final straight":
+        row, value = len(rows) - 1, "90.0000"
+    elif where == "turned by 360":
+        row = 7
+        r = float(rows[row].split(",")[2])
+        value = f"{r + 360.0 if r <= 0 else r - 360.0:.4f}"
+    else:
+        row, value = 3, f"{float(where):.4f}"
+    _edit_cell(csv_path, row, 2, value)
+    assert main(["check", str(csv_path), "--json"]) == 1
+    failed = [c for c in json.loads(capsys.readouterr().out)["checks"] if not c["passed"]]
+    limits = next(c for c in failed if c["name"] == "bend_machine_limits")
+    assert f"row {row}'s rotation_deg {value}" in limits["detail"], limits
+
+
+@pytest.mark.parametrize("edit, file, field", [
+    (lambda csv_path, data: data.update(bends=data["bends"] - 1, table=data["table"][1:]), "S1-bend.csv", "rows"),
+    (lambda csv_path, data: data.update(bends=float(data["bends"])), "S1-bend.json", "bends"),
+    (lambda csv_path, data: data.update(table=data["table"][1:]), "S1-bend.json", "table"),
+    (lambda csv_path, data: _edit_cell(csv_path, len(data["table"]), 5, "25.0000"), "S1-bend.csv", "row {last}"),
+])
+def test_prebent_check_refuses_a_csv_and_json_that_disagree(run_out, tmp_path, capsys, edit, file, field):
+    """The CSV's row count against the JSON's bends and table, and the final straight's die
+    radius: each was not read, and the check passed."""
+    csv_path = _copy_rod(run_out, tmp_path)
+    json_path = csv_path.with_suffix(".json")
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    last = len(data["table"])
+    edit(csv_path, data)
+    json_path.write_text(json.dumps(data), encoding="utf-8")
+    assert main(["check", str(csv_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{file}: {field.format(last=last)}: " in err, err
+
+
+def test_a_rotation_that_rounds_to_minus_180_is_published_as_180():
+    """-179.99996 degrees is inside (-180, 180] but rounds to -180.0000: published so, the
+    run's own program would fail bend_machine_limits."""
+    from prebent_cad.bend.program import _published
+
+    program = _published("S1-bend", np.array([10.0, 20.0, 30.0]), np.array([-179.99996, 179.99996]), np.array([5.0, 5.0]),
+                         30.0, 35.0, np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    assert list(program.rotation_deg) == [180.0, 180.0, 0.0]

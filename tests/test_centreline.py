@@ -348,6 +348,48 @@ def test_landmark_far_from_every_component(tmp_path, short_mesh):
     expect_error(tmp_path, rods, "rods[id=B].sacral_point", "from the nearest rod surface")
 
 
+def _markups_file(path: Path, points: dict[str, np.ndarray]) -> None:
+    """A Slicer 5 markups file (LPS) holding ``points`` by label."""
+    import json
+
+    cps = [{"id": str(n + 1), "label": label, "position": [float(v) for v in p], "positionStatus": "defined"}
+           for n, (label, p) in enumerate(points.items())]
+    path.write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                             "coordinateUnits": "mm", "controlPoints": cps}]}), encoding="utf-8")
+
+
+def _with_markups_landmark(study_file: Path, rod_id: str, name: str, label: str) -> None:
+    """Replace rod ``rod_id``'s typed ``name`` by a reference to label ``label`` of lm.mrk.json."""
+    import re
+
+    blocks = study_file.read_text(encoding="utf-8").split("[[rods]]")
+    k = next(i for i, b in enumerate(blocks) if f'id = "{rod_id}"' in b)
+    blocks[k] = re.sub(rf"^{name} = \[[^\]]*\]$", f'{name} = {{ markups = "lm.mrk.json", label = "{label}" }}',
+                       blocks[k], flags=re.M)
+    study_file.write_text("[[rods]]".join(blocks), encoding="utf-8")
+
+
+@pytest.mark.parametrize("far", [True, False])
+def test_landmark_messages_name_the_markups_file_and_label(tmp_path, short_mesh, far):
+    """A landmark from a markups file that is far from every surface, or that puts two rods on
+    one: the message named the study field only, not the markups file and label to fix."""
+    short_mesh.export(tmp_path / "a.stl")
+    rods = short_pair("mesh", "a.stl")
+    rods[1]["mesh"] = "a.stl"
+    point = SHORT[0] + [0.0, 100.0, 0.0] if far else SHORT[5]
+    _markups_file(tmp_path / "lm.mrk.json", {"S1-B": point})
+    study_file = write_study(tmp_path, rods)
+    _with_markups_landmark(study_file, "B", "sacral_point", "S1-B")
+    study = load_study(study_file)
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    err = info.value
+    assert err.field == ("rods[id=B].sacral_point" if far else "rods[id=B]"), str(err)
+    assert Path(err.file).name == "a.stl", str(err)
+    assert ("from the nearest rod surface" if far else "already taken") in err.reason, str(err)
+    assert "markups lm.mrk.json, label 'S1-B', LPS" in err.reason, str(err)
+
+
 def test_two_entries_on_one_component(tmp_path, short_mesh):
     short_mesh.export(tmp_path / "a.stl")
     rods = short_pair("mesh", "a.stl")
@@ -508,6 +550,22 @@ def test_landmarks_in_ras_or_other_units_say_so(far_scan, given, words):
             for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
     err = expect_error(far_scan, rods, "rods[id=A].sacral_point", words)
     assert "from the nearest rod surface" in err.reason
+
+
+def test_markups_in_the_wrong_frame_say_which_file(far_scan):
+    """A markups file whose coordinateSystem says LPS over RAS positions: "negate their x and
+    y" was the advice (the numbers are not typed), and the file was not named."""
+    rods = [dict(id=rod_id, ct="far.nii.gz", sacral_point=arc[0] + FAR_MM, t10_point=arc[-1] + FAR_MM)
+            for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
+    _markups_file(far_scan / "lm.mrk.json", {"S1-A": (SHORT[0] + FAR_MM) * [-1.0, -1.0, 1.0]})
+    study_file = write_study(far_scan, rods)
+    _with_markups_landmark(study_file, "A", "sacral_point", "S1-A")
+    study = load_study(study_file)
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    err = info.value
+    assert err.field == "rods[id=A].sacral_point" and "coordinateSystem looks wrong" in err.reason, str(err)
+    assert "negate their" not in err.reason and "(markups lm.mrk.json, label 'S1-A', LPS)" in err.reason, str(err)
 
 
 def test_volume_without_its_rescale_intercept_is_flagged(tmp_path, short_image):
