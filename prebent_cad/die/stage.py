@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..bspline import StandardCurve
-from .curve import DieCurve, best_fit_normal, compensate
+from .curve import DieCurve, auto_press_direction, compensate
 from .files import DIE_SUFFIX, HALVES, _f, die_json, pair_json
 
 
@@ -114,7 +114,12 @@ def die_rod(curve: StandardCurve, *, config: Any, diameter_mm: float, out_dir: P
                           np.array([[_f(v) for v in p] for p in curve.control_points]),
                           (_f(curve.domain[0]), _f(curve.domain[1])), curve.name)
     die = compensate(curve, config.material, 0.5 * diameter_mm, name=curve.name + DIE_SUFFIX)
-    press = best_fit_normal(die.die.points) if config.press_direction == "auto" else np.asarray(config.press_direction, float)
+    if config.press_direction == "auto":
+        ts = np.linspace(*die.curve.domain, 2001)
+        tangents = die.curve(ts, 1)
+        press = auto_press_direction(die.die.points, tangents / np.linalg.norm(tangents, axis=1, keepdims=True))
+    else:
+        press = np.asarray(config.press_direction, float)
     press = press / np.linalg.norm(press)
     press = np.array([_f(v) for v in press])  # as published in the die JSON
     curve_report = check_die_curve(die.curve.name, die, press, min_draft_deg=config.min_draft_deg)
