@@ -118,20 +118,26 @@ def _piece(coef, s, u):
     return e0, e1, e2, d0, d1, d2, h0, h1, h2
 
 
-@numba.njit(cache=True)
 def evaluate(knots, cp, degree, t):
     """S, S', S'' at parameters t (K,): (3, K, 3) mm, mm per unit, mm per unit squared (the
-    pieces extrapolate outside the domain, as scipy's ``BSpline(extrapolate=True)``)."""
+    pieces extrapolate outside the domain, as scipy's ``BSpline(extrapolate=True)``).
+
+    Not compiled: numpy applies :func:`_piece`'s Horner steps to all K parameters at once,
+    on the pieces of :func:`span_polynomials` (the same operations in the same order, so the
+    same values to the bit), and a cold numba cache has one kernel fewer to compile; the
+    spans are :func:`_span`'s (the last knot at or before t, clipped to [degree, n - 1])."""
     coef = span_polynomials(knots, cp, degree)
-    out = np.empty((3, len(t), 3))
-    for i in range(len(t)):
-        span = _span(knots, degree, cp.shape[0], t[i])
-        v = _piece(coef, span - degree, t[i] - knots[span])
-        for c in range(3):
-            out[0, i, c] = v[c]
-            out[1, i, c] = v[3 + c]
-            out[2, i, c] = v[6 + c]
-    return out
+    span = np.clip(np.searchsorted(knots, t, side="right") - 1, degree, cp.shape[0] - 1)
+    pieces = coef[span - degree]  # (K, p + 1, 3)
+    u = (t - knots[span])[:, None]
+    e = np.zeros((len(t), 3))
+    d = np.zeros((len(t), 3))
+    h = np.zeros((len(t), 3))
+    for k in range(coef.shape[1] - 1, -1, -1):
+        h = h * u + 2.0 * d
+        d = d * u + e
+        e = e * u + pieces[:, k]
+    return np.stack([e, d, h])
 
 
 @numba.njit(cache=True)

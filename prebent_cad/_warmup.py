@@ -10,9 +10,9 @@ compiled functions:
 * a background process (:func:`background`) compiles the alignment's inner loops: the
   callees of :func:`~prebent_cad._kernels.align_batch` that :func:`background_signatures`
   lists, and everything they call;
-* meanwhile this process compiles the rest: the curve preparation, the fit's kernels and
-  the closed-form start (FOREGROUND; the two shares take about as long, some 5 s each on
-  the 2-core development machine);
+* meanwhile this process compiles the rest: the curve preparation, the fit's kernels, the
+  closed-form start and the target line's arrays (FOREGROUND; the two shares take about as
+  long, some 5 s each on the 2-core development machine);
 * then, once the background process has exited, ``align_batch`` itself, which loads the
   background's functions from the cache instead of compiling them.
 
@@ -61,6 +61,10 @@ _F, _I = types.float64, types.int64
 
 #: The type of _kernels._scratch()'s result, the Newton loops' scratch arrays.
 WORK = types.Tuple((_F1, _F1, _F2, _F1, _F1))
+#: The type of _kernels.line_arrays()'s result (a target line's arrays), which the Newton loops
+#: take: written out, so that the background process need not compile line_arrays to learn it
+#: (tests/test_warmup.py checks it against line_arrays' compiled signature).
+LINES = types.Tuple((_F2, _F2, _F2, _F2, _F1, _F2, _F, _F2, _F2, types.int64[:, ::1], _F2))
 #: The signature of align_batch as registration.align_prepared calls it.
 ALIGN_BATCH = (_F2, _I, _F2, _I1, _F2, _I1)
 #: Compiled here while the background process compiles its share: (module, function, signature).
@@ -69,24 +73,20 @@ FOREGROUND = (
     (_fit_kernels, "foot_points", (_F1, _F2, _I, _F2, _F1, _B1, _F, _F, _I, _F)),
     (_fit_kernels, "normal_equations", (_F1, _I, _I, _F1, _F2, _F2)),
     (_kernels, "_kabsch", (_F2, _F2, _F2)),
-    (_fit_kernels, "evaluate", (_F1, _F2, _I, _F1)),
+    (_kernels, "line_arrays", (_F2,)),
 )
-#: What a warm run must find in the cache: every entry point the run calls (_kabsch is
-#: align_batch's callee, compiled into it).
-ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND[:3] + FOREGROUND[4:]
+#: What a warm run must find in the cache: every entry point the run calls (_kabsch and
+#: line_arrays are align_batch's callees, compiled into it).
+ENTRY_POINTS = ((_kernels, "align_batch", ALIGN_BATCH),) + FOREGROUND[:3]
 
 
 def background_signatures() -> list[tuple[object, str, tuple]]:
     """The background set, (module, function, signature) in compile order: the callees of
-    align_batch that are not in FOREGROUND (``lines`` is line_arrays' result, whose type
-    comes from its compiled signature)."""
-    _kernels.line_arrays.compile((_F2,))
-    lines = _kernels.line_arrays.overloads[(_F2,)].signature.return_type
+    align_batch that are not in FOREGROUND (``lines`` is line_arrays' result, LINES)."""
     return [
-        (_kernels, "line_arrays", (_F2,)),
-        (_kernels, "_fine_newton", (_F2, _F2, _I1, lines, _I, _F2, _F1, WORK)),
-        (_kernels, "_target_score", (_F2, _F2, _I1, lines, _I, WORK, _F)),
-        (_kernels, "_coarse_newton", (_F2, _F2, _I1, lines, WORK)),
+        (_kernels, "_fine_newton", (_F2, _F2, _I1, LINES, _I, _F2, _F1, WORK)),
+        (_kernels, "_target_score", (_F2, _F2, _I1, LINES, _I, WORK, _F)),
+        (_kernels, "_coarse_newton", (_F2, _F2, _I1, LINES, WORK)),
     ]
 
 

@@ -55,8 +55,7 @@ def test_background_compiles_what_the_alignment_loads_and_nothing_the_foreground
     # 1. the background process alone, in an empty cache: what it writes
     python("from prebent_cad._warmup import background; background()", cache, tmp_path)
     background = cached_functions(cache)
-    assert {"_kernels.line_arrays", "_kernels._fine_newton", "_kernels._target_score",
-            "_kernels._coarse_newton"} <= background
+    assert {"_kernels._fine_newton", "_kernels._target_score", "_kernels._coarse_newton"} <= background
     # 2. the foreground's share, then align_batch, then the calls the run makes, in that cache
     out = python(textwrap.dedent(STATS) + textwrap.dedent("""
         import json
@@ -83,18 +82,32 @@ def test_background_compiles_what_the_alignment_loads_and_nothing_the_foreground
     # the foreground neither compiled nor loaded anything the background wrote: no function
     # is written by both processes
     assert not touched & background, touched & background
-    assert {"_kernels.prepare", "_kernels._kabsch", "_fit_kernels.foot_points",
+    assert {"_kernels.prepare", "_kernels._kabsch", "_kernels.line_arrays", "_fit_kernels.foot_points",
             "_fit_kernels.normal_equations"} <= touched
     # align_batch compiled here and found the background's functions in the cache
-    for name in ("_kernels.line_arrays", "_kernels._fine_newton", "_kernels._target_score",
-                 "_kernels._coarse_newton"):
+    for name in ("_kernels._fine_newton", "_kernels._target_score", "_kernels._coarse_newton"):
         assert result["ahead"][name] == [1, 1, 0], name
+    assert result["ahead"]["_kernels.line_arrays"] == [1, 0, 1]  # compiled by the foreground
     assert result["ahead"]["_kernels.align_batch"] == [1, 0, 1]
     # the run's own calls used the versions compiled ahead: no second version, nothing compiled
     for name in ("_kernels.prepare", "_kernels.align_batch", "_fit_kernels.foot_points",
                  "_fit_kernels.normal_equations"):
         assert result["after"][name] == result["ahead"][name], name
     assert result["missing"] == []
+
+
+def test_the_background_signatures_take_line_arrays_compiled_result():
+    """The background compiles the Newton loops for LINES without compiling line_arrays (the
+    foreground does): LINES must be the type line_arrays returns, or align_batch would compile
+    the loops again for the real type."""
+    from numba import types
+
+    from prebent_cad import _kernels, _warmup
+
+    assert (_kernels, "line_arrays", (_warmup._F2,)) in _warmup.FOREGROUND
+    assert all(name != "line_arrays" for _, name, _ in _warmup.background_signatures())
+    _kernels.line_arrays.compile((types.float64[:, ::1],))
+    assert _kernels.line_arrays.overloads[(types.float64[:, ::1],)].signature.return_type == _warmup.LINES
 
 
 RUN = """
@@ -138,7 +151,7 @@ def test_cold_runs_with_a_failing_or_no_background_give_the_same_outputs_and_a_w
     cache = tmp_path / "cache"
     cache.mkdir()
     cold = run_in(cache, "failing", study, tmp_path / "cold")
-    assert set(cold["missing"]) == {"align_batch", "prepare", "foot_points", "normal_equations", "evaluate"}
+    assert set(cold["missing"]) == {"align_batch", "prepare", "foot_points", "normal_equations"}
     assert len(cold["compiled"]) == 1 and cold["compiled"][0]["background_status"] == 3.0
     warm = run_in(cache, "none", study, tmp_path / "warm")  # the failed background left it complete
     assert warm["missing"] == [] and warm["compiled"] == [{}]
