@@ -728,12 +728,16 @@ def _renumber_assembly_occurrences(model) -> None:
     OCCT numbers them from a process-wide static counter, so a second export in the same
     process would otherwise differ from the first.
     """
+    # the model's entities in file order, filtered by type in OCCT (not one Python object per
+    # entity: a die pair's assembly has some 50,000)
+    occurrences = model.Entities()
+    occurrences.SelectType(StepRepr_NextAssemblyUsageOccurrence.get_type_descriptor_s(), True)
     k = 0
-    for i in range(1, model.NbEntities() + 1):
-        entity = model.Value(i)
-        if isinstance(entity, StepRepr_NextAssemblyUsageOccurrence):
-            k += 1
-            entity.SetId(TCollection_HAsciiString(str(k)))
+    occurrences.Start()
+    while occurrences.More():
+        k += 1
+        occurrences.Value().SetId(TCollection_HAsciiString(str(k)))
+        occurrences.Next()
 
 
 @dataclass(frozen=True)
