@@ -98,6 +98,27 @@ def test_vertical_sections_of_a_box_a_wedge_and_two_layers():
     assert (thin == 0).all() and (count == 0).all()
 
 
+def test_common_volume_is_the_intersection_volume_of_touching_and_overlapping_solids():
+    """common_volume_mm3 (halves_overlap's inclusion-exclusion) against manifold3d's intersection:
+    two boxes sharing a face (as the die halves share their parting faces) have none, boxes that
+    overlap by 1.5 mm or that are one inside the other, and a box and a sphere, have the
+    intersection's volume."""
+    import manifold3d
+
+    from prebent_cad.die.checks import common_volume_mm3
+
+    def box(lo, hi):
+        return manifold3d.Manifold.cube(tuple(np.subtract(hi, lo)), False).translate(tuple(lo))
+
+    lower = box([0, 0, 0], [10, 8, 5])
+    assert common_volume_mm3(lower, box([0, 0, 5], [10, 8, 9])) == pytest.approx(0.0, abs=1e-9)
+    assert common_volume_mm3(lower, box([2, 1, 3.5], [14, 6, 9])) == pytest.approx(8 * 5 * 1.5, rel=1e-9)
+    assert common_volume_mm3(lower, box([1, 1, 1], [3, 3, 3])) == pytest.approx(8.0, rel=1e-9)
+    sphere = manifold3d.Manifold.sphere(4.0, 96).translate((9.0, 4.0, 2.5))
+    assert common_volume_mm3(lower, sphere) == pytest.approx((lower ^ sphere).volume(), rel=1e-9)
+    assert common_volume_mm3(lower, box([20, 0, 0], [21, 1, 1])) == 0.0
+
+
 def test_land_is_flat_where_the_groove_allows_and_never_steep(design):
     """Away from the groove the parting surface is the flat land at the block's mid-height, its
     slope stays at the land's (30 deg, or the curve's tilt + 1 deg), and its heights stay within
