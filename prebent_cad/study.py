@@ -500,7 +500,8 @@ _DIE_KEYS = {"material", "youngs_modulus_gpa", "yield_strength_mpa", "hardening_
 @dataclass(frozen=True)
 class DieConfig:
     """The [die] table: the rod material (a preset or explicit figures), the press direction
-    ("auto": normal of the die curve's best-fit plane, or a unit vector in the rod frame) and the
+    ("auto": the direction that makes the die curve's largest tilt smallest, or a unit vector in
+    the rod frame) and the
     smallest draft angle between the die curve's tangent and the press direction (degrees); the
     die pair's groove clearance over the rod radius, the block's margin around the die curve and
     the chamfer where the groove meets the parting surface (mm; 0: a sharp edge)."""

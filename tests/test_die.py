@@ -212,3 +212,34 @@ def test_prebent_check_on_a_die_pair_assembly_names_the_halves(tmp_path, capfd):
     assert main(["check", str(tmp_path / "S1-pair.step")]) == 2
     err = capfd.readouterr().err
     assert "S1-upper.step" in err and len(err.strip().splitlines()) == 1
+
+
+def test_auto_press_direction_makes_the_largest_tilt_smallest():
+    """"auto" against a brute-force search over the whole sphere (0.5 deg grid, independent of
+    the best-fit-plane start): its largest tilt is the least to 0.5 deg (the grid's step), and
+    well below the best-fit plane's normal's on curves that leave their plane (the demo family's S curve with
+    a sideways bow, a helix-like sweep)."""
+    from prebent_cad.die.curve import auto_press_direction, best_fit_normal
+
+    def max_tilt_deg(tangents, d):
+        return float(np.degrees(np.arcsin(np.clip(np.abs(tangents @ d).max(), 0, 1))))
+
+    theta, phi = np.meshgrid(np.radians(np.arange(0.0, 90.01, 0.5)), np.radians(np.arange(0.0, 360.0, 0.5)), indexing="ij")
+    sphere = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1).reshape(-1, 3)
+    s = np.linspace(0.0, 1.0, 801)
+    curves = [s_curve(twist_mm=30.0), s_curve(twist_mm=3.0)]
+    helix = np.stack([40 * np.cos(2.2 * s), 40 * np.sin(2.2 * s), 60 * s ** 2], axis=1)
+    for points in [c(np.linspace(*c.domain, 801)) for c in curves] + [helix]:
+        tangents = np.gradient(points, axis=0)
+        tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+        auto = auto_press_direction(points, tangents)
+        assert np.linalg.norm(auto) == pytest.approx(1.0) and auto[np.argmax(np.abs(auto))] > 0
+        best = min(float(np.degrees(np.arcsin(np.abs(chunk @ tangents.T).max(axis=1).min())))
+                   for chunk in np.array_split(sphere, 40))
+        assert max_tilt_deg(tangents, auto) <= best + 0.5
+        assert max_tilt_deg(tangents, auto) <= max_tilt_deg(tangents, best_fit_normal(points)) + 1e-9
+    # the bowed S curve: the best-fit plane's normal leaves it tilted 10 deg more than needed
+    points = curves[0](np.linspace(*curves[0].domain, 801))
+    tangents = np.gradient(points, axis=0)
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    assert max_tilt_deg(tangents, best_fit_normal(points)) > max_tilt_deg(tangents, auto_press_direction(points, tangents)) + 5.0
