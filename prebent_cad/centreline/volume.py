@@ -35,6 +35,25 @@ def _series_id(folder: Path, field: str | None) -> str:
     return series_ids[0]
 
 
+def _refuse_unread_slices(folder: Path, files: list[str], field: str | None) -> None:
+    """Refuse a file of ``folder`` that looks like a slice (a ``.dcm``/``.ima`` name, or the
+    'DICM' marker at byte 128) but is not among the series' ``files``: GDCM leaves a slice it
+    cannot parse (a truncated copy) out of the series without a word. A DICOMDIR is no slice."""
+    read = {Path(f).name for f in files}
+    for child in sorted(folder.iterdir()):
+        if child.name in read or child.name.upper() == "DICOMDIR" or not child.is_file():
+            continue
+        try:
+            with open(child, "rb") as fh:
+                head = fh.read(132)
+        except OSError:
+            head = b""
+        if head[128:132] == b"DICM" or child.suffix.lower() in (".dcm", ".ima"):
+            raise StudyError(child, field, f"not a readable slice of the DICOM series in {folder.name} "
+                             f"({child.stat().st_size} bytes: truncated or damaged?); {len(files)} other slice(s) "
+                             "read: copy the series again, or remove this file")
+
+
 def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     """The files of the one DICOM series in ``folder``, sorted along the slice normal.
 
@@ -48,10 +67,11 @@ def dicom_series_files(folder: Path, *, field: str | None = None) -> list[str]:
     ------
     StudyError (file = folder) for no series, several series, slices that differ in
     orientation, pixel spacing or size, a sheared stack, duplicate, missing or unevenly
-    spaced slices.
+    spaced slices; file = the slice for a file that looks like a slice but is not readable.
     """
     folder = Path(folder)
     files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), _series_id(folder, field)))
+    _refuse_unread_slices(folder, files, field)
     if len(files) < 2:
         raise StudyError(folder, field, "the DICOM series has fewer than 2 slices")
     positions_mm, normal, first = [], None, None
