@@ -46,3 +46,41 @@ def test_dicom_folder_with_other_files_still_reads(tmp_path, small_image):
     (tmp_path / "ct" / ".DS_Store").write_bytes(b"\0\0\0\1Bud1")
     image = read_volume(tmp_path / "ct", field="rods[id=A]")
     assert image.GetDepth() == len(paths)
+
+
+@pytest.fixture(scope="module")
+def postop_study(tmp_path_factory):
+    """One post-op patient (coarse scan, seed no other test uses), landmarks in a RAS markups file."""
+    from prebent_cad.testing.postop import make_postop_cohort, write_postop_study
+
+    folder = tmp_path_factory.mktemp("postop7006")
+    (phantom,) = make_postop_cohort(1, seed=7006, pixel_mm=1.0, slice_mm=1.25, supersample=2)
+    write_postop_study(folder, [phantom], source="nifti", markups="RAS")
+    return folder
+
+
+def _copy_study(src: Path, dst: Path, edit) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    toml = dst / "study.toml"
+    toml.write_text(edit(toml.read_text(encoding="utf-8")), encoding="utf-8")
+    return dst
+
+
+def test_swapped_landmarks_of_a_postop_scan_are_refused(postop_study, tmp_path, capsys):
+    """sacral_point and t10_point swapped in study.toml (labels T10-L and S1-L exchanged): the
+    run took the rod from T10 to the sacrum, exit 0, without a word."""
+    from conftest import one_line
+    from prebent_cad.cli import main
+
+    def swap(text):
+        return (text.replace('label = "S1-L"', 'label = "@"').replace('label = "T10-L"', 'label = "S1-L"')
+                .replace('label = "@"', 'label = "T10-L"'))
+
+    study = _copy_study(postop_study, tmp_path / "swapped", swap)
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out), "-q"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert "landmarks/P01.mrk.json: rods[id=P01-L].sacral_point:" in line and "swapped" in line, line
+    assert not out.exists()

@@ -172,6 +172,20 @@ def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, rea
     return _PostopTask(entries, crop, file_sha256(source), reason, value_warnings(image))
 
 
+def _refuse_swapped_landmarks(study: Study, rod: RodEntry) -> None:
+    """In a patient's CT (LPS: +z superior) S1 is caudal of T10: a sacral_point above the
+    t10_point means swapped landmarks (or a scan flipped head to foot), which would give the
+    I_e from T10 to the sacrum without a word. StudyError naming the markups file (or the study)."""
+    rise_mm = float(rod.t10_point[2] - rod.sacral_point[2])
+    if rise_mm >= 0.0:
+        return
+    src = rod.landmark_sources.get("sacral_point")
+    file = study.path.parent / src["markups"] if src else study.path
+    raise StudyError(file, f"{rod.field_prefix}.sacral_point", f"lies {-rise_mm:.1f} mm superior of t10_point "
+                     f"(LPS z){rod.landmark_origin('sacral_point')}: in a patient S1 is caudal of T10; are "
+                     "sacral_point and t10_point swapped (or is the scan flipped head to foot)?")
+
+
 def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline]:
     """The centre lines of a post-op volume's rods, each from its own landmarks."""
     source, crop = task.rods[0].source, task.crop
@@ -182,6 +196,7 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
                                        landmark_tolerance_mm=study.landmark_tolerance_mm, step_mm=STEP_MM)
         except PostopError as exc:
             raise StudyError(source, rod.field_prefix, str(exc)) from None
+        _refuse_swapped_landmarks(study, rod)  # after the landmarks were found on the metal
         warnings = list(task.scan_warnings) + list(found.warnings)
         edge_mm = crop.scan.edge_distance_mm(found.points[[0, -1]])
         for which, gap in zip(("sacral", "far"), edge_mm):
