@@ -198,6 +198,17 @@ def _move(src: Path, dst: Path) -> None:
         shutil.move(src, dst)
 
 
+def _require_writable(given: Path, out: Path) -> None:
+    """An existing OUT that cannot take new files (a read-only mount, no write permission) is
+    refused before the heavy work, not when the results are moved in at the end."""
+    if os.access(out, os.W_OK | os.X_OK):
+        return
+    if os.statvfs(out).f_flag & os.ST_RDONLY:
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(out))
+    raise StudyError(given, None, "cannot write the output folder: permission denied; nothing was written "
+                                  "to it (choose another -o)")
+
+
 class OutputFolder:
     """The output folder of one run: checked and locked on creation, written through ``tmp``.
 
@@ -234,6 +245,7 @@ class OutputFolder:
             self.out.parent.mkdir(parents=True, exist_ok=True)
             self._lock()
             if self.out.is_dir():
+                _require_writable(self.given, self.out)
                 found = obstacles(self.out, *planned)
                 if found:
                     raise _obstacle_error(found, "found before the run started; nothing was written")
@@ -331,7 +343,7 @@ class OutputFolder:
                 self._merge(tmp, stale)
         except OSError as exc:
             if out_of_space(exc):
-                raise no_space_error(self.given, exc, "moving the results into place") from None
+                raise no_space_error(self.given, exc, "the results into place") from None
             raise StudyError(self.out, None, f"cannot write the output folder: {exc.strerror or exc}; "
                                              "it was left as it was") from None
         self.tmp = None

@@ -84,3 +84,33 @@ def test_swapped_landmarks_of_a_postop_scan_are_refused(postop_study, tmp_path, 
     line = one_line(capsys.readouterr().err)
     assert "landmarks/P01.mrk.json: rods[id=P01-L].sacral_point:" in line and "swapped" in line, line
     assert not out.exists()
+
+
+def test_read_only_existing_output_folder_refused_before_the_work(tmp_path, capsys, monkeypatch):
+    """An existing OUT on a read-only mount: the run did all its work, then failed moving the
+    results in ('(writing moving the results into place)'). Now refused first, naming OUT."""
+    import errno
+
+    from conftest import one_line, small_study
+    from prebent_cad import pipeline
+    from prebent_cad.cli import main
+
+    study = small_study(tmp_path / "study", patients=(("P01", 0, 0), ("P02", 0, 0)), seed=7008)
+    out = tmp_path / "out"
+    out.mkdir()
+    real_access, real_statvfs = os.access, os.statvfs
+
+    def read_only(st):  # what statvfs says of a read-only mount (f_flag is field 8)
+        fields = list(st)
+        fields[8] |= os.ST_RDONLY
+        return os.statvfs_result(fields)
+
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p) == out and mode & os.W_OK
+                        else real_access(p, mode, **k))
+    monkeypatch.setattr(os, "statvfs", lambda p: read_only(real_statvfs(p)) if Path(p) == out else real_statvfs(p))
+    monkeypatch.setattr(pipeline, "load_rods", lambda *a, **k: pytest.fail("heavy work started"))
+    assert main(["run", str(study), "-o", str(out), "-q"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert f"{out}: cannot write the output folder: {os.strerror(errno.EROFS)}" in line, line
+    assert "writing moving" not in line and "choose another -o" in line
+    assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["out", "study"]
