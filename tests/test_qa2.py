@@ -114,3 +114,20 @@ def test_read_only_existing_output_folder_refused_before_the_work(tmp_path, caps
     assert f"{out}: cannot write the output folder: {os.strerror(errno.EROFS)}" in line, line
     assert "writing moving" not in line and "choose another -o" in line
     assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["out", "study"]
+
+
+@pytest.mark.parametrize("name, text, words", [
+    ("summary.json", '{"version": "0.1.0", "rods": {}, "standard_rods": {}}', "a run's summary"),
+    ("matches.json", '{"rods": [], "tolerance_mm": 6.0}', "not a standard rod JSON"),
+])
+def test_check_of_a_json_that_is_no_rod_says_so(tmp_path, capsys, name, text, words):
+    """`prebent check summary.json` said 'summary.json: degree: must be an integer from 1 to 10,
+    got None', naming a field the file has no reason to hold."""
+    from conftest import one_line
+    from prebent_cad.cli import main
+
+    (tmp_path / name).write_text(text, encoding="utf-8")
+    assert main(["check", str(tmp_path / name)]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert f"{name}: {words}" in line and "degree" not in line.split(words)[0], line
+    assert "standard_rods/<name>.json" in line

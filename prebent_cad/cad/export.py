@@ -303,6 +303,11 @@ def _check_rod_json(path: Path, diameter_mm: float | None) -> None:
     def number(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
+    if not any(key in data for key in ("degree", "knots", "control_points")):
+        what = "a run's summary" if "standard_rods" in data and "rods" in data else "not a standard rod JSON"
+        raise StudyError(path, None, f"{what} (no degree, knots or control_points): prebent check takes a "
+                         "standard rod (standard_rods/<name>.json or .step), a die (<name>-die.json, dies/<name>-upper.step) "
+                         "or a bend program (<name>-bend.csv)")
     degree = data.get("degree")
     if not (isinstance(degree, int) and not isinstance(degree, bool) and 1 <= degree <= MAX_JSON_DEGREE):
         raise StudyError(path, "degree", f"must be an integer from 1 to {MAX_JSON_DEGREE}, got {degree!r}")
