@@ -512,6 +512,19 @@ def _keep_complete(tmp: Path, study: Study, rods: list[RodData], matrix: np.ndar
     return summary
 
 
+def _interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C (or SIGTERM, raised as one) that ``exc`` was raised from, or None: numba's
+    dispatcher turns an interrupt inside a kernel into 'SystemError: ... returned a result with
+    an exception set', its cause the KeyboardInterrupt."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, force: bool = False,
               tolerance_mm: float | None = None, jobs: int | None = None, progress: Progress | None = None,
               cad: bool = True, report: bool = True, scheduler: str | None = None,
@@ -639,6 +652,9 @@ def run_study(study: Study | str | Path, out: str | Path = "prebent-out", *, for
             raise
         except Exception as exc:
             progress.end()
+            interrupt = _interrupt_in(exc)
+            if interrupt is not None:  # Ctrl-C in a compiled kernel comes back as a SystemError: exit 130, not 3
+                raise interrupt from None
             if out_of_space(exc, tmp):  # about the output folder, not the input: nothing is kept
                 raise no_space_error(folder.given, exc, f"the {stage} stage's files") from None
             failure = {"stage": stage, "error": _error_line(exc)}

@@ -131,3 +131,27 @@ def test_check_of_a_json_that_is_no_rod_says_so(tmp_path, capsys, name, text, wo
     line = one_line(capsys.readouterr().err)
     assert f"{name}: {words}" in line and "degree" not in line.split(words)[0], line
     assert "standard_rods/<name>.json" in line
+
+
+def test_ctrl_c_inside_a_compiled_kernel_is_an_interrupt(tmp_path, capsys, monkeypatch):
+    """Ctrl-C during the leave-one-out stage reached numba's dispatcher, which raised 'SystemError:
+    CPUDispatcher(<function foot_points>) returned a result with an exception set': exit 3 and
+    OUT written with the results before the stage. An interrupt is exit 130, nothing written."""
+    from conftest import one_line, small_study
+    from prebent_cad import selection
+    from prebent_cad.cli import main
+
+    study = small_study(tmp_path / "study", patients=(("P01", 0, 0), ("P02", 0, 0)), seed=7010)
+
+    def interrupted(self, *args, **kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:  # what numba's dispatcher raises (the interrupt its cause)
+            raise SystemError("CPUDispatcher(<function foot_points>) returned a result with an exception set") from exc
+
+    monkeypatch.setattr(selection.SelectionRun, "leave_one_out", interrupted)
+    out = tmp_path / "out"
+    assert main(["run", str(study), "-o", str(out)]) == 130
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip() and "━" not in line]
+    assert err == ["aborted (Ctrl-C): nothing was written to the output folder"], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
