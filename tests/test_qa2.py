@@ -155,3 +155,19 @@ def test_ctrl_c_inside_a_compiled_kernel_is_an_interrupt(tmp_path, capsys, monke
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip() and "━" not in line]
     assert err == ["aborted (Ctrl-C): nothing was written to the output folder"], err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
+
+
+def test_check_of_a_bend_program_titles_it_so(tmp_path, capsys):
+    """`prebent check S1-bend.csv` titled its table 'rod S1-bend: PASS' (docs/guide/exit-codes.md:
+    the title says what was checked)."""
+    from conftest import small_study
+    from prebent_cad.cli import main
+    from prebent_cad.pipeline import run_study
+
+    study = small_study(tmp_path / "study", patients=(("P01", 1, 1), ("P02", 1, 1)), seed=7010,
+                        extra='[bend]\nmaterial = "316L"\n')
+    run_study(study, tmp_path / "out", cad=False, report=False, leave_one_out=False, jobs=1)
+    capsys.readouterr()
+    assert main(["check", str(tmp_path / "out" / "standard_rods" / "S1-bend.csv")]) == 0
+    text = capsys.readouterr().out
+    assert "bend program S1-bend: PASS" in text and "rod S1-bend" not in text, text

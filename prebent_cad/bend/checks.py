@@ -55,7 +55,7 @@ class BendResult:
         return all(c.passed is True for c in self.checks)
 
     def report(self, name: str) -> CheckReport:
-        return CheckReport(name, self.checks)
+        return CheckReport(name, self.checks, kind="bend program")
 
     def combined(self) -> Check:
         """The run's ``bend_program`` check: every check above, their details joined."""
