@@ -18,7 +18,7 @@ from . import __version__
 from ._warmup import background_for, compile_missing
 from .bspline import curve_json_fields
 from .clustering import Clustering, check_scheduler, cluster, dissimilarity_matrix, rods_vs_tolerance
-from .curves import arc_length, chord_length, cut_interval, order_points, planarity
+from .curves import arc_length, chord_length, cut_interval, order_points, planarity, project_to_polyline
 from . import selection as sel
 from .errors import StageFailed, StudyError
 from .outfolder import KNOWN_FOLDERS, TMP_MARK, OutputFolder, file_sha256_map, no_space_error, out_of_space, write_error
@@ -138,16 +138,35 @@ def read_centreline_csv(path: Path, field_name: str, scale_to_mm: float = 1.0) -
     return pts_mm
 
 
+def _centreline_landmark_hint(points_mm: np.ndarray, landmarks_mm: np.ndarray, limit_mm: float, file_name: str) -> str:
+    """What would put both landmarks ((2, 3) mm) of a rod on its centre line ((N, 3) mm) when one
+    is far from it: x and y negated (RAS numbers for an LPS file), or a factor of the units
+    (landmarks in cm, the file in mm, or the reverse), whichever puts them nearest; "" when none does."""
+    landmarks_mm = np.asarray(landmarks_mm, dtype=float)
+    factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
+    candidates = [("RAS", landmarks_mm * [-1.0, -1.0, 1.0])] + [(f, landmarks_mm * f) for f in factors]
+    far_mm = [float(project_to_polyline(points_mm, moved)[2].max()) for _, moved in candidates]
+    best = int(np.argmin(far_mm))
+    if far_mm[best] > limit_mm:
+        return ""
+    if candidates[best][0] == "RAS":
+        return ("; with x and y negated they lie on the centre line: the landmarks look like RAS coordinates "
+                "(as 3D Slicer shows them) of a file in LPS, negate their x and y")
+    return (f"; × {candidates[best][0]:g} they lie on the centre line: the landmarks and {file_name} look like "
+            "they are in different units")
+
+
 def _interval_of(study: Study, entry: RodEntry, points: np.ndarray, source: Path) -> tuple[np.ndarray, np.ndarray]:
     ordered = order_points(points, entry.sacral_point)
     iv = cut_interval(ordered, entry.sacral_point, entry.t10_point)
     limit = study.landmark_tolerance_mm
     for name, distance in (("sacral_point", iv.sacral_distance_mm), ("t10_point", iv.t10_distance_mm)):
         if distance > limit:
-            units = _wrong_units(study, entry.id, float(arc_length(iv.points)[-1]))  # they scale the distance too
+            hint = _centreline_landmark_hint(ordered, [entry.sacral_point, entry.t10_point], limit, source.name)
+            units = None if hint else _wrong_units(study, entry.id, float(arc_length(iv.points)[-1]))  # they scale the distance too
             raise units or StudyError(study.path, f"{entry.field_prefix}.{name}",
                                       f"{distance:.1f} mm from the rod's centre line in {source.name} (limit {limit:g} mm, study.landmark_tolerance_mm)"
-                                      + entry.landmark_origin(name))
+                                      + entry.landmark_origin(name) + hint)
     if iv.end_s_mm < iv.start_s_mm:
         raise StudyError(study.path, f"{entry.field_prefix}.t10_point",
                          "lies nearer the sacral end of the rod than sacral_point")

@@ -171,3 +171,34 @@ def test_check_of_a_bend_program_titles_it_so(tmp_path, capsys):
     assert main(["check", str(tmp_path / "out" / "standard_rods" / "S1-bend.csv")]) == 0
     text = capsys.readouterr().out
     assert "bend program S1-bend: PASS" in text and "rod S1-bend" not in text, text
+
+
+def _edit_first_rod_landmarks(study: Path, change) -> None:
+    import re
+
+    text = study.read_text(encoding="utf-8")
+
+    def edit(m):
+        values = np.array([float(v) for v in m.group(2).split(",")])
+        return m.group(1) + "[" + ", ".join(f"{v:.4f}" for v in change(values)) + "]"
+
+    study.write_text(re.sub(r"((?:sacral|t10)_point = )\[([^]]*)\]", edit, text, count=2), encoding="utf-8")
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda p: p / 10.0, "× 10 they lie on the centre line"),        # landmarks typed in cm, the CSV in mm
+    (lambda p: p * [-1.0, -1.0, 1.0], "look like RAS coordinates"),  # copied from Slicer's RAS display
+])
+def test_centreline_landmarks_in_other_units_or_ras_name_the_landmark(tmp_path, capsys, change, words):
+    """Landmarks typed in cm beside a CSV in mm: 'study.units: rod P01-L's evaluation interval I_e
+    is 0 mm long ... (as cm 0 mm, as m 0 mm, as in 0 mm)', blaming the units of a study whose
+    files are right. Now the landmark is named, with what would put it on the line."""
+    from conftest import one_line, small_study
+    from prebent_cad.cli import main
+
+    study = small_study(tmp_path / "study", patients=(("P01", 2, 2), ("P02", 2, 2)), seed=7007)
+    _edit_first_rod_landmarks(study, change)
+    assert main(["run", str(study), "-o", str(tmp_path / "out"), "-q"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert "study.toml: rods[id=P01-L].sacral_point: " in line and words in line, line
+    assert not (tmp_path / "out").exists()
