@@ -202,3 +202,18 @@ def test_centreline_landmarks_in_other_units_or_ras_name_the_landmark(tmp_path, 
     line = one_line(capsys.readouterr().err)
     assert "study.toml: rods[id=P01-L].sacral_point: " in line and words in line, line
     assert not (tmp_path / "out").exists()
+
+
+def test_dicom_folder_with_a_second_series_names_its_files(tmp_path, small_image):
+    """A localizer (scout) exported into the series folder: 'the folder holds 2 DICOM series'
+    did not say which file is the other series."""
+    import SimpleITK as sitk
+
+    ph.write_dicom_series(small_image, tmp_path / "ct", seed=7005)
+    scout = sitk.GetImageFromArray(np.zeros((1, 32, 32), np.int16))
+    (tmp_path / "scout").mkdir()
+    ph.write_dicom_series(scout, tmp_path / "scout", seed=7099)
+    (tmp_path / "scout" / "slice_0000.dcm").rename(tmp_path / "ct" / "scout.dcm")
+    with pytest.raises(StudyError) as info:
+        read_volume(tmp_path / "ct", field="rods[id=A]")
+    assert "2 DICOM series" in info.value.reason and "1 file(s): scout.dcm" in info.value.reason, str(info.value)

@@ -30,7 +30,12 @@ def _series_id(folder: Path, field: str | None) -> str:
     if not series_ids:
         raise StudyError(folder, field, "no DICOM series found in this folder")
     if len(series_ids) > 1:
-        raise StudyError(folder, field, f"the folder holds {len(series_ids)} DICOM series; "
+        sizes = []
+        for uid in series_ids:
+            names = sorted(Path(f).name for f in sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), uid))
+            sizes.append((len(names), f"{len(names)} file(s): {names[0]}" + (f" ... {names[-1]}" if len(names) > 1 else "")))
+        listed = "; ".join(text for _, text in sorted(sizes, key=lambda t: -t[0]))
+        raise StudyError(folder, field, f"the folder holds {len(series_ids)} DICOM series ({listed}); "
                          "give a folder with one series (or a NIfTI/NRRD/MHA file)")
     return series_ids[0]
 
