@@ -258,14 +258,21 @@ def _other_units(measured_mm: float, expected_mm: float) -> tuple[str, float] | 
                  if scale != 1.0 and abs(measured_mm * scale / expected_mm - 1.0) < 0.3), None)
 
 
-def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float) -> None:
+def _check_scan_diameter(path: Path, diameter_mm: float, rod_diameter_mm: float, *, watertight: bool = True) -> None:
     """StudyError when a scanned rod's estimated diameter is far from the standard rod's: a wrong
-    part, or a scan in other units than mm (the line says which units would fit)."""
+    part, or a scan in other units than mm (the line says which units would fit); for a surface
+    that is not closed (a scanner that did not see every side) the line says that instead, since
+    the estimate comes from the enclosed volume."""
     from .centreline.mesh import FAR_DIAMETER_RATIO
 
     if 1.0 / FAR_DIAMETER_RATIO <= diameter_mm / rod_diameter_mm <= FAR_DIAMETER_RATIO:
         return
     other = _other_units(diameter_mm, rod_diameter_mm)
+    if not watertight and other is None:
+        raise StudyError(path, None, f"the surface is not closed (holes, or a side the scanner did not see): its "
+                         f"diameter cannot be measured ({diameter_mm:.4g} mm from its enclosed volume, the standard "
+                         f"rod's {rod_diameter_mm:g} mm); close the mesh in the scanner software (hole filling, "
+                         "watertight export) or scan the rod from every side")
     hint = "" if other is None else (f"; the scan looks like it is in {other[0]} (as mm its diameter would be "
                                      f"{diameter_mm * other[1]:.3g} mm): inspect reads mm, scale the scan by {other[1]:g}")
     raise StudyError(path, None, f"the rod has a diameter of {diameter_mm:.4g} mm, far from the standard rod's "
@@ -323,7 +330,7 @@ def read_scan(path: str | Path, rod_diameter_mm: float) -> ScanCentreline:
         raise StudyError(path, None, f"no piece of the surface is larger than {MIN_COMPONENT_VOLUME_MM3:g} mm³: not a rod")
     if len(pieces) > 1:
         warnings.append(f"the surface has {len(pieces)} pieces: the largest is taken as the rod")
-    _check_scan_diameter(path, pieces[0].diameter_estimate_mm, rod_diameter_mm)
+    _check_scan_diameter(path, pieces[0].diameter_estimate_mm, rod_diameter_mm, watertight=pieces[0].watertight)
     try:
         points, diameter = centreline_from_mesh(pieces[0].mesh, step_mm=STEP_MM)
     except SectionError as exc:

@@ -217,3 +217,23 @@ def test_dicom_folder_with_a_second_series_names_its_files(tmp_path, small_image
     with pytest.raises(StudyError) as info:
         read_volume(tmp_path / "ct", field="rods[id=A]")
     assert "2 DICOM series" in info.value.reason and "1 file(s): scout.dcm" in info.value.reason, str(info.value)
+
+
+def test_inspect_of_a_scan_open_on_one_side_says_so(tmp_path, capsys):
+    """A 3D scan of a rod lying on a table misses its underside: the surface is open, and the
+    line was 'the rod has a diameter of 20.7 mm, far from the standard rod's rod_diameter_mm = 5.5'."""
+    from conftest import one_line
+    from prebent_cad.cli import main
+    from test_inspect import dense_nominal, s_curve_standard, tube_mesh, write_standard
+
+    curve = s_curve_standard()
+    standard = write_standard(tmp_path, curve)
+    mesh = tube_mesh(dense_nominal(curve, step=0.5), 2.75, np.random.default_rng(7003), 0.02)
+    mesh.update_faces(mesh.face_normals @ np.array([1.0, 0.0, 0.0]) > -0.7)  # the side on the table
+    mesh.remove_unreferenced_vertices()
+    mesh.apply_translation([150.0, -220.0, 80.0])  # the scanner's frame: an open surface's "volume" depends on it
+    mesh.export(tmp_path / "table scan.stl")
+    assert main(["inspect", str(tmp_path / "table scan.stl"), "--against", str(standard), "-o", str(tmp_path / "o")]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert "table scan.stl: the surface is not closed" in line, line
+    assert not (tmp_path / "o").exists()
