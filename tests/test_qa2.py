@@ -44,6 +44,8 @@ def test_dicom_folder_with_other_files_still_reads(tmp_path, small_image):
     (tmp_path / "ct" / "DICOMDIR").write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 64)
     (tmp_path / "ct" / "README.txt").write_text("exported by the PACS\n")
     (tmp_path / "ct" / ".DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    for path in paths[:3]:  # macOS's AppleDouble files, copied to a USB stick beside every slice
+        (tmp_path / "ct" / f"._{path.name}").write_bytes(b"\0\5\26\7" + b"\0" * 200)
     image = read_volume(tmp_path / "ct", field="rods[id=A]")
     assert image.GetDepth() == len(paths)
 

@@ -43,10 +43,12 @@ def _series_id(folder: Path, field: str | None) -> str:
 def _refuse_unread_slices(folder: Path, files: list[str], field: str | None) -> None:
     """Refuse a file of ``folder`` that looks like a slice (a ``.dcm``/``.ima`` name, or the
     'DICM' marker at byte 128) but is not among the series' ``files``: GDCM leaves a slice it
-    cannot parse (a truncated copy) out of the series without a word. A DICOMDIR is no slice."""
+    cannot parse (a truncated copy) out of the series without a word. A DICOMDIR is no slice, nor
+    is a hidden file (``._slice_0001.dcm``: the resource fork macOS writes beside each file on a
+    USB stick)."""
     read = {Path(f).name for f in files}
     for child in sorted(folder.iterdir()):
-        if child.name in read or child.name.upper() == "DICOMDIR" or not child.is_file():
+        if child.name in read or child.name.upper() == "DICOMDIR" or child.name.startswith(".") or not child.is_file():
             continue
         try:
             with open(child, "rb") as fh:
