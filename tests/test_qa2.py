@@ -239,3 +239,25 @@ def test_inspect_of_a_scan_open_on_one_side_says_so(tmp_path, capsys):
     line = one_line(capsys.readouterr().err)
     assert "table scan.stl: the surface is not closed" in line, line
     assert not (tmp_path / "o").exists()
+
+
+def test_swapped_landmark_check_leaves_rods_scanned_in_air_alone(postop_study, tmp_path):
+    """Rods scanned on a table (air around the metal) have no anatomical frame: their sacral end
+    may lie above the T10 end, and the run goes on."""
+    import SimpleITK as sitk
+
+    from prebent_cad.pipeline import run_study
+
+    def swap(text):  # the same rods upside down: S1 above T10 in the scan's frame
+        return (text.replace('label = "S1-L"', 'label = "@"').replace('label = "T10-L"', 'label = "S1-L"')
+                .replace('label = "@"', 'label = "T10-L"') + '\n')
+
+    study = _copy_study(postop_study, tmp_path / "table", swap)
+    scan = study / "scans" / "P01.nii.gz"
+    image = sitk.ReadImage(str(scan))
+    values = sitk.GetArrayFromImage(image)
+    air = sitk.GetImageFromArray(np.where(values > 1500, values, -1000).astype(values.dtype))
+    air.CopyInformation(image)
+    sitk.WriteImage(air, str(scan))
+    result = run_study(study / "study.toml", tmp_path / "out", cad=False, report=False, leave_one_out=False, jobs=1)
+    assert set(result.summary["rods"]) == {"P01-L", "P01-R"}

@@ -158,6 +158,7 @@ class _PostopTask:
     sha256: str
     reason: str  #: why the post-op extraction, for summary.json
     scan_warnings: tuple[str, ...] = ()
+    in_body: bool = True  #: the metal lies in tissue, not air: an anatomical frame (S1 below T10)
 
 
 def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, reason: str) -> _PostopTask:
@@ -169,7 +170,14 @@ def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, rea
     if crop is None:
         raise StudyError(source, _fields(entries), f"no voxel above ct_threshold_hu = {study.ct_threshold_hu:g} HU "
                          f"(maximum {float(np.nanmax(values)):g} HU): is this the rod scan, or is the threshold too high?")
-    return _PostopTask(entries, crop, file_sha256(source), reason, value_warnings(image))
+    around = crop.values[~crop.metal]  # the metal's bounding box without the metal: tissue in a body, air on a table
+    in_body = around.size == 0 or float(np.median(around)) > BODY_MEDIAN_HU
+    return _PostopTask(entries, crop, file_sha256(source), reason, value_warnings(image), in_body)
+
+
+#: Metal whose surroundings (the median of its bounding box, metal left out) are above this (HU)
+#: lies in a body; rods scanned on a table lie in air (-1000 HU) and have no anatomical frame.
+BODY_MEDIAN_HU = -500.0
 
 
 def _refuse_swapped_landmarks(study: Study, rod: RodEntry) -> None:
@@ -196,7 +204,8 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
                                        landmark_tolerance_mm=study.landmark_tolerance_mm, step_mm=STEP_MM)
         except PostopError as exc:
             raise StudyError(source, rod.field_prefix, str(exc)) from None
-        _refuse_swapped_landmarks(study, rod)  # after the landmarks were found on the metal
+        if task.in_body:
+            _refuse_swapped_landmarks(study, rod)  # after the landmarks were found on the metal
         warnings = list(task.scan_warnings) + list(found.warnings)
         edge_mm = crop.scan.edge_distance_mm(found.points[[0, -1]])
         for which, gap in zip(("sacral", "far"), edge_mm):
