@@ -138,7 +138,7 @@ def run_match(new_study: Study | str | Path, against: str | Path, out: str | Pat
     slack_mm = run_slack_mm(Path(against))
     tolerance = run_tolerance if tolerance_mm is None else float(tolerance_mm)
     if not isinstance(new_study, Study):
-        new_study = load_study(new_study)
+        new_study = load_study(new_study, min_rods=1)  # one new patient's single rod is a question too
     # The shapes compare whatever the diameters, but a die makes one diameter: say so.
     warnings = () if diameter is None or abs(new_study.rod_diameter_mm - diameter) <= 1e-9 else (
         f"{new_study.path}: study.rod_diameter_mm is {new_study.rod_diameter_mm:g} mm, but the standard rods of "

@@ -320,12 +320,14 @@ def _source_path(file: Path, name: str, rel: str, kind: str) -> Path:
     return source
 
 
-def load_study(path: str | Path) -> Study:
+def load_study(path: str | Path, *, min_rods: int = 2) -> Study:
     """Read and validate a study.
 
     Parameters
     ----------
     path : a study folder (holding ``study.toml``) or the ``study.toml`` file itself.
+    min_rods : the fewest rods the study must have (a run compares rods: 2; ``prebent match``
+        takes a new patient's single rod: 1).
 
     Returns
     -------
@@ -427,8 +429,8 @@ def load_study(path: str | Path) -> Study:
     rods_table = data.get("rods")
     if not isinstance(rods_table, list) or not all(isinstance(r, dict) for r in rods_table):
         raise StudyError(file, "rods", "missing [[rods]] entries")
-    if len(rods_table) < 2:
-        raise StudyError(file, "rods", f"a study needs at least 2 rods, got {len(rods_table)}")
+    if len(rods_table) < min_rods:
+        raise StudyError(file, "rods", f"a study needs at least {min_rods} rod{'s' if min_rods > 1 else ''}, got {len(rods_table)}")
     rods: list[RodEntry] = []
     seen: dict[str, int] = {}
     for index, rod in enumerate(rods_table):

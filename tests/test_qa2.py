@@ -261,3 +261,22 @@ def test_swapped_landmark_check_leaves_rods_scanned_in_air_alone(postop_study, t
     sitk.WriteImage(air, str(scan))
     result = run_study(study / "study.toml", tmp_path / "out", cad=False, report=False, leave_one_out=False, jobs=1)
     assert set(result.summary["rods"]) == {"P01-L", "P01-R"}
+
+
+def test_match_takes_a_single_new_rod(tmp_path, capsys):
+    """A new patient with one rod (a unilateral construct, or one side asked about): `prebent
+    match` refused it, 'rods: a study needs at least 2 rods, got 1'."""
+    from conftest import small_study
+    from prebent_cad.cli import main
+    from prebent_cad.pipeline import run_study
+
+    run = small_study(tmp_path / "run", patients=(("P01", 3, 3), ("P02", 3, 3)), seed=7002)
+    run_study(run, tmp_path / "out", cad=False, report=False, leave_one_out=False, jobs=1)
+    new = small_study(tmp_path / "new", patients=(("N01", 3, 3),), seed=7004)
+    text = new.read_text(encoding="utf-8")
+    second = text.index("[[rods]]", text.index("[[rods]]") + 1)
+    new.write_text(text[:second], encoding="utf-8")  # N01-L alone
+    capsys.readouterr()
+    assert main(["match", str(new), "--against", str(tmp_path / "out"), "-o", str(tmp_path / "m"), "-q"]) == 0
+    rows = (tmp_path / "m" / "matches.csv").read_text(encoding="utf-8").splitlines()
+    assert len(rows) == 2 and rows[1].startswith("N01-L,S1,"), rows
