@@ -172,7 +172,7 @@ def test_postop_bad_inputs(one_patient, tmp_path):
     lines[k] = "sacral_point = [500.0, 500.0, 500.0]"
     (folder / "study.toml").write_text("\n".join(lines) + "\n")
     study = load_study(folder / "study.toml")
-    with pytest.raises(StudyError, match=r"rods\[id=P01-L\].*sacral_point is farther"):
+    with pytest.raises(StudyError, match=r"rods\[id=P01-L\]\.sacral_point: lies .* outside the scanned volume"):
         extract_rods(study, study.rods)
 
 

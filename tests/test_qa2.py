@@ -280,3 +280,20 @@ def test_match_takes_a_single_new_rod(tmp_path, capsys):
     assert main(["match", str(new), "--against", str(tmp_path / "out"), "-o", str(tmp_path / "m"), "-q"]) == 0
     rows = (tmp_path / "m" / "matches.csv").read_text(encoding="utf-8").splitlines()
     assert len(rows) == 2 and rows[1].startswith("N01-L,S1,"), rows
+
+
+def test_postop_landmark_beyond_a_scan_cut_short_is_named(postop_study, tmp_path, capsys):
+    """A scan that stops below T10 (the series cut short): the line was 't10_point is farther than
+    7.8 mm (landmark_tolerance_mm + the rod's radius) from any metal of the scan', naming the CT."""
+    import SimpleITK as sitk
+
+    from conftest import one_line
+    from prebent_cad.cli import main
+
+    study = _copy_study(postop_study, tmp_path / "short", lambda text: text)
+    scan = study / "scans" / "P01.nii.gz"
+    image = sitk.ReadImage(str(scan))
+    sitk.WriteImage(image[:, :, : int(0.6 * image.GetDepth())], str(scan))  # the lower 60 % of the slices
+    assert main(["run", str(study), "-o", str(tmp_path / "out"), "-q"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert "landmarks/P01.mrk.json: rods[id=P01-L].t10_point: lies " in line and "outside the scanned volume" in line, line

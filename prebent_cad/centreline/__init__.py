@@ -180,6 +180,25 @@ def _postop_task(study: Study, source: Path, entries: list[RodEntry], image, rea
 BODY_MEDIAN_HU = -500.0
 
 
+def _landmark_file(study: Study, rod: RodEntry, name: str) -> Path:
+    """The file a landmark comes from: its markups file, else the study file."""
+    src = rod.landmark_sources.get(name)
+    return study.path.parent / src["markups"] if src else study.path
+
+
+def _refuse_landmarks_outside(study: Study, rod: RodEntry, scan: ScanBox, source: Path) -> None:
+    """A landmark beyond the scanned box (a scan cut short above T10, say) is named as such, not
+    as 'farther than ... from any metal of the scan'."""
+    reach_mm = study.landmark_tolerance_mm + 0.5 * study.rod_diameter_mm
+    for name in ("sacral_point", "t10_point"):
+        gap_mm = float(scan.edge_distance_mm(getattr(rod, name))[0])  # negative outside the box
+        if gap_mm < -reach_mm:
+            raise StudyError(_landmark_file(study, rod, name), f"{rod.field_prefix}.{name}",
+                             f"lies {-gap_mm:.1f} mm outside the scanned volume of {source.name}"
+                             f"{rod.landmark_origin(name)}: the scan does not reach it (cut short?), or the landmark "
+                             "is not in the scan's LPS mm coordinates")
+
+
 def _refuse_swapped_landmarks(study: Study, rod: RodEntry) -> None:
     """In a patient's CT (LPS: +z superior) S1 is caudal of T10: a sacral_point above the
     t10_point means swapped landmarks (or a scan flipped head to foot), which would give the
@@ -187,9 +206,7 @@ def _refuse_swapped_landmarks(study: Study, rod: RodEntry) -> None:
     rise_mm = float(rod.t10_point[2] - rod.sacral_point[2])
     if rise_mm >= 0.0:
         return
-    src = rod.landmark_sources.get("sacral_point")
-    file = study.path.parent / src["markups"] if src else study.path
-    raise StudyError(file, f"{rod.field_prefix}.sacral_point", f"lies {-rise_mm:.1f} mm superior of t10_point "
+    raise StudyError(_landmark_file(study, rod, "sacral_point"), f"{rod.field_prefix}.sacral_point", f"lies {-rise_mm:.1f} mm superior of t10_point "
                      f"(LPS z){rod.landmark_origin('sacral_point')}: in a patient S1 is caudal of T10; are "
                      "sacral_point and t10_point swapped (or is the scan flipped head to foot)?")
 
@@ -199,6 +216,7 @@ def _extract_postop(task: _PostopTask, study: Study) -> list[ExtractedCentreline
     source, crop = task.rods[0].source, task.crop
     out = []
     for rod in task.rods:
+        _refuse_landmarks_outside(study, rod, crop.scan, source)
         try:
             found = extract_postop_rod(crop, rod.sacral_point, rod.t10_point, rod_diameter_mm=study.rod_diameter_mm,
                                        landmark_tolerance_mm=study.landmark_tolerance_mm, step_mm=STEP_MM)
