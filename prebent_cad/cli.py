@@ -43,7 +43,9 @@ _state = {"quiet": False}
 
 def _print_warnings(warnings) -> None:
     """One ``warning:`` line on stderr per message, printed as it is (``rods[id=P01-L]`` is not
-    rich markup)."""
+    rich markup); none with ``--quiet`` (the output's JSON keeps them)."""
+    if _state["quiet"]:
+        return
     for w in warnings:
         err.print(f"[yellow]warning[/]: {escape(printable(w))}", highlight=False)
 
@@ -167,6 +169,9 @@ def run_verdict(s: dict, checks_passed: bool) -> str:
     made = [n for n in dies if {f"dies/{n}-upper.step", f"dies/{n}-lower.step"} <= files]
     failed += [f"{name} die ({', '.join(d.get('failed') or []) or 'see summary.json'})"
                for name, d in dies.items() if not d.get("checks_passed")]
+    bends = (s.get("bend") or {}).get("standard_rods") or {}
+    failed += [f"{name} bend program ({', '.join(b.get('failed') or []) or 'see summary.json'})"
+               for name, b in bends.items() if not b.get("checks_passed")]
     die_text = ""
     if dies:
         material = (s["die"].get("material") or {}).get("name", "")
@@ -175,7 +180,8 @@ def run_verdict(s: dict, checks_passed: bool) -> str:
         return die_text + "CHECKS FAILED: " + "; ".join(failed) + " (see summary.json)"
     if not checks_passed:
         return die_text + "CHECKS FAILED (see summary.json)"
-    return die_text + ("all checks passed (rods and die pairs)" if dies else "all checks passed")
+    kinds = ["rods"] + (["die pairs"] if dies else []) + (["bend programs"] if bends else [])
+    return die_text + ("all checks passed" + (f" ({', '.join(kinds[:-1])} and {kinds[-1]})" if len(kinds) > 1 else ""))
 
 
 @app.command()
@@ -307,7 +313,7 @@ def check(
 
     A rod: validity, self-intersection, thickness, mesh overlap.
     A die curve: release, fit, curvature, draft.
-    A die pair (both halves): validity, groove volume, overlap, rod clearance, undercut, wall.
+    A die pair (both halves): validity, groove volume, overlap, rod clearance, undercut, thickness, edge break, parting slope.
     A bend program (its CSV): springback per bend, formed rod vs standard curve, strain, machine limits.
 
     Exit 0 when every check passes, 1 when one fails, 2 on bad input.
@@ -316,7 +322,8 @@ def check(
     from .cad import check_command
     from .checkfile import check_file
 
-    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius, checker=check_file))
+    raise typer.Exit(check_command(path, as_json, diameter_mm=diameter, min_bend_radius_mm=min_bend_radius, checker=check_file,
+                                   quiet=_state["quiet"]))
 
 
 @app.command()

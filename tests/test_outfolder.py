@@ -536,6 +536,22 @@ def test_run_verdict_names_the_die_pairs_and_their_checks(passed, pair, expected
     assert run_verdict(_summary_with_dies(passed, pair), passed) == expected
 
 
+@pytest.mark.parametrize("die,bend_passed,expected", [
+    (True, True, "1 die pair(s) (Ti-6Al-4V): S1; all checks passed (rods, die pairs and bend programs)"),
+    (False, True, "all checks passed (rods and bend programs)"),
+    (False, False, "CHECKS FAILED: S1 bend program (bend_machine_limits) (see summary.json)"),
+])
+def test_run_verdict_names_the_bend_programs(die, bend_passed, expected):
+    """A run with [bend] says its bend programs were checked too, and names a failed one."""
+    from prebent_cad.cli import run_verdict
+
+    summary = _summary_with_dies()
+    if not die:
+        del summary["die"]
+    summary["bend"] = {"standard_rods": {"S1": {"checks_passed": bend_passed, "failed": [] if bend_passed else ["bend_machine_limits"]}}}
+    assert run_verdict(summary, bend_passed) == expected
+
+
 @pytest.fixture(scope="module")
 def die_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("die-run")
@@ -605,3 +621,28 @@ def test_force_obstacle_of_the_die_stage_counts_only_with_a_die_table(out, study
     toml.write_text(plain)
     with pytest.raises(Started):
         run_study(study, out, force=True)
+
+
+def test_quiet_check_prints_one_line_and_quiet_runs_print_no_warnings(run_out, capsys, monkeypatch):
+    """`prebent -q check` prints the verdict line, not the table (--json still prints the JSON);
+    -q leaves the warnings to the output's JSON, as its help says (only errors and the result)."""
+    import io
+
+    from rich.console import Console
+
+    from prebent_cad import cli
+
+    path = run_out / "standard_rods" / "S1.json"
+    assert main(["-q", "check", str(path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines and len(lines) == 1 and lines[0].startswith("S1") and lines[0].endswith("checks passed"), lines
+    assert main(["check", str(path)]) == 0
+    assert len(capsys.readouterr().out.splitlines()) > 3  # the table
+    buffer = io.StringIO()
+    monkeypatch.setattr(cli, "err", Console(file=buffer))
+    monkeypatch.setitem(cli._state, "quiet", True)
+    cli._print_warnings(["rods[id=P01-L]: a warning"])
+    assert buffer.getvalue() == ""
+    monkeypatch.setitem(cli._state, "quiet", False)
+    cli._print_warnings(["rods[id=P01-L]: a warning"])
+    assert "warning" in buffer.getvalue() and "rods[id=P01-L]" in buffer.getvalue()

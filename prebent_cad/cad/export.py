@@ -424,8 +424,10 @@ def _json_extension(path: Path) -> float:
 
 
 def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = None, min_bend_radius_mm: float | None = None,
-                  *, checker: Callable[..., CheckReport] | None = None) -> int:
-    """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout.
+                  *, checker: Callable[..., CheckReport] | None = None, quiet: bool = False) -> int:
+    """``prebent check PATH [--json]``: print the report (rich table or JSON) to stdout;
+    ``quiet`` (``-q``, without ``--json``): one line instead of the table, ``<name>: all N checks
+    passed`` or ``<name>: CHECKS FAILED: <names>``.
 
     ``checker``: the function that checks the file (default :func:`check_path`; the CLI passes
     ``prebent_cad.die.files.check_path``, which takes the die files too). Returns 0 when every
@@ -436,6 +438,10 @@ def check_command(path: str | Path, as_json: bool, diameter_mm: float | None = N
         report = (checker or check_path)(path, diameter_mm=diameter_mm, min_bend_radius_mm=min_bend_radius_mm)
     if as_json:
         sys.stdout.write(report.to_json() + "\n")
+    elif quiet:
+        failed = [c.name for c in report.checks if c.passed is not True]
+        verdict = f"all {len(report.checks)} checks passed" if report.passed else "CHECKS FAILED: " + ", ".join(failed)
+        sys.stdout.write(f"{report.name}: {verdict}\n")
     else:
         from rich.console import Console
 
