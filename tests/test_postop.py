@@ -211,24 +211,30 @@ def test_postop_bad_inputs(one_patient, tmp_path):
 
 
 def test_postop_landmark_messages_name_the_markups_file_and_label(one_patient, tmp_path):
-    """A post-op rod's landmark from a markups file, off the metal: the message named the rod
-    entry, not the markups file and label to fix."""
+    """A post-op rod's landmark from a markups file, off the metal (25 mm posterior of the rod,
+    in the scan) and outside the scan: each message named the rod entry, not the markups file
+    and label to fix."""
+    import re
+
     text = (one_patient / "study.toml").read_text().replace("[study]\n", '[study]\nct_extraction = "postop"\n', 1)
-    folder = tmp_path / "lm"
-    folder.mkdir()
-    (folder / "scans").symlink_to(one_patient / "scans")
     lines = text.splitlines()
     k = next(i for i, line in enumerate(lines) if line.startswith("sacral_point"))
+    typed = [float(v) for v in re.findall(r"-?[0-9.]+(?:e-?[0-9]+)?", lines[k].split("=", 1)[1])]
     lines[k] = 'sacral_point = { markups = "lm.mrk.json", label = "S1-L" }'
-    (folder / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
-                                        "controlPoints": [{"label": "S1-L", "position": [500.0, 500.0, 500.0]}]}]}))
-    (folder / "study.toml").write_text("\n".join(lines) + "\n")
-    study = load_study(folder / "study.toml")
-    with pytest.raises(StudyError) as info:
-        extract_rods(study, study.rods)
-    err = info.value
-    assert err.field == "rods[id=P01-L].sacral_point" and "sacral_point is farther" in err.reason, str(err)
-    assert "markups lm.mrk.json, label 'S1-L', LPS" in err.reason, str(err)
+    for position, expected in (([typed[0], typed[1] + 25.0, typed[2]], "sacral_point is farther"),
+                               ([500.0, 500.0, 500.0], "outside the scanned volume")):
+        folder = tmp_path / f"lm{len(expected)}"
+        folder.mkdir()
+        (folder / "scans").symlink_to(one_patient / "scans")
+        (folder / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                            "controlPoints": [{"label": "S1-L", "position": position}]}]}))
+        (folder / "study.toml").write_text("\n".join(lines) + "\n")
+        study = load_study(folder / "study.toml")
+        with pytest.raises(StudyError) as info:
+            extract_rods(study, study.rods)
+        err = info.value
+        assert err.field == "rods[id=P01-L].sacral_point" and expected in err.reason, str(err)
+        assert "markups lm.mrk.json, label 'S1-L', LPS" in err.reason, str(err)
 
 
 def _clusters(out: Path) -> dict[str, int]:
