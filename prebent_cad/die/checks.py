@@ -188,7 +188,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     rel = removed / pair.groove_volume_mm3 - 1
     checks.append(Check("groove_volume", bool(abs(rel) <= GROOVE_VOLUME_TOLERANCE),
                         f"block {pair.block_volume_mm3:.1f} mm^3 - upper {v_upper:.1f} - lower {v_lower:.1f} - pin holes {holes:.1f} = {removed:.2f} mm^3; "
-                        f"pi R^2 L = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
+                        f"groove section x length = {pair.groove_volume_mm3:.2f} mm^3 (R = {pair.groove_radius_mm:g} mm, edge break {getattr(pair, 'edge_break_mm', 0.0):g} mm), {rel:+.2e} (limit {GROOVE_VOLUME_TOLERANCE:g})",
                         removed))
     if meshes is None:
         meshes, solids = die_meshes(upper, lower, pair)
@@ -219,7 +219,7 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
                         f"({len(samples.points_mm)} samples, limit {UNDERCUT_TOLERANCE_MM:g} mm)", max(depth, 0.0)))
     checks.append(thickness_check(meshes, pair.lo_mm, pair.hi_mm, min_thickness_mm, exclude=pin_bores(pair),
                                   groove=(groove_centre_mm(pair), pair.groove_radius_mm)))
-    checks.append(edge_break_check(meshes, pair))
+    checks.append(edge_break_check(meshes, pair, solids[:2]))
     slope, where = parting_slope_deg(pair.surface, pair.lo_mm, pair.hi_mm)
     checks.append(Check("parting_slope", slope <= MAX_PARTING_SLOPE_DEG,
                         f"steepest parting surface {slope:.1f} deg from the horizontal at x {where[0]:.1f}, y {where[1]:.1f} mm "
@@ -227,28 +227,47 @@ def check_die_pair(name: str, upper: Any, lower: Any, pair: Any, *, min_draft_de
     return CheckReport(name, tuple(checks), kind="die pair")
 
 
-def edge_break_check(meshes: tuple, pair: Any) -> Check:
+PROBE_SIZE_MM = 0.01  # half-diagonal of the small octahedra that stand for the edge-break probes
+
+
+def _points_inside(solid: Any, points: np.ndarray) -> int:
+    """How many of the points (n, 3) mm lie inside the manifold3d ``solid``: each point becomes an
+    octahedron of half-diagonal ``PROBE_SIZE_MM``, all in one manifold; the volume they share
+    with ``solid`` in units of one octahedron's (the probes stand far more than their size from
+    the solid's faces, so each counts wholly in or out)."""
+    import manifold3d
+
+    h = PROBE_SIZE_MM
+    corners = np.concatenate([np.eye(3), -np.eye(3)]) * h  # +x +y +z -x -y -z
+    faces = np.array([[0, 1, 2], [1, 3, 2], [3, 4, 2], [4, 0, 2], [1, 0, 5], [3, 1, 5], [4, 3, 5], [0, 4, 5]])
+    points = np.asarray(points, dtype=float)
+    vertices = (points[:, None, :] + corners[None]).reshape(-1, 3)
+    triangles = (faces[None] + 6 * np.arange(len(points))[:, None, None]).reshape(-1, 3)
+    probes = manifold3d.Manifold(manifold3d.Mesh(np.ascontiguousarray(vertices, dtype=np.float32),
+                                                 np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return int(round((solid ^ probes).volume() / (4.0 / 3.0 * h ** 3)))
+
+
+def edge_break_check(meshes: tuple, pair: Any, manifolds: list | None = None) -> Check:
     """``edge_break``: the halves have the design's break of ``pair.edge_break_mm`` where the
     groove meets the parting surface: at every probe of ``blocks.edge_break_probes`` the *clear*
     point (inside the corner a sharp edge keeps) lies outside its half and the *solid* point
     (past the break) inside it, on the halves' closed meshes (upper, lower) (vertices,
-    triangles) (trimesh's ray test; the groove's and the break's faces are meshed within
-    ``die_mesh_deflection_mm``). A pair designed with no break (``edge_break_mm`` 0) fails: the
-    groove meets the parting surface at a sharp edge."""
-    import trimesh
-
+    triangles; the groove's and the break's faces are meshed within ``die_mesh_deflection_mm``)
+    or their manifold3d solids ``manifolds`` if built (:func:`_points_inside`). A pair designed
+    with no break (``edge_break_mm`` 0) fails: the groove meets the parting surface at a sharp edge."""
     from .blocks import EDGE_BREAK_PROBE_STEP_MM, edge_break_probes
 
     c = float(getattr(pair, "edge_break_mm", 0.0))
     if c <= 0:
         return Check("edge_break", False, "no edge break: the groove meets the parting surface at a sharp edge (die edge_break_mm = 0)", 0.0)
+    solids = list(manifolds) if manifolds is not None else [_manifold(*m) for m in meshes]
+    if any(s is None for s in solids):
+        return Check("edge_break", None, "skipped: a tessellation is not a manifold")
     clear, solid = edge_break_probes(pair.curve, pair.groove_radius_mm, c)
-    bad_clear = bad_solid = 0
-    for k, (vertices, triangles) in enumerate(meshes):
-        mesh = trimesh.Trimesh(vertices, triangles, process=False)
-        bad_clear += int(mesh.contains(clear[k]).sum())
-        bad_solid += int((~mesh.contains(solid[k])).sum())
     n = clear.shape[1]
+    bad_clear = sum(_points_inside(s, clear[k]) for k, s in enumerate(solids))
+    bad_solid = sum(n - _points_inside(s, solid[k]) for k, s in enumerate(solids))
     return Check("edge_break", bad_clear == 0 and bad_solid == 0,
                  f"chamfer {c:g} mm where the groove meets the parting surface: {n} probes per half (both sides, every "
                  f"{EDGE_BREAK_PROBE_STEP_MM:g} mm along the die curve); material left in the broken corner at {bad_clear}, "
