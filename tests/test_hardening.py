@@ -681,11 +681,12 @@ def test_check_step_re_saved_by_build123d_keeps_its_centre_curve(rod_step, tmp_p
     both = bd.Compound([solid, curve])
     both.label = "S1"
     path = tmp_path / "S1.step"
+    before = Interface_Static.CVal_s("write.step.schema")  # process-wide: put back what was there
     Interface_Static.SetCVal_s("write.step.schema", schema)
     try:
         bd.export_step(both, path)
     finally:
-        Interface_Static.SetCVal_s("write.step.schema", "AP242DIS")
+        Interface_Static.SetCVal_s("write.step.schema", before)
     assert main(["check", str(path), "--json"]) == 0, capfd.readouterr()
     report = json.loads(capfd.readouterr().out)
     assert report["passed"] and report["min_bend_radius_mm"] is not None
