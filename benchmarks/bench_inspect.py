@@ -27,22 +27,18 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
 from scipy.spatial.transform import Rotation
 
 from prebent_cad.bspline import StandardCurve
 from prebent_cad.inspect import best_fit, nominal_centreline, read_scan, run_inspect
 from prebent_cad.testing import phantoms as ph
+from prebent_cad.testing import synthetic
 
 DIAMETER_MM = 5.5
 
 
 def standard_curve() -> StandardCurve:
-    z = np.linspace(0, 300, 40)
-    x = 25 * np.sin(z / 300 * 2 * np.pi * 0.9) + 0.0005 * (z - 150) ** 2
-    y = 3.0 * np.sin(z / 100)
-    sp = make_interp_spline(z, np.c_[x, y, z], k=3)
-    return StandardCurve(3, sp.t, sp.c, (0.0, 300.0), "S1")
+    return synthetic.s_curve_standard()
 
 
 def produced(nominal: np.ndarray, angle_deg: float, rng: np.random.Generator) -> np.ndarray:

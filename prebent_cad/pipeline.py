@@ -23,7 +23,7 @@ from . import selection as sel
 from .errors import StageFailed, StudyError
 from .outfolder import KNOWN_FOLDERS, TMP_MARK, OutputFolder, file_sha256_map, no_space_error, out_of_space, write_error
 from .standard import StandardFit
-from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, UNITS_TO_MM, RodEntry, Study, csv_number, file_sha256, load_study
+from .study import MAX_COORDINATE_MM, MAX_SOURCE_DATE_EPOCH, UNITS_TO_MM, RodEntry, Study, csv_number, file_sha256, landmark_corrections, load_study
 
 
 class Progress:
@@ -142,9 +142,7 @@ def _centreline_landmark_hint(points_mm: np.ndarray, landmarks_mm: np.ndarray, l
     """What would put both landmarks ((2, 3) mm) of a rod on its centre line ((N, 3) mm) when one
     is far from it: x and y negated (RAS numbers for an LPS file), or a factor of the units
     (landmarks in cm, the file in mm, or the reverse), whichever puts them nearest; "" when none does."""
-    landmarks_mm = np.asarray(landmarks_mm, dtype=float)
-    factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
-    candidates = [("RAS", landmarks_mm * [-1.0, -1.0, 1.0])] + [(f, landmarks_mm * f) for f in factors]
+    candidates = landmark_corrections(landmarks_mm)
     far_mm = [float(project_to_polyline(points_mm, moved)[2].max()) for _, moved in candidates]
     best = int(np.argmin(far_mm))
     if far_mm[best] > limit_mm:

@@ -22,6 +22,16 @@ __all__ = ["StudyError", "Study", "RodEntry", "FitSettings", "SelectSettings", "
 #: Scale from a study's ``units`` to millimetres.
 UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 
+
+def landmark_corrections(points_mm: np.ndarray) -> list[tuple[str | float, np.ndarray]]:
+    """The corrections that most often put misplaced landmarks (k, 3) mm where they belong, in
+    the order a message tries them: ("RAS", x and y negated: RAS numbers, as 3D Slicer shows
+    them, for an LPS file), then each ratio of two of ``UNITS_TO_MM``'s units (float, ascending:
+    landmarks in cm for a file in mm, ...), each with the points moved by it."""
+    points_mm = np.asarray(points_mm, dtype=float)
+    factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
+    return [("RAS", points_mm * [-1.0, -1.0, 1.0])] + [(f, points_mm * f) for f in factors]
+
 #: Rod ids: they name files, CSV columns and figure labels. A letter, digit or underscore,
 #: then up to 63 more of those or ``.``, ``+``, ``-`` (no spaces, commas, ``$``, path separators).
 SAFE_ID = re.compile(r"\w[\w.+-]{0,63}")

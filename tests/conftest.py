@@ -47,6 +47,29 @@ def small_study(folder: Path, patients=None, seed: int = 3, **kwargs) -> Path:
     return synthetic.write_study(folder, rods, **kwargs)
 
 
+@pytest.fixture(scope="module")
+def run_out(tmp_path_factory):
+    """A finished run without CAD, one per test module: the two-patient study (2 families, 4
+    rods, S1 and S2) in ``<root>/study``, the run in ``<root>/out`` (returned). Tests that change
+    it take ``out``, a private copy."""
+    from prebent_cad import run_study
+
+    root = tmp_path_factory.mktemp("run-out")
+    study = small_study(root / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
+    run_study(study, root / "out", cad=False)
+    return root / "out"
+
+
+@pytest.fixture()
+def out(run_out, tmp_path):
+    """A private copy of ``run_out``."""
+    import shutil
+
+    copy = tmp_path / "out"
+    shutil.copytree(run_out, copy, symlinks=True)
+    return copy
+
+
 @pytest.fixture()
 def study_dir(tmp_path):
     small_study(tmp_path / "study", extra="[select]\nleave_one_out = false")

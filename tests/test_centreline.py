@@ -369,6 +369,18 @@ def _with_markups_landmark(study_file: Path, rod_id: str, name: str, label: str)
     study_file.write_text("[[rods]]".join(blocks), encoding="utf-8")
 
 
+def _markups_landmark_error(folder: Path, rods: list[dict], rod_id: str, label: str, point) -> StudyError:
+    """The StudyError of extracting ``rods`` (a study written in ``folder``) when rod
+    ``rod_id``'s sacral_point is label ``label`` of lm.mrk.json, at ``point`` (LPS mm)."""
+    _markups_file(folder / "lm.mrk.json", {label: point})
+    study_file = write_study(folder, rods)
+    _with_markups_landmark(study_file, rod_id, "sacral_point", label)
+    study = load_study(study_file)
+    with pytest.raises(StudyError) as info:
+        extract_rods(study, study.rods)
+    return info.value
+
+
 @pytest.mark.parametrize("far", [True, False])
 def test_landmark_messages_name_the_markups_file_and_label(tmp_path, short_mesh, far):
     """A landmark from a markups file that is far from every surface, or that puts two rods on
@@ -377,13 +389,7 @@ def test_landmark_messages_name_the_markups_file_and_label(tmp_path, short_mesh,
     rods = short_pair("mesh", "a.stl")
     rods[1]["mesh"] = "a.stl"
     point = SHORT[0] + [0.0, 100.0, 0.0] if far else SHORT[5]
-    _markups_file(tmp_path / "lm.mrk.json", {"S1-B": point})
-    study_file = write_study(tmp_path, rods)
-    _with_markups_landmark(study_file, "B", "sacral_point", "S1-B")
-    study = load_study(study_file)
-    with pytest.raises(StudyError) as info:
-        extract_rods(study, study.rods)
-    err = info.value
+    err = _markups_landmark_error(tmp_path, rods, "B", "S1-B", point)
     assert err.field == ("rods[id=B].sacral_point" if far else "rods[id=B]"), str(err)
     assert Path(err.file).name == "a.stl", str(err)
     assert ("from the nearest rod surface" if far else "already taken") in err.reason, str(err)
@@ -557,13 +563,7 @@ def test_markups_in_the_wrong_frame_say_which_file(far_scan):
     y" was the advice (the numbers are not typed), and the file was not named."""
     rods = [dict(id=rod_id, ct="far.nii.gz", sacral_point=arc[0] + FAR_MM, t10_point=arc[-1] + FAR_MM)
             for rod_id, arc in (("A", SHORT), ("B", SHORT_B))]
-    _markups_file(far_scan / "lm.mrk.json", {"S1-A": (SHORT[0] + FAR_MM) * [-1.0, -1.0, 1.0]})
-    study_file = write_study(far_scan, rods)
-    _with_markups_landmark(study_file, "A", "sacral_point", "S1-A")
-    study = load_study(study_file)
-    with pytest.raises(StudyError) as info:
-        extract_rods(study, study.rods)
-    err = info.value
+    err = _markups_landmark_error(far_scan, rods, "A", "S1-A", (SHORT[0] + FAR_MM) * [-1.0, -1.0, 1.0])
     assert err.field == "rods[id=A].sacral_point" and "coordinateSystem looks wrong" in err.reason, str(err)
     assert "negate their" not in err.reason and "(markups lm.mrk.json, label 'S1-A', LPS)" in err.reason, str(err)
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import quad
-from scipy.interpolate import make_interp_spline
 
 from prebent_cad.bspline import StandardCurve
+from prebent_cad.testing import synthetic
 from prebent_cad.die.curve import compensate, release, rmf_profile
 from prebent_cad.die.springback import (
     PRESETS,
@@ -87,11 +87,7 @@ def test_die_curvature_inverts_release():
 
 def s_curve(twist_mm: float = 3.0) -> StandardCurve:
     """A 3D S-shaped centre curve of about 310 mm (radius >= 100 mm, one inflection)."""
-    z = np.linspace(0, 300, 40)
-    x = 25 * np.sin(z / 300 * 2 * np.pi * 0.9) + 0.0005 * (z - 150) ** 2
-    y = twist_mm * np.sin(z / 100)
-    sp = make_interp_spline(z, np.c_[x, y, z], k=3)
-    return StandardCurve(3, sp.t, sp.c, (0.0, 300.0), "S1")
+    return synthetic.s_curve_standard(twist_mm)
 
 
 def test_die_curve_releases_to_the_standard_curve():

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prebent_cad import run_study
 from prebent_cad.cli import main
 from prebent_cad.errors import StudyError
 from prebent_cad.study import load_study
@@ -38,22 +37,6 @@ def _prebent(*args: str, env: dict | None = None, stdout=subprocess.PIPE) -> sub
     full = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
     return subprocess.run([sys.executable, "-c", "import sys; from prebent_cad.cli import main; sys.exit(main())", *args],
                           env=full, stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=300)
-
-
-@pytest.fixture(scope="module")
-def run_out(tmp_path_factory):
-    """One run without CAD (4 rods, one standard rod S1), its study beside it."""
-    root = tmp_path_factory.mktemp("round3")
-    study = small_study(root / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
-    run_study(study, root / "out", cad=False)
-    return root / "out"
-
-
-@pytest.fixture()
-def out(run_out, tmp_path):
-    copy = tmp_path / "out"
-    shutil.copytree(run_out, copy)
-    return copy
 
 
 @pytest.fixture()

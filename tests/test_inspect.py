@@ -41,11 +41,7 @@ def _standard(points: np.ndarray, name: str) -> StandardCurve:
 
 
 def s_curve_standard() -> StandardCurve:
-    z = np.linspace(0, 300, 40)
-    x = 25 * np.sin(z / 300 * 2 * np.pi * 0.9) + 0.0005 * (z - 150) ** 2
-    y = 3.0 * np.sin(z / 100)
-    sp = make_interp_spline(z, np.c_[x, y, z], k=3)
-    return StandardCurve(3, sp.t, sp.c, (0.0, 300.0), "S1")
+    return synthetic.s_curve_standard()
 
 
 def family_standard(index: int) -> StandardCurve:

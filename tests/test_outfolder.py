@@ -40,23 +40,6 @@ def study(tmp_path):
     return small_study(tmp_path / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
 
 
-@pytest.fixture(scope="module")
-def run_out(tmp_path_factory):
-    """A finished run (no CAD) with its report: 2 families, 2 patients, S1 and S2."""
-    root = tmp_path_factory.mktemp("run-out")
-    study = small_study(root / "study", patients=TWO_PATIENTS, extra="[select]\nleave_one_out = false").parent
-    run_study(study, root / "out", cad=False)
-    return root / "out"
-
-
-@pytest.fixture()
-def out(run_out, tmp_path):
-    """A private copy of ``run_out``."""
-    copy = tmp_path / "out"
-    shutil.copytree(run_out, copy, symlinks=True)
-    return copy
-
-
 # ---------------------------------------------------------------------------------------
 # 1 and 11: `prebent report` holds the lock and writes through a temporary folder
 

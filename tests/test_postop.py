@@ -179,24 +179,26 @@ def test_pipeline_takes_both_rods_of_one_scan(one_patient, tmp_path):
         assert span_warned == (ex["longest_bridged_span_mm"] > MAX_BRIDGED_SPAN_MM)
 
 
+def _variant(one_patient: Path, folder: Path, study_text: str) -> Path:
+    """A study folder beside the one-patient study: its scans linked in, ``study_text`` as its
+    study.toml (returned)."""
+    folder.mkdir()
+    (folder / "scans").symlink_to(one_patient / "scans")
+    (folder / "study.toml").write_text(study_text)
+    return folder / "study.toml"
+
+
 def test_explicit_bare_keeps_the_protection(one_patient, tmp_path):
     """ct_extraction = "bare" keeps today's refusal of two rods on one piece of metal."""
     text = (one_patient / "study.toml").read_text()
-    folder = tmp_path / "bare"
-    folder.mkdir()
-    (folder / "scans").symlink_to(one_patient / "scans")
-    (folder / "study.toml").write_text(text.replace("[study]\n", '[study]\nct_extraction = "bare"\n', 1))
-    study = load_study(folder / "study.toml")
+    study = load_study(_variant(one_patient, tmp_path / "bare", text.replace("[study]\n", '[study]\nct_extraction = "bare"\n', 1)))
     with pytest.raises(StudyError, match="already taken"):
         extract_rods(study, study.rods)
 
 
 def test_postop_bad_inputs(one_patient, tmp_path):
     text = (one_patient / "study.toml").read_text()
-    folder = tmp_path / "bad"
-    folder.mkdir()
-    (folder / "scans").symlink_to(one_patient / "scans")
-    (folder / "study.toml").write_text(text.replace("[study]\n", '[study]\nct_extraction = "post-op"\n', 1))
+    folder = _variant(one_patient, tmp_path / "bad", text.replace("[study]\n", '[study]\nct_extraction = "post-op"\n', 1)).parent
     with pytest.raises(StudyError, match="ct_extraction"):
         load_study(folder / "study.toml")
     # A landmark far from any metal: one line naming the rod entry.
@@ -223,13 +225,10 @@ def test_postop_landmark_messages_name_the_markups_file_and_label(one_patient, t
     lines[k] = 'sacral_point = { markups = "lm.mrk.json", label = "S1-L" }'
     for position, expected in (([typed[0], typed[1] + 25.0, typed[2]], "sacral_point is farther"),
                                ([500.0, 500.0, 500.0], "outside the scanned volume")):
-        folder = tmp_path / f"lm{len(expected)}"
-        folder.mkdir()
-        (folder / "scans").symlink_to(one_patient / "scans")
-        (folder / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
-                                            "controlPoints": [{"label": "S1-L", "position": position}]}]}))
-        (folder / "study.toml").write_text("\n".join(lines) + "\n")
-        study = load_study(folder / "study.toml")
+        study_file = _variant(one_patient, tmp_path / f"lm{len(expected)}", "\n".join(lines) + "\n")
+        (study_file.parent / "lm.mrk.json").write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS",
+                                                      "controlPoints": [{"label": "S1-L", "position": position}]}]}))
+        study = load_study(study_file)
         with pytest.raises(StudyError) as info:
             extract_rods(study, study.rods)
         err = info.value

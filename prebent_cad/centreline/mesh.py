@@ -15,7 +15,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..errors import StudyError
-from ..study import UNITS_TO_MM, RodEntry, require_regular_file
+from ..study import UNITS_TO_MM, RodEntry, landmark_corrections, require_regular_file
 
 __all__ = ["read_mesh", "Component", "split_components", "assign_components", "remesh_isotropic"]
 
@@ -125,20 +125,18 @@ def _landmark_hint(point_mm: np.ndarray, trees: Sequence[cKDTree], limit_mm: flo
     """What would put a landmark ((3,) mm) that is far from every component on one: x and y
     negated (RAS given for LPS; for a landmark of a markups file: its coordinateSystem wrong),
     or a factor of the units (cm or m given for mm, ...)."""
-    ras_mm = np.asarray(point_mm, dtype=float) * [-1.0, -1.0, 1.0]
-    for k, tree in enumerate(trees):
-        if tree.query(ras_mm)[0] <= limit_mm:
+    for correction, moved in landmark_corrections(point_mm):
+        for k, tree in enumerate(trees):
+            if tree.query(moved)[0] > limit_mm:
+                continue
+            if correction != "RAS":
+                return (f"; × {correction:g} it lies on component {k}: the landmarks look like they are "
+                        "in other units than the file")
             if markups:
                 return (f"; with x and y negated it lies on component {k}: the markups file's coordinateSystem looks "
                         "wrong (RAS positions in a file that says LPS, or the reverse)")
             return (f"; with x and y negated it lies on component {k}: the landmarks look like RAS "
                     "coordinates (as 3D Slicer shows them), negate their x and y")
-    factors = sorted({a / b for a in UNITS_TO_MM.values() for b in UNITS_TO_MM.values() if a != b})
-    for factor in factors:
-        for k, tree in enumerate(trees):
-            if tree.query(np.asarray(point_mm) * factor)[0] <= limit_mm:
-                return (f"; × {factor:g} it lies on component {k}: the landmarks look like they are "
-                        "in other units than the file")
     return ""
 
 

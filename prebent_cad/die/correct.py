@@ -55,6 +55,7 @@ class DieInput:
     radius_mm: float
     extension_mm: float  #: the rod's straight proximal extension beyond the die curve's end
     press_direction: np.ndarray  #: (3,) unit, rod frame
+    config: Any = None  #: the die JSON's settings as a ``study.DieConfig`` (``files.read_die_settings``)
 
     @property
     def name(self) -> str:
@@ -81,7 +82,7 @@ def load_die(path: Path, standard: StandardCurve) -> DieInput:
     if std_diameter is not None and abs(float(std_diameter) - 2 * radius) > 1e-6:
         raise StudyError(path, "rod_diameter_mm", f"{2 * radius:g} mm, but the standard rod is {float(std_diameter):g} mm")
     extension = float(standard.meta.get("proximal_extension_mm", 0.0) or 0.0)
-    return DieInput(path, data, die_curve, standard, material, radius, extension, press / np.linalg.norm(press))
+    return DieInput(path, data, die_curve, standard, material, radius, extension, press / np.linalg.norm(press), config)
 
 
 def released_centreline(die_curve: StandardCurve, material: Material, radius_mm: float,
@@ -209,15 +210,13 @@ def write_correction(out_dir: Path, correction: Correction, *, die_pair: bool = 
     ``dies/<name>-die-corrected-upper|lower.step|stl|glb`` in ``out_dir``, with the die stage's
     writers, checks and die pair builder. Returns the corrected die's check report dict."""
     from ..cad.checks import CheckReport
-    from ..study import DieConfig
     from .checks import check_die_curve
     from .files import die_json, pair_json, write_die_curve_step
     from .stage import _pair_report
 
     d, die = correction.die, correction.corrected
     name = die.curve.name
-    config = DieConfig(correction.material, tuple(float(v) for v in d.press_direction), float(d.data["min_draft_deg"]),
-                       float(d.data["clearance_mm"]), float(d.data["block_margin_mm"]), float(d.data.get("edge_break_mm", 0.0)))
+    config = replace(d.config, material=correction.material, press_direction=tuple(float(v) for v in d.press_direction))
     curve_report = check_die_curve(name, die, d.press_direction, min_draft_deg=config.min_draft_deg)
     data = die_json(die, d.name, d.press_direction, {}, config.min_draft_deg)
     # the pair and the STEP follow the die curve as published (rounded), as in the die stage

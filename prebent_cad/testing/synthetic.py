@@ -194,6 +194,21 @@ def make_cohort(patients=DEMO_PATIENTS, families=DEMO_FAMILIES, *, seed: int = 7
     return rods
 
 
+def s_curve_standard(twist_mm: float = 3.0, name: str = "S1"):
+    """A standard curve of the tests and benchmarks: a 3D S-shaped centre curve of about 310 mm
+    (bend radius >= 100 mm, one inflection; ``twist_mm`` its sideways bow), as a
+    ``prebent_cad.bspline.StandardCurve`` (cubic, parameter z in [0, 300] mm, rod frame mm)."""
+    from scipy.interpolate import make_interp_spline
+
+    from ..bspline import StandardCurve
+
+    z = np.linspace(0, 300, 40)
+    x = 25 * np.sin(z / 300 * 2 * np.pi * 0.9) + 0.0005 * (z - 150) ** 2
+    y = twist_mm * np.sin(z / 100)
+    sp = make_interp_spline(z, np.c_[x, y, z], k=3)
+    return StandardCurve(3, sp.t, sp.c, (0.0, 300.0), name)
+
+
 def write_centreline_csv(path: Path, points: np.ndarray) -> None:
     """Centre points as CSV with header x,y,z (mm, 6 decimals)."""
     path.parent.mkdir(parents=True, exist_ok=True)
